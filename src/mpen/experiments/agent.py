@@ -1,0 +1,136 @@
+"""A batched table agent in JAX: feature extraction (raw observation or MPEN recall), discretization and
+table lookup, with the exploration and greedy-evaluation loops of the paper's online protocol.
+
+Everything here is a pure function of one trial's ``agent`` arrays (a dict pytree) and is vmapped over trials
+(and over evaluation runs), so all trials of a condition step together as one jitted program.
+
+agent = {"mean", "std": observation normalization (Z,); "mpen": MPEN params or {};
+         "edges" (D, B-1), "center" (D,), "rotation" (D, D): the grid; "policy" (S,) int32}
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from mpen.envs import cartpole
+from mpen.models.mpen import encode
+from mpen.models.recall import FilterBuffer, filter_push, filter_reset
+from mpen.rl.discretize import bin_index
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """The static shape of an agent (hashable: it selects the compiled program)."""
+
+    view: str  # what the plant shows the agent: "full" (4-D state) or "partial" (x, x_dot, angle)
+    past: int  # past slots the agent remembers besides the current observation (MPEN lags)
+    use_mpen: bool  # features = MPEN state (else the raw observation)
+    n_actions: int = cartpole.N_ACTIONS
+
+    @property
+    def obs_dim(self) -> int:
+        return 4 if self.view == "full" else len(cartpole.PARTIAL_INDICES)
+
+
+def _observe(spec: AgentSpec, agent: dict, state: jax.Array) -> jax.Array:
+    return (cartpole.observe(state, spec.view) - agent["mean"]) / agent["std"]
+
+
+def features(spec: AgentSpec, agent: dict, buf: FilterBuffer) -> jax.Array:
+    """The continuous state the table is built on."""
+    if spec.use_mpen:
+        return encode(agent["mpen"], buf.obs, buf.prev_action, buf.valid)
+    return buf.obs[-1] * agent["std"] + agent["mean"]
+
+
+def state_index(agent: dict, x: jax.Array) -> jax.Array:
+    return bin_index(x, agent["edges"], agent["center"], agent["rotation"])
+
+
+def start(spec: AgentSpec, agent: dict, key: jax.Array) -> tuple[jax.Array, FilterBuffer]:
+    """A fresh episode: reset the plant and the agent's memory, and take in the first observation."""
+    state = cartpole.reset(key)
+    buf = filter_reset(spec.past, spec.obs_dim, spec.n_actions)
+    buf = filter_push(buf, _observe(spec, agent, state), jnp.zeros(spec.n_actions))
+    return state, buf
+
+
+def _advance(spec: AgentSpec, agent: dict, state, buf, action, key):
+    """One plant step; on failure a new episode starts. Returns the new (state, buf), reward, terminal."""
+    nxt, reward, term = cartpole.step(state, action)
+    pushed = filter_push(buf, _observe(spec, agent, nxt), jax.nn.one_hot(action, spec.n_actions))
+    r_state, r_buf = start(spec, agent, key)
+    state = jnp.where(term, r_state, nxt)
+    buf = jax.tree.map(lambda a, b: jnp.where(term, a, b), r_buf, pushed)
+    return state, buf, reward, term
+
+
+@partial(jax.jit, static_argnums=(0, 5))
+def explore(spec: AgentSpec, agent: dict, state, buf, key, n_steps: int, epsilon):
+    """``n_steps`` epsilon-greedy steps of every trial (leading axis).
+
+    Returns the new carry and the records x, action, reward, terminal, x_next (features after the step;
+    meaningless where terminal), obs and the true state.
+    """
+
+    def one_trial(agent, state, buf, key):
+        def body(carry, _):
+            state, buf, key = carry
+            key, k_eps, k_act, k_reset = jax.random.split(key, 4)
+            x = features(spec, agent, buf)
+            greedy = agent["policy"][state_index(agent, x)]
+            rand = jax.random.randint(k_act, (), 0, spec.n_actions)
+            action = jnp.where(jax.random.uniform(k_eps) < epsilon, rand, greedy)
+            obs = cartpole.observe(state, spec.view)
+            new_state, new_buf, reward, term = _advance(spec, agent, state, buf, action, k_reset)
+            rec = {"x": x, "action": action, "reward": reward, "terminal": term, "obs": obs, "state": state}
+            return (new_state, new_buf, key), rec
+
+        (state, buf, key), rec = jax.lax.scan(body, (state, buf, key), None, length=n_steps)
+        x_last = features(spec, agent, buf)
+        rec["x_next"] = jnp.concatenate([rec["x"][1:], x_last[None]])
+        return state, buf, key, rec
+
+    return jax.vmap(one_trial)(agent, state, buf, key)
+
+
+@partial(jax.jit, static_argnums=(0,))
+def start_batch(spec: AgentSpec, agent: dict, keys: jax.Array):
+    """Fresh episodes for a (trials,) batch of agents and keys."""
+    return jax.vmap(partial(start, spec))(agent, keys)
+
+
+@partial(jax.jit, static_argnums=(0, 3))
+def evaluate(spec: AgentSpec, agent: dict, keys: jax.Array, cap: int) -> jax.Array:
+    """Greedy runs from fresh starts: keys (trials, runs). Returns balanced steps (trials, runs), at most cap.
+
+    All runs step together until every one has failed or reached the cap.
+    """
+    state, buf = jax.vmap(jax.vmap(partial(start, spec), in_axes=(None, 0)))(agent, keys)
+
+    def one(agent, state, buf, alive, steps):
+        action = agent["policy"][state_index(agent, features(spec, agent, buf))]
+        nxt, _, term = cartpole.step(state, action)
+        pushed = filter_push(buf, _observe(spec, agent, nxt), jax.nn.one_hot(action, spec.n_actions))
+        ok = alive & ~term
+        return nxt, pushed, ok, steps + ok.astype(steps.dtype)
+
+    batched = jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0)))
+
+    def cond(c):
+        _, _, alive, _, i = c
+        return (i < cap) & jnp.any(alive)
+
+    def body(c):
+        state, buf, alive, steps, i = c
+        state, buf, alive, steps = batched(agent, state, buf, alive, steps)
+        return state, buf, alive, steps, i + 1
+
+    alive = jnp.ones(keys.shape[:2], bool)
+    steps = jnp.zeros(keys.shape[:2], jnp.int32)
+    _, _, _, steps, _ = jax.lax.while_loop(cond, body, (state, buf, alive, steps, jnp.int32(0)))
+    return steps

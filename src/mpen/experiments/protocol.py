@@ -1,0 +1,243 @@
+"""The paper's online protocol (section 4), run for many trials of one condition at once.
+
+Per trial: ``random_steps`` transitions with random actions, then a policy from policy iteration on all
+transitions so far, then epsilon-greedy exploration with the current policy and a new policy every
+``replan_every`` transitions until ``budget``. After each new policy, ``eval_runs`` greedy runs from fresh
+starts, each capped at ``eval_cap`` steps, give one curve point.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpen.data.transitions import Transitions
+from mpen.experiments import agent as ag
+from mpen.rl.discretize import Discretizer
+from mpen.rl.policy_iteration import policy_iteration
+from mpen.rl.tabular import estimate_model
+
+# Ranges for the "fixed" discretization: the failure thresholds for position and angle, and +-1.5 for the
+# velocities (task knowledge, not fitted; reported beside the fitted rules).
+FIXED_RANGES = {
+    "full": (np.array([-2.4, -1.5, -0.2094, -1.5]), np.array([2.4, 1.5, 0.2094, 1.5])),
+    "partial": (np.array([-2.4, -1.5, -0.2094]), np.array([2.4, 1.5, 0.2094])),
+}
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """Online exploration and evaluation (paper section 4 unless marked)."""
+
+    budget: int = 50_000  # transitions per trial (the paper's curves level off well before)
+    random_steps: int = 1_000  # initial random exploration
+    replan_every: int = 1_000  # a new policy every this many transitions
+    epsilon: float = 0.15  # random-action probability while exploring
+    eval_runs: int = 10  # greedy runs from fresh starts per curve point
+    eval_cap: int = 100_000  # a run that balances this long counts as solved
+
+
+@dataclass(frozen=True)
+class TableConfig:
+    """Discretization, tabular model and policy iteration."""
+
+    gamma: float = 0.9  # the paper's discount
+    bins: int = 0  # bins per dimension; 0 = per condition (8 for 4-D states, 16 for the 3-D observation)
+    method: str = "fixed"  # bin edges: "fixed" ranges, "uniform" over the robust data range, "quantile"
+    clip: float = 0.01  # robust range for "uniform": [quantile(clip), quantile(1 - clip)]
+    rotate: str = "none"  # "none", "pca" or "whiten" before binning
+    refit: bool = True  # refit fitted edges on all transitions at every re-plan (else on the first data)
+    min_count: int = 5  # pairs tried fewer times count as certain failure
+    failure_prior: float = 0.02  # pseudo-counts of failure for every tried pair
+
+
+@dataclass
+class TrialResult:
+    seed: int
+    curve: list[dict] = field(default_factory=list)
+    solved_at: int | None = None
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"seed": self.seed, "curve": self.curve, "solved_at": self.solved_at, **self.extra}
+
+
+def fit_grid(x: np.ndarray, view: str, bins: int, table: TableConfig, use_mpen: bool) -> Discretizer:
+    """The grid for one trial from its continuous states ``x`` according to ``table``."""
+    if table.method == "fixed" and not use_mpen:
+        low, high = FIXED_RANGES[view]
+        return Discretizer.from_ranges(low, high, bins)
+    method = "uniform" if table.method == "fixed" else table.method
+    return Discretizer.fit(x, bins=bins, method=method, clip=table.clip, rotate=table.rotate)
+
+
+def plan(data: dict, grid: Discretizer, table: TableConfig, n_actions: int, init_policy=None):
+    """Tabular model from all transitions so far, then policy iteration. Returns the policy (S,)."""
+    s = grid.transform(data["x"])
+    s_next = grid.transform(data["x_next"])
+    model = estimate_model(
+        s,
+        data["action"],
+        data["reward"],
+        s_next,
+        data["terminal"],
+        grid.n_states,
+        n_actions,
+        min_count=table.min_count,
+        failure_prior=table.failure_prior,
+    )
+    return policy_iteration(model, gamma=table.gamma, init_policy=init_policy).policy
+
+
+def grid_arrays(grid: Discretizer) -> dict:
+    d = grid.dims
+    center = np.zeros(d) if grid.center is None else grid.center
+    rotation = np.eye(d) if grid.rotation is None else grid.rotation
+    return {"edges": grid.edges, "center": center, "rotation": rotation}
+
+
+def stack_agents(agents: list[dict]) -> dict:
+    return jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs), dtype=jnp.asarray(xs[0]).dtype), *agents)
+
+
+def summarize(steps: np.ndarray, cap: int, transitions: int) -> dict:
+    return {
+        "transitions": int(transitions),
+        "balanced_mean": float(steps.mean()),
+        "balanced_min": int(steps.min()),
+        "balanced_median": float(np.median(steps)),
+        "solved_runs": float(np.mean(steps >= cap)),
+    }
+
+
+def trial_keys(seed: int) -> dict:
+    base = jax.random.PRNGKey(seed)
+    return {name: jax.random.fold_in(base, i) for i, name in enumerate(["explore", "eval", "mpen_data"])}
+
+
+def run_online(
+    spec: ag.AgentSpec,
+    base_agents: list[dict],
+    seeds: list[int],
+    protocol: ProtocolConfig,
+    table: TableConfig,
+    fixed_grids: list[Discretizer] | None = None,
+    prior_data: list[dict] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> list[TrialResult]:
+    """Run the online protocol for all trials of one condition in lockstep.
+
+    base_agents: per trial the feature arrays ("mean", "std", "mpen"). fixed_grids: per trial a grid that
+    stays fixed (the MPEN condition fits it on the network's training states); else grids follow ``table``.
+    prior_data: per trial transitions (same record keys) that seed the table before the online data.
+    """
+    t = len(seeds)
+    bins = table.bins or (16 if spec.obs_dim == 3 and not spec.use_mpen else 8)
+    keys = [trial_keys(s) for s in seeds]
+    grids = list(fixed_grids) if fixed_grids is not None else [None] * t
+    dims = len(np.asarray(fit_dummy_x(spec, base_agents[0])))
+    n_states = bins**dims
+
+    def agents_with(policies: list[np.ndarray]) -> dict:
+        out = []
+        for i in range(t):
+            grid = (
+                grids[i]
+                if grids[i] is not None
+                else Discretizer.from_ranges(-np.ones(dims), np.ones(dims), bins)
+            )
+            out.append({**base_agents[i], **grid_arrays(grid), "policy": policies[i].astype(np.int32)})
+        return stack_agents(out)
+
+    policies = [np.zeros(n_states, np.int64) for _ in range(t)]
+    agents = agents_with(policies)
+    explore_keys = jnp.stack([k["explore"] for k in keys])
+    explore_keys, start_keys = jax.vmap(jax.random.split, out_axes=1)(explore_keys)
+    state, buf = ag.start_batch(spec, agents, start_keys)
+    data: list[dict[str, list]] = [{} for _ in range(t)]
+    if prior_data is not None:
+        for i in range(t):
+            data[i] = {k: [np.asarray(v)] for k, v in prior_data[i].items()}
+
+    def collect(n_steps: int, epsilon: float) -> None:
+        nonlocal state, buf, explore_keys
+        state, buf, explore_keys, rec = ag.explore(spec, agents, state, buf, explore_keys, n_steps, epsilon)
+        rec = jax.tree.map(np.asarray, rec)
+        for i in range(t):
+            for k, v in rec.items():
+                data[i].setdefault(k, []).append(v[i])
+
+    results = [TrialResult(seed=s) for s in seeds]
+    collect(protocol.random_steps, 1.0)
+    done = protocol.random_steps
+    point = 0
+    while True:
+        for i in range(t):
+            d = {k: np.concatenate(v) for k, v in data[i].items()}
+            if fixed_grids is None and (grids[i] is None or table.refit):
+                grids[i] = fit_grid(d["x"], spec.view, bins, table, spec.use_mpen)
+            policies[i] = plan(d, grids[i], table, spec.n_actions, init_policy=None)
+        agents = agents_with(policies)
+        eval_keys = jnp.stack(
+            [jax.random.split(jax.random.fold_in(k["eval"], point), protocol.eval_runs) for k in keys]
+        )
+        steps = np.asarray(ag.evaluate(spec, agents, eval_keys, protocol.eval_cap))
+        for i in range(t):
+            results[i].curve.append(summarize(steps[i], protocol.eval_cap, done))
+            if results[i].solved_at is None and steps[i].min() >= protocol.eval_cap:
+                results[i].solved_at = done
+        if progress is not None:
+            progress(done)
+        point += 1
+        if done >= protocol.budget:
+            break
+        n = min(protocol.replan_every, protocol.budget - done)
+        collect(n, protocol.epsilon)
+        done += n
+    return results
+
+
+def fit_dummy_x(spec: ag.AgentSpec, agent: dict) -> jax.Array:
+    """The feature vector of an empty start (used only for its size)."""
+    buf = ag.filter_reset(spec.past, spec.obs_dim, spec.n_actions)
+    return ag.features(spec, jax.tree.map(jnp.asarray, agent), buf)
+
+
+def random_transitions(seeds: list[int], n: int, view: str = "partial") -> list[Transitions]:
+    """``n`` transitions with uniformly random actions per seed (the MPEN's training data)."""
+    spec = ag.AgentSpec(view=view, past=0, use_mpen=False)
+    z = spec.obs_dim
+    agent = {
+        "mean": np.zeros(z),
+        "std": np.ones(z),
+        "mpen": {},
+        **grid_arrays(Discretizer.from_ranges(-np.ones(z), np.ones(z), 2)),
+        "policy": np.zeros(2**z, np.int32),
+    }
+    agents = stack_agents([agent] * len(seeds))
+    keys = jnp.stack([trial_keys(s)["mpen_data"] for s in seeds])
+    keys, start_keys = jax.vmap(jax.random.split, out_axes=1)(keys)
+    state, buf = ag.start_batch(spec, agents, start_keys)
+    _, _, _, rec = ag.explore(spec, agents, state, buf, keys, n, 1.0)
+    out = []
+    for i in range(len(seeds)):
+        term = np.asarray(rec["terminal"][i])
+        episode = np.r_[0, np.cumsum(term)[:-1]]
+        out.append(
+            Transitions(
+                obs=np.asarray(rec["obs"][i], np.float64),
+                action=np.asarray(rec["action"][i], np.int64),
+                reward=np.asarray(rec["reward"][i], np.float64),
+                terminal=term,
+                episode=episode,
+            )
+        )
+    return out
+
+
+def config_dict(**parts) -> dict:
+    return {k: asdict(v) if hasattr(v, "__dataclass_fields__") else v for k, v in parts.items()}

@@ -1,0 +1,155 @@
+"""The Markov Decision Process Extraction Network (Duell, Hans, Udluft, ESANN 2010; eq. 4-6, Fig. 1).
+
+Parameters are a plain pytree (nested dicts of arrays) so that many networks train as one vmapped program
+and save to safetensors without pickle.
+
+    past     h_k   = f_past(h_{k-1}, z_k, a_{k-1}, valid_k)   k = -P..0, h_{-P-1} = 0, shared weights
+    bridge   s_0   = tanh(W h_0 + b)                           the state (bottleneck) of size state_dim
+    expand   u_0   = tanh(W s_0 + b)                           into the future network's width
+    present  u_1   = f_present(u_0, a_0)
+    future   u_k+1 = f_future(u_k, a_k)                        k = 1..F-1, shared weights
+    reward   r_k   = g(u_k, a_k)                               k = 0..F, shared weights
+
+``s_0`` is the Markovian state used for recall. With ``hidden_dim = 0`` (the default) the past and future
+networks have the state's width and, as the paper allows when the dimensions agree, the clusters are merged:
+s_0 = h_0 and u_0 = s_0 (no bridge, no expand). With ``hidden_dim = H`` both networks are H wide and s_0 is a
+narrow bottleneck between them. A connector is a weight matrix with tanh ("linear", the
+default) or a one-hidden-layer tanh MLP ("mlp"). The reward output g is a one-hidden-layer MLP with a linear
+output, because failure (|angle| > 12 deg) is not a linearly separable function of the state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+
+Params = dict
+
+
+@dataclass(frozen=True)
+class MPENConfig:
+    """Architecture of one MPEN (every field is stored in the model's config.json)."""
+
+    obs_dim: int
+    action_dim: int  # one-hot width for discrete actions, number of columns for continuous ones
+    past: int = 10  # past lags: observations z_{-P}..z_0 feed the past network
+    future: int = 25  # future lags: rewards r_0..r_F are the targets
+    state_dim: int = 4  # size of the extracted state s_0
+    hidden_dim: int = 0  # width of the past and future networks; 0 = state_dim (clusters merged)
+    connector: Literal["linear", "mlp"] = "linear"  # transition connectors: matrix + tanh, or small MLP
+    mlp_hidden: int = 16  # hidden width of "mlp" connectors
+    reward_hidden: int = 16  # hidden width of the reward output g(s, a)
+
+    @property
+    def width(self) -> int:
+        """Width of the past and future recurrent clusters."""
+        return self.hidden_dim or self.state_dim
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> MPENConfig:
+        fields = cls.__dataclass_fields__
+        unknown = set(d) - set(fields)
+        if unknown:
+            raise ValueError(f"unknown MPEN config fields: {sorted(unknown)}")
+        return cls(**d)
+
+
+def _dense(key: jax.Array, n_in: int, n_out: int) -> Params:
+    return {"w": jax.random.normal(key, (n_in, n_out)) / jnp.sqrt(n_in), "b": jnp.zeros(n_out)}
+
+
+def _connector_init(key: jax.Array, n_in: int, n_out: int, cfg: MPENConfig) -> Params:
+    if cfg.connector == "linear":
+        return {"out": _dense(key, n_in, n_out)}
+    if cfg.connector == "mlp":
+        k1, k2 = jax.random.split(key)
+        return {"hid": _dense(k1, n_in, cfg.mlp_hidden), "out": _dense(k2, cfg.mlp_hidden, n_out)}
+    raise ValueError(f"unknown connector {cfg.connector!r}: use 'linear' or 'mlp'")
+
+
+def _connector(p: Params, x: jax.Array) -> jax.Array:
+    if "hid" in p:
+        x = jnp.tanh(x @ p["hid"]["w"] + p["hid"]["b"])
+    return jnp.tanh(x @ p["out"]["w"] + p["out"]["b"])
+
+
+def init_params(key: jax.Array, cfg: MPENConfig) -> Params:
+    """Fresh weights: normal / sqrt(fan_in), zero biases."""
+    ks = jax.random.split(key, 7)
+    h, s, z, a = cfg.width, cfg.state_dim, cfg.obs_dim, cfg.action_dim
+    params: Params = {
+        "past": _connector_init(ks[0], h + z + a + 1, h, cfg),
+        "present": _connector_init(ks[1], h + a, h, cfg),
+        "future": _connector_init(ks[2], h + a, h, cfg),
+        "reward": {
+            "hid": _dense(ks[3], h + a, cfg.reward_hidden),
+            "out": _dense(ks[4], cfg.reward_hidden, 1),
+        },
+    }
+    if h != s:
+        params["bridge"] = _connector_init(ks[5], h, s, cfg)
+        params["expand"] = _connector_init(ks[6], s, h, cfg)
+    return params
+
+
+def encode(params: Params, obs: jax.Array, prev_action: jax.Array, valid: jax.Array) -> jax.Array:
+    """The state s_0 from one window of past inputs: obs (P+1, Z), prev_action (P+1, A), valid (P+1,)."""
+    width = params["past"]["out"]["b"].shape[0]
+
+    def step(h, inputs):
+        z, a, v = inputs
+        h = _connector(params["past"], jnp.concatenate([h, z, a, v[None]]))
+        return h, None
+
+    h0, _ = jax.lax.scan(step, jnp.zeros(width, obs.dtype), (obs, prev_action, valid))
+    return _connector(params["bridge"], h0) if "bridge" in params else h0
+
+
+def reward_head(params: Params, s: jax.Array, a: jax.Array) -> jax.Array:
+    """g(s_t, a_t): the predicted reward of one transition."""
+    p = params["reward"]
+    x = jnp.tanh(jnp.concatenate([s, a], axis=-1) @ p["hid"]["w"] + p["hid"]["b"])
+    return (x @ p["out"]["w"] + p["out"]["b"])[..., 0]
+
+
+def transition(params: Params, s: jax.Array, a: jax.Array, present: bool) -> jax.Array:
+    """s_{t+1} from s_t and a_t: f_present at t = 0, f_future afterwards."""
+    return _connector(params["present" if present else "future"], jnp.concatenate([s, a], axis=-1))
+
+
+def expand(params: Params, s0: jax.Array) -> jax.Array:
+    """u_0: the state in the future network's width (identity when the clusters are merged)."""
+    return _connector(params["expand"], s0) if "expand" in params else s0
+
+
+def rollout_rewards(params: Params, s0: jax.Array, future_action: jax.Array) -> jax.Array:
+    """Predicted rewards r_0..r_F for a given action sequence a_0..a_F (F+1, A)."""
+    u0 = expand(params, s0)
+    r0 = reward_head(params, u0, future_action[0])
+    s1 = transition(params, u0, future_action[0], present=True)
+
+    def step(s, a):
+        return transition(params, s, a, present=False), reward_head(params, s, a)
+
+    _, rs = jax.lax.scan(step, s1, future_action[1:])
+    return jnp.concatenate([r0[None], rs])
+
+
+def predict(params: Params, obs, prev_action, valid, future_action) -> jax.Array:
+    """Predicted rewards for one window (the network of Fig. 1 end to end)."""
+    return rollout_rewards(params, encode(params, obs, prev_action, valid), future_action)
+
+
+def masked_sq_error(params: Params, batch: dict, weight: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Sum of weighted, masked squared reward errors (eq. 6) over a batch, and the sum of the weights."""
+    pred = jax.vmap(predict, in_axes=(None, 0, 0, 0, 0))(
+        params, batch["obs"], batch["prev_action"], batch["valid"], batch["future_action"]
+    )
+    w = batch["mask"] * weight[:, None]
+    return jnp.sum(w * (pred - batch["reward"]) ** 2), jnp.sum(w)

@@ -1,0 +1,195 @@
+"""Training MPENs: Adam on the masked reward loss, minibatches, a validation split by episode, early stopping.
+
+Many networks (one per trial or seed) train as one jitted, vmapped program: each has its own data, split,
+initialization and early-stopping state, so a network's result does not depend on which others share the
+batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from mpen.data.windows import Windows
+from mpen.models import mpen as net
+
+BATCH_FIELDS = ("obs", "prev_action", "valid", "future_action", "reward", "mask")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimization settings (stored with the model)."""
+
+    learning_rate: float = 3e-3  # Adam step size
+    batch_size: int = 128  # windows per minibatch
+    max_epochs: int = 300  # hard cap on passes over the training windows
+    patience: int = 20  # stop after this many epochs without a better validation loss
+    grad_clip: float = 1.0  # global gradient-norm clip
+    val_fraction: float = 0.2  # share of episodes held out for early stopping
+    optimizer: str = "adam"  # "adam" or "sgd"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class TrainResult:
+    """One trained network: the best-validation weights and the loss history."""
+
+    params: dict
+    train_loss: list[float]
+    val_loss: list[float]
+    best_epoch: int
+
+
+def split_by_episode(episode: np.ndarray, val_fraction: float, seed: int) -> np.ndarray:
+    """Boolean mask of validation rows: whole episodes, drawn at random until ``val_fraction`` of the rows."""
+    ids, counts = np.unique(episode, return_counts=True)
+    if len(ids) < 2 or val_fraction <= 0:
+        return np.zeros(len(episode), dtype=bool)
+    order = np.random.default_rng(seed).permutation(len(ids))
+    cum = np.cumsum(counts[order])
+    n_val = max(1, int(np.searchsorted(cum, val_fraction * len(episode))) + 1)
+    n_val = min(n_val, len(ids) - 1)
+    return np.isin(episode, ids[order[:n_val]])
+
+
+def _optimizer(tcfg: TrainConfig) -> optax.GradientTransformation:
+    if tcfg.optimizer == "adam":
+        opt = optax.adam(tcfg.learning_rate)
+    elif tcfg.optimizer == "sgd":
+        opt = optax.sgd(tcfg.learning_rate, momentum=0.9)
+    else:
+        raise ValueError(f"unknown optimizer {tcfg.optimizer!r}: use 'adam' or 'sgd'")
+    return optax.chain(optax.clip_by_global_norm(tcfg.grad_clip), opt)
+
+
+def _stack(datasets: list[Windows]) -> tuple[dict, int]:
+    """Stack equal-shaped window sets along a leading trial axis, padding shorter ones with zero weight."""
+    m = max(len(w) for w in datasets)
+    out = {}
+    for f in BATCH_FIELDS:
+        arrs = []
+        for w in datasets:
+            a = getattr(w, f)
+            pad = np.zeros((m - len(a), *a.shape[1:]), dtype=a.dtype)
+            arrs.append(np.concatenate([a, pad]))
+        out[f] = jnp.asarray(np.stack(arrs))
+    return out, m
+
+
+def make_epoch_fn(tcfg: TrainConfig, n_rows: int, n_train_max: int) -> Callable:
+    """A jitted, trial-vmapped function: one epoch of minibatch updates plus the validation loss."""
+    opt = _optimizer(tcfg)
+    bs = tcfg.batch_size
+    n_steps = max(1, -(-n_train_max // bs))
+
+    def loss_fn(params, batch, weight):
+        se, w = net.masked_sq_error(params, batch, weight)
+        return se / jnp.maximum(w, 1.0)
+
+    def one_trial(params, opt_state, data, train_w, val_w, key):
+        # train rows first in random order, then the others (weight 0 in the train loss)
+        perm = jnp.argsort(jax.random.uniform(key, (n_rows,)) + 2.0 * (train_w <= 0))
+        idx = (
+            perm[: n_steps * bs].reshape(n_steps, bs)
+            if n_rows >= n_steps * bs
+            else jnp.resize(perm, (n_steps, bs))
+        )
+
+        def step(carry, rows):
+            p, s = carry
+            batch = {f: data[f][rows] for f in BATCH_FIELDS}
+            loss, grads = jax.value_and_grad(loss_fn)(p, batch, train_w[rows])
+            updates, s = opt.update(grads, s, p)
+            return (optax.apply_updates(p, updates), s), loss
+
+        (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), idx)
+        se_t, w_t = net.masked_sq_error(params, data, train_w)
+        se_v, w_v = net.masked_sq_error(params, data, val_w)
+        del losses
+        return params, opt_state, se_t / jnp.maximum(w_t, 1.0), se_v / jnp.maximum(w_v, 1.0)
+
+    return jax.jit(jax.vmap(one_trial))
+
+
+def _keep_best(best, params, improved):
+    return jax.tree.map(
+        lambda b, p: jnp.where(improved.reshape((-1,) + (1,) * (p.ndim - 1)), p, b), best, params
+    )
+
+
+def train_mpens(
+    datasets: list[Windows],
+    cfg: net.MPENConfig,
+    tcfg: TrainConfig,
+    seeds: list[int],
+    progress: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
+) -> list[TrainResult]:
+    """Train one MPEN per (dataset, seed) pair as a single vmapped program; returns best-validation weights.
+
+    ``progress(epoch, best_val, active)`` is called after every epoch.
+    """
+    if len(datasets) != len(seeds):
+        raise ValueError("one seed per dataset")
+    data, m = _stack(datasets)
+    val_masks = [
+        split_by_episode(w.episode, tcfg.val_fraction, s) for w, s in zip(datasets, seeds, strict=True)
+    ]
+    train_w = np.zeros((len(seeds), m), np.float32)
+    val_w = np.zeros((len(seeds), m), np.float32)
+    for i, (w, vm) in enumerate(zip(datasets, val_masks, strict=True)):
+        train_w[i, : len(w)] = ~vm
+        val_w[i, : len(w)] = vm
+    if np.any(val_w.sum(1) == 0):  # no held-out episode: early-stop on the training loss
+        val_w = np.where(val_w.sum(1, keepdims=True) == 0, train_w, val_w)
+    n_train_max = int(train_w.sum(1).max())
+
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    init_keys, loop_keys = jax.vmap(jax.random.split, out_axes=1)(keys)
+    params = jax.vmap(net.init_params, in_axes=(0, None))(init_keys, cfg)
+    opt_state = jax.vmap(_optimizer(tcfg).init)(params)
+    epoch_fn = make_epoch_fn(tcfg, m, n_train_max)
+    keep = jax.jit(_keep_best)
+
+    t = len(seeds)
+    best = params
+    best_val = np.full(t, np.inf)
+    best_epoch = np.zeros(t, dtype=int)
+    active = np.ones(t, dtype=bool)
+    hist_t: list[np.ndarray] = []
+    hist_v: list[np.ndarray] = []
+    train_w_j, val_w_j = jnp.asarray(train_w), jnp.asarray(val_w)
+    for epoch in range(tcfg.max_epochs):
+        loop_keys, ek = jax.vmap(jax.random.split, out_axes=1)(loop_keys)
+        params, opt_state, lt, lv = epoch_fn(params, opt_state, data, train_w_j, val_w_j, ek)
+        lt, lv = np.asarray(lt), np.asarray(lv)
+        hist_t.append(lt)
+        hist_v.append(lv)
+        improved = active & (lv < best_val)
+        best_val = np.where(improved, lv, best_val)
+        best_epoch = np.where(improved, epoch, best_epoch)
+        best = keep(best, params, jnp.asarray(improved))
+        active &= epoch - best_epoch < tcfg.patience
+        if progress is not None:
+            progress(epoch, best_val, active)
+        if not active.any():
+            break
+    ht, hv = np.stack(hist_t), np.stack(hist_v)
+    results = []
+    for i in range(t):
+        last = min(len(ht), int(best_epoch[i]) + tcfg.patience + 1)
+        results.append(
+            TrainResult(
+                params=jax.tree.map(lambda x, i=i: np.asarray(x[i]), best),
+                train_loss=ht[:last, i].tolist(),
+                val_loss=hv[:last, i].tolist(),
+                best_epoch=int(best_epoch[i]),
+            )
+        )
+    return results
