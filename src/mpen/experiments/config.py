@@ -1,0 +1,76 @@
+"""The full configuration of an experiment: one dataclass tree, every field overridable by a dotted key."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from mpen.experiments.conditions import CONDITIONS, MPENSettings
+from mpen.experiments.protocol import ProtocolConfig, TableConfig
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything `mpen reproduce` runs with (written to results.json)."""
+
+    conditions: tuple[str, ...] = CONDITIONS
+    trials: int = 25  # the paper averages 25 trials
+    seed: int = 0  # trial i uses seed + i
+    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+    table: TableConfig = field(default_factory=TableConfig)
+    mpen: MPENSettings = field(default_factory=MPENSettings)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @property
+    def seeds(self) -> list[int]:
+        return [self.seed + i for i in range(self.trials)]
+
+
+def quick(cfg: ExperimentConfig) -> ExperimentConfig:
+    """A reduced but honest run: fewer trials, a shorter budget, fewer evaluation runs, shorter training."""
+    protocol = dataclasses.replace(cfg.protocol, budget=10_000, eval_runs=10)
+    training = dataclasses.replace(cfg.mpen.training, max_epochs=60)
+    return dataclasses.replace(
+        cfg, trials=5, protocol=protocol, mpen=dataclasses.replace(cfg.mpen, training=training)
+    )
+
+
+def _parse(value: str, like: Any) -> Any:
+    if isinstance(like, bool):
+        if value.lower() in ("1", "true", "yes", "on"):
+            return True
+        if value.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"expected true or false, got {value!r}")
+    if isinstance(like, int):
+        return int(value)
+    if isinstance(like, float):
+        return float(value)
+    if isinstance(like, tuple):
+        return tuple(v for v in value.split(",") if v)
+    return value
+
+
+def override(cfg: Any, key: str, value: str) -> Any:
+    """A copy of ``cfg`` with the dotted field ``key`` (e.g. ``table.gamma``) set from the string."""
+    head, _, rest = key.partition(".")
+    fields = {f.name for f in dataclasses.fields(cfg)}
+    if head not in fields:
+        raise ValueError(f"unknown setting {key!r}; fields here: {', '.join(sorted(fields))}")
+    current = getattr(cfg, head)
+    if rest:
+        if not dataclasses.is_dataclass(current):
+            raise ValueError(f"setting {head!r} has no sub-fields")
+        return dataclasses.replace(cfg, **{head: override(current, rest, value)})
+    if dataclasses.is_dataclass(current):
+        example = f"{key}.{dataclasses.fields(current)[0].name}"
+        raise ValueError(f"setting {key!r} is a group; set one of its fields, e.g. {example}")
+    return dataclasses.replace(cfg, **{head: _parse(value, current)})
+
+
+def dumps(cfg: ExperimentConfig) -> str:
+    return json.dumps(cfg.to_dict(), sort_keys=True)

@@ -1,0 +1,102 @@
+"""Results files of `mpen reproduce`: results.json, curves.csv, figure.png and the summary table."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def write_atomically(path: Path, data: bytes | str) -> None:
+    """Write a file through a temporary sibling and a rename, so a reader never sees half of it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def summary_rows(doc: dict, cap: int) -> list[dict]:
+    """Per condition: fraction of trials solved, median transitions to solve, final balanced steps."""
+    rows = []
+    for name, cond in doc["conditions"].items():
+        trials = cond["trials"]
+        solved = [t["solved_at"] for t in trials]
+        at = np.array([np.inf if s is None else s for s in solved], dtype=float)
+        final = np.array([t["curve"][-1]["balanced_mean"] for t in trials])
+        final_runs = np.concatenate([[t["curve"][-1]["solved_runs"]] for t in trials])
+        med = float(np.median(at)) if len(at) else np.inf
+        rows.append(
+            {
+                "condition": name,
+                "trials": len(trials),
+                "solved_fraction": float(np.mean(np.isfinite(at))) if len(at) else 0.0,
+                "median_transitions_to_solve": None if not np.isfinite(med) else med,
+                "final_balanced_mean": float(final.mean()),
+                "final_balanced_median": float(np.median(final)),
+                "final_runs_at_cap": float(final_runs.mean()),
+                "cap": cap,
+            }
+        )
+    return rows
+
+
+def curves_csv(doc: dict) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    keys = ["transitions", "balanced_mean", "balanced_min", "balanced_median", "solved_runs"]
+    w.writerow(["condition", "trial", "seed", *keys])
+    for name, cond in doc["conditions"].items():
+        for i, trial in enumerate(cond["trials"]):
+            for point in trial["curve"]:
+                w.writerow([name, i, trial["seed"], *(point[k] for k in keys)])
+    return buf.getvalue()
+
+
+def figure_png(doc: dict, cap: int) -> bytes:
+    """Balanced steps (log scale) against transitions: mean over trials with an interquartile band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
+    for name, cond in doc["conditions"].items():
+        x = np.array([p["transitions"] for p in cond["trials"][0]["curve"]])
+        y = np.array([[p["balanced_mean"] for p in t["curve"]] for t in cond["trials"]])
+        lo, hi = np.percentile(y, [25, 75], axis=0)
+        (line,) = ax.plot(x, y.mean(0), label=f"{name} (mean of {len(y)})", lw=2)
+        ax.fill_between(x, np.maximum(lo, 1), np.maximum(hi, 1), color=line.get_color(), alpha=0.2)
+    ax.axhline(cap, color="k", ls=":", lw=1, label=f"solved ({cap:,} steps)")
+    ax.set_yscale("log")
+    ax.set_ylim(10, cap * 2)
+    ax.set_xlabel("transitions (online protocol)")
+    ax.set_ylabel("balanced steps (greedy policy)")
+    ax.set_title("Table-based policy iteration on cart-pole (band: trials' interquartile range)")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def write_all(out: Path, doc: dict, cap: int) -> list[dict]:
+    """Write results.json, curves.csv, summary.json and figure.png under ``out``; returns the summary."""
+    rows = summary_rows(doc, cap)
+    write_atomically(out / "results.json", json.dumps(doc, indent=1))
+    write_atomically(out / "curves.csv", curves_csv(doc))
+    write_atomically(out / "summary.json", json.dumps(rows, indent=1))
+    write_atomically(out / "figure.png", figure_png(doc, cap))
+    return rows
