@@ -32,6 +32,9 @@ def reproduce(
     quick: Annotated[bool, typer.Option("--quick", help="reduced but honest run in a few minutes")] = False,
     budget: Annotated[int | None, typer.Option(help="online transitions per trial")] = None,
     eval_runs: Annotated[int | None, typer.Option(help="greedy evaluation runs per curve point")] = None,
+    cache: Annotated[
+        Path | None, typer.Option(help="keep trained MPENs here and reuse them (same settings and seed)")
+    ] = None,
     set_: Annotated[
         list[str] | None,
         typer.Option("--set", help="override any setting, e.g. --set table.gamma=0.99 (repeatable)"),
@@ -69,7 +72,7 @@ def reproduce(
         fail(str(e))
     from mpen.experiments.reproduce import run
 
-    run(cfg, out)
+    run(cfg, out, cache_dir=cache)
     typer.echo(f"results in {out}/ (results.json, curves.csv, summary.json, figure.png)", err=True)
 
 

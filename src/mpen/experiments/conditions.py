@@ -8,8 +8,11 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -20,13 +23,14 @@ from mpen.experiments.protocol import (
     ProtocolConfig,
     TableConfig,
     TrialResult,
+    fit_grid,
     random_transitions,
     run_online,
 )
+from mpen.models.checkpoint import MPENModel, load_model, save_model
 from mpen.models.mpen import MPENConfig
 from mpen.models.recall import encode_windows
-from mpen.models.training import TrainConfig, train_mpens
-from mpen.rl.discretize import Discretizer
+from mpen.models.training import TrainConfig, TrainResult, train_mpens
 
 CONDITIONS = ("full", "observed", "mpen")
 
@@ -45,15 +49,57 @@ def raw_agents(z: int, t: int) -> list[dict]:
     return [{"mean": np.zeros(z), "std": np.ones(z), "mpen": {}} for _ in range(t)]
 
 
-def train_condition_mpens(seeds: list[int], mpen: MPENSettings, progress: Callable | None = None):
-    """Per trial: random data, windows and a trained network (all trials as one vmapped program)."""
+def network_key(mpen: MPENSettings, seed: int) -> str:
+    """A name for the network one trial trains: equal settings and seed give the same network."""
+    settings = {
+        "transitions": mpen.transitions,
+        "network": asdict(mpen.network),
+        "training": asdict(mpen.training),
+    }
+    digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+    return f"{digest}-seed{seed}"
+
+
+def train_condition_mpens(
+    seeds: list[int], mpen: MPENSettings, progress: Callable | None = None, cache_dir: Path | None = None
+):
+    """Per trial: random data, windows and a trained network (all trials as one vmapped program).
+
+    With ``cache_dir``, networks trained before with the same settings and seed are loaded from there (model
+    directories, no pickle) and only the missing ones are trained and stored.
+    """
     data = random_transitions(seeds, mpen.transitions, "partial")
     norms = [Normalizer.fit(d.obs) for d in data]
     cfg = mpen.network
     windows = [
         make_windows(d, cfg.past, cfg.future, n, cartpole.N_ACTIONS) for d, n in zip(data, norms, strict=True)
     ]
-    results = train_mpens(windows, cfg, mpen.training, seeds, progress)
+    results: list[TrainResult | None] = [None] * len(seeds)
+    if cache_dir is not None:
+        for i, s in enumerate(seeds):
+            path = Path(cache_dir) / network_key(mpen, s)
+            if path.exists():
+                m = load_model(path)
+                results[i] = TrainResult(
+                    m.params, m.meta["train_loss"], m.meta["val_loss"], m.meta["best_epoch"]
+                )
+    todo = [i for i, r in enumerate(results) if r is None]
+    if todo:
+        trained = train_mpens(
+            [windows[i] for i in todo], cfg, mpen.training, [seeds[i] for i in todo], progress
+        )
+        for i, r in zip(todo, trained, strict=True):
+            results[i] = r
+            if cache_dir is not None:
+                meta = {
+                    "train_loss": r.train_loss,
+                    "val_loss": r.val_loss,
+                    "best_epoch": r.best_epoch,
+                    "training": asdict(mpen.training),
+                    "seed": seeds[i],
+                }
+                model = MPENModel(cfg, r.params, norms[i], list(range(cartpole.N_ACTIONS)), meta=meta)
+                save_model(Path(cache_dir) / network_key(mpen, seeds[i]), model)
     return data, norms, windows, results
 
 
@@ -64,8 +110,12 @@ def run_condition(
     table: TableConfig,
     mpen: MPENSettings,
     progress: Callable[[str, dict], None] | None = None,
+    cache_dir: Path | None = None,
 ) -> list[TrialResult]:
-    """All trials of one condition. ``progress(stage, info)`` reports training epochs and curve points."""
+    """All trials of one condition. ``progress(stage, info)`` reports training epochs and curve points.
+
+    ``cache_dir`` keeps trained networks for reuse (see :func:`train_condition_mpens`).
+    """
     t = len(seeds)
     point_cb = (lambda done: progress("point", {"transitions": done})) if progress else None
     if name == "full":
@@ -84,14 +134,12 @@ def run_condition(
         if progress
         else None
     )
-    data, norms, windows, trained = train_condition_mpens(seeds, mpen, epoch_cb)
+    data, norms, windows, trained = train_condition_mpens(seeds, mpen, epoch_cb, cache_dir)
     cfg = mpen.network
     agents, grids, prior = [], [], []
     for d, n, w, r in zip(data, norms, windows, trained, strict=True):
         states = encode_windows(r.params, w.obs, w.prev_action, w.valid)
-        bins = table.bins or 8
-        method = "uniform" if table.method == "fixed" else table.method
-        grids.append(Discretizer.fit(states, bins=bins, method=method, clip=table.clip, rotate=table.rotate))
+        grids.append(fit_grid(states, "partial", table.bins or 8, table, use_mpen=True))
         agents.append({"mean": n.mean, "std": n.std, "mpen": r.params})
         if mpen.table_seed:
             nxt = np.r_[states[1:], states[-1:]]

@@ -47,8 +47,9 @@ class TableConfig:
 
     gamma: float = 0.9  # the paper's discount
     bins: int = 0  # bins per dimension; 0 = per condition (8 for 4-D states, 16 for the 3-D observation)
-    method: str = "fixed"  # bin edges: "fixed" ranges, "uniform" over the robust data range, "quantile"
+    method: str = "fixed"  # "fixed" ranges, "uniform" (robust range), "sigma" (mean +- k sd), "quantile"
     clip: float = 0.01  # robust range for "uniform": [quantile(clip), quantile(1 - clip)]
+    sigma: float = 4.0  # half-width in standard deviations for "sigma"
     rotate: str = "none"  # "none", "pca" or "whiten" before binning
     refit: bool = True  # refit fitted edges on all transitions at every re-plan (else on the first data)
     min_count: int = 5  # pairs tried fewer times count as certain failure
@@ -72,6 +73,12 @@ def fit_grid(x: np.ndarray, view: str, bins: int, table: TableConfig, use_mpen: 
         low, high = FIXED_RANGES[view]
         return Discretizer.from_ranges(low, high, bins)
     method = "uniform" if table.method == "fixed" else table.method
+    if method == "sigma":
+        frame = Discretizer.fit(x, bins=bins, method="uniform", rotate=table.rotate)
+        z = x if frame.center is None else (x - frame.center) @ frame.rotation
+        mean, std = z.mean(0), np.maximum(z.std(0), 1e-6)
+        edges = Discretizer.from_ranges(mean - table.sigma * std, mean + table.sigma * std, bins).edges
+        return Discretizer(edges=edges, center=frame.center, rotation=frame.rotation)
     return Discretizer.fit(x, bins=bins, method=method, clip=table.clip, rotate=table.rotate)
 
 

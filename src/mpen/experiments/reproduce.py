@@ -15,8 +15,13 @@ from mpen.experiments.config import ExperimentConfig
 from mpen.experiments.results import write_all
 
 
-def run(cfg: ExperimentConfig, out: Path, console: Console | None = None) -> dict:
-    """Run every condition of ``cfg``, write the results under ``out`` and return the results document."""
+def run(
+    cfg: ExperimentConfig, out: Path, console: Console | None = None, cache_dir: Path | None = None
+) -> dict:
+    """Run every condition of ``cfg``, write the results under ``out`` and return the results document.
+
+    ``cache_dir``: keep trained MPENs there and reuse them when settings and seed agree.
+    """
     console = console or Console(stderr=True)
     doc: dict = {"config": cfg.to_dict(), "conditions": {}, "wall_seconds": {}}
     points = len(range(cfg.protocol.random_steps, cfg.protocol.budget + 1, cfg.protocol.replan_every))
@@ -52,7 +57,7 @@ def run(cfg: ExperimentConfig, out: Path, console: Console | None = None) -> dic
                     bar.update(task, info=f"{info['transitions']:,} transitions")
 
             t0 = time.perf_counter()
-            results = run_condition(name, cfg.seeds, cfg.protocol, cfg.table, cfg.mpen, progress)
+            results = run_condition(name, cfg.seeds, cfg.protocol, cfg.table, cfg.mpen, progress, cache_dir)
             doc["wall_seconds"][name] = time.perf_counter() - t0
             doc["conditions"][name] = {"trials": [r.to_dict() for r in results]}
             if train_task is not None:

@@ -1,0 +1,45 @@
+"""What a state estimator learned: linear read-out of the true variables, and reward error per horizon."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from mpen.data.windows import Windows
+from mpen.models import mpen as net
+
+
+def linear_r2(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray) -> np.ndarray:
+    """R^2 on held-out rows of a least-squares linear fit (with intercept) from x to each column of y."""
+    a = np.c_[x_train, np.ones(len(x_train))]
+    coef, *_ = np.linalg.lstsq(a, y_train, rcond=None)
+    pred = np.c_[x_test, np.ones(len(x_test))] @ coef
+    ss_res = ((y_test - pred) ** 2).sum(0)
+    ss_tot = ((y_test - y_test.mean(0)) ** 2).sum(0)
+    return 1.0 - ss_res / np.where(ss_tot > 0, ss_tot, 1.0)
+
+
+@jax.jit
+def _predict_batch(params, obs, prev_action, valid, future_action):
+    return jax.vmap(net.predict, in_axes=(None, 0, 0, 0, 0))(params, obs, prev_action, valid, future_action)
+
+
+def reward_error_per_horizon(params: dict, windows: Windows, rows: np.ndarray | None = None) -> dict:
+    """Masked MSE of the predicted rewards per horizon 0..F, beside predicting zero and the mean."""
+    w = windows if rows is None else windows.take(rows)
+    preds = []
+    for i in range(0, len(w), 8192):
+        sl = slice(i, i + 8192)
+        preds.append(
+            np.asarray(_predict_batch(params, w.obs[sl], w.prev_action[sl], w.valid[sl], w.future_action[sl]))
+        )
+    pred = np.concatenate(preds)
+    m = w.mask
+    n = np.maximum(m.sum(0), 1)
+    mean_r = (w.reward * m).sum(0) / n
+    return {
+        "mse": ((pred - w.reward) ** 2 * m).sum(0) / n,
+        "mse_zero": (w.reward**2 * m).sum(0) / n,
+        "mse_mean": ((w.reward - mean_r) ** 2 * m).sum(0) / n,
+        "count": m.sum(0),
+    }
