@@ -64,8 +64,10 @@ def reproduce(
         from mpen.experiments.conditions import CONDITIONS
 
         bad = [c for c in cfg.conditions if c not in CONDITIONS]
-        if bad or not cfg.conditions:
-            raise ValueError(f"unknown condition(s) {bad}; choose from {', '.join(CONDITIONS)}")
+        if not cfg.conditions:
+            raise ValueError(f"--conditions is empty; choose from {', '.join(CONDITIONS)}")
+        if bad:
+            raise ValueError(f"unknown condition(s) {', '.join(bad)}; choose from {', '.join(CONDITIONS)}")
         if cfg.trials < 1:
             raise ValueError("--trials must be at least 1")
     except ValueError as e:

@@ -54,7 +54,7 @@ def encode_actions(action: np.ndarray, n_actions: int | None) -> np.ndarray:
     action = np.asarray(action)
     if n_actions is None:
         return action.astype(np.float32).reshape(len(action), -1)
-    if action.ndim != 1 or np.any((action < 0) | (action >= n_actions)):
+    if action.ndim != 1 or np.any((action < 0) | (action >= n_actions)) or np.any(action != np.round(action)):
         raise ValueError(f"discrete actions must be integers in [0, {n_actions})")
     return np.eye(n_actions, dtype=np.float32)[action.astype(np.int64)]
 

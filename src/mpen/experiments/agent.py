@@ -5,7 +5,8 @@ Everything here is a pure function of one trial's ``agent`` arrays (a dict pytre
 (and over evaluation runs), so all trials of a condition step together as one jitted program.
 
 agent = {"mean", "std": observation normalization (Z,); "mpen": MPEN params or {};
-         "edges" (D, B-1), "center" (D,), "rotation" (D, D): the grid; "policy" (S,) int32}
+         "edges" (D, B-1), "center" (D,), "rotation" (D, D): the grid; "policy" (S,) int32;
+         "pi": policy-network params (only for the "network" controller)}
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import jax.numpy as jnp
 
 from mpen.envs import cartpole
 from mpen.models.mpen import encode
+from mpen.models.rcnn import greedy_action
 from mpen.models.recall import FilterBuffer, filter_push, filter_reset
 from mpen.rl.discretize import bin_index
 
@@ -30,6 +32,7 @@ class AgentSpec:
     past: int  # past slots the agent remembers besides the current observation (MPEN lags)
     use_mpen: bool  # features = MPEN state (else the raw observation)
     n_actions: int = cartpole.N_ACTIONS
+    controller: str = "table"  # "table": policy table on the grid; "network": policy net on the MPEN state
 
     @property
     def obs_dim(self) -> int:
@@ -49,6 +52,13 @@ def features(spec: AgentSpec, agent: dict, buf: FilterBuffer) -> jax.Array:
 
 def state_index(agent: dict, x: jax.Array) -> jax.Array:
     return bin_index(x, agent["edges"], agent["center"], agent["rotation"])
+
+
+def greedy(spec: AgentSpec, agent: dict, x: jax.Array) -> jax.Array:
+    """The current policy's action for features x: table lookup, or the policy network (recurrent control)."""
+    if spec.controller == "network":
+        return greedy_action(agent["mpen"], agent["pi"], x)
+    return agent["policy"][state_index(agent, x)]
 
 
 def start(spec: AgentSpec, agent: dict, key: jax.Array) -> tuple[jax.Array, FilterBuffer]:
@@ -82,9 +92,8 @@ def explore(spec: AgentSpec, agent: dict, state, buf, key, n_steps: int, epsilon
             state, buf, key = carry
             key, k_eps, k_act, k_reset = jax.random.split(key, 4)
             x = features(spec, agent, buf)
-            greedy = agent["policy"][state_index(agent, x)]
             rand = jax.random.randint(k_act, (), 0, spec.n_actions)
-            action = jnp.where(jax.random.uniform(k_eps) < epsilon, rand, greedy)
+            action = jnp.where(jax.random.uniform(k_eps) < epsilon, rand, greedy(spec, agent, x))
             obs = cartpole.observe(state, spec.view)
             new_state, new_buf, reward, term = _advance(spec, agent, state, buf, action, k_reset)
             rec = {"x": x, "action": action, "reward": reward, "terminal": term, "obs": obs, "state": state}
@@ -92,7 +101,7 @@ def explore(spec: AgentSpec, agent: dict, state, buf, key, n_steps: int, epsilon
 
         (state, buf, key), rec = jax.lax.scan(body, (state, buf, key), None, length=n_steps)
         x_last = features(spec, agent, buf)
-        rec["x_next"] = jnp.concatenate([rec["x"][1:], x_last[None]])
+        rec["x_next"] = jnp.concatenate([rec["x"][1:], x_last[None]])[:n_steps]
         return state, buf, key, rec
 
     return jax.vmap(one_trial)(agent, state, buf, key)
@@ -113,7 +122,7 @@ def evaluate(spec: AgentSpec, agent: dict, keys: jax.Array, cap: int) -> jax.Arr
     state, buf = jax.vmap(jax.vmap(partial(start, spec), in_axes=(None, 0)))(agent, keys)
 
     def one(agent, state, buf, alive, steps):
-        action = agent["policy"][state_index(agent, features(spec, agent, buf))]
+        action = greedy(spec, agent, features(spec, agent, buf))
         nxt, _, term = cartpole.step(state, action)
         pushed = filter_push(buf, _observe(spec, agent, nxt), jax.nn.one_hot(action, spec.n_actions))
         ok = alive & ~term

@@ -55,21 +55,27 @@ def _parse(value: str, like: Any) -> Any:
     return value
 
 
-def override(cfg: Any, key: str, value: str) -> Any:
+def override(cfg: Any, key: str, value: str, _prefix: str = "") -> Any:
     """A copy of ``cfg`` with the dotted field ``key`` (e.g. ``table.gamma``) set from the string."""
     head, _, rest = key.partition(".")
+    full = f"{_prefix}{head}"
     fields = {f.name for f in dataclasses.fields(cfg)}
     if head not in fields:
-        raise ValueError(f"unknown setting {key!r}; fields here: {', '.join(sorted(fields))}")
+        raise ValueError(f"unknown setting {_prefix}{key!r}; fields here: {', '.join(sorted(fields))}")
     current = getattr(cfg, head)
     if rest:
         if not dataclasses.is_dataclass(current):
-            raise ValueError(f"setting {head!r} has no sub-fields")
-        return dataclasses.replace(cfg, **{head: override(current, rest, value)})
+            raise ValueError(f"setting {full!r} has no sub-fields")
+        return dataclasses.replace(cfg, **{head: override(current, rest, value, f"{full}.")})
     if dataclasses.is_dataclass(current):
-        example = f"{key}.{dataclasses.fields(current)[0].name}"
-        raise ValueError(f"setting {key!r} is a group; set one of its fields, e.g. {example}")
-    return dataclasses.replace(cfg, **{head: _parse(value, current)})
+        example = f"{full}.{dataclasses.fields(current)[0].name}"
+        raise ValueError(f"setting {full!r} is a group; set one of its fields, e.g. {example}")
+    try:
+        parsed = _parse(value, current)
+    except ValueError as e:
+        kind = "true or false" if isinstance(current, bool) else f"a {type(current).__name__}"
+        raise ValueError(f"setting {full!r} expects {kind}, got {value!r}") from e
+    return dataclasses.replace(cfg, **{head: parsed})
 
 
 def dumps(cfg: ExperimentConfig) -> str:

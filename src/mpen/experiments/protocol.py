@@ -40,6 +40,17 @@ class ProtocolConfig:
     eval_runs: int = 10  # greedy runs from fresh starts per curve point
     eval_cap: int = 100_000  # a run that balances this long counts as solved
 
+    def __post_init__(self) -> None:
+        for name in ("budget", "random_steps", "replan_every", "eval_runs", "eval_cap"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"protocol.{name} must be at least 1, got {getattr(self, name)}")
+        if self.budget < self.random_steps:
+            raise ValueError(
+                f"protocol.budget ({self.budget}) must be at least random_steps ({self.random_steps})"
+            )
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"protocol.epsilon must be in [0, 1], got {self.epsilon}")
+
 
 @dataclass(frozen=True)
 class TableConfig:

@@ -81,7 +81,12 @@ def write_dir_atomically(path: Path, write) -> None:
         if path.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
             os.replace(path, old / "x")
-            os.replace(tmp, path)
+            try:
+                os.replace(tmp, path)
+            except BaseException:
+                os.rename(old / "x", path)  # put the previous content back
+                shutil.rmtree(old, ignore_errors=True)
+                raise
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, path)
@@ -97,7 +102,7 @@ def save_model(path: str | Path, model: MPENModel) -> None:
         "format_version": FORMAT_VERSION,
         "mpen": model.config.to_dict(),
         "obs_normalizer": model.obs_normalizer.to_dict(),
-        "action_labels": model.action_labels,
+        "action_labels": None if model.action_labels is None else np.asarray(model.action_labels).tolist(),
         "reward_scale": list(model.reward_scale),
         "meta": model.meta,
     }
@@ -151,14 +156,16 @@ def load_model(path: str | Path) -> MPENModel:
         cfg = MPENConfig.from_dict(doc["mpen"])
         norm = Normalizer.from_dict(doc["obs_normalizer"])
         reward_scale = tuple(float(v) for v in doc["reward_scale"])
+        if len(reward_scale) != 2 or not reward_scale[1] > 0:
+            raise ValueError("reward_scale must be [offset, positive scale]")
+        if norm.mean.shape != (cfg.obs_dim,) or norm.std.shape != (cfg.obs_dim,):
+            raise ValueError(f"normalization does not match obs_dim {cfg.obs_dim}")
+        if not (np.all(np.isfinite(norm.mean)) and np.all(norm.std > 0)):
+            raise ValueError("normalization must be finite with positive std")
     except (KeyError, TypeError, ValueError) as e:
         raise ModelFileError(f"model config {path / CONFIG} is incomplete or invalid ({e})") from None
     params = load_weights(path / WEIGHTS)
     _check_shapes(params, cfg, path)
-    if norm.mean.shape != (cfg.obs_dim,) or norm.std.shape != (cfg.obs_dim,):
-        raise ModelFileError(
-            f"model config {path / CONFIG}: normalization does not match obs_dim {cfg.obs_dim}"
-        )
     return MPENModel(cfg, params, norm, doc.get("action_labels"), reward_scale, doc.get("meta", {}))
 
 

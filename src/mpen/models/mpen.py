@@ -43,6 +43,26 @@ class MPENConfig:
     mlp_hidden: int = 16  # hidden width of "mlp" connectors
     reward_hidden: int = 16  # hidden width of the reward output g(s, a)
 
+    def __post_init__(self) -> None:
+        for name in (
+            "obs_dim",
+            "action_dim",
+            "past",
+            "future",
+            "state_dim",
+            "hidden_dim",
+            "mlp_hidden",
+            "reward_hidden",
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"MPEN setting {name} must be a non-negative integer, got {v!r}")
+        for name in ("obs_dim", "action_dim", "state_dim", "reward_hidden"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"MPEN setting {name} must be at least 1")
+        if self.connector not in ("linear", "mlp"):
+            raise ValueError(f"unknown connector {self.connector!r}: use 'linear' or 'mlp'")
+
     @property
     def width(self) -> int:
         """Width of the past and future recurrent clusters."""

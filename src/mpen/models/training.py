@@ -94,22 +94,30 @@ def make_epoch_fn(tcfg: TrainConfig, n_rows: int, n_train_max: int) -> Callable:
         return se / jnp.maximum(w, 1.0)
 
     def one_trial(params, opt_state, data, train_w, val_w, key):
-        # train rows first in random order, then the others (weight 0 in the train loss)
-        perm = jnp.argsort(jax.random.uniform(key, (n_rows,)) + 2.0 * (train_w <= 0))
+        # Train rows first in random order, then the others (weight 0 in the train loss). Each row's sort key
+        # depends only on its own index, and steps past this trial's own number of minibatches leave the
+        # weights and the optimizer untouched, so a network's result does not depend on its batch partners.
+        row_keys = jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(key, i)))(jnp.arange(n_rows))
+        perm = jnp.argsort(row_keys + 2.0 * (train_w <= 0))
         idx = (
             perm[: n_steps * bs].reshape(n_steps, bs)
             if n_rows >= n_steps * bs
             else jnp.resize(perm, (n_steps, bs))
         )
+        own_steps = jnp.ceil(jnp.sum(train_w > 0) / bs)
 
-        def step(carry, rows):
+        def step(carry, inputs):
             p, s = carry
+            i, rows = inputs
             batch = {f: data[f][rows] for f in BATCH_FIELDS}
             loss, grads = jax.value_and_grad(loss_fn)(p, batch, train_w[rows])
-            updates, s = opt.update(grads, s, p)
-            return (optax.apply_updates(p, updates), s), loss
+            updates, s_new = opt.update(grads, s, p)
+            p_new = optax.apply_updates(p, updates)
+            keep = i < own_steps
+            p, s = jax.tree.map(lambda a, b: jnp.where(keep, a, b), (p_new, s_new), (p, s))
+            return (p, s), loss
 
-        (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), idx)
+        (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), (jnp.arange(n_steps), idx))
         se_t, w_t = net.masked_sq_error(params, data, train_w)
         se_v, w_v = net.masked_sq_error(params, data, val_w)
         del losses

@@ -1,0 +1,115 @@
+"""Recurrent control on the MPEN (the paper's outlook, its ref. [9]): a policy trained through the frozen
+MPEN's own future network, by gradient ascent on the discounted sum of predicted rewards.
+
+Discrete actions are handled as *expected* (probability-weighted) actions: the policy's softmax vector is fed
+as the action input of f_present / f_future and of the reward output g. This is exactly the expected
+one-hot action, keeps the whole objective smooth (no straight-through or Gumbel noise), and the MPEN saw
+one-hot actions, so the inputs stay inside the convex hull of its training inputs. At deployment the policy
+acts greedily (argmax). An entropy bonus, fading linearly to zero, keeps early training from collapsing onto
+one action.
+
+    u_0 = expand(s_0),   p_k = softmax(pi(u_k)),   r_k = g(u_k, p_k),   u_{k+1} = f(u_k, p_k)
+    objective = sum_k gamma^k r_k  (+ entropy bonus), k = 0..H-1, f = f_present at k = 0, else f_future
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from mpen.models import mpen as net
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Policy network and its training through the frozen MPEN."""
+
+    hidden: int = 32  # policy MLP hidden width (tanh)
+    horizon: int = 0  # steps through the future network; 0 = the MPEN's own future lags + 1
+    gamma: float = 1.0  # discount of the predicted rewards
+    steps: int = 1_500  # gradient steps
+    batch_size: int = 256  # start states per step
+    learning_rate: float = 3e-3
+    entropy: float = 0.01  # entropy bonus at the start, fading linearly to 0 at the end
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def init_policy(key: jax.Array, in_dim: int, n_actions: int, hidden: int) -> dict:
+    k1, k2 = jax.random.split(key)
+    return {
+        "hid": {"w": jax.random.normal(k1, (in_dim, hidden)) / jnp.sqrt(in_dim), "b": jnp.zeros(hidden)},
+        "out": {"w": jax.random.normal(k2, (hidden, n_actions)) * 0.01, "b": jnp.zeros(n_actions)},
+    }
+
+
+def policy_logits(pi: dict, u: jax.Array) -> jax.Array:
+    h = jnp.tanh(u @ pi["hid"]["w"] + pi["hid"]["b"])
+    return h @ pi["out"]["w"] + pi["out"]["b"]
+
+
+def greedy_action(mpen_params: dict, pi: dict, s0: jax.Array) -> jax.Array:
+    """The deployed action for the recalled state s_0."""
+    return jnp.argmax(policy_logits(pi, net.expand(mpen_params, s0)), axis=-1)
+
+
+def predicted_return(mpen_params: dict, pi: dict, s0: jax.Array, horizon: int, gamma: float):
+    """Discounted predicted reward of following the soft policy from s_0, and the mean policy entropy."""
+    u0 = net.expand(mpen_params, s0)
+
+    def step(carry, k):
+        u, ret, ent = carry
+        p = jax.nn.softmax(policy_logits(pi, u))
+        r = net.reward_head(mpen_params, u, p)
+        nxt = jnp.where(
+            k == 0, net.transition(mpen_params, u, p, True), net.transition(mpen_params, u, p, False)
+        )
+        ent = ent - jnp.sum(p * jnp.log(p + 1e-9))
+        return (nxt, ret + gamma**k * r, ent), None
+
+    (_, ret, ent), _ = jax.lax.scan(step, (u0, 0.0, 0.0), jnp.arange(horizon))
+    return ret, ent / horizon
+
+
+def train_policies(
+    mpen_params: dict,
+    start_states: np.ndarray,
+    cfg: ControlConfig,
+    seeds: list[int],
+    n_actions: int,
+    future: int,
+) -> dict:
+    """Train one policy per trial (leading axis of ``mpen_params`` and ``start_states``) as one program."""
+    horizon = cfg.horizon or future + 1
+    opt = optax.adam(cfg.learning_rate)
+    width = jax.tree.leaves(mpen_params["future"])[0].shape[-1]
+
+    def loss(pi, mp, s0, ent_w):
+        ret, ent = jax.vmap(predicted_return, in_axes=(None, None, 0, None, None))(
+            mp, pi, s0, horizon, cfg.gamma
+        )
+        return -(ret.mean() + ent_w * ent.mean())
+
+    def one_trial(mp, states, key):
+        k_init, k_loop = jax.random.split(key)
+        pi = init_policy(k_init, width, n_actions, cfg.hidden)
+
+        def step(carry, i):
+            pi, st, key = carry
+            key, k = jax.random.split(key)
+            rows = jax.random.randint(k, (cfg.batch_size,), 0, states.shape[0])
+            ent_w = cfg.entropy * (1.0 - i / cfg.steps)
+            g = jax.grad(loss)(pi, mp, states[rows], ent_w)
+            upd, st = opt.update(g, st, pi)
+            return (optax.apply_updates(pi, upd), st, key), None
+
+        (pi, _, _), _ = jax.lax.scan(step, (pi, opt.init(pi), k_loop), jnp.arange(cfg.steps))
+        return pi
+
+    keys = jnp.stack([jax.random.PRNGKey(s + 7_919) for s in seeds])
+    return jax.jit(jax.vmap(one_trial))(mpen_params, jnp.asarray(start_states), keys)

@@ -1,0 +1,286 @@
+"""Tests for the online protocol: curve bookkeeping, solved_at, determinism, greedy evaluation against a
+NumPy simulation, exploration records and random transitions."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpen.envs import cartpole
+from mpen.experiments import agent as ag
+from mpen.experiments.conditions import raw_agents
+from mpen.experiments.protocol import (
+    ProtocolConfig,
+    TableConfig,
+    grid_arrays,
+    random_transitions,
+    run_online,
+    stack_agents,
+)
+from mpen.rl.discretize import Discretizer
+
+FULL = ag.AgentSpec("full", 0, False)
+PC = ProtocolConfig(budget=500, random_steps=200, replan_every=200, eval_runs=3, eval_cap=500)
+SEEDS = [0, 1]
+
+
+def curve_key(results):
+    return [r.to_dict() for r in results]
+
+
+@pytest.fixture(scope="module")
+def online():
+    return run_online(FULL, raw_agents(4, 2), SEEDS, PC, TableConfig())
+
+
+@pytest.mark.slow
+def test_curve_lengths_and_transition_counts(online):
+    assert [r.seed for r in online] == SEEDS
+    for r in online:
+        # a point after the random phase, after every re-plan, and a last one at the budget
+        assert [p["transitions"] for p in r.curve] == [200, 400, 500]
+        for p in r.curve:
+            assert set(p) >= {
+                "transitions",
+                "balanced_mean",
+                "balanced_min",
+                "balanced_median",
+                "solved_runs",
+            }
+            assert 0 <= p["balanced_min"] <= p["balanced_median"] <= PC.eval_cap
+            assert p["balanced_min"] <= p["balanced_mean"] <= PC.eval_cap
+            assert isinstance(p["balanced_min"], int)
+            assert p["solved_runs"] in (0.0, 1 / 3, 2 / 3, 1.0)
+        d = r.to_dict()
+        assert set(d) >= {"seed", "curve", "solved_at"}
+
+
+def _check_solved_at(results, cap):
+    for r in results:
+        first = next((p["transitions"] for p in r.curve if p["balanced_min"] >= cap), None)
+        assert r.solved_at == first
+        for p in r.curve:
+            assert (p["solved_runs"] == 1.0) == (p["balanced_min"] >= cap)
+
+
+def test_solved_at_semantics(online):
+    _check_solved_at(online, PC.eval_cap)
+
+
+def test_solved_at_with_a_reachable_cap(online):
+    """Evaluation never feeds back into exploration, so a lower cap only clips the balanced steps. With the
+    cap at the best minimum trial 0 reached, solved_at is the first point whose every run reached it."""
+    cap = max(p["balanced_min"] for p in online[0].curve)
+    pc = ProtocolConfig(budget=500, random_steps=200, replan_every=200, eval_runs=3, eval_cap=cap)
+    res = run_online(FULL, raw_agents(4, 2), SEEDS, pc, TableConfig())
+    _check_solved_at(res, cap)
+    assert res[0].solved_at is not None
+    for r, ref in zip(res, online, strict=True):
+        assert [p["balanced_min"] for p in r.curve] == [min(p["balanced_min"], cap) for p in ref.curve]
+        assert [p["transitions"] for p in r.curve] == [p["transitions"] for p in ref.curve]
+        for p, q in zip(r.curve, ref.curve, strict=True):
+            assert p["balanced_mean"] <= q["balanced_mean"]
+            assert (p["solved_runs"] == 1.0) == (q["balanced_min"] >= cap)
+
+
+def test_same_seeds_identical_results(online):
+    again = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TableConfig())
+    assert curve_key(again) == curve_key(online)
+
+
+def test_other_seeds_other_results(online):
+    other = run_online(FULL, raw_agents(4, 2), [5, 6], PC, TableConfig())
+    assert [r.curve for r in other] != [r.curve for r in online]
+
+
+@pytest.mark.slow
+def test_trial_independent_of_other_trials(online):
+    alone = run_online(FULL, raw_agents(4, 1), [1], PC, TableConfig())
+    assert curve_key(alone) == curve_key(online[1:])
+
+
+# --------------------------------------------------------------------------------------------------------
+# greedy evaluation against a NumPy simulation
+
+
+def angle_agent(policy_for_sign: tuple[int, int]) -> dict:
+    """A table agent whose grid splits only the pole angle at 0 (the other edges are out of reach)."""
+    edges = np.full((4, 1), 1e6)
+    edges[2, 0] = 0.0
+    policy = np.zeros(16, np.int32)
+    for i in range(16):
+        policy[i] = policy_for_sign[(i >> 1) & 1]  # bit of dimension 2 (C order, 2 bins per dim)
+    return {
+        "mean": np.zeros(4),
+        "std": np.ones(4),
+        "mpen": {},
+        **grid_arrays(Discretizer(edges)),
+        "policy": policy,
+    }
+
+
+def numpy_balanced(policy_for_sign, start, cap):
+    s = np.asarray(start, np.float64)
+    for n in range(cap):
+        s, _, term = cartpole.step_numpy(s, policy_for_sign[int(s[2] > 0)])
+        if term:
+            return n
+    return cap
+
+
+def test_evaluate_matches_numpy_simulation():
+    policies = [(0, 2), (2, 0), (1, 1)]  # push toward the fall, push away from it, never push
+    agents = stack_agents([angle_agent(p) for p in policies])
+    runs, cap = 12, 50
+    keys = jax.random.split(jax.random.PRNGKey(11), len(policies) * runs).reshape(len(policies), runs, 2)
+    steps = np.asarray(ag.evaluate(FULL, agents, keys, cap))
+    assert steps.shape == (3, runs)
+    want = np.array(
+        [
+            [numpy_balanced(p, cartpole.reset(keys[i, j]), cap) for j in range(runs)]
+            for i, p in enumerate(policies)
+        ]
+    )
+    np.testing.assert_array_equal(steps, want)
+    # the test is informative: some runs reach the cap, some fail before; pushing away fails soonest
+    assert (steps == cap).any() and (steps < cap).any()
+    assert steps[1].max() < min(steps[0].mean(), steps[2].mean())
+
+
+def test_evaluate_fresh_starts_follow_keys():
+    agents = stack_agents([angle_agent((0, 2))])
+    keys = jax.random.split(jax.random.PRNGKey(2), 12).reshape(1, 12, 2)
+    a = np.asarray(ag.evaluate(FULL, agents, keys, 40))
+    b = np.asarray(ag.evaluate(FULL, agents, keys, 40))
+    np.testing.assert_array_equal(a, b)
+    assert len(np.unique(a)) > 1
+
+
+# --------------------------------------------------------------------------------------------------------
+# exploration records
+
+
+@pytest.fixture(scope="module")
+def explored():
+    """Five chunks of 200 epsilon=1 steps for two trials, with the agent shapes run_online uses."""
+    grid = Discretizer.from_ranges(-np.ones(4), np.ones(4), 8)
+    agent = {"mean": np.zeros(4), "std": np.ones(4), "mpen": {}, **grid_arrays(grid)}
+    agents = stack_agents([{**agent, "policy": np.zeros(grid.n_states, np.int32)}] * 2)
+    keys = jax.random.split(jax.random.PRNGKey(7), 2)
+    keys, start_keys = jax.vmap(jax.random.split, out_axes=1)(keys)
+    state, buf = ag.start_batch(FULL, agents, start_keys)
+    recs = []
+    for _ in range(5):
+        state, buf, keys, rec = ag.explore(FULL, agents, state, buf, keys, 200, 1.0)
+        recs.append(jax.tree.map(np.asarray, rec))
+    greedy = ag.explore(FULL, agents, state, buf, keys, 200, 0.0)[3]
+    return jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *recs), jax.tree.map(np.asarray, greedy)
+
+
+def test_explore_epsilon_one_is_uniform(explored):
+    rec, _ = explored
+    actions = rec["action"].ravel()
+    assert len(actions) == 2000
+    counts = np.bincount(actions, minlength=3)
+    assert counts.sum() == 2000 and len(counts) == 3
+    # 2000 uniform draws: each count is 667 +- 21 (one sd); the greedy policy would always give 0
+    assert np.all(np.abs(counts - 2000 / 3) < 110), counts
+    # epsilon = 0 follows the (all-zero) greedy policy
+    _, greedy = explored
+    assert np.all(greedy["action"] == 0)
+
+
+def test_explore_terminal_exactly_where_the_simulator_fails(explored):
+    rec, _ = explored
+    for i in range(2):
+        states, actions, term = rec["state"][i], rec["action"][i], rec["terminal"][i]
+        n = len(actions)
+        assert 20 < term.sum() < 300
+        for t in range(n):
+            nxt, r, failed = cartpole.step_numpy(states[t], int(actions[t]))
+            assert bool(term[t]) == failed, t
+            assert rec["reward"][i][t] == r
+            if t + 1 < n:
+                if failed:  # a fresh start follows a failure
+                    assert np.all(np.abs(states[t + 1]) <= cartpole.DEFAULT_PARAMS.reset_bound)
+                else:  # the state carries on, also across chunk boundaries
+                    np.testing.assert_allclose(states[t + 1], nxt, rtol=1e-5, atol=1e-5)
+        # raw features and observations of the full view are the state itself
+        np.testing.assert_allclose(rec["x"][i], states, atol=1e-6)
+        np.testing.assert_array_equal(rec["obs"][i], states)
+
+
+def test_random_transitions_episodes_end_at_failures():
+    (d,) = random_transitions([3], 400, view="full")
+    assert d.n == 400 and d.obs_dim == 4 and not d.continuous_actions
+    ends = np.r_[d.episode_starts[1:], d.n] - 1
+    # every episode but possibly the last ends with a failure, and only failures end episodes
+    np.testing.assert_array_equal(np.flatnonzero(d.terminal), ends[: int(d.terminal.sum())])
+    assert np.all(d.terminal[ends[:-1]])
+    assert d.terminal.sum() >= 5
+    np.testing.assert_array_equal(d.reward, np.where(d.terminal, -1.0, 0.0))
+    assert set(np.unique(d.action)) == {0, 1, 2}
+    for t in range(d.n):
+        nxt, _, failed = cartpole.step_numpy(d.obs[t], int(d.action[t]))
+        assert failed == d.terminal[t]
+        if t + 1 < d.n and not failed:
+            assert d.episode[t + 1] == d.episode[t]
+            np.testing.assert_allclose(d.obs[t + 1], nxt, rtol=1e-5, atol=1e-5)
+    # first rows of episodes are fresh starts
+    assert np.all(np.abs(d.obs[d.episode_starts]) <= cartpole.DEFAULT_PARAMS.reset_bound)
+
+
+def test_random_transitions_partial_view_and_seeds():
+    a, b = random_transitions([3, 4], 100, view="partial")
+    a2, _ = random_transitions([3, 4], 100, view="partial")
+    assert a.obs_dim == 3
+    np.testing.assert_array_equal(a.obs, a2.obs)
+    np.testing.assert_array_equal(a.action, a2.action)
+    assert not np.array_equal(a.action, b.action)
+
+
+# --------------------------------------------------------------------------------------------------------
+# protocol settings that cannot work
+
+
+def _raise_after(n):
+    calls = []
+
+    def progress(done):
+        calls.append(done)
+        if len(calls) > n:
+            raise RuntimeError(f"protocol makes no progress: points at {calls}")
+
+    return progress
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize(
+    "bad", [{"replan_every": 0}, {"eval_runs": 0}, {"random_steps": 0}], ids=lambda d: next(iter(d))
+)
+def test_invalid_protocol_settings_rejected_upfront(bad):
+    with pytest.raises(ValueError, match="|".join(bad)):
+        ProtocolConfig(
+            **{**dict(budget=400, random_steps=200, replan_every=200, eval_runs=3, eval_cap=50), **bad}
+        )
+
+
+def test_explore_zero_steps_records_are_aligned():
+    agents = stack_agents([angle_agent((0, 2))])
+    state, buf = ag.start_batch(FULL, agents, jax.random.split(jax.random.PRNGKey(0), 1))
+    rec = ag.explore(FULL, agents, state, buf, jax.random.split(jax.random.PRNGKey(1), 1), 0, 1.0)[3]
+    assert rec["x_next"].shape == rec["x"].shape
+
+
+def test_budget_below_random_steps_is_rejected():
+    with pytest.raises(ValueError, match="budget"):
+        ProtocolConfig(budget=100, random_steps=200, replan_every=200, eval_runs=3, eval_cap=500)
+
+
+def test_stack_agents_adds_trial_axis():
+    a = {"mean": np.zeros(4), "policy": np.arange(3, dtype=np.int32), "mpen": {}}
+    st = stack_agents([a, a])
+    assert st["mean"].shape == (2, 4)
+    assert st["policy"].dtype == jnp.int32

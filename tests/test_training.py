@@ -1,0 +1,220 @@
+"""Tests for MPEN training: the episode split, learning on a toy problem, determinism, independence of the
+networks that share one vmapped program, and early stopping."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpen.data.transitions import Transitions
+from mpen.data.windows import Normalizer, make_windows
+from mpen.models import mpen as net
+from mpen.models.mpen import MPENConfig
+from mpen.models.training import TrainConfig, split_by_episode, train_mpens
+
+PAST, FUTURE = 3, 4
+CFG = MPENConfig(obs_dim=1, action_dim=2, past=PAST, future=FUTURE, state_dim=3, reward_hidden=8)
+TCFG = TrainConfig(learning_rate=1e-2, batch_size=64, max_epochs=5, patience=5)
+
+
+def toy(seed: int, n_eps: int = 12, length: int = 40) -> Transitions:
+    """z_{t+1} = a_t - 0.5 + noise (binary actions), r_t = -1 when z_{t-1} > 0 (0 at an episode's first
+    row). Every target r_0..r_F is a function of the past window and the future actions, so the loss can
+    go far below the 0.25 of the best constant prediction."""
+    rng = np.random.default_rng(seed)
+    obs, act, rew, ep = [], [], [], []
+    for e in range(n_eps):
+        a = rng.integers(0, 2, length)
+        z = np.empty(length)
+        z[0] = rng.normal()
+        z[1:] = (a[:-1] - 0.5) + 0.1 * rng.normal(size=length - 1)
+        r = np.zeros(length)
+        r[1:] = -(z[:-1] > 0).astype(float)
+        obs.append(z[:, None])
+        act.append(a)
+        rew.append(r)
+        ep.append(np.full(length, e))
+    n = n_eps * length
+    return Transitions(
+        np.concatenate(obs), np.concatenate(act), np.concatenate(rew), np.zeros(n, bool), np.concatenate(ep)
+    )
+
+
+def windows(d: Transitions):
+    return make_windows(d, PAST, FUTURE, Normalizer.fit(d.obs), 2)
+
+
+@pytest.fixture(scope="module")
+def win_a():
+    return windows(toy(0))
+
+
+@pytest.fixture(scope="module")
+def win_same_shape():
+    return windows(toy(2))  # same number of windows as win_a
+
+
+@pytest.fixture(scope="module")
+def run_a(win_a):
+    epochs = []
+    res = train_mpens([win_a], CFG, TCFG, [0], progress=lambda e, best, active: epochs.append(e))
+    return res[0], epochs
+
+
+def assert_same_params(p, q, atol=1e-5):
+    leaves_p, tree_p = jax.tree.flatten(p)
+    leaves_q, tree_q = jax.tree.flatten(q)
+    assert tree_p == tree_q
+    for x, y in zip(leaves_p, leaves_q, strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=atol)
+
+
+INIT = jax.jit(net.init_params, static_argnums=1)
+LOSS = jax.jit(net.masked_sq_error)
+
+
+def val_loss_of(params, w, seed, val_fraction):
+    vm = split_by_episode(w.episode, val_fraction, seed)
+    fields = ("obs", "prev_action", "valid", "future_action", "reward", "mask")
+    batch = {f: jnp.asarray(getattr(w, f)) for f in fields}
+    se, wsum = LOSS(params, batch, jnp.asarray(vm.astype(np.float32)))
+    return float(se / max(float(wsum), 1.0))
+
+
+# --------------------------------------------------------------------------------------------------------
+# split_by_episode
+
+
+def test_split_holds_out_whole_episodes_near_fraction():
+    rng = np.random.default_rng(0)
+    lengths = rng.integers(5, 60, 40)
+    episode = np.repeat(rng.permutation(1000)[:40], lengths)
+    n = len(episode)
+    for frac in (0.1, 0.2, 0.5):
+        vm = split_by_episode(episode, frac, seed=3)
+        assert vm.dtype == bool and vm.shape == (n,)
+        for e in np.unique(episode):  # whole episodes only
+            assert len(np.unique(vm[episode == e])) == 1
+        # episodes are added until the fraction is reached: at least frac, less than frac + one episode
+        assert vm.sum() >= frac * n
+        assert vm.sum() < frac * n + lengths.max()
+        assert 0 < vm.sum() < n
+
+
+def test_split_deterministic_by_seed():
+    episode = np.repeat(np.arange(30), 10)
+    a = split_by_episode(episode, 0.2, seed=1)
+    b = split_by_episode(episode, 0.2, seed=1)
+    np.testing.assert_array_equal(a, b)
+    others = [split_by_episode(episode, 0.2, seed=s) for s in range(2, 7)]
+    assert any(not np.array_equal(a, o) for o in others)
+    assert a.sum() == 60  # 6 of the 30 equal episodes
+
+
+def test_split_edge_cases():
+    # a single episode or a zero fraction: no validation rows
+    assert not split_by_episode(np.zeros(10, int), 0.2, 0).any()
+    assert not split_by_episode(np.repeat(np.arange(5), 4), 0.0, 0).any()
+    # at least one episode always stays for training, at least one is held out
+    vm = split_by_episode(np.repeat(np.arange(5), 4), 0.99, 0)
+    assert vm.sum() == 16
+    vm = split_by_episode(np.repeat(np.arange(50), 4), 0.001, 0)
+    assert vm.sum() == 4
+
+
+# --------------------------------------------------------------------------------------------------------
+# train_mpens
+
+
+@pytest.mark.slow
+def test_loss_decreases_on_learnable_toy_problem(run_a):
+    res, epochs = run_a
+    assert epochs == list(range(TCFG.max_epochs))
+    assert len(res.train_loss) == len(res.val_loss) == TCFG.max_epochs
+    assert res.train_loss[-1] < 0.7 * res.train_loss[0]
+    assert min(res.val_loss) < 0.2  # clearly below the best constant prediction (0.25)
+    assert np.all(np.isfinite(res.train_loss)) and np.all(np.isfinite(res.val_loss))
+
+
+def test_result_params_structure(run_a):
+    res, _ = run_a
+    want = jax.eval_shape(lambda: net.init_params(jax.random.PRNGKey(0), CFG))
+    assert jax.tree.structure(want) == jax.tree.structure(res.params)
+    for x, y in zip(jax.tree.leaves(want), jax.tree.leaves(res.params), strict=True):
+        assert isinstance(y, np.ndarray) and x.shape == y.shape
+
+
+def test_best_epoch_and_returned_weights(run_a, win_a):
+    res, _ = run_a
+    assert res.best_epoch == int(np.argmin(res.val_loss))
+    # the returned weights are the ones that scored val_loss[best_epoch] on the held-out episodes
+    got = val_loss_of(res.params, win_a, 0, TCFG.val_fraction)
+    assert got == pytest.approx(res.val_loss[res.best_epoch], rel=1e-4)
+
+
+def test_same_seed_same_result(run_a, win_a):
+    again = train_mpens([win_a], CFG, TCFG, [0])[0]
+    first, _ = run_a
+    assert again.train_loss == first.train_loss
+    assert again.val_loss == first.val_loss
+    assert again.best_epoch == first.best_epoch
+    assert_same_params(again.params, first.params, atol=0)
+
+
+@pytest.mark.slow
+def test_result_independent_of_batch_partner_same_shape(run_a, win_a, win_same_shape):
+    both = train_mpens([win_a, win_same_shape], CFG, TCFG, [0, 1])
+    alone, _ = run_a
+    assert_same_params(both[0].params, alone.params)
+    np.testing.assert_allclose(both[0].val_loss, alone.val_loss, rtol=1e-5)
+    # and the partner network really is a different one
+    assert not np.allclose(both[1].params["past"]["out"]["w"], alone.params["past"]["out"]["w"])
+
+
+def test_result_independent_of_batch_partner_other_size(run_a, win_a):
+    bigger = windows(toy(1, n_eps=20))
+    both = train_mpens([win_a, bigger], CFG, TCFG, [0, 1])
+    alone, _ = run_a
+    assert_same_params(both[0].params, alone.params)
+
+
+@pytest.mark.slow
+def test_early_stopping_respects_patience(win_a, win_same_shape):
+    """With a zero learning rate the validation loss never improves after epoch 0: every network stops
+    after exactly patience + 1 epochs and keeps the epoch-0 (initial) weights."""
+    tcfg = TrainConfig(learning_rate=0.0, batch_size=64, max_epochs=50, patience=2)
+    calls = []
+    res = train_mpens(
+        [win_a, win_same_shape],
+        CFG,
+        tcfg,
+        [0, 1],
+        progress=lambda e, best, active: calls.append(
+            (e, np.asarray(best).copy(), np.asarray(active).copy())
+        ),
+    )
+    assert [c[0] for c in calls] == [0, 1, 2]
+    np.testing.assert_array_equal(calls[0][2], [True, True])
+    np.testing.assert_array_equal(calls[-1][2], [False, False])
+    for r, w, seed in zip(res, [win_a, win_same_shape], [0, 1], strict=True):
+        assert r.best_epoch == 0
+        assert len(r.train_loss) == len(r.val_loss) == tcfg.patience + 1
+        assert len(set(r.val_loss)) == 1  # nothing moved
+        # history lengths are consistent with best_epoch
+        assert len(r.val_loss) == min(tcfg.max_epochs, r.best_epoch + tcfg.patience + 1)
+        init = INIT(jax.vmap(jax.random.split)(jax.random.PRNGKey(seed)[None])[0, 0], CFG)
+        assert_same_params(r.params, init, atol=1e-6)
+        assert val_loss_of(r.params, w, seed, tcfg.val_fraction) == pytest.approx(r.val_loss[0], rel=1e-4)
+    np.testing.assert_allclose(calls[-1][1], [r.val_loss[0] for r in res], rtol=1e-6)
+
+
+def test_train_mpens_rejects_seed_count_mismatch(win_a):
+    with pytest.raises(ValueError, match="one seed per dataset"):
+        train_mpens([win_a], CFG, TCFG, [0, 1])
+
+
+def test_unknown_optimizer_rejected(win_a):
+    with pytest.raises(ValueError, match="unknown optimizer"):
+        train_mpens([win_a], CFG, TrainConfig(optimizer="rmsprop", max_epochs=1), [0])
