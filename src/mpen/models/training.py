@@ -19,6 +19,7 @@ from mpen.data.windows import Windows
 from mpen.models import mpen as net
 
 BATCH_FIELDS = ("obs", "prev_action", "valid", "future_action", "reward", "mask")
+TRAINING_VERSION = 2  # bump when a change to training alters the networks it produces (cache keys use it)
 
 
 @dataclass(frozen=True)
