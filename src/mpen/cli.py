@@ -78,5 +78,342 @@ def reproduce(
     typer.echo(f"results in {out}/ (results.json, curves.csv, summary.json, figure.png)", err=True)
 
 
+# --------------------------------------------------------------------------------------------------------
+# Your own data: fit, evaluate, encode, plan (and simulate a cart-pole log)
+
+Opt = typer.Option
+
+
+def _names(value: str | None) -> tuple[str, ...] | None:
+    """A comma-separated column list."""
+    if value is None:
+        return None
+    return tuple(v.strip() for v in value.split(",") if v.strip())
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def _warn(message: str) -> None:
+    typer.echo(f"mpen: warning: {message}", err=True)
+
+
+def _check_out_dir(out: Path, marker: str, fmt: str) -> None:
+    """Refuse to replace a file, or a directory that is neither empty nor an mpen ``fmt`` directory."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        doc = out / marker
+        try:
+            import json
+
+            ok = json.loads(doc.read_text()).get("format") == fmt
+        except (OSError, ValueError, AttributeError):
+            ok = False
+        if not ok:
+            raise ValueError(
+                f"--out {out} is a non-empty directory that is not an {fmt} directory; not replacing it"
+            )
+
+
+_KNOWN_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError)
+
+
+def _run(body) -> None:
+    """Run a command body; data, model and setting errors become one line on stderr and exit code 2."""
+    try:
+        body()
+    except typer.Exit:
+        raise
+    except _KNOWN_ERRORS as e:  # DataError, ModelFileError, PolicyFileError are ValueErrors
+        fail(_one_line(e))
+
+
+def _load_model(path: Path):
+    from mpen.models.checkpoint import load_model
+
+    return load_model(path)
+
+
+def _read_for_model(data: Path, model, obs, action, reward, episode, time, terminal):
+    from mpen.pipeline import read_for_model
+
+    return read_for_model(
+        data,
+        model,
+        obs=_names(obs),
+        action=_names(action),
+        reward=reward,
+        episode=episode,
+        time=time,
+        terminal=terminal,
+    )
+
+
+DataOpt = Annotated[Path, Opt("--data", help="CSV, Parquet or NPZ file (by extension)")]
+ModelOpt = Annotated[Path, Opt("--model", help="model directory written by `mpen fit`")]
+EpisodeOpt = Annotated[str | None, Opt(help="episode id column (default: the whole file is one episode)")]
+TimeOpt = Annotated[str | None, Opt(help="time column: must increase within each episode")]
+TerminalOpt = Annotated[str | None, Opt(help="column marking failures (absorbing; true/false or 1/0)")]
+ObsOverride = Annotated[str | None, Opt("--obs", help="observation columns (default: the model's)")]
+ActionOverride = Annotated[str | None, Opt("--action", help="action column(s) (default: the model's)")]
+RewardOverride = Annotated[str | None, Opt("--reward", help="reward column (default: the model's)")]
+
+
+@app.command()
+def fit(
+    data: DataOpt,
+    obs: Annotated[str, Opt(help="observation columns, comma-separated (any number of numeric columns)")],
+    action: Annotated[
+        str, Opt(help="one column of discrete labels, or numeric columns of continuous actions")
+    ],
+    reward: Annotated[str, Opt(help="reward column (higher is better)")],
+    out: Annotated[Path, Opt(help="model directory to write")],
+    episode: EpisodeOpt = None,
+    time: TimeOpt = None,
+    terminal: TerminalOpt = None,
+    terminal_on_last: Annotated[
+        bool,
+        Opt("--terminal-on-last", help="without --terminal: a negative reward on a last row is a failure"),
+    ] = False,
+    sort_by_time: Annotated[bool, Opt("--sort-by-time", help="order each episode's rows by --time")] = False,
+    action_type: Annotated[str, Opt(help="auto, discrete or continuous")] = "auto",
+    past: Annotated[int | None, Opt(help="past lags P (default 10)")] = None,
+    future: Annotated[int | None, Opt(help="future reward steps F (default 25)")] = None,
+    state_dim: Annotated[int | None, Opt(help="size of the extracted state (default 4)")] = None,
+    hidden_dim: Annotated[
+        int | None, Opt(help="width of past/future networks; 0 = state_dim (default 0)")
+    ] = None,
+    connector: Annotated[str | None, Opt(help="linear or mlp (default linear)")] = None,
+    max_epochs: Annotated[int | None, Opt(help="epoch cap (default 300)")] = None,
+    patience: Annotated[int | None, Opt(help="early-stopping patience in epochs (default 20)")] = None,
+    batch_size: Annotated[int | None, Opt(help="minibatch size (default 128)")] = None,
+    learning_rate: Annotated[float | None, Opt(help="Adam step size (default 3e-3)")] = None,
+    val_fraction: Annotated[float | None, Opt(help="share of episodes held out (default 0.2)")] = None,
+    min_episode_length: Annotated[
+        int | None, Opt(help="skip shorter episodes (default: the past window, P+1 rows)")
+    ] = None,
+    seed: Annotated[int, Opt(help="initialization, split and minibatch seed")] = 0,
+) -> None:
+    """Train an MPEN on a file to predict present and future rewards; write a model directory."""
+
+    def body() -> None:
+        import dataclasses
+
+        from mpen.data.io import Columns, read_dataset
+
+        cols = Columns(
+            obs=_names(obs),
+            action=_names(action),
+            reward=reward,
+            episode=episode,
+            time=time,
+            terminal=terminal,
+            terminal_on_last=terminal_on_last,
+            sort_by_time=sort_by_time,
+            action_type=action_type,
+        )
+        network = {
+            k: v
+            for k, v in dict(
+                past=past, future=future, state_dim=state_dim, hidden_dim=hidden_dim, connector=connector
+            ).items()
+            if v is not None
+        }
+        train_set = dict(
+            max_epochs=max_epochs,
+            patience=patience,
+            batch_size=batch_size,
+            learning_rate=learning_rate,
+            val_fraction=val_fraction,
+        )
+        _check_out_dir(out, "config.json", "mpen-model")
+        dataset = read_dataset(data, cols)
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        from mpen.models.checkpoint import save_model
+        from mpen.models.training import TrainConfig
+        from mpen.pipeline import fit as fit_model
+
+        tcfg = dataclasses.replace(TrainConfig(), **{k: v for k, v in train_set.items() if v is not None})
+        t = dataset.transitions
+        _warn_info(
+            f"{data}: {t.n:,} rows, {dataset.n_episodes:,} episodes, {int(t.terminal.sum()):,} failures"
+        )
+        with Progress(
+            TextColumn("training"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("{task.fields[info]}"),
+            console=Console(stderr=True),
+        ) as bar:
+            task = bar.add_task("training", total=tcfg.max_epochs, info="")
+
+            def progress(epoch: int, best, active) -> None:
+                bar.update(task, completed=epoch + 1, info=f"best val loss {float(best[0]):.4g}")
+
+            model = fit_model(dataset, network, tcfg, seed, min_episode_length, progress, warn=_warn)
+        save_model(out, model)
+        m = model.meta
+        _warn_info(
+            f"model in {out} (best epoch {m['best_epoch'] + 1} of {len(m['val_loss'])}, "
+            f"validation loss {m['val_loss'][m['best_epoch']]:.4g} in standardized reward units)"
+        )
+
+    _run(body)
+
+
+def _warn_info(message: str) -> None:
+    typer.echo(message, err=True)
+
+
+@app.command()
+def evaluate(
+    data: DataOpt,
+    model: ModelOpt,
+    out: Annotated[Path | None, Opt(help="write the JSON here (default: stdout)")] = None,
+    ridge_lags: Annotated[
+        int | None, Opt(help="observations/actions in the ridge reference (default P+1)")
+    ] = None,
+    ridge_alpha: Annotated[float, Opt(help="ridge penalty")] = 1.0,
+    obs: ObsOverride = None,
+    action: ActionOverride = None,
+    reward: RewardOverride = None,
+    episode: EpisodeOpt = None,
+    time: TimeOpt = None,
+    terminal: TerminalOpt = None,
+) -> None:
+    """Reward-prediction quality (MSE, R^2 per horizon) against the mean and a ridge regression, as JSON."""
+
+    def body() -> None:
+        import json
+
+        from mpen.pipeline import evaluate as evaluate_model
+
+        m = _load_model(model)
+        dataset = _read_for_model(data, m, obs, action, reward, episode, time, terminal)
+        report = evaluate_model(m, dataset, ridge_lags, ridge_alpha)
+        text = json.dumps(report, indent=1, allow_nan=False)
+        if out is None:
+            typer.echo(text)
+        else:
+            from mpen.experiments.results import write_atomically
+
+            write_atomically(out, text + "\n")
+
+    _run(body)
+
+
+@app.command()
+def encode(
+    data: DataOpt,
+    model: ModelOpt,
+    out: Annotated[Path, Opt(help="CSV, Parquet or NPZ file: row, episode, time and state_0.. per row")],
+    obs: ObsOverride = None,
+    action: ActionOverride = None,
+    reward: RewardOverride = None,
+    episode: EpisodeOpt = None,
+    time: TimeOpt = None,
+    terminal: TerminalOpt = None,
+) -> None:
+    """The recalled MPEN state for every row of a file (the state for acting at that row), in file order."""
+
+    def body() -> None:
+        import numpy as np
+        import pandas as pd
+
+        from mpen.data.io import file_format, write_table
+        from mpen.pipeline import encode as encode_states
+
+        file_format(out)
+        m = _load_model(model)
+        dataset = _read_for_model(data, m, obs, action, reward, episode, time, terminal)
+        states = encode_states(m, dataset)
+        order = np.argsort(dataset.rows)
+        cols: dict = {"row": dataset.rows[order]}
+        c = dataset.columns
+        if c.episode:
+            ids = np.asarray(dataset.episode_ids, dtype=object)[dataset.transitions.episode]
+            cols[c.episode] = pd.array(ids[order].tolist())
+        if c.time and dataset.times is not None:
+            cols[c.time] = dataset.times[order]
+        cols.update({f"state_{j}": states[order, j] for j in range(states.shape[1])})
+        write_table(out, pd.DataFrame(cols))
+
+    _run(body)
+
+
+@app.command()
+def plan(
+    data: DataOpt,
+    model: ModelOpt,
+    out: Annotated[Path, Opt(help="policy directory to write (load it with mpen.load_policy)")],
+    gamma: Annotated[float | None, Opt(help="discount (default 0.9)")] = None,
+    bins: Annotated[int | None, Opt(help="bins per state dimension (default 8)")] = None,
+    method: Annotated[
+        str | None, Opt(help="grid: fixed (= robust uniform), uniform, sigma or quantile")
+    ] = None,
+    min_count: Annotated[int | None, Opt(help="pairs tried fewer times count as failure (default 5)")] = None,
+    failure_prior: Annotated[float | None, Opt(help="failure pseudo-counts per pair (default 0.02)")] = None,
+    obs: ObsOverride = None,
+    action: ActionOverride = None,
+    reward: RewardOverride = None,
+    episode: EpisodeOpt = None,
+    time: TimeOpt = None,
+    terminal: TerminalOpt = None,
+) -> None:
+    """Discretize the recalled states, estimate a tabular model, run policy iteration; write a policy dir."""
+
+    def body() -> None:
+        import dataclasses
+
+        from mpen.experiments.protocol import TableConfig
+        from mpen.pipeline import plan as plan_policy
+        from mpen.policy import save_policy
+
+        settings = {"gamma": gamma, "bins": bins, "method": method}
+        settings |= {"min_count": min_count, "failure_prior": failure_prior}
+        table = dataclasses.replace(TableConfig(), **{k: v for k, v in settings.items() if v is not None})
+        _check_out_dir(out, "policy.json", "mpen-policy")
+        m = _load_model(model)
+        dataset = _read_for_model(data, m, obs, action, reward, episode, time, terminal)
+        policy = plan_policy(m, dataset, table)
+        save_policy(out, policy)
+        meta = policy.meta
+        _warn_info(
+            f"policy in {out} ({meta['visited_cells']:,} of {meta['cells']:,} cells visited, "
+            f"{meta['transitions']:,} transitions, {meta['iterations']} policy iterations)"
+        )
+
+    _run(body)
+
+
+@app.command()
+def simulate(
+    out: Annotated[Path, Opt(help="CSV, Parquet or NPZ file to write")],
+    episodes: Annotated[int, Opt(help="episodes with uniformly random actions")] = 1000,
+    behaviour_episodes: Annotated[int, Opt(help="episodes of the epsilon-greedy linear controller")] = 0,
+    epsilon: Annotated[float, Opt(help="random-action probability of the controller")] = 0.1,
+    max_steps: Annotated[int, Opt(help="episodes are truncated after this many rows")] = 500,
+    view: Annotated[str, Opt(help="partial (x, x_dot, theta) or full (also theta_dot)")] = "partial",
+    seed: Annotated[int, Opt(help="random seed (same seed, same file)")] = 0,
+) -> None:
+    """Write a cart-pole log (episode, t, observations, action, reward, terminal) from mpen's simulator."""
+
+    def body() -> None:
+        from mpen.data.io import file_format
+        from mpen.data.simulate import simulate_cartpole, write_dataset
+
+        file_format(out)
+        df = simulate_cartpole(episodes, behaviour_episodes, epsilon, max_steps, seed, view)
+        write_dataset(out, df)
+        _warn_info(f"{len(df):,} rows, {df['episode'].nunique():,} episodes in {out}")
+
+    _run(body)
+
+
 if __name__ == "__main__":
     app()

@@ -108,6 +108,12 @@ def explore(spec: AgentSpec, agent: dict, state, buf, key, n_steps: int, epsilon
 
 
 @partial(jax.jit, static_argnums=(0,))
+def features_batch(spec: AgentSpec, agent: dict, buf: FilterBuffer) -> jax.Array:
+    """Features of a (trials,) batch of agents and memories."""
+    return jax.vmap(partial(features, spec))(agent, buf)
+
+
+@partial(jax.jit, static_argnums=(0,))
 def start_batch(spec: AgentSpec, agent: dict, keys: jax.Array):
     """Fresh episodes for a (trials,) batch of agents and keys."""
     return jax.vmap(partial(start, spec))(agent, keys)

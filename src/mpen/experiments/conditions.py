@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from collections.abc import Callable
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mpen.data.transitions import Transitions
 from mpen.data.windows import Normalizer, make_windows
 from mpen.envs import cartpole
 from mpen.experiments import agent as ag
@@ -43,6 +45,17 @@ class MPENSettings:
     network: MPENConfig = field(default_factory=lambda: MPENConfig(obs_dim=3, action_dim=3))
     training: TrainConfig = field(default_factory=TrainConfig)
     table_seed: bool = False  # also put the network's training transitions into the table (option)
+    retrain_at: tuple[
+        int, ...
+    ] = ()  # online transition counts at which to retrain on all data so far (option)
+    retrain_epochs: int = 60  # epoch cap of each warm-started retraining
+
+    def __post_init__(self) -> None:
+        try:
+            at = tuple(sorted(int(v) for v in self.retrain_at))
+        except (TypeError, ValueError):
+            raise ValueError(f"mpen.retrain_at must be transition counts, got {self.retrain_at!r}") from None
+        object.__setattr__(self, "retrain_at", at)
 
 
 def raw_agents(z: int, t: int) -> list[dict]:
@@ -142,19 +155,22 @@ def run_condition(
         grids.append(fit_grid(states, "partial", table.bins or 8, table, use_mpen=True))
         agents.append({"mean": n.mean, "std": n.std, "mpen": r.params})
         if mpen.table_seed:
-            nxt = np.r_[states[1:], states[-1:]]
             prior.append(
                 {
                     "x": states,
                     "action": d.action,
                     "reward": d.reward,
                     "terminal": d.terminal,
-                    "x_next": nxt,
+                    "x_next": next_states(states),
                     "obs": d.obs,
                     "state": np.zeros((d.n, 4)),
+                    "first": d.position == 0,
                 }
             )
     spec = ag.AgentSpec("partial", cfg.past, True)
+    refresh = None
+    if mpen.retrain_at:
+        refresh = make_retrainer(mpen, seeds, data, norms, [r.params for r in trained], table, epoch_cb)
     results = run_online(
         spec,
         agents,
@@ -164,6 +180,8 @@ def run_condition(
         fixed_grids=grids,
         prior_data=prior if mpen.table_seed else None,
         progress=point_cb,
+        refresh=refresh,
+        refresh_at=tuple(mpen.retrain_at),
     )
     for res, r in zip(results, trained, strict=True):
         res.extra["mpen"] = {
@@ -172,3 +190,53 @@ def run_condition(
             "epochs": len(r.val_loss),
         }
     return results
+
+
+def next_states(states: np.ndarray) -> np.ndarray:
+    """x_next for every row: the next row's state. On an episode's last row it is meaningless (terminal rows
+    never use it; the very last row is fixed by the protocol; a truncated random-data episode's last row is
+    the one transition per dataset that gets the next episode's first state)."""
+    return np.r_[states[1:], states[-1:]]
+
+
+def make_retrainer(mpen, seeds, random_data, norms, params, table: TableConfig, epoch_cb):
+    """The refresh hook of the online protocol: retrain every trial's MPEN on its random data plus all the
+    transitions the agent collected (warm start), then re-encode every record and refit the grids."""
+    cfg = mpen.network
+    current = list(params)
+
+    def refresh(done: int, records: list[dict]):
+        online = []
+        for rec in records:
+            first = rec["first"].astype(bool)
+            online.append(
+                Transitions(
+                    obs=np.asarray(rec["obs"], np.float64),
+                    action=np.asarray(rec["action"], np.int64),
+                    reward=np.asarray(rec["reward"], np.float64),
+                    terminal=np.asarray(rec["terminal"], bool),
+                    episode=np.cumsum(first) - 1,
+                )
+            )
+        # with table_seed the records already begin with the random data
+        train_sets = [
+            o if mpen.table_seed else Transitions.concatenate([d, o])
+            for d, o in zip(random_data, online, strict=True)
+        ]
+        windows = [
+            make_windows(ts, cfg.past, cfg.future, n, cartpole.N_ACTIONS)
+            for ts, n in zip(train_sets, norms, strict=True)
+        ]
+        tcfg = dataclasses.replace(mpen.training, max_epochs=mpen.retrain_epochs)
+        trained = train_mpens(windows, cfg, tcfg, seeds, epoch_cb, init=current)
+        agents, grids, out = [], [], []
+        for i, (o, n, r) in enumerate(zip(online, norms, trained, strict=True)):
+            current[i] = r.params
+            w = make_windows(o, cfg.past, 0, n, cartpole.N_ACTIONS)
+            x = encode_windows(r.params, w.obs, w.prev_action, w.valid)
+            grids.append(fit_grid(x, "partial", table.bins or 8, table, use_mpen=True))
+            agents.append({"mean": n.mean, "std": n.std, "mpen": r.params})
+            out.append({**records[i], "x": x, "x_next": next_states(x)})
+        return agents, grids, out
+
+    return refresh

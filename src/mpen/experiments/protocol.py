@@ -146,12 +146,18 @@ def run_online(
     fixed_grids: list[Discretizer] | None = None,
     prior_data: list[dict] | None = None,
     progress: Callable[[int], None] | None = None,
+    refresh: Callable[[int, list[dict]], tuple[list[dict], list[Discretizer], list[dict]]] | None = None,
+    refresh_at: tuple[int, ...] = (),
 ) -> list[TrialResult]:
     """Run the online protocol for all trials of one condition in lockstep.
 
     base_agents: per trial the feature arrays ("mean", "std", "mpen"). fixed_grids: per trial a grid that
     stays fixed (the MPEN condition fits it on the network's training states); else grids follow ``table``.
-    prior_data: per trial transitions (same record keys) that seed the table before the online data.
+    prior_data: per trial transitions (same record keys plus "first", true at episode starts) that seed the
+    table before the online data.
+    refresh(done, data) -> (base_agents, grids, data): called before planning when ``done`` (transitions so
+    far) is in ``refresh_at``, with every trial's records so far (prior first; "first" marks episode starts);
+    it may retrain the feature extractor and must return the records with "x" and "x_next" recomputed.
     """
     t = len(seeds)
     bins = table.bins or (16 if spec.obs_dim == 3 and not spec.use_mpen else 8)
@@ -180,20 +186,36 @@ def run_online(
     if prior_data is not None:
         for i in range(t):
             data[i] = {k: [np.asarray(v)] for k, v in prior_data[i].items()}
+    fresh = np.ones(t, dtype=bool)  # the next recorded row starts an episode
 
     def collect(n_steps: int, epsilon: float) -> None:
-        nonlocal state, buf, explore_keys
+        nonlocal state, buf, explore_keys, fresh
         state, buf, explore_keys, rec = ag.explore(spec, agents, state, buf, explore_keys, n_steps, epsilon)
         rec = jax.tree.map(np.asarray, rec)
         for i in range(t):
             for k, v in rec.items():
                 data[i].setdefault(k, []).append(v[i])
+            data[i].setdefault("first", []).append(np.r_[fresh[i], rec["terminal"][i][:-1]])
+            fresh[i] = rec["terminal"][i][-1]
+
+    def do_refresh(done: int) -> None:
+        nonlocal base_agents, grids, agents
+        joined = [{k: np.concatenate(v) for k, v in d.items()} for d in data]
+        base_agents, new_grids, joined = refresh(done, joined)
+        grids = list(new_grids)
+        agents = agents_with(policies)
+        last = np.asarray(ag.features_batch(spec, agents, buf))  # the state after the last recorded row
+        for i in range(t):
+            joined[i]["x_next"][-1] = last[i]
+            data[i] = {k: [v] for k, v in joined[i].items()}
 
     results = [TrialResult(seed=s) for s in seeds]
     collect(protocol.random_steps, 1.0)
     done = protocol.random_steps
     point = 0
     while True:
+        if refresh is not None and done in refresh_at:
+            do_refresh(done)
         for i in range(t):
             d = {k: np.concatenate(v) for k, v in data[i].items()}
             if fixed_grids is None and (grids[i] is None or table.refit):

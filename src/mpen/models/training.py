@@ -139,10 +139,12 @@ def train_mpens(
     tcfg: TrainConfig,
     seeds: list[int],
     progress: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
+    init: list[dict] | None = None,
 ) -> list[TrainResult]:
     """Train one MPEN per (dataset, seed) pair as a single vmapped program; returns best-validation weights.
 
-    ``progress(epoch, best_val, active)`` is called after every epoch.
+    ``progress(epoch, best_val, active)`` is called after every epoch. ``init``: per network the weights to
+    start from (warm start, e.g. retraining on more data); default a fresh initialization from the seed.
     """
     if len(datasets) != len(seeds):
         raise ValueError("one seed per dataset")
@@ -161,7 +163,10 @@ def train_mpens(
 
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
     init_keys, loop_keys = jax.vmap(jax.random.split, out_axes=1)(keys)
-    params = jax.vmap(net.init_params, in_axes=(0, None))(init_keys, cfg)
+    if init is None:
+        params = jax.vmap(net.init_params, in_axes=(0, None))(init_keys, cfg)
+    else:
+        params = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *init)
     opt_state = jax.vmap(_optimizer(tcfg).init)(params)
     epoch_fn = make_epoch_fn(tcfg, m, n_train_max)
     keep = jax.jit(_keep_best)

@@ -1,0 +1,498 @@
+"""Plant logs on disk: CSV, Parquet or NPZ (by file extension) into :class:`Transitions`, and tables back out.
+
+A file holds one row per time step in the row convention of :mod:`mpen.data.transitions`: the observation made
+at time t, the action applied at t and the reward of that transition. Columns are named by the caller:
+
+- observations: any number of numeric columns;
+- action: one column of discrete labels (integers or strings), or one or more numeric columns of continuous
+  actions (``action_type="auto"`` reads one integer or string column as labels, anything else as continuous);
+- reward: one numeric column;
+- episode (optional): an id per row; without it the whole file is one episode. The rows of an episode need
+  not be contiguous: episodes are taken in the order they first appear, their rows in file order;
+- time (optional): must increase strictly within every episode (or, with ``sort_by_time``, orders the rows);
+- terminal (optional): true on a row whose transition ended in an absorbing failure (only an episode's last
+  row). Without it no row is terminal, unless ``terminal_on_last`` marks the last row of every episode whose
+  reward there is negative. An episode that just ends is a truncation.
+
+Every problem is reported as a :class:`DataError` (a ``ValueError``) whose one-line message names the column
+and the row. NPZ files are read with ``allow_pickle=False``: each 1-D array is a column, a 2-D array ``name``
+gives the columns ``name_0``, ``name_1``, ...
+"""
+
+from __future__ import annotations
+
+import difflib
+import io
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+
+from mpen.data.transitions import Transitions
+
+FORMATS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet", ".npz": "npz"}
+TRUE_STRINGS = {"1", "true", "t", "yes", "y"}
+FALSE_STRINGS = {"0", "false", "f", "no", "n", ""}
+
+
+class DataError(ValueError):
+    """Input data that cannot be used, with a one-line message naming the file, column and row."""
+
+
+class DataWarning(UserWarning):
+    """Data that is used, but not all of it (e.g. skipped short episodes)."""
+
+
+@dataclass(frozen=True)
+class Columns:
+    """Which columns of a file hold what (stored with a model, so later commands read files the same way)."""
+
+    obs: tuple[str, ...]
+    action: tuple[str, ...]
+    reward: str
+    episode: str | None = None
+    time: str | None = None
+    terminal: str | None = None
+    terminal_on_last: bool = False  # without a terminal column: a negative reward on a last row is a failure
+    sort_by_time: bool = False  # order each episode's rows by time instead of requiring them in order
+    action_type: Literal["auto", "discrete", "continuous"] = "auto"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "obs", tuple(self.obs))
+        object.__setattr__(self, "action", tuple(self.action))
+        if not self.obs:
+            raise DataError("name at least one observation column")
+        if not self.action:
+            raise DataError("name at least one action column")
+        for what, names in (("observation", self.obs), ("action", self.action)):
+            dup = sorted({c for c in names if list(names).count(c) > 1})
+            if dup:
+                raise DataError(f"{what} column {dup[0]!r} is named twice")
+        if self.action_type not in ("auto", "discrete", "continuous"):
+            raise DataError(f"action type must be auto, discrete or continuous, got {self.action_type!r}")
+        if self.action_type == "discrete" and len(self.action) > 1:
+            raise DataError("discrete actions are one column of labels; several columns are continuous")
+        if self.terminal is not None and self.terminal_on_last:
+            raise DataError("give either a terminal column or terminal-on-last, not both")
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Columns:
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown column settings {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """Transitions read from a file, with what is needed to map them back to the file's rows and labels."""
+
+    transitions: Transitions  # episodes 0..E-1 in the order they first appear in the file
+    columns: Columns
+    action_labels: list | None  # discrete: label of action index i as in the file; None for continuous
+    rows: np.ndarray  # (N,) the file's row number (0-based, header not counted) of every transition row
+    episode_ids: list  # (E,) the file's episode id of episode i (0 for a file without an episode column)
+    times: np.ndarray | None  # (N,) the time column's values as in the file (None without a time column)
+    path: str = ""
+
+    @property
+    def continuous(self) -> bool:
+        return self.action_labels is None
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_ids)
+
+    def episode_lengths(self) -> np.ndarray:
+        return np.bincount(self.transitions.episode, minlength=self.n_episodes)
+
+    def select(self, keep: np.ndarray) -> Dataset:
+        """The episodes whose indices are in ``keep`` (renumbered 0..), in their order."""
+        keep = np.asarray(keep, dtype=np.int64)
+        t = self.transitions
+        rows = np.isin(t.episode, keep)
+        remap = np.full(self.n_episodes, -1, np.int64)
+        remap[keep] = np.arange(len(keep))
+        sub = Transitions(
+            t.obs[rows], t.action[rows], t.reward[rows], t.terminal[rows], remap[t.episode[rows]]
+        )
+        return replace(
+            self,
+            transitions=sub,
+            rows=self.rows[rows],
+            episode_ids=[self.episode_ids[i] for i in keep],
+            times=None if self.times is None else self.times[rows],
+        )
+
+    def drop_short(self, min_length: int, warn: Callable[[str], None] | None = None) -> Dataset:
+        """Skip episodes with fewer than ``min_length`` rows (with a warning); fail if none is left."""
+        lengths = self.episode_lengths()
+        short = np.flatnonzero(lengths < min_length)
+        if len(short) == 0:
+            return self
+        if len(short) == self.n_episodes:
+            raise DataError(
+                f"{self._where()}every episode is shorter than {min_length} rows (the past window; longest "
+                f"has {int(lengths.max())}); use a shorter past window or longer episodes"
+            )
+        ids = ", ".join(repr(self.episode_ids[i]) for i in short[:5]) + (", ..." if len(short) > 5 else "")
+        (warn or _warn)(
+            f"{self._where()}skipped {len(short)} of {self.n_episodes} episodes shorter than {min_length} "
+            f"rows (the past window): {ids}"
+        )
+        return self.select(np.flatnonzero(lengths >= min_length))
+
+    def _where(self) -> str:
+        return f"{self.path}: " if self.path else ""
+
+
+def _warn(message: str) -> None:
+    warnings.warn(message, DataWarning, stacklevel=3)
+
+
+# --------------------------------------------------------------------------------------------------------
+# reading tables
+
+
+def file_format(path: str | Path) -> str:
+    """ "csv", "parquet" or "npz" from the file extension; DataError for anything else."""
+    ext = Path(path).suffix.lower()
+    if ext not in FORMATS:
+        raise DataError(f"{path}: unknown file type {ext or '(none)'!r}; use .csv, .parquet or .npz")
+    return FORMATS[ext]
+
+
+def read_table(path: str | Path) -> pd.DataFrame:
+    """A file as a DataFrame with string column names (no pickle is ever loaded)."""
+    path = Path(path)
+    fmt = file_format(path)
+    if not path.is_file():
+        raise DataError(f"data file {path} not found")
+    try:
+        if fmt == "csv":
+            df = pd.read_csv(path, skipinitialspace=True, low_memory=False)
+        elif fmt == "parquet":
+            df = pd.read_parquet(path)
+        else:
+            df = _read_npz(path)
+    except DataError:
+        raise
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{path} is empty") from None
+    except Exception as e:  # pandas/pyarrow/zipfile raise many types for corrupt files
+        raise DataError(f"{path} cannot be read as {fmt} ({_one_line(e)})") from None
+    df.columns = [str(c).strip() for c in df.columns]
+    if len(df) == 0:
+        raise DataError(f"{path} has no data rows")
+    return df
+
+
+def _read_npz(path: Path) -> pd.DataFrame:
+    cols: dict[str, np.ndarray] = {}
+    with np.load(path, allow_pickle=False) as z:
+        for name in z.files:
+            a = z[name]
+            if a.ndim == 1:
+                cols[name] = a
+            elif a.ndim == 2:
+                cols.update({f"{name}_{j}": a[:, j] for j in range(a.shape[1])})
+            else:
+                raise DataError(f"{path}: array {name!r} has shape {a.shape}; use 1-D or 2-D arrays")
+    lengths = {len(v) for v in cols.values()}
+    if len(lengths) > 1:
+        raise DataError(f"{path}: arrays have different lengths {sorted(lengths)}")
+    return pd.DataFrame(cols)
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def _row_ref(i: int, fmt: str) -> str:
+    return f"row {i} (line {i + 2})" if fmt == "csv" else f"row {i}"
+
+
+def _require(df: pd.DataFrame, name: str, what: str, path: str) -> pd.Series:
+    if name in df.columns:
+        return df[name]
+    close = difflib.get_close_matches(name, list(df.columns), n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    avail = list(df.columns)
+    shown = ", ".join(avail[:40]) + (f", ... ({len(avail)} in all)" if len(avail) > 40 else "")
+    raise DataError(f"{what} column {name!r} not found in {path}{hint} available columns: {shown}")
+
+
+def _numeric(s: pd.Series, name: str, path: str, fmt: str) -> np.ndarray:
+    """A column as finite float64, or a DataError naming the first bad row."""
+    if pd.api.types.is_bool_dtype(s):
+        values = s.to_numpy(dtype=np.float64)
+    elif pd.api.types.is_numeric_dtype(s):
+        values = s.to_numpy(dtype=np.float64, na_value=np.nan)
+    else:
+        conv = pd.to_numeric(s, errors="coerce")
+        bad = np.flatnonzero(conv.isna().to_numpy() & s.notna().to_numpy())
+        if len(bad):
+            i = int(bad[0])
+            raise DataError(
+                f"{path}: column {name!r} has a non-numeric value {s.iloc[i]!r} at {_row_ref(i, fmt)}"
+            )
+        values = conv.to_numpy(dtype=np.float64, na_value=np.nan)
+    nan = np.flatnonzero(np.isnan(values))
+    if len(nan):
+        raise DataError(f"{path}: column {name!r} has a missing or NaN value at {_row_ref(int(nan[0]), fmt)}")
+    inf = np.flatnonzero(np.isinf(values))
+    if len(inf):
+        raise DataError(f"{path}: column {name!r} has an infinite value at {_row_ref(int(inf[0]), fmt)}")
+    return values
+
+
+def _no_missing(s: pd.Series, name: str, path: str, fmt: str) -> None:
+    missing = np.flatnonzero(s.isna().to_numpy())
+    if len(missing):
+        raise DataError(f"{path}: column {name!r} has a missing value at {_row_ref(int(missing[0]), fmt)}")
+
+
+def label_key(v: Any) -> Any:
+    """A canonical, JSON-friendly action label: integral numbers as int, bools as bool, else str."""
+    if isinstance(v, bool | np.bool_):
+        return bool(v)
+    if isinstance(v, int | np.integer):
+        return int(v)
+    if isinstance(v, float | np.floating) and np.isfinite(v) and float(v).is_integer():
+        return int(v)
+    return str(v)
+
+
+def sort_labels(keys: Sequence) -> list:
+    """Numbers in numeric order, then strings in lexical order (the action index order of a model)."""
+    nums = sorted(k for k in keys if not isinstance(k, str))
+    return nums + sorted(k for k in keys if isinstance(k, str))
+
+
+def _integral(s: pd.Series) -> bool:
+    if pd.api.types.is_integer_dtype(s) or pd.api.types.is_bool_dtype(s):
+        return True
+    if pd.api.types.is_float_dtype(s):
+        v = s.to_numpy(dtype=np.float64, na_value=np.nan)
+        return bool(np.all(np.isfinite(v) & (v == np.round(v))))
+    return False
+
+
+def _discrete_actions(
+    s: pd.Series, name: str, path: str, fmt: str, labels: Sequence | None
+) -> tuple[np.ndarray, list]:
+    """Label indices (N,) and the labels; with ``labels`` (a model's) given, every value must be one."""
+    _no_missing(s, name, path, fmt)
+    if pd.api.types.is_numeric_dtype(s) and not _integral(s):
+        bad = np.flatnonzero(s.to_numpy(np.float64) != np.round(s.to_numpy(np.float64)))
+        i = int(bad[0])
+        raise DataError(
+            f"{path}: discrete action column {name!r} has {s.iloc[i]!r} at {_row_ref(i, fmt)}; labels must "
+            "be integers or strings (use continuous actions for real values)"
+        )
+    codes, uniques = pd.factorize(s, sort=False)
+    keys = [label_key(u) for u in uniques]
+    if labels is None:
+        labels_out = sort_labels(keys)
+        index_of = {k: i for i, k in enumerate(labels_out)}
+        return np.array([index_of[k] for k in keys], np.int64)[codes], labels_out
+    labels_out = [label_key(v) for v in labels]
+    lookup = {k: i for i, k in enumerate(labels_out)}
+    by_str = {str(k): i for i, k in enumerate(labels_out)}
+    mapped = []
+    for j, k in enumerate(keys):
+        idx = lookup.get(k, by_str.get(str(k)))
+        if idx is None:
+            i = int(np.flatnonzero(codes == j)[0])
+            known = ", ".join(repr(v) for v in labels_out)
+            raise DataError(
+                f"{path}: action label {k!r} at {_row_ref(i, fmt)} was not in the model's training data "
+                f"(known labels: {known})"
+            )
+        mapped.append(idx)
+    return np.asarray(mapped, np.int64)[codes], labels_out
+
+
+def _boolean(s: pd.Series, name: str, path: str, fmt: str) -> np.ndarray:
+    _no_missing(s, name, path, fmt)
+    if pd.api.types.is_bool_dtype(s):
+        return s.to_numpy(dtype=bool)
+    if pd.api.types.is_numeric_dtype(s):
+        v = s.to_numpy(dtype=np.float64)
+        bad = np.flatnonzero((v != 0) & (v != 1))
+    else:
+        low = s.astype(str).str.strip().str.lower()
+        v = low.isin(TRUE_STRINGS).to_numpy()
+        bad = np.flatnonzero(~(low.isin(TRUE_STRINGS) | low.isin(FALSE_STRINGS)).to_numpy())
+    if len(bad):
+        i = int(bad[0])
+        raise DataError(
+            f"{path}: terminal column {name!r} has {s.iloc[i]!r} at {_row_ref(i, fmt)}; use true/false or 1/0"
+        )
+    return np.asarray(v, dtype=bool)
+
+
+def _time_values(s: pd.Series, name: str, path: str, fmt: str) -> np.ndarray:
+    """The time column as float64 (datetimes as nanoseconds)."""
+    if pd.api.types.is_datetime64_any_dtype(s):
+        _no_missing(s, name, path, fmt)
+        return s.astype("int64").to_numpy(np.float64)
+    if not pd.api.types.is_numeric_dtype(s) and pd.to_numeric(s, errors="coerce").isna().any():
+        parsed = pd.to_datetime(s, errors="coerce", format="ISO8601")
+        if not parsed.isna().any():
+            return parsed.astype("int64").to_numpy(np.float64)
+    return _numeric(s, name, path, fmt)
+
+
+# --------------------------------------------------------------------------------------------------------
+# files to Dataset
+
+
+def read_dataset(
+    path: str | Path,
+    columns: Columns,
+    action_labels: Sequence | None = None,
+    continuous: bool | None = None,
+) -> Dataset:
+    """Read and validate a file into a :class:`Dataset` (see the module docstring for the rules).
+
+    ``action_labels`` (a trained model's) fixes the label order and refuses unknown labels; ``continuous``
+    (a trained model's action kind) overrides ``columns.action_type``.
+    """
+    path_s = str(path)
+    fmt = file_format(path)
+    df = read_table(path)
+    obs_cols = [_require(df, c, "observation", path_s) for c in columns.obs]
+    act_cols = [_require(df, c, "action", path_s) for c in columns.action]
+    rew_col = _require(df, columns.reward, "reward", path_s)
+    ep_col = _require(df, columns.episode, "episode", path_s) if columns.episode else None
+    time_col = _require(df, columns.time, "time", path_s) if columns.time else None
+    term_col = _require(df, columns.terminal, "terminal", path_s) if columns.terminal else None
+
+    obs = np.stack([_numeric(s, c, path_s, fmt) for s, c in zip(obs_cols, columns.obs, strict=True)], axis=1)
+    reward = _numeric(rew_col, columns.reward, path_s, fmt)
+
+    if continuous is None:
+        one = act_cols[0]
+        continuous = columns.action_type == "continuous" or (
+            columns.action_type == "auto"
+            and (len(act_cols) > 1 or (pd.api.types.is_float_dtype(one) and not _integral(one)))
+        )
+    elif not continuous and len(act_cols) != 1:
+        raise DataError(f"this model takes one discrete action column, got {len(act_cols)}")
+    labels: list | None
+    if continuous:
+        action = np.stack(
+            [_numeric(s, c, path_s, fmt) for s, c in zip(act_cols, columns.action, strict=True)], 1
+        )
+        labels = None
+    else:
+        action, labels = _discrete_actions(act_cols[0], columns.action[0], path_s, fmt, action_labels)
+        if len(labels) < 2 and action_labels is None:
+            raise DataError(
+                f"{path_s}: action column {columns.action[0]!r} holds a single label {labels[0]!r}"
+            )
+
+    n = len(df)
+    if ep_col is not None:
+        _no_missing(ep_col, columns.episode, path_s, fmt)
+        codes, uniques = pd.factorize(ep_col, sort=False)
+        episode_ids = [label_key(u) for u in uniques]
+    else:
+        codes, episode_ids = np.zeros(n, np.int64), [0]
+    times = _time_values(time_col, columns.time, path_s, fmt) if time_col is not None else None
+    if times is not None and columns.sort_by_time:
+        order = np.lexsort((times, codes))
+    else:
+        order = np.argsort(codes, kind="stable")
+    codes = codes[order]
+    if times is not None:
+        _check_times(times[order], codes, order, episode_ids, columns.time, path_s, fmt)
+
+    starts = np.r_[0, np.flatnonzero(codes[1:] != codes[:-1]) + 1]
+    last = np.zeros(n, bool)
+    last[np.r_[starts[1:], n] - 1] = True
+    if term_col is not None:
+        terminal = _boolean(term_col, columns.terminal, path_s, fmt)[order]
+        bad = np.flatnonzero(terminal & ~last)
+        if len(bad):
+            i = int(order[bad[0]])
+            raise DataError(
+                f"{path_s}: terminal {_row_ref(i, fmt)} is not the last row of episode "
+                f"{episode_ids[codes[bad[0]]]!r}; a failure must end its episode"
+            )
+    elif columns.terminal_on_last:
+        terminal = last & (reward[order] < 0)
+    else:
+        terminal = np.zeros(n, bool)
+    try:
+        trans = Transitions(obs[order], action[order], reward[order], terminal, codes.astype(np.int64))
+    except ValueError as e:  # the checks above should leave nothing for this
+        raise DataError(f"{path_s}: {_one_line(e)}") from None
+    return Dataset(
+        transitions=trans,
+        columns=columns,
+        action_labels=labels,
+        rows=order.astype(np.int64),
+        episode_ids=episode_ids,
+        times=None if time_col is None else time_col.to_numpy()[order],
+        path=path_s,
+    )
+
+
+def _check_times(
+    t: np.ndarray, codes: np.ndarray, order: np.ndarray, ids: list, name: str, path: str, fmt: str
+) -> None:
+    same = codes[1:] == codes[:-1]
+    dt = np.diff(t)
+    dup = np.flatnonzero(same & (dt == 0))
+    back = np.flatnonzero(same & (dt < 0))
+    if len(dup) and (not len(back) or dup[0] < back[0]):
+        j = int(dup[0])
+        raise DataError(
+            f"{path}: duplicate time {t[j + 1]:g} in column {name!r} of episode {ids[codes[j]]!r} "
+            f"({_row_ref(int(order[j]), fmt)} and {_row_ref(int(order[j + 1]), fmt)})"
+        )
+    if len(back):
+        j = int(back[0])
+        raise DataError(
+            f"{path}: time column {name!r} is not increasing in episode {ids[codes[j]]!r}: "
+            f"{t[j + 1]:g} after {t[j]:g} at {_row_ref(int(order[j + 1]), fmt)} "
+            "(sort the file, or use --sort-by-time to order each episode's rows by time)"
+        )
+
+
+# --------------------------------------------------------------------------------------------------------
+# writing tables
+
+
+def table_bytes(df: pd.DataFrame, fmt: str) -> bytes:
+    """A DataFrame serialized as "csv", "parquet" or "npz" (one 1-D array per column, no pickle)."""
+    if fmt == "csv":
+        return df.to_csv(index=False).encode()
+    buf = io.BytesIO()
+    if fmt == "parquet":
+        df.to_parquet(buf, index=False)
+    else:
+        arrays = {}
+        for c in df.columns:
+            col = df[c]
+            arrays[str(c)] = (
+                col.to_numpy() if pd.api.types.is_numeric_dtype(col) else col.astype(str).to_numpy(str)
+            )
+        np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def write_table(path: str | Path, df: pd.DataFrame) -> None:
+    """Write a table by file extension through a temporary file and a rename (never half a file)."""
+    from mpen.experiments.results import write_atomically
+
+    write_atomically(Path(path), table_bytes(df, file_format(path)))

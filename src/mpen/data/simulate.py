@@ -1,0 +1,178 @@
+"""Cart-pole datasets as files (end-to-end test, docs, `mpen simulate`), and running a policy on the plant.
+
+Episodes are simulated with the float64 NumPy twin of the project's cart-pole (:func:`mpen.envs.cartpole.
+step_numpy`), in the row convention of :mod:`mpen.data.transitions`: row t holds the observation made at t,
+the action applied at t, the reward of that transition (-1 on failure, else 0) and ``terminal`` (the
+transition failed). An episode that reaches ``max_steps`` rows without failing is truncated.
+
+Two behaviours: uniformly random actions, and an epsilon-greedy hand-made linear controller that sees the
+full state, ``sign(1.0 x + 1.5 x_dot + 18 theta + 3 theta_dot)`` -> push right, else push left.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from mpen.data.io import write_table
+from mpen.envs.cartpole import DEFAULT_PARAMS, N_ACTIONS, PARTIAL_INDICES, STATE_NAMES, step_numpy
+
+CONTROLLER_GAINS = np.array([1.0, 1.5, 18.0, 3.0])
+LEFT, NONE, RIGHT = 0, 1, 2
+
+#: extra(states (N, 4), rng) -> {column name: values (N,)}: observables added to the file (e.g. distractors).
+ExtraColumns = Callable[[np.ndarray, np.random.Generator], Mapping[str, np.ndarray]]
+
+
+def controller_action(state: np.ndarray) -> int:
+    """The hand-made linear controller: push right when the gains' projection of the state is positive."""
+    return RIGHT if float(CONTROLLER_GAINS @ np.asarray(state, np.float64)) > 0 else LEFT
+
+
+def _reset(rng: np.random.Generator) -> np.ndarray:
+    b = DEFAULT_PARAMS.reset_bound
+    return rng.uniform(-b, b, size=4)
+
+
+def simulate_episode(
+    rng: np.random.Generator, epsilon: float | None, max_steps: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One episode: states (T, 4) before each action, actions (T,), terminal (T,). epsilon None: random."""
+    state = _reset(rng)
+    states, actions, terms = [], [], []
+    for _ in range(max_steps):
+        if epsilon is None or rng.random() < epsilon:
+            action = int(rng.integers(N_ACTIONS))
+        else:
+            action = controller_action(state)
+        nxt, _, term = step_numpy(state, action)
+        states.append(state)
+        actions.append(action)
+        terms.append(term)
+        state = nxt
+        if term:
+            break
+    return np.array(states), np.array(actions, np.int64), np.array(terms, bool)
+
+
+def simulate_cartpole(
+    random_episodes: int,
+    behaviour_episodes: int = 0,
+    epsilon: float = 0.1,
+    max_steps: int = 500,
+    seed: int = 0,
+    view: str = "partial",
+    extra: ExtraColumns | None = None,
+) -> pd.DataFrame:
+    """A cart-pole log: ``random_episodes`` of random actions, then ``behaviour_episodes`` of the
+    epsilon-greedy controller. Columns: episode, t, the observed state variables (x, x_dot, theta for
+    ``view="partial"``; also theta_dot for ``"full"``), any ``extra`` columns, action (0 left, 1 none,
+    2 right), reward, terminal, behaviour ("random" or "controller"). Same seed, same file.
+    """
+    if random_episodes < 0 or behaviour_episodes < 0 or random_episodes + behaviour_episodes < 1:
+        raise ValueError("ask for at least one episode (random and behaviour counts must be >= 0)")
+    if not 0.0 <= epsilon <= 1.0:
+        raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    if view not in ("partial", "full"):
+        raise ValueError(f"view must be 'partial' or 'full', got {view!r}")
+    rng = np.random.default_rng(seed)
+    parts = []
+    for i in range(random_episodes + behaviour_episodes):
+        eps = None if i < random_episodes else epsilon
+        states, actions, terms = simulate_episode(rng, eps, max_steps)
+        parts.append((i, states, actions, terms, "random" if eps is None else "controller"))
+    states = np.concatenate([p[1] for p in parts])
+    idx = list(PARTIAL_INDICES) if view == "partial" else list(range(4))
+    cols: dict[str, Any] = {
+        "episode": np.concatenate([np.full(len(p[2]), p[0]) for p in parts]),
+        "t": np.concatenate([np.arange(len(p[2])) for p in parts]),
+    }
+    cols.update({STATE_NAMES[j]: states[:, j] for j in idx})
+    if extra is not None:
+        for name, values in extra(states, rng).items():
+            if name in cols or name in ("action", "reward", "terminal", "behaviour"):
+                raise ValueError(f"extra column {name!r} clashes with a standard column")
+            values = np.asarray(values)
+            if values.shape != (len(states),):
+                raise ValueError(f"extra column {name!r} has shape {values.shape}, expected ({len(states)},)")
+            cols[name] = values
+    terminal = np.concatenate([p[3] for p in parts])
+    cols["action"] = np.concatenate([p[2] for p in parts])
+    cols["reward"] = np.where(terminal, -1.0, 0.0)
+    cols["terminal"] = terminal
+    cols["behaviour"] = np.concatenate([np.full(len(p[2]), p[4]) for p in parts])
+    return pd.DataFrame(cols)
+
+
+def write_dataset(path: str | Path, df: pd.DataFrame, extra_columns: Mapping[str, Any] | None = None) -> None:
+    """Write a dataset by extension (CSV, Parquet, NPZ), atomically; ``extra_columns`` are appended."""
+    if extra_columns:
+        df = df.copy()
+        for name, values in extra_columns.items():
+            if name in df.columns:
+                raise ValueError(f"extra column {name!r} already exists")
+            df[name] = np.asarray(values)
+    write_table(path, df)
+
+
+def balanced_steps(
+    policy: Any,
+    runs: int,
+    cap: int,
+    seed: int = 0,
+    view: str = "partial",
+    obs_columns: list[int] | None = None,
+) -> np.ndarray:
+    """Run ``policy`` (``reset()``, ``act(observation) -> action``) from fresh starts; balanced steps per run.
+
+    A run counts its transitions that did not fail, up to ``cap``. The policy sees the ``view`` of the state
+    (or the state entries ``obs_columns``).
+    """
+    idx = (
+        obs_columns
+        if obs_columns is not None
+        else (list(PARTIAL_INDICES) if view == "partial" else [0, 1, 2, 3])
+    )
+    rng = np.random.default_rng(seed)
+    out = np.zeros(runs, np.int64)
+    for r in range(runs):
+        state = _reset(rng)
+        policy.reset()
+        steps = 0
+        while steps < cap:
+            action = int(policy.act(state[idx]))
+            state, _, term = step_numpy(state, action)
+            if term:
+                break
+            steps += 1
+        out[r] = steps
+    return out
+
+
+class RandomPolicy:
+    """Uniformly random actions (the reference the planned policy must beat)."""
+
+    def __init__(self, seed: int = 0):
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, observation: Any, last_action: Any = None) -> int:
+        return int(self.rng.integers(N_ACTIONS))
+
+
+class ControllerPolicy:
+    """The linear controller, for reference runs (it needs the full state: use ``view="full"``)."""
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, observation: Any, last_action: Any = None) -> int:
+        return controller_action(np.asarray(observation))

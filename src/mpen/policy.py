@@ -1,0 +1,443 @@
+"""The deployable policy: MPEN recall, grid and policy table in plain NumPy (no JAX), to run on a controller.
+
+    policy = load_policy("policy/")
+    policy.reset()                          # at every episode start
+    label = policy.act(observation)         # one row of the observation columns, in training order
+    label = policy.act(observation, last_action=applied)   # when the plant applied another action
+
+A policy directory holds ``policy.json`` (format "mpen-policy", version 1: the recall network's architecture,
+the observation normalization, column names, action labels and planning settings) and ``weights.safetensors``
+(past-network weights, grid, policy and Q tables). Loading reads JSON and safetensors only (no pickle, no
+code), and refuses a directory that is corrupt, incomplete or of another format version.
+
+The recall is the NumPy twin of :func:`mpen.models.mpen.encode` with the padding rule of
+:mod:`mpen.data.windows`: the last P+1 normalized observations, the action before each (zeros before an
+episode's first observation) and a valid flag; it is computed in float64.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT = "mpen-policy"
+FORMAT_VERSION = 1
+CONFIG = "policy.json"
+WEIGHTS = "weights.safetensors"
+
+
+class PolicyFileError(ValueError):
+    """A policy directory that is missing, corrupt, or of another format or version."""
+
+
+class PolicyInputError(ValueError):
+    """An observation or action given to a policy or filter that it cannot use."""
+
+
+# --------------------------------------------------------------------------------------------------------
+# recall in NumPy
+
+
+def _connector(p: dict, x: np.ndarray) -> np.ndarray:
+    if "hid" in p:
+        x = np.tanh(x @ p["hid"]["w"] + p["hid"]["b"])
+    return np.tanh(x @ p["out"]["w"] + p["out"]["b"])
+
+
+def bin_index(x: np.ndarray, edges: np.ndarray, center: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """Flat grid index of states (..., D): the NumPy copy of :func:`mpen.rl.discretize.bin_index`."""
+    z = (x - center) @ rotation
+    per_dim = (z[..., None] > edges).sum(-1)
+    index = per_dim[..., 0]
+    for d in range(1, edges.shape[0]):
+        index = index * (edges.shape[1] + 1) + per_dim[..., d]
+    return index
+
+
+def _label_key(v: Any) -> Any:
+    """Canonical action label (as :func:`mpen.data.io.label_key`): integral numbers as int, else str."""
+    if isinstance(v, bool | np.bool_):
+        return bool(v)
+    if isinstance(v, int | np.integer):
+        return int(v)
+    if isinstance(v, float | np.floating) and np.isfinite(v) and float(v).is_integer():
+        return int(v)
+    return str(v)
+
+
+@dataclass(frozen=True)
+class RecallNet:
+    """The MPEN's past network (and bridge) with its input normalization, in float64 NumPy."""
+
+    params: dict  # {"past": connector, "bridge": connector (only when hidden_dim != state_dim)}
+    past: int
+    obs_dim: int
+    action_dim: int
+    state_dim: int
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def from_model(cls, model: Any) -> RecallNet:
+        """From an :class:`mpen.models.checkpoint.MPENModel` (weights may be JAX or NumPy arrays)."""
+        cfg = model.config
+        params = {k: _as_float64(model.params[k]) for k in ("past", "bridge") if k in model.params}
+        norm = model.obs_normalizer
+        return cls(params, cfg.past, cfg.obs_dim, cfg.action_dim, cfg.state_dim, norm.mean, norm.std)
+
+    @property
+    def width(self) -> int:
+        return int(self.params["past"]["out"]["b"].shape[0])
+
+    def normalize(self, obs: np.ndarray) -> np.ndarray:
+        return (np.asarray(obs, dtype=np.float64) - self.mean) / self.std
+
+    def encode(self, obs: np.ndarray, prev_action: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """States (..., S) from normalized windows: obs (..., P+1, Z), prev_action (..., P+1, A), valid."""
+        obs, prev_action, valid = (np.asarray(a, dtype=np.float64) for a in (obs, prev_action, valid))
+        h = np.zeros((*obs.shape[:-2], self.width))
+        for k in range(obs.shape[-2]):
+            x = np.concatenate([h, obs[..., k, :], prev_action[..., k, :], valid[..., k, None]], axis=-1)
+            h = _connector(self.params["past"], x)
+        return _connector(self.params["bridge"], h) if "bridge" in self.params else h
+
+
+def _as_float64(tree: dict) -> dict:
+    return {
+        k: _as_float64(v) if isinstance(v, dict) else np.asarray(v, dtype=np.float64) for k, v in tree.items()
+    }
+
+
+class StateFilter:
+    """Online recall: ``reset()`` at an episode start, then ``update(observation, last_action)`` per step.
+
+    ``action_labels`` (discrete models) are the labels in one-hot order; ``None`` for continuous actions,
+    which are then given as vectors.
+    """
+
+    def __init__(
+        self, net: RecallNet, action_labels: Sequence | None, obs_names: Sequence[str] | None = None
+    ):
+        self.net = net
+        self.obs_names = list(obs_names) if obs_names is not None else None
+        self.action_labels = None if action_labels is None else [_label_key(v) for v in action_labels]
+        if self.action_labels is not None:
+            self._index = {k: i for i, k in enumerate(self.action_labels)}
+            self._by_str = {str(k): i for i, k in enumerate(self.action_labels)}
+        self.reset()
+
+    def reset(self) -> None:
+        p, z, a = self.net.past + 1, self.net.obs_dim, self.net.action_dim
+        self._obs = np.zeros((p, z))
+        self._prev = np.zeros((p, a))
+        self._valid = np.zeros(p)
+        self._started = False
+        self.state: np.ndarray | None = None
+
+    def action_index(self, label: Any) -> int:
+        """The one-hot position of a discrete action label; PolicyInputError for an unknown one."""
+        assert self.action_labels is not None
+        key = _label_key(label)
+        idx = self._index.get(key, self._by_str.get(str(key)))
+        if idx is None:
+            known = ", ".join(repr(v) for v in self.action_labels)
+            raise PolicyInputError(f"unknown action {label!r}; this model knows the labels {known}")
+        return idx
+
+    def encode_action(self, action: Any) -> np.ndarray:
+        """The network's input for an action: one-hot of a label, or a continuous action vector."""
+        if self.action_labels is not None:
+            out = np.zeros(self.net.action_dim)
+            out[self.action_index(action)] = 1.0
+            return out
+        vec = _float_vector(action, self.net.action_dim, "action")
+        return vec
+
+    def check_observation(self, observation: Any) -> np.ndarray:
+        names = f" ({', '.join(self.obs_names)})" if self.obs_names else ""
+        return _float_vector(observation, self.net.obs_dim, "observation", names)
+
+    def update(self, observation: Any, last_action: Any = None) -> np.ndarray:
+        """Take in z_t and a_{t-1} (ignored at an episode's first step); returns the state s_t (float64)."""
+        z = self.check_observation(observation)
+        a = np.zeros(self.net.action_dim) if last_action is None else self.encode_action(last_action)
+        if not self._started:
+            a = np.zeros(self.net.action_dim)
+        self._obs = np.concatenate([self._obs[1:], self.net.normalize(z)[None]])
+        self._prev = np.concatenate([self._prev[1:], a[None]])
+        self._valid = np.r_[self._valid[1:], 1.0]
+        self._started = True
+        self.state = self.net.encode(self._obs, self._prev, self._valid)
+        return self.state
+
+
+def _float_vector(value: Any, dim: int, what: str, names: str = "") -> np.ndarray:
+    try:
+        v = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise PolicyInputError(f"{what} must be {dim} numbers{names}, got {value!r}") from None
+    if v.shape != (dim,):
+        got = f"{v.size} values" if v.ndim == 1 else f"shape {v.shape}"
+        raise PolicyInputError(f"{what} has {got}; this policy expects {dim}{names}")
+    if not np.all(np.isfinite(v)):
+        raise PolicyInputError(f"{what} contains NaN or inf: {v.tolist()}")
+    return v
+
+
+# --------------------------------------------------------------------------------------------------------
+# the policy
+
+
+@dataclass
+class Policy:
+    """Recall + grid + policy table: ``reset()``, then ``act(observation, last_action=None)`` per step."""
+
+    net: RecallNet
+    action_labels: list
+    obs_names: list[str]
+    edges: np.ndarray  # (D, B-1) inner bin edges
+    center: np.ndarray  # (D,)
+    rotation: np.ndarray  # (D, D)
+    table: np.ndarray  # (B**D,) action index per grid cell
+    q: np.ndarray | None = None  # (B**D, A) Q values of the planned model
+    meta: dict = field(default_factory=dict)  # planning settings and statistics
+
+    def __post_init__(self) -> None:
+        self.action_labels = [_label_key(v) for v in self.action_labels]
+        self._filter = StateFilter(self.net, self.action_labels, self.obs_names)
+        self._last: Any = None
+        self.state_index: int | None = None
+
+    @property
+    def state(self) -> np.ndarray | None:
+        """The MPEN state behind the last action (None after ``reset()``)."""
+        return self._filter.state
+
+    @property
+    def n_states(self) -> int:
+        return len(self.table)
+
+    def reset(self) -> None:
+        """Forget the history: call at every episode start."""
+        self._filter.reset()
+        self._last = None
+        self.state_index = None
+
+    def act(self, observation: Sequence[float] | np.ndarray, last_action: Any = None) -> Any:
+        """The action label for the current observation (one row of the observation columns, in order).
+
+        The action it returned last is taken as applied, unless ``last_action`` names what the plant applied.
+        """
+        prev = self._last if last_action is None else last_action
+        s = self._filter.update(observation, prev)
+        label = self.action_for_state(s)
+        self._last = label
+        return label
+
+    def action_for_state(self, state: np.ndarray) -> Any:
+        """The table's action label for a given MPEN state (S,)."""
+        self.state_index = int(
+            bin_index(np.asarray(state, np.float64), self.edges, self.center, self.rotation)
+        )
+        return self.action_labels[int(self.table[self.state_index])]
+
+    def state_indices(self, states: np.ndarray) -> np.ndarray:
+        """Grid cells of many states (N, S)."""
+        return np.asarray(bin_index(np.asarray(states, np.float64), self.edges, self.center, self.rotation))
+
+
+# --------------------------------------------------------------------------------------------------------
+# policy directories
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict[str, np.ndarray]:
+    out = {}
+    for k, v in tree.items():
+        out.update(_flatten(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def save_policy(path: str | Path, policy: Policy) -> None:
+    """Write a policy directory atomically (a temporary sibling, then a rename)."""
+    from safetensors.numpy import save_file
+
+    from mpen.models.checkpoint import write_dir_atomically
+
+    net = policy.net
+    tensors = {f"recall.{k}": np.ascontiguousarray(v, np.float64) for k, v in _flatten(net.params).items()}
+    tensors.update(
+        {
+            "grid.edges": np.ascontiguousarray(policy.edges, np.float64),
+            "grid.center": np.ascontiguousarray(policy.center, np.float64),
+            "grid.rotation": np.ascontiguousarray(policy.rotation, np.float64),
+            "table.policy": np.ascontiguousarray(policy.table, np.int64),
+        }
+    )
+    if policy.q is not None:
+        tensors["table.q"] = np.ascontiguousarray(policy.q, np.float64)
+    doc = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "recall": {
+            "obs_dim": net.obs_dim,
+            "action_dim": net.action_dim,
+            "past": net.past,
+            "state_dim": net.state_dim,
+            "width": net.width,
+            "connector": "mlp" if "hid" in net.params["past"] else "linear",
+            "bridge": "bridge" in net.params,
+        },
+        "obs_normalizer": {"mean": np.asarray(net.mean).tolist(), "std": np.asarray(net.std).tolist()},
+        "obs_names": list(policy.obs_names),
+        "action_labels": list(policy.action_labels),
+        "meta": policy.meta,
+    }
+
+    def write(tmp: Path) -> None:
+        save_file(tensors, str(tmp / WEIGHTS))
+        (tmp / CONFIG).write_text(json.dumps(doc, indent=2))
+
+    write_dir_atomically(Path(path), write)
+
+
+def load_policy(path: str | Path) -> Policy:
+    """Read a policy directory written by ``mpen plan``; needs only NumPy and safetensors, never runs code."""
+    path = Path(path)
+    if not path.is_dir():
+        raise PolicyFileError(f"policy directory {path} not found")
+    doc = _read_json(path / CONFIG)
+    if doc.get("format") != FORMAT:
+        raise PolicyFileError(f"{path / CONFIG} is not an {FORMAT} file (format {doc.get('format')!r})")
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise PolicyFileError(
+            f"{path / CONFIG} has format version {doc.get('format_version')!r}; this mpen reads version "
+            f"{FORMAT_VERSION}"
+        )
+    tensors = _read_tensors(path / WEIGHTS)
+    try:
+        return _build(doc, tensors)
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        msg = " ".join(str(e).split())
+        raise PolicyFileError(f"policy directory {path} is incomplete or invalid ({msg})") from None
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise PolicyFileError(f"policy config {path} not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise PolicyFileError(f"policy config {path} is not valid JSON ({e})") from None
+    if not isinstance(doc, dict):
+        raise PolicyFileError(f"policy config {path} does not hold a JSON object")
+    return doc
+
+
+def _read_tensors(path: Path) -> dict[str, np.ndarray]:
+    from safetensors import SafetensorError
+    from safetensors.numpy import load_file
+
+    try:
+        return load_file(str(path))
+    except FileNotFoundError:
+        raise PolicyFileError(f"policy weights {path} not found") from None
+    except (SafetensorError, OSError, ValueError) as e:
+        raise PolicyFileError(f"policy weights {path} are corrupt or not safetensors ({e})") from None
+
+
+def _int(d: dict, key: str, low: int) -> int:
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, int) or v < low:
+        raise ValueError(f"{key} must be an integer >= {low}, got {v!r}")
+    return v
+
+
+def _tensor(t: dict, name: str, shape: tuple) -> np.ndarray:
+    if name not in t:
+        raise KeyError(f"weights lack {name!r}")
+    a = t[name]
+    if a.shape != shape:
+        raise ValueError(f"{name} has shape {a.shape}, expected {shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} holds NaN or inf")
+    return a
+
+
+def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
+    rc = doc["recall"]
+    z, a, p, s, h = (
+        _int(rc, k, lo)
+        for k, lo in (("obs_dim", 1), ("action_dim", 1), ("past", 0), ("state_dim", 1), ("width", 1))
+    )
+    connector, bridge = rc["connector"], rc["bridge"]
+    if connector not in ("linear", "mlp") or not isinstance(bridge, bool):
+        raise ValueError("recall.connector must be 'linear' or 'mlp' and recall.bridge a boolean")
+    if bridge == (h == s):
+        raise ValueError("a bridge is present exactly when the width differs from state_dim")
+
+    def conn(prefix: str, n_in: int, n_out: int) -> dict:
+        out = {}
+        if connector == "mlp":
+            hid_b = t.get(f"{prefix}.hid.b")
+            if hid_b is None or hid_b.ndim != 1 or len(hid_b) < 1:
+                raise KeyError(f"weights lack a valid {prefix + '.hid.b'!r}")
+            m = len(hid_b)
+            out["hid"] = {
+                "w": _tensor(t, f"{prefix}.hid.w", (n_in, m)),
+                "b": _tensor(t, f"{prefix}.hid.b", (m,)),
+            }
+            n_in = m
+        out["out"] = {
+            "w": _tensor(t, f"{prefix}.out.w", (n_in, n_out)),
+            "b": _tensor(t, f"{prefix}.out.b", (n_out,)),
+        }
+        return out
+
+    params = {"past": conn("recall.past", h + z + a + 1, h)}
+    if bridge:
+        params["bridge"] = conn("recall.bridge", h, s)
+    expected = {f"recall.{k}" for k in _flatten(params)}
+    extra = {k for k in t if k.startswith("recall.")} - expected
+    if extra:
+        raise ValueError(f"unexpected recall weights {sorted(extra)}")
+    norm = doc["obs_normalizer"]
+    mean = np.asarray(norm["mean"], dtype=np.float64)
+    std = np.asarray(norm["std"], dtype=np.float64)
+    if mean.shape != (z,) or std.shape != (z,) or not (np.all(np.isfinite(mean)) and np.all(std > 0)):
+        raise ValueError(f"obs_normalizer must hold {z} finite means and positive stds")
+    labels = doc["action_labels"]
+    if not isinstance(labels, list) or len(labels) != a or not all(isinstance(v, int | str) for v in labels):
+        raise ValueError(f"action_labels must be a list of {a} integers or strings")
+    if len({_label_key(v) for v in labels}) != a:
+        raise ValueError("action_labels must be distinct")
+    names = doc["obs_names"]
+    if not isinstance(names, list) or len(names) != z or not all(isinstance(v, str) for v in names):
+        raise ValueError(f"obs_names must be a list of {z} strings")
+    edges = t.get("grid.edges")
+    if edges is None or edges.ndim != 2 or edges.shape[0] != s or edges.shape[1] < 1:
+        raise ValueError(f"grid.edges must have shape ({s}, bins - 1)")
+    if not np.all(np.isfinite(edges)) or np.any(np.diff(edges, axis=1) <= 0):
+        raise ValueError("grid.edges must be finite and strictly ascending")
+    n_states = (edges.shape[1] + 1) ** s
+    table = _tensor(t, "table.policy", (n_states,))
+    if not np.issubdtype(table.dtype, np.integer) or table.min() < 0 or table.max() >= a:
+        raise ValueError(f"table.policy must hold action indices in [0, {a})")
+    q = _tensor(t, "table.q", (n_states, a)) if "table.q" in t else None
+    meta = doc.get("meta", {})
+    net = RecallNet(_as_float64(params), p, z, a, s, mean, std)
+    return Policy(
+        net=net,
+        action_labels=labels,
+        obs_names=names,
+        edges=edges.astype(np.float64),
+        center=_tensor(t, "grid.center", (s,)).astype(np.float64),
+        rotation=_tensor(t, "grid.rotation", (s, s)).astype(np.float64),
+        table=table.astype(np.int64),
+        q=None if q is None else q.astype(np.float64),
+        meta=meta if isinstance(meta, dict) else {},
+    )
