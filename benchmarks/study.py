@@ -20,6 +20,7 @@ from rich.console import Console
 
 from mpen.experiments.config import ExperimentConfig, override
 from mpen.experiments.reproduce import run
+from mpen.experiments.results import summary_rows
 
 
 def parse_variant(text: str) -> tuple[str, list[tuple[str, str]]]:
@@ -60,7 +61,7 @@ def main() -> None:
             Console(stderr=True).print(f"[bold]variant {name}[/bold]: {sets}")
             run(cfg, out, cache_dir=args.cache)
         doc = json.loads((out / "results.json").read_text())
-        for row in json.loads(summary_path.read_text()):
+        for row in summary_rows(doc, doc["config"]["protocol"]["eval_cap"]):
             rows.append(
                 {
                     "variant": name,
@@ -82,7 +83,9 @@ def main() -> None:
         "median_transitions_to_solve",
         "final_balanced_mean",
         "final_balanced_median",
-        "final_runs_at_cap",
+        "late_balanced_mean",
+        "late_balanced_median",
+        "late_runs_at_cap",
         "wall_s",
     ]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]

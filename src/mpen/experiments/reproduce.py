@@ -47,14 +47,15 @@ def run(
                             f"{name:>9} training", total=cfg.mpen.training.max_epochs, info=""
                         )
                     best = np.asarray(info["best"])
-                    bar.update(
-                        train_task,
-                        completed=info["epoch"] + 1,
-                        info=f"val loss median {np.median(best):.4f}, {int(np.sum(info['active']))} active",
-                    )
+                    text = f"val loss median {np.median(best):.4f}, {int(np.sum(info['active']))} active"
+                    bar.update(train_task, completed=info["epoch"] + 1, info=text)
+                    if not console.is_terminal and info["epoch"] % 10 == 0:  # logs get plain lines
+                        console.print(f"{name} training epoch {info['epoch'] + 1}: {text}")
                 else:
                     bar.advance(task)
                     bar.update(task, info=f"{info['transitions']:,} transitions")
+                    if not console.is_terminal:
+                        console.print(f"{name}: policy after {info['transitions']:,} transitions evaluated")
 
             t0 = time.perf_counter()
             results = run_condition(name, cfg.seeds, cfg.protocol, cfg.table, cfg.mpen, progress, cache_dir)

@@ -26,8 +26,13 @@ def write_atomically(path: Path, data: bytes | str) -> None:
         raise
 
 
+LATE_POINTS = 10  # curve points averaged for the less noisy "late" statistics
+
+
 def summary_rows(doc: dict, cap: int) -> list[dict]:
-    """Per condition: fraction of trials solved, median transitions to solve, final balanced steps."""
+    """Per condition: fraction of trials solved, median transitions to solve, final balanced steps, and the
+    late balanced steps (each trial's mean over its last LATE_POINTS curve points; less noisy than the final
+    point alone)."""
     rows = []
     for name, cond in doc["conditions"].items():
         trials = cond["trials"]
@@ -35,6 +40,8 @@ def summary_rows(doc: dict, cap: int) -> list[dict]:
         at = np.array([np.inf if s is None else s for s in solved], dtype=float)
         final = np.array([t["curve"][-1]["balanced_mean"] for t in trials])
         final_runs = np.concatenate([[t["curve"][-1]["solved_runs"]] for t in trials])
+        late = np.array([np.mean([p["balanced_mean"] for p in t["curve"][-LATE_POINTS:]]) for t in trials])
+        late_runs = np.array([np.mean([p["solved_runs"] for p in t["curve"][-LATE_POINTS:]]) for t in trials])
         med = float(np.median(at)) if len(at) else np.inf
         rows.append(
             {
@@ -45,6 +52,9 @@ def summary_rows(doc: dict, cap: int) -> list[dict]:
                 "final_balanced_mean": float(final.mean()),
                 "final_balanced_median": float(np.median(final)),
                 "final_runs_at_cap": float(final_runs.mean()),
+                "late_balanced_mean": float(late.mean()),
+                "late_balanced_median": float(np.median(late)),
+                "late_runs_at_cap": float(late_runs.mean()),
                 "cap": cap,
             }
         )
