@@ -1,0 +1,150 @@
+"""Read-out R^2, reward error per horizon, recurrent control, and the protocol's refresh hook."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpen.data.transitions import Transitions
+from mpen.data.windows import Normalizer, make_windows
+from mpen.experiments import agent as ag
+from mpen.experiments.analysis import linear_r2, reward_error_per_horizon
+from mpen.experiments.conditions import raw_agents
+from mpen.experiments.protocol import ProtocolConfig, TableConfig, run_online
+from mpen.models import mpen as net
+from mpen.models.rcnn import ControlConfig, greedy_action, policy_logits, predicted_return, train_policies
+
+
+def test_linear_r2_recovers_linear_and_rejects_unrelated():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(2000, 3))
+    y = np.c_[x @ np.array([1.0, -2.0, 0.5]) + 0.3, rng.normal(size=2000)]
+    r2 = linear_r2(x[:1000], y[:1000], x[1000:], y[1000:])
+    assert r2[0] > 0.999
+    assert abs(r2[1]) < 0.02
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    rng = np.random.default_rng(1)
+    n = 120
+    term = np.zeros(n, bool)
+    term[[29, 69]] = True
+    episode = np.r_[np.zeros(30), np.ones(40), np.full(50, 2)].astype(int)
+    data = Transitions(rng.normal(size=(n, 2)), rng.integers(0, 3, n), -term.astype(float), term, episode)
+    cfg = net.MPENConfig(obs_dim=2, action_dim=3, past=3, future=4, state_dim=3, reward_hidden=5)
+    params = net.init_params(jax.random.PRNGKey(0), cfg)
+    return data, cfg, params, make_windows(data, 3, 4, Normalizer.fit(data.obs), 3)
+
+
+def test_reward_error_per_horizon_matches_numpy(tiny):
+    _, _, params, w = tiny
+    e = reward_error_per_horizon(params, w)
+    one = jax.jit(net.predict)  # row by row, independent of the chunked batch path under test
+    pred = np.stack(
+        [
+            np.asarray(one(params, w.obs[i], w.prev_action[i], w.valid[i], w.future_action[i]))
+            for i in range(len(w))
+        ]
+    )
+    n = w.mask.sum(0)
+    np.testing.assert_allclose(e["mse"], ((pred - w.reward) ** 2 * w.mask).sum(0) / n, rtol=1e-5)
+    np.testing.assert_allclose(e["mse_zero"], (w.reward**2 * w.mask).sum(0) / n, rtol=1e-6)
+    assert np.all(e["mse_mean"] <= e["mse_zero"] + 1e-9)
+
+
+def _numpy_return(params, pi, s0, horizon, gamma):
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
+    q = jax.tree.map(lambda a: np.asarray(a, np.float64), pi)
+    u = np.asarray(s0, np.float64)
+    total = 0.0
+    for k in range(horizon):
+        h = np.tanh(u @ q["hid"]["w"] + q["hid"]["b"])
+        logits = h @ q["out"]["w"] + q["out"]["b"]
+        prob = np.exp(logits - logits.max())
+        prob /= prob.sum()
+        x = np.concatenate([u, prob])
+        r = (
+            np.tanh(x @ p["reward"]["hid"]["w"] + p["reward"]["hid"]["b"]) @ p["reward"]["out"]["w"]
+            + p["reward"]["out"]["b"]
+        )[0]
+        total += gamma**k * r
+        conn = p["present" if k == 0 else "future"]["out"]
+        u = np.tanh(x @ conn["w"] + conn["b"])
+    return total
+
+
+def test_predicted_return_matches_numpy_loop(tiny):
+    _, cfg, params, _ = tiny
+    from mpen.models.rcnn import init_policy
+
+    pi = init_policy(jax.random.PRNGKey(3), cfg.state_dim, 3, 6)
+    pi = jax.tree.map(lambda a: a + 0.3 * jax.random.normal(jax.random.PRNGKey(4), a.shape), pi)
+    s0 = jnp.array([0.2, -0.4, 0.1])
+    ret, ent = predicted_return(params, pi, s0, 5, 0.9)
+    assert float(ret) == pytest.approx(_numpy_return(params, pi, s0, 5, 0.9), rel=1e-5, abs=1e-6)
+    assert 0.0 < float(ent) <= np.log(3) + 1e-6
+
+
+def test_train_policies_raises_predicted_return(tiny):
+    _, cfg, params, w = tiny
+    states = np.asarray(jax.vmap(net.encode, in_axes=(None, 0, 0, 0))(params, w.obs, w.prev_action, w.valid))
+    cc = ControlConfig(hidden=8, steps=150, batch_size=32, learning_rate=1e-2, entropy=0.0)
+    stacked = jax.tree.map(lambda a: a[None], params)
+    pis = train_policies(stacked, states[None], cc, [0], 3, cfg.future)
+    pi = jax.tree.map(lambda a: a[0], pis)
+    from mpen.models.rcnn import init_policy
+
+    before = init_policy(jax.random.split(jax.random.PRNGKey(0 + 7_919))[0], cfg.state_dim, 3, 8)
+    horizon = cfg.future + 1
+    after_ret = jax.vmap(predicted_return, in_axes=(None, None, 0, None, None))(
+        params, pi, states, horizon, 1.0
+    )[0]
+    before_ret = jax.vmap(predicted_return, in_axes=(None, None, 0, None, None))(
+        params, before, states, horizon, 1.0
+    )[0]
+    assert float(after_ret.mean()) > float(before_ret.mean())
+    a = greedy_action(params, pi, jnp.asarray(states[:7]))
+    assert a.shape == (7,)
+    np.testing.assert_array_equal(np.asarray(a), np.argmax(np.asarray(policy_logits(pi, states[:7])), -1))
+
+
+def test_refresh_hook_gets_all_records_with_episode_starts():
+    seen = {}
+
+    def refresh(done, records):
+        seen[done] = [dict(r) for r in records]
+        out = []
+        for r in records:
+            out.append({**r, "x": np.zeros_like(r["x"]), "x_next": np.zeros_like(r["x_next"])})
+        return raw_agents(4, len(records)), [None] * len(records), out
+
+    spec = ag.AgentSpec("full", 0, False)
+    pc = ProtocolConfig(budget=600, random_steps=200, replan_every=200, eval_runs=2, eval_cap=50)
+    from mpen.experiments.protocol import FIXED_RANGES
+    from mpen.rl.discretize import Discretizer
+
+    grid = Discretizer.from_ranges(*FIXED_RANGES["full"], 8)
+
+    def refresh_with_grid(done, records):
+        agents, _, out = refresh(done, records)
+        return agents, [grid] * len(records), out
+
+    run_online(
+        spec,
+        raw_agents(4, 2),
+        [0, 1],
+        pc,
+        TableConfig(),
+        fixed_grids=[grid, grid],
+        refresh=refresh_with_grid,
+        refresh_at=(400,),
+    )
+    assert list(seen) == [400]
+    for rec in seen[400]:
+        assert len(rec["x"]) == 400 == len(rec["first"])
+        first = rec["first"].astype(bool)
+        assert first[0]
+        np.testing.assert_array_equal(first[1:], rec["terminal"][:-1])
