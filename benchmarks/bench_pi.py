@@ -57,6 +57,37 @@ def synthetic_transitions(n: int, seed: int = 0, walkers: int = 500) -> dict[str
     return {k: np.concatenate(v)[:n] for k, v in out.items()}
 
 
+def cartpole_transitions(n: int, seed: int) -> dict[str, np.ndarray]:
+    """``n`` transitions the online protocol collects on the full state (one trial), discretized."""
+    import dataclasses
+
+    from mpen.experiments import agent as ag
+    from mpen.experiments import protocol as pr
+    from mpen.experiments.conditions import raw_agents
+
+    captured: dict = {}
+    real_plan = pr.plan
+
+    def spy(data, grid, table, n_actions, init_policy=None):
+        captured["data"], captured["grid"] = data, grid
+        return real_plan(data, grid, table, n_actions, init_policy)
+
+    pr.plan = spy
+    try:
+        cfg = dataclasses.replace(pr.ProtocolConfig(), budget=n, eval_runs=1, eval_cap=1_000)
+        pr.run_online(ag.AgentSpec("full", 0, False), raw_agents(4, 1), [seed], cfg, pr.TableConfig())
+    finally:
+        pr.plan = real_plan
+    d, grid = captured["data"], captured["grid"]
+    return {
+        "s": grid.transform(d["x"]),
+        "a": d["action"],
+        "r": d["reward"],
+        "s_next": grid.transform(d["x_next"]),
+        "terminal": d["terminal"],
+    }
+
+
 def median_ms(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
     result = fn()  # warm-up (imports, caches)
     times = []
@@ -73,10 +104,20 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--gamma", type=float, default=0.9)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--cartpole",
+        action="store_true",
+        help="real data instead: epsilon-greedy (0.15) transitions of the online protocol on the full state, "
+        "discretized on the default 8^4 grid",
+    )
     args = parser.parse_args()
 
     n_states = BINS**DIMS
-    data = synthetic_transitions(args.transitions, seed=args.seed)
+    data = (
+        cartpole_transitions(args.transitions, args.seed)
+        if args.cartpole
+        else synthetic_transitions(args.transitions, seed=args.seed)
+    )
     prev = {k: v[: max(args.transitions - 1_000, 1)] for k, v in data.items()}
 
     def estimate(d: dict[str, np.ndarray] = data) -> Any:
@@ -94,6 +135,7 @@ def main() -> None:
     has_successors = np.diff(model.transitions.indptr).reshape(n_states, ACTIONS) > 0
     live_states = int(has_successors.any(axis=1).sum())
     report = {
+        "data": "cart-pole online protocol" if args.cartpole else "synthetic",
         "transitions": args.transitions,
         "n_states": n_states,
         "n_actions": ACTIONS,
