@@ -172,38 +172,45 @@ def train_mpens(
     keep = jax.jit(_keep_best)
 
     t = len(seeds)
+    rows = np.arange(t)  # which networks are still in the batch (finished ones are dropped to save time)
     best = params
     best_val = np.full(t, np.inf)
     best_epoch = np.zeros(t, dtype=int)
     active = np.ones(t, dtype=bool)
-    hist_t: list[np.ndarray] = []
-    hist_v: list[np.ndarray] = []
+    hist_t: list[list[float]] = [[] for _ in range(t)]
+    hist_v: list[list[float]] = [[] for _ in range(t)]
+    final: dict[int, dict] = {}
     train_w_j, val_w_j = jnp.asarray(train_w), jnp.asarray(val_w)
     for epoch in range(tcfg.max_epochs):
         loop_keys, ek = jax.vmap(jax.random.split, out_axes=1)(loop_keys)
         params, opt_state, lt, lv = epoch_fn(params, opt_state, data, train_w_j, val_w_j, ek)
         lt, lv = np.asarray(lt), np.asarray(lv)
-        hist_t.append(lt)
-        hist_v.append(lv)
-        improved = active & (lv < best_val)
-        best_val = np.where(improved, lv, best_val)
-        best_epoch = np.where(improved, epoch, best_epoch)
+        for j, i in enumerate(rows):
+            if active[i]:
+                hist_t[i].append(float(lt[j]))
+                hist_v[i].append(float(lv[j]))
+        improved = active[rows] & (lv < best_val[rows])
+        best_val[rows] = np.where(improved, lv, best_val[rows])
+        best_epoch[rows] = np.where(improved, epoch, best_epoch[rows])
         best = keep(best, params, jnp.asarray(improved))
-        active &= epoch - best_epoch < tcfg.patience
+        active[rows] &= epoch - best_epoch[rows] < tcfg.patience
         if progress is not None:
-            progress(epoch, best_val, active)
+            progress(epoch, best_val.copy(), active.copy())
         if not active.any():
             break
-    ht, hv = np.stack(hist_t), np.stack(hist_v)
-    results = []
-    for i in range(t):
-        last = min(len(ht), int(best_epoch[i]) + tcfg.patience + 1)
-        results.append(
-            TrainResult(
-                params=jax.tree.map(lambda x, i=i: np.asarray(x[i]), best),
-                train_loss=ht[:last, i].tolist(),
-                val_loss=hv[:last, i].tolist(),
-                best_epoch=int(best_epoch[i]),
+        if active[rows].sum() <= len(rows) // 2:  # compact: finished networks leave the batch
+            for j, i in enumerate(rows):
+                if not active[i]:
+                    final[i] = jax.tree.map(lambda x, j=j: np.asarray(x[j]), best)
+            keep_j = jnp.asarray(np.flatnonzero(active[rows]))
+            params, opt_state, best, data, loop_keys = jax.tree.map(
+                lambda x, k=keep_j: x[k], (params, opt_state, best, data, loop_keys)
             )
-        )
-    return results
+            train_w_j, val_w_j = train_w_j[keep_j], val_w_j[keep_j]
+            rows = rows[active[rows]]
+    for j, i in enumerate(rows):
+        final[i] = jax.tree.map(lambda x, j=j: np.asarray(x[j]), best)
+    return [
+        TrainResult(params=final[i], train_loss=hist_t[i], val_loss=hist_v[i], best_epoch=int(best_epoch[i]))
+        for i in range(t)
+    ]
