@@ -74,7 +74,11 @@ def network_key(mpen: MPENSettings, seed: int) -> str:
 
 
 def train_condition_mpens(
-    seeds: list[int], mpen: MPENSettings, progress: Callable | None = None, cache_dir: Path | None = None
+    seeds: list[int],
+    mpen: MPENSettings,
+    progress: Callable | None = None,
+    cache_dir: Path | None = None,
+    workers: int = 1,
 ):
     """Per trial: random data, windows and a trained network (all trials as one vmapped program).
 
@@ -99,7 +103,12 @@ def train_condition_mpens(
     todo = [i for i, r in enumerate(results) if r is None]
     if todo:
         trained = train_mpens(
-            [windows[i] for i in todo], cfg, mpen.training, [seeds[i] for i in todo], progress
+            [windows[i] for i in todo],
+            cfg,
+            mpen.training,
+            [seeds[i] for i in todo],
+            progress,
+            workers=workers,
         )
         for i, r in zip(todo, trained, strict=True):
             results[i] = r
@@ -124,10 +133,12 @@ def run_condition(
     mpen: MPENSettings,
     progress: Callable[[str, dict], None] | None = None,
     cache_dir: Path | None = None,
+    workers: int = 1,
 ) -> list[TrialResult]:
     """All trials of one condition. ``progress(stage, info)`` reports training epochs and curve points.
 
-    ``cache_dir`` keeps trained networks for reuse (see :func:`train_condition_mpens`).
+    ``cache_dir`` keeps trained networks for reuse (see :func:`train_condition_mpens`); ``workers`` trains
+    them in that many parallel batches (same results).
     """
     t = len(seeds)
     point_cb = (lambda done: progress("point", {"transitions": done})) if progress else None
@@ -147,7 +158,7 @@ def run_condition(
         if progress
         else None
     )
-    data, norms, windows, trained = train_condition_mpens(seeds, mpen, epoch_cb, cache_dir)
+    data, norms, windows, trained = train_condition_mpens(seeds, mpen, epoch_cb, cache_dir, workers)
     cfg = mpen.network
     agents, grids, prior = [], [], []
     for d, n, w, r in zip(data, norms, windows, trained, strict=True):
@@ -170,7 +181,9 @@ def run_condition(
     spec = ag.AgentSpec("partial", cfg.past, True)
     refresh = None
     if mpen.retrain_at:
-        refresh = make_retrainer(mpen, seeds, data, norms, [r.params for r in trained], table, epoch_cb)
+        refresh = make_retrainer(
+            mpen, seeds, data, norms, [r.params for r in trained], table, epoch_cb, workers
+        )
     results = run_online(
         spec,
         agents,
@@ -199,7 +212,7 @@ def next_states(states: np.ndarray) -> np.ndarray:
     return np.r_[states[1:], states[-1:]]
 
 
-def make_retrainer(mpen, seeds, random_data, norms, params, table: TableConfig, epoch_cb):
+def make_retrainer(mpen, seeds, random_data, norms, params, table: TableConfig, epoch_cb, workers: int = 1):
     """The refresh hook of the online protocol: retrain every trial's MPEN on its random data plus all the
     transitions the agent collected (warm start), then re-encode every record and refit the grids."""
     cfg = mpen.network
@@ -228,7 +241,7 @@ def make_retrainer(mpen, seeds, random_data, norms, params, table: TableConfig, 
             for ts, n in zip(train_sets, norms, strict=True)
         ]
         tcfg = dataclasses.replace(mpen.training, max_epochs=mpen.retrain_epochs)
-        trained = train_mpens(windows, cfg, tcfg, seeds, epoch_cb, init=current)
+        trained = train_mpens(windows, cfg, tcfg, seeds, epoch_cb, init=current, workers=workers)
         agents, grids, out = [], [], []
         for i, (o, n, r) in enumerate(zip(online, norms, trained, strict=True)):
             current[i] = r.params

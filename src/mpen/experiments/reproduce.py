@@ -16,11 +16,16 @@ from mpen.experiments.results import write_all
 
 
 def run(
-    cfg: ExperimentConfig, out: Path, console: Console | None = None, cache_dir: Path | None = None
+    cfg: ExperimentConfig,
+    out: Path,
+    console: Console | None = None,
+    cache_dir: Path | None = None,
+    workers: int = 1,
 ) -> dict:
     """Run every condition of ``cfg``, write the results under ``out`` and return the results document.
 
-    ``cache_dir``: keep trained MPENs there and reuse them when settings and seed agree.
+    ``cache_dir``: keep trained MPENs there and reuse them when settings and seed agree. ``workers``: train
+    the MPENs in that many parallel batches (results do not depend on it).
     """
     console = console or Console(stderr=True)
     doc: dict = {"config": cfg.to_dict(), "conditions": {}, "wall_seconds": {}}
@@ -58,7 +63,9 @@ def run(
                         console.print(f"{name}: policy after {info['transitions']:,} transitions evaluated")
 
             t0 = time.perf_counter()
-            results = run_condition(name, cfg.seeds, cfg.protocol, cfg.table, cfg.mpen, progress, cache_dir)
+            results = run_condition(
+                name, cfg.seeds, cfg.protocol, cfg.table, cfg.mpen, progress, cache_dir, workers
+            )
             doc["wall_seconds"][name] = time.perf_counter() - t0
             doc["conditions"][name] = {"trials": [r.to_dict() for r in results]}
             if train_task is not None:

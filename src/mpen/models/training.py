@@ -7,7 +7,9 @@ batch.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 
 import jax
@@ -140,14 +142,55 @@ def train_mpens(
     seeds: list[int],
     progress: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
     init: list[dict] | None = None,
+    workers: int = 1,
 ) -> list[TrainResult]:
     """Train one MPEN per (dataset, seed) pair as a single vmapped program; returns best-validation weights.
 
     ``progress(epoch, best_val, active)`` is called after every epoch. ``init``: per network the weights to
     start from (warm start, e.g. retraining on more data); default a fresh initialization from the seed.
+    ``workers > 1`` splits the networks into that many vmapped batches trained in parallel threads (XLA runs
+    each on its own core); the results are the same as with one batch.
     """
     if len(datasets) != len(seeds):
         raise ValueError("one seed per dataset")
+    if workers > 1 and len(seeds) > 1:
+        return _train_in_threads(datasets, cfg, tcfg, seeds, progress, init, workers)
+    return _train_batch(datasets, cfg, tcfg, seeds, progress, init)
+
+
+def _train_in_threads(datasets, cfg, tcfg, seeds, progress, init, workers) -> list[TrainResult]:
+    chunks = [c for c in np.array_split(np.arange(len(seeds)), min(workers, len(seeds))) if len(c)]
+    best_val = np.full(len(seeds), np.inf)
+    active = np.ones(len(seeds), dtype=bool)
+    lock = threading.Lock()
+
+    def run(chunk: np.ndarray) -> list[TrainResult]:
+        def report(epoch, bv, act):
+            with lock:
+                best_val[chunk], active[chunk] = bv, act
+                if progress is not None:
+                    progress(epoch, best_val.copy(), active.copy())
+
+        return _train_batch(
+            [datasets[i] for i in chunk],
+            cfg,
+            tcfg,
+            [seeds[i] for i in chunk],
+            report,
+            None if init is None else [init[i] for i in chunk],
+        )
+
+    with ThreadPoolExecutor(len(chunks)) as pool:
+        parts = list(pool.map(run, chunks))
+    out: list[TrainResult | None] = [None] * len(seeds)
+    for chunk, part in zip(chunks, parts, strict=True):
+        for i, r in zip(chunk, part, strict=True):
+            out[i] = r
+    return out  # type: ignore[return-value]
+
+
+def _train_batch(datasets, cfg, tcfg, seeds, progress, init) -> list[TrainResult]:
+    """One vmapped batch of networks (see :func:`train_mpens`)."""
     data, m = _stack(datasets)
     val_masks = [
         split_by_episode(w.episode, tcfg.val_fraction, s) for w, s in zip(datasets, seeds, strict=True)
