@@ -225,7 +225,7 @@ def test_parallel_batches_give_the_same_networks():
     """workers=2 trains two vmapped batches in threads; each network must come out exactly as in one batch."""
     rng = np.random.default_rng(5)
     sets = []
-    for k in range(3):
+    for _ in range(3):
         n = 240
         term = np.zeros(n, bool)
         term[39::40] = True
