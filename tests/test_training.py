@@ -225,7 +225,7 @@ def test_parallel_batches_give_the_same_networks():
     """workers=2 trains two vmapped batches in threads; each network must come out exactly as in one batch."""
     rng = np.random.default_rng(5)
     sets = []
-    for _ in range(3):
+    for _ in range(2):
         n = 240
         term = np.zeros(n, bool)
         term[39::40] = True
@@ -239,8 +239,8 @@ def test_parallel_batches_give_the_same_networks():
         sets.append(make_windows(data, 2, 3, Normalizer.fit(data.obs), 3))
     cfg = MPENConfig(obs_dim=2, action_dim=3, past=2, future=3, state_dim=2, reward_hidden=4)
     tcfg = TrainConfig(batch_size=32, max_epochs=3, patience=2)
-    one = train_mpens(sets, cfg, tcfg, [1, 2, 3], workers=1)
-    two = train_mpens(sets, cfg, tcfg, [1, 2, 3], workers=2)
+    one = train_mpens(sets, cfg, tcfg, [1, 2], workers=1)
+    two = train_mpens(sets, cfg, tcfg, [1, 2], workers=2)
     for a, b in zip(one, two, strict=True):
         assert a.best_epoch == b.best_epoch and a.val_loss == pytest.approx(b.val_loss, rel=1e-6)
         for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -35,6 +36,9 @@ def reproduce(
     cache: Annotated[
         Path | None, typer.Option(help="keep trained MPENs here and reuse them (same settings and seed)")
     ] = None,
+    workers: Annotated[
+        int, typer.Option(help="parallel training batches (default: one per CPU core; results do not change)")
+    ] = 0,
     set_: Annotated[
         list[str] | None,
         typer.Option("--set", help="override any setting, e.g. --set table.gamma=0.99 (repeatable)"),
@@ -74,7 +78,7 @@ def reproduce(
         fail(str(e))
     from mpen.experiments.reproduce import run
 
-    run(cfg, out, cache_dir=cache)
+    run(cfg, out, cache_dir=cache, workers=workers or os.cpu_count() or 1)
     typer.echo(f"results in {out}/ (results.json, curves.csv, summary.json, figure.png)", err=True)
 
 
@@ -235,13 +239,12 @@ def fit(
 
         from mpen.models.checkpoint import save_model
         from mpen.models.training import TrainConfig
-        from mpen.pipeline import fit as fit_model
+        from mpen.pipeline import prepare_fit, train_prepared
 
         tcfg = dataclasses.replace(TrainConfig(), **{k: v for k, v in train_set.items() if v is not None})
-        t = dataset.transitions
-        _warn_info(
-            f"{data}: {t.n:,} rows, {dataset.n_episodes:,} episodes, {int(t.terminal.sum()):,} failures"
-        )
+        setup = prepare_fit(dataset, network, tcfg, min_episode_length, warn=_warn)
+        t = setup.data.transitions
+        _info(f"{data}: {t.n:,} rows, {setup.data.n_episodes:,} episodes, {int(t.terminal.sum()):,} failures")
         with Progress(
             TextColumn("training"),
             BarColumn(),
@@ -255,10 +258,10 @@ def fit(
             def progress(epoch: int, best, active) -> None:
                 bar.update(task, completed=epoch + 1, info=f"best val loss {float(best[0]):.4g}")
 
-            model = fit_model(dataset, network, tcfg, seed, min_episode_length, progress, warn=_warn)
+            model = train_prepared(setup, seed, progress)
         save_model(out, model)
         m = model.meta
-        _warn_info(
+        _info(
             f"model in {out} (best epoch {m['best_epoch'] + 1} of {len(m['val_loss'])}, "
             f"validation loss {m['val_loss'][m['best_epoch']]:.4g} in standardized reward units)"
         )
@@ -266,7 +269,7 @@ def fit(
     _run(body)
 
 
-def _warn_info(message: str) -> None:
+def _info(message: str) -> None:
     typer.echo(message, err=True)
 
 
@@ -383,7 +386,7 @@ def plan(
         policy = plan_policy(m, dataset, table)
         save_policy(out, policy)
         meta = policy.meta
-        _warn_info(
+        _info(
             f"policy in {out} ({meta['visited_cells']:,} of {meta['cells']:,} cells visited, "
             f"{meta['transitions']:,} transitions, {meta['iterations']} policy iterations)"
         )
@@ -410,7 +413,7 @@ def simulate(
         file_format(out)
         df = simulate_cartpole(episodes, behaviour_episodes, epsilon, max_steps, seed, view)
         write_dataset(out, df)
-        _warn_info(f"{len(df):,} rows, {df['episode'].nunique():,} episodes in {out}")
+        _info(f"{len(df):,} rows, {df['episode'].nunique():,} episodes in {out}")
 
     _run(body)
 

@@ -47,10 +47,17 @@ def model_columns(model: MPENModel) -> Columns:
 
 
 def read_for_model(path: str | Path, model: MPENModel, **overrides: Any) -> Dataset:
-    """Read a file the way the model's training data was read (``overrides``: Columns fields to change)."""
-    cols = dataclasses.replace(model_columns(model), **{k: v for k, v in overrides.items() if v is not None})
+    """Read a file the way the model's training data was read (``overrides``: Columns fields to change; a
+    model that records no columns needs at least obs, action and reward)."""
+    given = {k: v for k, v in overrides.items() if v is not None}
+    if "columns" not in model.meta and {"obs", "action", "reward"} <= set(given):
+        cols = Columns(**given)
+    else:
+        cols = dataclasses.replace(model_columns(model), **given)
     if len(cols.obs) != model.config.obs_dim:
         raise DataError(f"the model takes {model.config.obs_dim} observation columns, got {len(cols.obs)}")
+    if not model.discrete and len(cols.action) != model.config.action_dim:
+        raise DataError(f"the model takes {model.config.action_dim} action columns, got {len(cols.action)}")
     return read_dataset(path, cols, action_labels=model.action_labels, continuous=not model.discrete)
 
 
@@ -83,6 +90,63 @@ def _check_training(tcfg: TrainConfig) -> None:
             raise ValueError(msg)
 
 
+@dataclasses.dataclass(frozen=True)
+class FitSetup:
+    """Everything checked before training starts: the data used, the architecture and the settings."""
+
+    data: Dataset  # without the skipped short episodes
+    config: MPENConfig
+    training: TrainConfig
+    min_episode_length: int
+    skipped_episodes: int
+
+
+def prepare_fit(
+    data: Dataset,
+    network: Mapping[str, Any] | None = None,
+    training: TrainConfig | None = None,
+    min_episode_length: int | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> FitSetup:
+    """Check the settings; skip episodes shorter than ``min_episode_length`` (default P+1) with a warning."""
+    training = training or TrainConfig()
+    _check_training(training)
+    action_dim = len(data.action_labels) if not data.continuous else data.transitions.action.shape[1]
+    cfg = MPENConfig(obs_dim=data.transitions.obs_dim, action_dim=action_dim, **dict(network or {}))
+    min_len = cfg.past + 1 if min_episode_length is None else int(min_episode_length)
+    used = data.drop_short(min_len, warn)
+    return FitSetup(used, cfg, training, min_len, data.n_episodes - used.n_episodes)
+
+
+def train_prepared(setup: FitSetup, seed: int = 0, progress: Progress | None = None) -> MPENModel:
+    """Train the MPEN of a :func:`prepare_fit` result; returns the best-validation model."""
+    used, cfg, training = setup.data, setup.config, setup.training
+    t = used.transitions
+    norm = Normalizer.fit(t.obs)
+    scale = reward_scale(t.reward)
+    n_actions = None if used.continuous else len(used.action_labels)
+    windows = make_windows(t, cfg.past, cfg.future, norm, n_actions, reward_scale=scale)
+    (result,) = train_mpens([windows], cfg, training, [seed], progress)
+    meta = {
+        "columns": used.columns.to_dict(),
+        "data": {
+            "file": Path(used.path).name if used.path else None,
+            "rows": int(t.n),
+            "episodes": used.n_episodes,
+            "skipped_episodes": setup.skipped_episodes,
+            "terminal_rows": int(t.terminal.sum()),
+        },
+        "training": training.to_dict(),
+        "seed": seed,
+        "min_episode_length": setup.min_episode_length,
+        "train_loss": result.train_loss,
+        "val_loss": result.val_loss,
+        "best_epoch": result.best_epoch,
+    }
+    params = jax.tree.map(np.asarray, result.params)
+    return MPENModel(cfg, params, norm, used.action_labels, scale, meta)
+
+
 def fit(
     data: Dataset,
     network: Mapping[str, Any] | None = None,
@@ -97,38 +161,10 @@ def fit(
     network: MPENConfig fields other than obs_dim/action_dim (e.g. past, future, state_dim, hidden_dim).
     Episodes with fewer than ``min_episode_length`` rows (default: the past window, P+1) are skipped with a
     warning. Observations are standardized, and so are the reward targets (``reward_scale``), so rewards of
-    any scale train alike. ``progress(epoch, best_val, active)`` is called after every epoch.
+    any scale train alike. ``progress(epoch, best_val, active)`` is called after every epoch. Same seed, same
+    model.
     """
-    training = training or TrainConfig()
-    _check_training(training)
-    action_dim = len(data.action_labels) if not data.continuous else data.transitions.action.shape[1]
-    cfg = MPENConfig(obs_dim=data.transitions.obs_dim, action_dim=action_dim, **dict(network or {}))
-    min_len = cfg.past + 1 if min_episode_length is None else int(min_episode_length)
-    used = data.drop_short(min_len, warn)
-    t = used.transitions
-    norm = Normalizer.fit(t.obs)
-    scale = reward_scale(t.reward)
-    n_actions = None if used.continuous else len(used.action_labels)
-    windows = make_windows(t, cfg.past, cfg.future, norm, n_actions, reward_scale=scale)
-    (result,) = train_mpens([windows], cfg, training, [seed], progress)
-    meta = {
-        "columns": used.columns.to_dict(),
-        "data": {
-            "file": Path(data.path).name if data.path else None,
-            "rows": int(t.n),
-            "episodes": used.n_episodes,
-            "skipped_episodes": data.n_episodes - used.n_episodes,
-            "terminal_rows": int(t.terminal.sum()),
-        },
-        "training": training.to_dict(),
-        "seed": seed,
-        "min_episode_length": min_len,
-        "train_loss": result.train_loss,
-        "val_loss": result.val_loss,
-        "best_epoch": result.best_epoch,
-    }
-    params = jax.tree.map(np.asarray, result.params)
-    return MPENModel(cfg, params, norm, used.action_labels, scale, meta)
+    return train_prepared(prepare_fit(data, network, training, min_episode_length, warn), seed, progress)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -187,8 +223,12 @@ def evaluate(
     if not ridge_alpha >= 0:
         raise ValueError("ridge_alpha must be >= 0")
     t = data.transitions
-    w_past = make_windows(t, max(cfg.past, lags - 1), cfg.future, model.obs_normalizer, _n_actions(model))
     w = make_windows(t, cfg.past, cfg.future, model.obs_normalizer, _n_actions(model))
+    w_past = (
+        w
+        if lags <= cfg.past + 1
+        else make_windows(t, lags - 1, cfg.future, model.obs_normalizer, _n_actions(model))
+    )
     pred = predict_rewards(model, w)
     horizons = []
     for h in range(cfg.future + 1):

@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from mpen.rl.discretize import bin_index
+
 FORMAT = "mpen-policy"
 FORMAT_VERSION = 1
 CONFIG = "policy.json"
@@ -47,16 +49,6 @@ def _connector(p: dict, x: np.ndarray) -> np.ndarray:
     if "hid" in p:
         x = np.tanh(x @ p["hid"]["w"] + p["hid"]["b"])
     return np.tanh(x @ p["out"]["w"] + p["out"]["b"])
-
-
-def bin_index(x: np.ndarray, edges: np.ndarray, center: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """Flat grid index of states (..., D): the NumPy copy of :func:`mpen.rl.discretize.bin_index`."""
-    z = (x - center) @ rotation
-    per_dim = (z[..., None] > edges).sum(-1)
-    index = per_dim[..., 0]
-    for d in range(1, edges.shape[0]):
-        index = index * (edges.shape[1] + 1) + per_dim[..., d]
-    return index
 
 
 def _label_key(v: Any) -> Any:

@@ -21,7 +21,7 @@ from gymnasium import spaces
 from mpen.policy import Policy, RecallNet, StateFilter
 
 
-class MPENStateWrapper(gymnasium.Wrapper):
+class MPENStateWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     """Replace the env's observation by the MPEN state (float32, in [-1, 1] as tanh outputs).
 
     ``model``: an MPENModel, a model directory, or a Policy (its recall is used). The env's actions must be
@@ -30,7 +30,8 @@ class MPENStateWrapper(gymnasium.Wrapper):
     """
 
     def __init__(self, env: gymnasium.Env, model: Any):
-        super().__init__(env)
+        gymnasium.utils.RecordConstructorArgs.__init__(self, model=model)
+        gymnasium.Wrapper.__init__(self, env)
         if isinstance(model, str | Path):
             from mpen.models.checkpoint import load_model
 

@@ -215,6 +215,10 @@ def _one_line(e: BaseException) -> str:
     return " ".join(str(e).split()) or type(e).__name__
 
 
+def _show(v: Any) -> str:
+    return repr(v.item() if isinstance(v, np.generic) else v)
+
+
 def _row_ref(i: int, fmt: str) -> str:
     return f"row {i} (line {i + 2})" if fmt == "csv" else f"row {i}"
 
@@ -241,7 +245,7 @@ def _numeric(s: pd.Series, name: str, path: str, fmt: str) -> np.ndarray:
         if len(bad):
             i = int(bad[0])
             raise DataError(
-                f"{path}: column {name!r} has a non-numeric value {s.iloc[i]!r} at {_row_ref(i, fmt)}"
+                f"{path}: column {name!r} has a non-numeric value {_show(s.iloc[i])} at {_row_ref(i, fmt)}"
             )
         values = conv.to_numpy(dtype=np.float64, na_value=np.nan)
     nan = np.flatnonzero(np.isnan(values))
@@ -294,8 +298,8 @@ def _discrete_actions(
         bad = np.flatnonzero(s.to_numpy(np.float64) != np.round(s.to_numpy(np.float64)))
         i = int(bad[0])
         raise DataError(
-            f"{path}: discrete action column {name!r} has {s.iloc[i]!r} at {_row_ref(i, fmt)}; labels must "
-            "be integers or strings (use continuous actions for real values)"
+            f"{path}: discrete action column {name!r} has {_show(s.iloc[i])} at {_row_ref(i, fmt)}; labels "
+            "must be integers or strings (use continuous actions for real values)"
         )
     codes, uniques = pd.factorize(s, sort=False)
     keys = [label_key(u) for u in uniques]
@@ -334,7 +338,8 @@ def _boolean(s: pd.Series, name: str, path: str, fmt: str) -> np.ndarray:
     if len(bad):
         i = int(bad[0])
         raise DataError(
-            f"{path}: terminal column {name!r} has {s.iloc[i]!r} at {_row_ref(i, fmt)}; use true/false or 1/0"
+            f"{path}: terminal column {name!r} has {_show(s.iloc[i])} at {_row_ref(i, fmt)}; "
+            "use true/false or 1/0"
         )
     return np.asarray(v, dtype=bool)
 

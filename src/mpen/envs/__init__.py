@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import gymnasium
-
 from mpen.envs.cartpole import (
     DEFAULT_PARAMS,
     N_ACTIONS,
@@ -18,18 +16,7 @@ from mpen.envs.cartpole import (
     step_numpy,
 )
 from mpen.envs.gym_envs import CartPoleEnv
-
-ENV_IDS = {"mpen/CartPole-v0": "full", "mpen/CartPolePO-v0": "partial"}
-
-
-def register_envs() -> None:
-    """Register ``mpen/CartPole-v0`` (full) and ``mpen/CartPolePO-v0`` (partial); idempotent."""
-    for env_id, observation in ENV_IDS.items():
-        if env_id not in gymnasium.registry:
-            gymnasium.register(
-                id=env_id, entry_point="mpen.envs.gym_envs:CartPoleEnv", kwargs={"observation": observation}
-            )
-
+from mpen.registration import ENV_IDS, register_envs
 
 __all__ = [
     "DEFAULT_PARAMS",

@@ -7,6 +7,7 @@ batch.
 
 from __future__ import annotations
 
+import functools
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -86,8 +87,11 @@ def _stack(datasets: list[Windows]) -> tuple[dict, int]:
     return out, m
 
 
+@functools.lru_cache(maxsize=32)
 def make_epoch_fn(tcfg: TrainConfig, n_rows: int, n_train_max: int) -> Callable:
-    """A jitted, trial-vmapped function: one epoch of minibatch updates plus the validation loss."""
+    """A jitted, trial-vmapped function: one epoch of minibatch updates plus the validation loss.
+
+    Cached, so trainings of equal shape (repeated fits, retraining rounds, tests) compile once."""
     opt = _optimizer(tcfg)
     bs = tcfg.batch_size
     n_steps = max(1, -(-n_train_max // bs))

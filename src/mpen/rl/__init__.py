@@ -1,17 +1,31 @@
-"""Table-based RL layer: state discretization, counted MDP models and exact policy iteration (no JAX)."""
+"""Table-based RL layer: state discretization, counted MDP models and exact policy iteration (no JAX).
 
-from mpen.rl.discretize import Discretizer, bin_index
-from mpen.rl.policy_iteration import PIResult, evaluate_policy, policy_iteration, q_values, value_iteration
-from mpen.rl.tabular import TabularModel, estimate_model
+Names load on first use, so ``mpen.rl.discretize`` (NumPy only) can be imported where SciPy is absent, as on
+a controller that runs a deployed policy.
+"""
 
-__all__ = [
-    "Discretizer",
-    "PIResult",
-    "TabularModel",
-    "bin_index",
-    "estimate_model",
-    "evaluate_policy",
-    "policy_iteration",
-    "q_values",
-    "value_iteration",
-]
+from __future__ import annotations
+
+from importlib import import_module
+from typing import Any
+
+_WHERE = {
+    "Discretizer": "discretize",
+    "bin_index": "discretize",
+    "PIResult": "policy_iteration",
+    "evaluate_policy": "policy_iteration",
+    "policy_iteration": "policy_iteration",
+    "q_values": "policy_iteration",
+    "value_iteration": "policy_iteration",
+    "TabularModel": "tabular",
+    "estimate_model": "tabular",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module 'mpen.rl' has no attribute {name!r}")
+    return getattr(import_module(f"mpen.rl.{_WHERE[name]}"), name)
+
+
+__all__ = sorted(_WHERE)

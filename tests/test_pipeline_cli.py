@@ -1,0 +1,421 @@
+"""Tests for `mpen fit / evaluate / encode / plan / simulate` and the pipeline behind them: outputs against
+independent references, reward-scale invariance, determinism, and one-line refusals (exit 2) of bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import re
+from pathlib import Path
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+import mpen
+from mpen.cli import app
+from mpen.data.io import Columns, read_dataset, read_table
+from mpen.data.simulate import simulate_cartpole, write_dataset
+from mpen.models.checkpoint import MPENModel, load_model
+from mpen.models.recall import encode_transitions
+from mpen.models.training import TrainConfig
+from mpen.pipeline import evaluate, fit, plan
+
+OBS = ["x", "x_dot", "theta"]
+PAST, FUTURE, STATE = 3, 4, 3
+COLUMNS = ["--obs", ",".join(OBS), "--action", "action", "--reward", "reward"]
+COLUMNS += ["--episode", "episode", "--time", "t", "--terminal", "terminal"]
+NET = ["--past", str(PAST), "--future", str(FUTURE), "--state-dim", str(STATE)]
+NET += ["--max-epochs", "3", "--batch-size", "64"]
+
+
+def invoke(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def log_frame() -> pd.DataFrame:
+    """A small cart-pole log plus one 2-row episode (shorter than the past window)."""
+    df = simulate_cartpole(50, 2, epsilon=0.3, max_steps=100, seed=0)
+    short = df.iloc[:2].copy()
+    short["episode"] = 999
+    return pd.concat([df, short], ignore_index=True)
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    base = tmp_path_factory.mktemp("pipeline")
+    df = log_frame()
+    write_dataset(base / "log.csv", df)
+    res = invoke("fit", "--data", base / "log.csv", *COLUMNS, *NET, "--out", base / "model")
+    assert res.exit_code == 0, (res.stdout, res.stderr, res.exception)
+    return {"base": base, "df": df, "csv": base / "log.csv", "model": base / "model", "fit": res}
+
+
+def assert_refused(res, match: str, *absent: Path) -> None:
+    """Exit code 2, one line on stderr naming the problem, no traceback, nothing written."""
+    assert res.exit_code == 2, (res.stdout, res.stderr, res.exception)
+    assert isinstance(res.exception, SystemExit)
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mpen: error: "), res.stderr
+    assert "Traceback" not in res.stdout + res.stderr
+    assert re.search(match, lines[0]), lines[0]
+    for p in absent:
+        assert not p.exists(), p
+        assert not [q for q in p.parent.iterdir() if q.name.startswith(f".{p.name}.")], "temporary leftovers"
+
+
+# --------------------------------------------------------------------------------------------------------
+# fit
+
+
+def test_fit_writes_a_model_with_its_columns(work):
+    model = load_model(work["model"])
+    assert model.config.past == PAST and model.config.future == FUTURE and model.config.state_dim == STATE
+    assert model.action_labels == [0, 1, 2]
+    assert model.meta["columns"]["obs"] == OBS and model.meta["columns"]["terminal"] == "terminal"
+    assert 1 <= len(model.meta["val_loss"]) <= 3
+    # the short episode was skipped with a warning; the reward targets are standardized on the used rows
+    assert (
+        "mpen: warning:" in work["fit"].stderr
+        and "skipped 1 of 53 episodes shorter than 4 rows" in work["fit"].stderr
+    )
+    used = work["df"][work["df"].episode != 999]
+    assert model.meta["data"]["rows"] == len(used) and model.meta["data"]["skipped_episodes"] == 1
+    np.testing.assert_allclose(model.reward_scale, [used.reward.mean(), used.reward.std(ddof=0)], rtol=1e-12)
+    assert "training" in work["fit"].stderr  # the rich progress bar
+
+
+def test_reward_scale_does_not_matter_and_same_seed_same_model(work, tmp_path):
+    """Plant costs in the thousands: rewards * 1000 + 5000 train the same network (standardized targets)."""
+    df = work["df"].copy()
+    df["reward"] = df["reward"] * 1000.0 + 5000.0
+    write_dataset(tmp_path / "scaled.parquet", df)
+    res = invoke("fit", "--data", tmp_path / "scaled.parquet", *COLUMNS, *NET, "--out", tmp_path / "m")
+    assert res.exit_code == 0, res.stderr
+    a, b = load_model(work["model"]), load_model(tmp_path / "m")
+    np.testing.assert_allclose(b.meta["val_loss"], a.meta["val_loss"], rtol=1e-4)
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
+        np.testing.assert_allclose(x, y, atol=1e-4)
+    # and the reported errors are in the reward's own units
+    ra = evaluate(a, read_dataset(work["csv"], Columns.from_dict(a.meta["columns"]), a.action_labels))
+    rb = evaluate(
+        b, read_dataset(tmp_path / "scaled.parquet", Columns.from_dict(b.meta["columns"]), b.action_labels)
+    )
+    for ha, hb in zip(ra["horizons"], rb["horizons"], strict=True):
+        np.testing.assert_allclose(hb["mse"], 1e6 * ha["mse"], rtol=1e-3)
+        np.testing.assert_allclose(hb["mse_mean"], 1e6 * ha["mse_mean"], rtol=1e-6)
+        np.testing.assert_allclose(hb["r2"], ha["r2"], atol=1e-3)
+
+
+# --------------------------------------------------------------------------------------------------------
+# evaluate
+
+
+def test_evaluate_against_independent_references(work, tmp_path):
+    res = invoke("evaluate", "--data", work["csv"], "--model", work["model"])
+    assert res.exit_code == 0, res.stderr
+    doc = json.loads(res.stdout)
+    df = work["df"]
+    assert doc["rows"] == len(df) and [h["horizon"] for h in doc["horizons"]] == list(range(FUTURE + 1))
+    lengths = df.groupby("episode").size().to_numpy()
+    for h in doc["horizons"]:
+        k = h["horizon"]
+        # targets r_{t+k} exist for rows with k more rows in their episode (failures only end episodes)
+        target = df.groupby("episode")["reward"].shift(-k).dropna().to_numpy()
+        assert h["rows"] == np.maximum(lengths - k, 0).sum() == len(target)
+        np.testing.assert_allclose(h["mse_mean"], target.var(), rtol=1e-10)
+        np.testing.assert_allclose(h["r2"], 1 - h["mse"] / h["mse_mean"], rtol=1e-10)
+        assert (
+            0 < h["mse_ridge"] <= h["mse_mean"] * (1 + 1e-9)
+        )  # in-sample ridge with intercept beats the mean
+        assert h["mse"] > 0
+    # --out writes the same document
+    res = invoke("evaluate", "--data", work["csv"], "--model", work["model"], "--out", tmp_path / "e.json")
+    assert res.exit_code == 0 and res.stdout == ""
+    assert json.loads((tmp_path / "e.json").read_text()) == doc
+
+
+def test_ridge_reference_matches_a_hand_built_regression(work):
+    """Horizon 0 with one lag: ridge on (normalized z_t, one-hot a_{t-1}, valid, one-hot a_t), built here."""
+    model = load_model(work["model"])
+    df = work["df"]
+    data = read_dataset(work["csv"], Columns.from_dict(model.meta["columns"]), model.action_labels)
+    report = evaluate(model, data, ridge_lags=1, ridge_alpha=0.5)
+    z = (df[OBS].to_numpy() - model.obs_normalizer.mean) / model.obs_normalizer.std
+    onehot = np.eye(3)[df.action.to_numpy()]
+    prev = df.groupby("episode")["action"].shift(1)
+    prev_hot = np.where(prev.notna().to_numpy()[:, None], np.eye(3)[prev.fillna(0).astype(int)], 0.0)
+    x = np.concatenate([z, prev_hot, np.ones((len(df), 1)), onehot], axis=1)
+    y = df.reward.to_numpy()
+    xc, yc = x - x.mean(0), y - y.mean()
+    coef = np.linalg.solve(xc.T @ xc + 0.5 * np.eye(x.shape[1]), xc.T @ yc)
+    np.testing.assert_allclose(report["horizons"][0]["mse_ridge"], np.mean((yc - xc @ coef) ** 2), rtol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------------------
+# encode
+
+
+@pytest.mark.parametrize("ext", ["csv", "parquet", "npz"])
+def test_encode_gives_every_row_in_file_order(work, tmp_path, ext):
+    df = work["df"]
+    # interleave two episodes' rows in the file: each episode's rows stay in time order
+    first, second = df[df.episode == 0], df[df.episode == 1]
+    mixed = pd.concat([first, second]).sort_values("t", kind="stable")
+    mixed = pd.concat([mixed, df[df.episode > 1]], ignore_index=True)
+    write_dataset(tmp_path / "mixed.csv", mixed)
+    res = invoke(
+        "encode", "--data", tmp_path / "mixed.csv", "--model", work["model"], "--out", tmp_path / f"s.{ext}"
+    )
+    assert res.exit_code == 0, res.stderr
+    out = read_table(tmp_path / f"s.{ext}")
+    assert list(out.columns) == ["row", "episode", "t", *[f"state_{j}" for j in range(STATE)]]
+    np.testing.assert_array_equal(out["row"], np.arange(len(mixed)))
+    np.testing.assert_array_equal(out["episode"].astype(int), mixed.episode)
+    np.testing.assert_array_equal(out["t"].astype(int), mixed.t)
+    # states equal the JAX recall of the sorted file
+    model = load_model(work["model"])
+    data = read_dataset(work["csv"], Columns.from_dict(model.meta["columns"]), model.action_labels)
+    want = pd.DataFrame(encode_transitions(model, data.transitions), columns=out.columns[3:])
+    want["key"] = list(zip(df.episode.to_numpy()[data.rows], df.t.to_numpy()[data.rows], strict=True))
+    got = out.assign(key=list(zip(out.episode.astype(int), out.t.astype(int), strict=True)))
+    merged = got.merge(want, on="key", suffixes=("", "_want"))
+    assert len(merged) == len(df)
+    for j in range(STATE):
+        np.testing.assert_allclose(merged[f"state_{j}"], merged[f"state_{j}_want"], atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------------------
+# plan
+
+
+def test_plan_writes_a_loadable_policy(work, tmp_path):
+    res = invoke(
+        "plan", "--data", work["csv"], "--model", work["model"], "--out", tmp_path / "p", "--bins", "4"
+    )
+    assert res.exit_code == 0, res.stderr
+    assert "policy in" in res.stderr
+    policy = mpen.load_policy(tmp_path / "p")
+    assert policy.obs_names == OBS and policy.action_labels == [0, 1, 2]
+    assert policy.n_states == 4**STATE and policy.meta["table"]["gamma"] == 0.9
+    policy.reset()
+    assert all(policy.act(z) in (0, 1, 2) for z in work["df"][OBS].to_numpy()[:20])
+    # same inputs, same policy
+    res = invoke(
+        "plan", "--data", work["csv"], "--model", work["model"], "--out", tmp_path / "q", "--bins", "4"
+    )
+    np.testing.assert_array_equal(mpen.load_policy(tmp_path / "q").table, policy.table)
+    # and replanning into the same directory replaces it
+    res = invoke(
+        "plan", "--data", work["csv"], "--model", work["model"], "--out", tmp_path / "p", "--gamma", "0.5"
+    )
+    assert res.exit_code == 0 and mpen.load_policy(tmp_path / "p").meta["table"]["gamma"] == 0.5
+
+
+def test_plan_refuses_an_unknown_action_label(work, tmp_path):
+    df = work["df"].copy()
+    df.loc[17, "action"] = 7
+    write_dataset(tmp_path / "d.csv", df)
+    res = invoke("plan", "--data", tmp_path / "d.csv", "--model", work["model"], "--out", tmp_path / "p")
+    assert_refused(
+        res, r"action label 7 at row 17 \(line 19\) was not in the model's training data", tmp_path / "p"
+    )
+
+
+def test_continuous_actions_fit_evaluate_encode_but_not_plan(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 300
+    df = pd.DataFrame({"u": rng.normal(size=n), "v": rng.normal(size=n), "ep": np.repeat(np.arange(6), 50)})
+    df["y"] = np.r_[0.0, np.cumsum(df.u.to_numpy())[:-1]] * 0.1
+    df["r"] = -(df.y**2) * 1000  # a cost in the thousands
+    path = tmp_path / "c.parquet"
+    write_dataset(path, df)
+    data = read_dataset(path, Columns(("y",), ("u", "v"), "r", "ep"))
+    model = fit(data, {"past": 2, "future": 2, "state_dim": 2}, TrainConfig(max_epochs=2, batch_size=64))
+    assert model.action_labels is None and model.config.action_dim == 2
+    report = evaluate(model, data)
+    assert report["rows"] == n and len(report["horizons"]) == 3
+    with pytest.raises(ValueError, match="plan needs discrete actions"):
+        plan(model, data)
+
+
+# --------------------------------------------------------------------------------------------------------
+# bad input: one line on stderr, exit code 2, nothing written
+
+
+def _modified(work, tmp_path, name: str, edit) -> Path:
+    df = work["df"].copy().astype({"x_dot": object, "t": object})
+    edit(df)
+    write_dataset(tmp_path / name, df)
+    return tmp_path / name
+
+
+BAD_DATA = {
+    "misspelled": (
+        None,
+        ["--obs", "x,x_dt,theta"],
+        r"observation column 'x_dt' not found in .*log\.csv; did you mean 'x_dot'\? available columns: "
+        r"episode, t, x, x_dot, theta, action, reward, terminal, behaviour$",
+    ),
+    "missing-reward": (
+        None,
+        ["--reward", "cost"],
+        r"reward column 'cost' not found .* available columns: episode, t, x",
+    ),
+    "non-numeric": (
+        lambda d: d.__setitem__("x_dot", d.x_dot.where(d.index != 5, "fast")),
+        [],
+        r"column 'x_dot' has a non-numeric value 'fast' at row 5 \(line 7\)",
+    ),
+    "nan": (
+        lambda d: d.__setitem__("x_dot", d.x_dot.where(d.index != 9, np.nan)),
+        [],
+        r"column 'x_dot' has a missing or NaN value at row 9",
+    ),
+    "inf": (
+        lambda d: d.__setitem__("x_dot", d.x_dot.where(d.index != 9, np.inf)),
+        [],
+        r"column 'x_dot' has an infinite value at row 9",
+    ),
+    "unsorted": (
+        lambda d: d.__setitem__("t", d.t.where(d.index != 3, 0)),
+        [],
+        r"time column 't' is not increasing in episode 0: 0 after 2 at row 3",
+    ),
+    "duplicate": (
+        lambda d: d.__setitem__("t", d.t.where(d.index != 3, 2)),
+        [],
+        r"duplicate time 2 in column 't' of episode 0 \(row 2 \(line 4\) and row 3",
+    ),
+    "all-short": (None, ["--past", "500"], r"every episode is shorter than 501 rows \(the past window"),
+    "bad-setting": (None, ["--connector", "lstm"], r"unknown connector 'lstm'"),
+    "bad-training": (None, ["--max-epochs", "0"], r"max_epochs must be at least 1"),
+    "terminal-mid-episode": (
+        lambda d: d.__setitem__("terminal", d.index == 4),
+        [],
+        r"terminal row 4 \(line 6\) is not the last row of episode 0",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_DATA))
+def test_fit_refuses_bad_input(work, tmp_path, case):
+    edit, extra, match = BAD_DATA[case]
+    data = work["csv"] if edit is None else _modified(work, tmp_path, "log.csv", edit)
+    args = dict(zip(COLUMNS[::2], COLUMNS[1::2], strict=True)) | dict(zip(NET[::2], NET[1::2], strict=True))
+    args |= dict(zip(extra[::2], extra[1::2], strict=True))
+    res = invoke("fit", "--data", data, *[x for kv in args.items() for x in kv], "--out", tmp_path / "m")
+    assert_refused(res, match, tmp_path / "m")
+
+
+def test_file_level_refusals(work, tmp_path):
+    res = invoke("fit", "--data", tmp_path / "nope.csv", *COLUMNS, "--out", tmp_path / "m")
+    assert_refused(res, r"data file .*nope\.csv not found", tmp_path / "m")
+    (tmp_path / "d.xlsx").write_text("x")
+    res = invoke("fit", "--data", tmp_path / "d.xlsx", *COLUMNS, "--out", tmp_path / "m")
+    assert_refused(res, r"unknown file type '\.xlsx'; use \.csv, \.parquet or \.npz", tmp_path / "m")
+    res = invoke("encode", "--data", work["csv"], "--model", work["model"], "--out", tmp_path / "s.json")
+    assert_refused(res, r"unknown file type '\.json'", tmp_path / "s.json")
+    # an existing directory that is not a model directory is never replaced
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    res = invoke("fit", "--data", work["csv"], *COLUMNS, *NET, "--out", tmp_path / "mine")
+    assert_refused(res, r"non-empty directory that is not an mpen-model directory")
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
+    res = invoke("plan", "--data", work["csv"], "--model", work["model"], "--out", tmp_path / "mine")
+    assert_refused(res, r"not an mpen-policy directory")
+
+
+class Planted:
+    def __reduce__(self):
+        return (os.makedirs, (os.environ["MPEN_TEST_MARKER"],))
+
+
+@pytest.mark.parametrize("kind", ["bad-json", "version", "planted-pickle", "policy-dir", "missing"])
+def test_bad_model_directories(work, tmp_path, monkeypatch, kind):
+    import shutil
+
+    marker = tmp_path / "pwned"
+    monkeypatch.setenv("MPEN_TEST_MARKER", str(marker))
+    m = tmp_path / "m"
+    shutil.copytree(work["model"], m)
+    cfg = json.loads((m / "config.json").read_text())
+    match = {
+        "bad-json": r"model config: .*config\.json is not valid JSON",
+        "version": r"has format version 99; this mpen reads version 1",
+        "planted-pickle": r"weights file .* is corrupt or not safetensors",
+        "policy-dir": r"is not an mpen-model file \(format 'mpen-policy'\)",
+        "missing": r"model directory .* not found",
+    }[kind]
+    if kind == "bad-json":
+        (m / "config.json").write_text("{")
+    elif kind == "version":
+        (m / "config.json").write_text(json.dumps({**cfg, "format_version": 99}))
+    elif kind == "planted-pickle":
+        (m / "weights.safetensors").write_bytes(pickle.dumps(Planted()))
+    elif kind == "policy-dir":
+        (m / "config.json").write_text(json.dumps({**cfg, "format": "mpen-policy"}))
+    else:
+        shutil.rmtree(m)
+    for cmd, out in (
+        ("evaluate", tmp_path / "e.json"),
+        ("encode", tmp_path / "s.csv"),
+        ("plan", tmp_path / "p"),
+    ):
+        res = invoke(cmd, "--data", work["csv"], "--model", m, "--out", out)
+        assert_refused(res, match, out)
+    assert not marker.exists()
+
+
+def test_simulate_command_is_deterministic(tmp_path):
+    for name in ("a.csv", "b.csv"):
+        res = invoke(
+            "simulate",
+            "--out",
+            tmp_path / name,
+            "--episodes",
+            5,
+            "--behaviour-episodes",
+            1,
+            "--max-steps",
+            50,
+        )
+        assert res.exit_code == 0, res.stderr
+    assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
+    df = pd.read_csv(tmp_path / "a.csv")
+    assert df.episode.nunique() == 6 and set(df.behaviour) == {"random", "controller"}
+    res = invoke("simulate", "--out", tmp_path / "c.csv", "--episodes", 0)
+    assert_refused(res, r"ask for at least one episode", tmp_path / "c.csv")
+
+
+def test_model_without_columns_is_refused_by_later_commands(work, tmp_path):
+    from mpen.models.checkpoint import save_model
+
+    model = load_model(work["model"])
+    bare = MPENModel(
+        model.config, model.params, model.obs_normalizer, model.action_labels, model.reward_scale, {}
+    )
+    save_model(tmp_path / "bare", bare)
+    res = invoke("evaluate", "--data", work["csv"], "--model", tmp_path / "bare")
+    assert_refused(res, r"the model does not record its data columns")
+    # unless the columns are named on the command line
+    res = invoke(
+        "encode",
+        "--data",
+        work["csv"],
+        "--model",
+        tmp_path / "bare",
+        "--out",
+        tmp_path / "s.csv",
+        "--obs",
+        "x,x_dot,theta",
+        "--action",
+        "action",
+        "--reward",
+        "reward",
+    )
+    assert res.exit_code == 0, res.stderr
+    assert len(read_table(tmp_path / "s.csv")) == len(work["df"])
