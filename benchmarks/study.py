@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 from pathlib import Path
 
 from rich.console import Console
@@ -42,6 +43,7 @@ def main() -> None:
     p.add_argument("--set", dest="common", action="append", default=[], help="KEY=VALUE for every variant")
     p.add_argument("--variant", action="append", required=True)
     p.add_argument("--cache", type=Path, default=None, help="reuse trained MPENs across variants")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel training batches")
     args = p.parse_args()
 
     rows = []
@@ -59,7 +61,7 @@ def main() -> None:
         summary_path = out / "summary.json"
         if not summary_path.exists():
             Console(stderr=True).print(f"[bold]variant {name}[/bold]: {sets}")
-            run(cfg, out, cache_dir=args.cache)
+            run(cfg, out, cache_dir=args.cache, workers=args.workers)
         doc = json.loads((out / "results.json").read_text())
         for row in summary_rows(doc, doc["config"]["protocol"]["eval_cap"]):
             rows.append(
