@@ -11,6 +11,7 @@ import jax
 import numpy as np
 import pytest
 
+from mpen import files
 from mpen.data.windows import Normalizer
 from mpen.models import checkpoint as ck
 from mpen.models.checkpoint import CONFIG, WEIGHTS, ModelFileError, MPENModel, load_model, save_model
@@ -286,10 +287,10 @@ def test_failed_final_rename_keeps_old_content(saved, model, monkeypatch):
             raise OSError("rename failed")
         return real(src, dst)
 
-    monkeypatch.setattr(ck.os, "replace", flaky)
+    monkeypatch.setattr(files.os, "replace", flaky)
     with pytest.raises(OSError, match="rename failed"):
         save_model(saved, MPENModel(model.config, model.params, model.obs_normalizer, meta={"v": 2}))
-    monkeypatch.setattr(ck.os, "replace", real)
+    monkeypatch.setattr(files.os, "replace", real)
     assert saved.is_dir() and {p.name: p.read_bytes() for p in saved.iterdir()} == before
     assert leftovers(saved.parent, {saved.name}) == []
 

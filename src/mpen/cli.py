@@ -303,7 +303,7 @@ def evaluate(
         if out is None:
             typer.echo(text)
         else:
-            from mpen.experiments.results import write_atomically
+            from mpen.files import write_atomically
 
             write_atomically(out, text + "\n")
 

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from mpen.files import ModelFileError, label_key, read_json, write_dir_atomically
 from mpen.rl.discretize import bin_index
 
 FORMAT = "mpen-policy"
@@ -33,7 +34,7 @@ CONFIG = "policy.json"
 WEIGHTS = "weights.safetensors"
 
 
-class PolicyFileError(ValueError):
+class PolicyFileError(ModelFileError):
     """A policy directory that is missing, corrupt, or of another format or version."""
 
 
@@ -49,17 +50,6 @@ def _connector(p: dict, x: np.ndarray) -> np.ndarray:
     if "hid" in p:
         x = np.tanh(x @ p["hid"]["w"] + p["hid"]["b"])
     return np.tanh(x @ p["out"]["w"] + p["out"]["b"])
-
-
-def _label_key(v: Any) -> Any:
-    """Canonical action label (as :func:`mpen.data.io.label_key`): integral numbers as int, else str."""
-    if isinstance(v, bool | np.bool_):
-        return bool(v)
-    if isinstance(v, int | np.integer):
-        return int(v)
-    if isinstance(v, float | np.floating) and np.isfinite(v) and float(v).is_integer():
-        return int(v)
-    return str(v)
 
 
 @dataclass(frozen=True)
@@ -117,7 +107,7 @@ class StateFilter:
     ):
         self.net = net
         self.obs_names = list(obs_names) if obs_names is not None else None
-        self.action_labels = None if action_labels is None else [_label_key(v) for v in action_labels]
+        self.action_labels = None if action_labels is None else [label_key(v) for v in action_labels]
         if self.action_labels is not None:
             self._index = {k: i for i, k in enumerate(self.action_labels)}
             self._by_str = {str(k): i for i, k in enumerate(self.action_labels)}
@@ -134,7 +124,7 @@ class StateFilter:
     def action_index(self, label: Any) -> int:
         """The one-hot position of a discrete action label; PolicyInputError for an unknown one."""
         assert self.action_labels is not None
-        key = _label_key(label)
+        key = label_key(label)
         idx = self._index.get(key, self._by_str.get(str(key)))
         if idx is None:
             known = ", ".join(repr(v) for v in self.action_labels)
@@ -200,7 +190,7 @@ class Policy:
     meta: dict = field(default_factory=dict)  # planning settings and statistics
 
     def __post_init__(self) -> None:
-        self.action_labels = [_label_key(v) for v in self.action_labels]
+        self.action_labels = [label_key(v) for v in self.action_labels]
         self._filter = StateFilter(self.net, self.action_labels, self.obs_names)
         self._last: Any = None
         self.state_index: int | None = None
@@ -258,8 +248,6 @@ def save_policy(path: str | Path, policy: Policy) -> None:
     """Write a policy directory atomically (a temporary sibling, then a rename)."""
     from safetensors.numpy import save_file
 
-    from mpen.models.checkpoint import write_dir_atomically
-
     net = policy.net
     tensors = {f"recall.{k}": np.ascontiguousarray(v, np.float64) for k, v in _flatten(net.params).items()}
     tensors.update(
@@ -302,7 +290,7 @@ def load_policy(path: str | Path) -> Policy:
     path = Path(path)
     if not path.is_dir():
         raise PolicyFileError(f"policy directory {path} not found")
-    doc = _read_json(path / CONFIG)
+    doc = read_json(path / CONFIG, "policy config", PolicyFileError)
     if doc.get("format") != FORMAT:
         raise PolicyFileError(f"{path / CONFIG} is not an {FORMAT} file (format {doc.get('format')!r})")
     if doc.get("format_version") != FORMAT_VERSION:
@@ -316,18 +304,6 @@ def load_policy(path: str | Path) -> Policy:
     except (KeyError, TypeError, ValueError, IndexError) as e:
         msg = " ".join(str(e).split())
         raise PolicyFileError(f"policy directory {path} is incomplete or invalid ({msg})") from None
-
-
-def _read_json(path: Path) -> dict:
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise PolicyFileError(f"policy config {path} not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise PolicyFileError(f"policy config {path} is not valid JSON ({e})") from None
-    if not isinstance(doc, dict):
-        raise PolicyFileError(f"policy config {path} does not hold a JSON object")
-    return doc
 
 
 def _read_tensors(path: Path) -> dict[str, np.ndarray]:
@@ -405,7 +381,7 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
     labels = doc["action_labels"]
     if not isinstance(labels, list) or len(labels) != a or not all(isinstance(v, int | str) for v in labels):
         raise ValueError(f"action_labels must be a list of {a} integers or strings")
-    if len({_label_key(v) for v in labels}) != a:
+    if len({label_key(v) for v in labels}) != a:
         raise ValueError("action_labels must be distinct")
     names = doc["obs_names"]
     if not isinstance(names, list) or len(names) != z or not all(isinstance(v, str) for v in names):

@@ -33,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from mpen.data.transitions import Transitions
+from mpen.files import label_key
 
 FORMATS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet", ".npz": "npz"}
 TRUE_STRINGS = {"1", "true", "t", "yes", "y"}
@@ -263,17 +264,6 @@ def _no_missing(s: pd.Series, name: str, path: str, fmt: str) -> None:
         raise DataError(f"{path}: column {name!r} has a missing value at {_row_ref(int(missing[0]), fmt)}")
 
 
-def label_key(v: Any) -> Any:
-    """A canonical, JSON-friendly action label: integral numbers as int, bools as bool, else str."""
-    if isinstance(v, bool | np.bool_):
-        return bool(v)
-    if isinstance(v, int | np.integer):
-        return int(v)
-    if isinstance(v, float | np.floating) and np.isfinite(v) and float(v).is_integer():
-        return int(v)
-    return str(v)
-
-
 def sort_labels(keys: Sequence) -> list:
     """Numbers in numeric order, then strings in lexical order (the action index order of a model)."""
     nums = sorted(k for k in keys if not isinstance(k, str))
@@ -498,6 +488,6 @@ def table_bytes(df: pd.DataFrame, fmt: str) -> bytes:
 
 def write_table(path: str | Path, df: pd.DataFrame) -> None:
     """Write a table by file extension through a temporary file and a rename (never half a file)."""
-    from mpen.experiments.results import write_atomically
+    from mpen.files import write_atomically
 
     write_atomically(Path(path), table_bytes(df, file_format(path)))

@@ -6,9 +6,6 @@ not a valid safetensors file (a planted pickle, a truncated file) is refused wit
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,16 +14,13 @@ from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
 
 from mpen.data.windows import Normalizer
+from mpen.files import ModelFileError, read_json, write_dir_atomically
 from mpen.models.mpen import MPENConfig
 
 FORMAT = "mpen-model"
 FORMAT_VERSION = 1
 WEIGHTS = "weights.safetensors"
 CONFIG = "config.json"
-
-
-class ModelFileError(ValueError):
-    """A model or policy directory that is missing, corrupt, or of another format."""
 
 
 @dataclass
@@ -68,33 +62,6 @@ def unflatten(flat: dict[str, np.ndarray]) -> dict:
     return out
 
 
-def write_dir_atomically(path: Path, write) -> None:
-    """Call ``write(tmp_dir)`` on a fresh sibling temporary directory, then move it to ``path``.
-
-    An existing ``path`` is replaced only after the new content is complete; on any error nothing is left.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
-        write(tmp)
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
-            os.replace(path, old / "x")
-            try:
-                os.replace(tmp, path)
-            except BaseException:
-                os.rename(old / "x", path)  # put the previous content back
-                shutil.rmtree(old, ignore_errors=True)
-                raise
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
 def save_model(path: str | Path, model: MPENModel) -> None:
     """Write a model directory atomically."""
     doc = {
@@ -112,18 +79,6 @@ def save_model(path: str | Path, model: MPENModel) -> None:
         (tmp / CONFIG).write_text(json.dumps(doc, indent=2))
 
     write_dir_atomically(Path(path), write)
-
-
-def read_json(path: Path, what: str) -> dict:
-    try:
-        doc = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise ModelFileError(f"{what}: {path} not found") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ModelFileError(f"{what}: {path} is not valid JSON ({e})") from None
-    if not isinstance(doc, dict):
-        raise ModelFileError(f"{what}: {path} does not hold a JSON object")
-    return doc
 
 
 def check_format(doc: dict, fmt: str, version: int, path: Path) -> None:
