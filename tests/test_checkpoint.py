@@ -130,7 +130,7 @@ def test_missing_directory(tmp_path):
 
 def test_missing_config(saved):
     (saved / CONFIG).unlink()
-    with pytest.raises(ModelFileError, match=r"model config: .* not found"):
+    with pytest.raises(ModelFileError, match=r"model config:? .* not found"):
         load_model(saved)
 
 

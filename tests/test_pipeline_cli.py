@@ -344,7 +344,7 @@ def test_bad_model_directories(work, tmp_path, monkeypatch, kind):
     shutil.copytree(work["model"], m)
     cfg = json.loads((m / "config.json").read_text())
     match = {
-        "bad-json": r"model config: .*config\.json is not valid JSON",
+        "bad-json": r"model config:? .*config\.json is not valid JSON",
         "version": r"has format version 99; this mpen reads version 1",
         "planted-pickle": r"weights file .* is corrupt or not safetensors",
         "policy-dir": r"is not an mpen-model file \(format 'mpen-policy'\)",
