@@ -14,37 +14,15 @@ import argparse
 import json
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from mpen.envs.cartpole import STATE_NAMES
-from mpen.experiments import agent as ag
 from mpen.experiments.analysis import linear_r2, reward_error_per_horizon
 from mpen.experiments.conditions import train_condition_mpens
 from mpen.experiments.config import ExperimentConfig, override
-from mpen.experiments.protocol import grid_arrays, stack_agents, trial_keys
+from mpen.experiments.protocol import random_rollouts
 from mpen.models.recall import encode_windows
 from mpen.models.training import split_by_episode
-from mpen.rl.discretize import Discretizer
-
-
-def true_states(seeds: list[int], n: int) -> np.ndarray:
-    """The true 4-D states behind the MPEN's random training data (same keys as random_transitions)."""
-    spec = ag.AgentSpec(view="partial", past=0, use_mpen=False)
-    grid = Discretizer.from_ranges(-np.ones(3), np.ones(3), 2)
-    agent = {
-        "mean": np.zeros(3),
-        "std": np.ones(3),
-        "mpen": {},
-        **grid_arrays(grid),
-        "policy": np.zeros(8, np.int32),
-    }
-    agents = stack_agents([agent] * len(seeds))
-    keys = jnp.stack([trial_keys(s)["mpen_data"] for s in seeds])
-    keys, start_keys = jax.vmap(jax.random.split, out_axes=1)(keys)
-    state, buf = ag.start_batch(spec, agents, start_keys)
-    return np.asarray(ag.explore(spec, agents, state, buf, keys, n, 1.0)[3]["state"])
 
 
 def main() -> None:
@@ -60,7 +38,7 @@ def main() -> None:
         cfg = override(cfg, k, v)
     seeds = [args.seed + i for i in range(args.trials)]
     data, _, windows, trained = train_condition_mpens(seeds, cfg.mpen, None, args.cache)
-    truth = true_states(seeds, cfg.mpen.transitions)
+    truth = random_rollouts(seeds, cfg.mpen.transitions)["state"]  # the same keys as the training data
     r2s, mse, zero = [], [], []
     for i, (d, w, r) in enumerate(zip(data, windows, trained, strict=True)):
         s = encode_windows(r.params, w.obs, w.prev_action, w.valid)

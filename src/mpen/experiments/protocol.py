@@ -9,7 +9,7 @@ starts, each capped at ``eval_cap`` steps, give one curve point.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
@@ -163,7 +163,7 @@ def run_online(
     bins = table.bins or (16 if spec.obs_dim == 3 and not spec.use_mpen else 8)
     keys = [trial_keys(s) for s in seeds]
     grids = list(fixed_grids) if fixed_grids is not None else [None] * t
-    dims = len(np.asarray(fit_dummy_x(spec, base_agents[0])))
+    dims = feature_dim(spec, base_agents[0])
     n_states = bins**dims
 
     def agents_with(policies: list[np.ndarray]) -> dict:
@@ -241,14 +241,15 @@ def run_online(
     return results
 
 
-def fit_dummy_x(spec: ag.AgentSpec, agent: dict) -> jax.Array:
-    """The feature vector of an empty start (used only for its size)."""
+def feature_dim(spec: ag.AgentSpec, agent: dict) -> int:
+    """Size of the agent's feature vector (the state the grid cuts)."""
     buf = ag.filter_reset(spec.past, spec.obs_dim, spec.n_actions)
-    return ag.features(spec, jax.tree.map(jnp.asarray, agent), buf)
+    return int(np.asarray(ag.features(spec, jax.tree.map(jnp.asarray, agent), buf)).shape[0])
 
 
-def random_transitions(seeds: list[int], n: int, view: str = "partial") -> list[Transitions]:
-    """``n`` transitions with uniformly random actions per seed (the MPEN's training data)."""
+def random_rollouts(seeds: list[int], n: int, view: str = "partial") -> dict:
+    """``n`` steps with uniformly random actions per seed: the explore records (leading axis = seed),
+    including the true states behind the observations."""
     spec = ag.AgentSpec(view=view, past=0, use_mpen=False)
     z = spec.obs_dim
     agent = {
@@ -256,28 +257,28 @@ def random_transitions(seeds: list[int], n: int, view: str = "partial") -> list[
         "std": np.ones(z),
         "mpen": {},
         **grid_arrays(Discretizer.from_ranges(-np.ones(z), np.ones(z), 2)),
-        "policy": np.zeros(2**z, np.int32),
+        "policy": np.zeros(2**z, np.int32),  # unused: epsilon = 1
     }
     agents = stack_agents([agent] * len(seeds))
     keys = jnp.stack([trial_keys(s)["mpen_data"] for s in seeds])
     keys, start_keys = jax.vmap(jax.random.split, out_axes=1)(keys)
     state, buf = ag.start_batch(spec, agents, start_keys)
-    _, _, _, rec = ag.explore(spec, agents, state, buf, keys, n, 1.0)
+    return jax.tree.map(np.asarray, ag.explore(spec, agents, state, buf, keys, n, 1.0)[3])
+
+
+def random_transitions(seeds: list[int], n: int, view: str = "partial") -> list[Transitions]:
+    """``n`` transitions with uniformly random actions per seed (the MPEN's training data)."""
+    rec = random_rollouts(seeds, n, view)
     out = []
     for i in range(len(seeds)):
-        term = np.asarray(rec["terminal"][i])
-        episode = np.r_[0, np.cumsum(term)[:-1]]
+        term = rec["terminal"][i]
         out.append(
             Transitions(
-                obs=np.asarray(rec["obs"][i], np.float64),
-                action=np.asarray(rec["action"][i], np.int64),
-                reward=np.asarray(rec["reward"][i], np.float64),
+                obs=rec["obs"][i].astype(np.float64),
+                action=rec["action"][i].astype(np.int64),
+                reward=rec["reward"][i].astype(np.float64),
                 terminal=term,
-                episode=episode,
+                episode=np.r_[0, np.cumsum(term)[:-1]],
             )
         )
     return out
-
-
-def config_dict(**parts) -> dict:
-    return {k: asdict(v) if hasattr(v, "__dataclass_fields__") else v for k, v in parts.items()}
