@@ -19,6 +19,17 @@ class ModelFileError(ValueError):
     """A model or policy directory that is missing, corrupt, or of another format."""
 
 
+def flatten_tree(tree: dict, prefix: str = "") -> dict[str, Any]:
+    """Nested dict -> {"a.b.c": leaf}, leaves unchanged (the naming of weights in safetensors files)."""
+    out: dict[str, Any] = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(flatten_tree(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
 def write_atomically(path: Path, data: bytes | str) -> None:
     """Write a file through a temporary sibling and a rename, so a reader never sees half of it."""
     path = Path(path)

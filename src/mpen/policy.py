@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from mpen.files import ModelFileError, label_key, read_json, write_dir_atomically
+from mpen.files import ModelFileError, flatten_tree, label_key, read_json, write_dir_atomically
 from mpen.rl.discretize import bin_index
 
 FORMAT = "mpen-policy"
@@ -237,19 +237,14 @@ class Policy:
 # policy directories
 
 
-def _flatten(tree: dict, prefix: str = "") -> dict[str, np.ndarray]:
-    out = {}
-    for k, v in tree.items():
-        out.update(_flatten(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-    return out
-
-
 def save_policy(path: str | Path, policy: Policy) -> None:
     """Write a policy directory atomically (a temporary sibling, then a rename)."""
     from safetensors.numpy import save_file
 
     net = policy.net
-    tensors = {f"recall.{k}": np.ascontiguousarray(v, np.float64) for k, v in _flatten(net.params).items()}
+    tensors = {
+        f"recall.{k}": np.ascontiguousarray(v, np.float64) for k, v in flatten_tree(net.params).items()
+    }
     tensors.update(
         {
             "grid.edges": np.ascontiguousarray(policy.edges, np.float64),
@@ -369,7 +364,7 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
     params = {"past": conn("recall.past", h + z + a + 1, h)}
     if bridge:
         params["bridge"] = conn("recall.bridge", h, s)
-    expected = {f"recall.{k}" for k in _flatten(params)}
+    expected = {f"recall.{k}" for k in flatten_tree(params)}
     extra = {k for k in t if k.startswith("recall.")} - expected
     if extra:
         raise ValueError(f"unexpected recall weights {sorted(extra)}")

@@ -14,7 +14,7 @@ from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
 
 from mpen.data.windows import Normalizer
-from mpen.files import ModelFileError, read_json, write_dir_atomically
+from mpen.files import ModelFileError, flatten_tree, read_json, write_dir_atomically
 from mpen.models.mpen import MPENConfig
 
 FORMAT = "mpen-model"
@@ -40,15 +40,11 @@ class MPENModel:
 
 
 def flatten(params: dict, prefix: str = "") -> dict[str, np.ndarray]:
-    """Nested dict of arrays -> {"a.b.c": array}."""
-    out = {}
-    for k, v in params.items():
-        name = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(flatten(v, name + "."))
-        else:
-            out[name] = np.ascontiguousarray(np.asarray(v, dtype=np.float32))
-    return out
+    """Nested dict of arrays -> {"a.b.c": float32 array}, as stored in weights.safetensors."""
+    return {
+        k: np.ascontiguousarray(np.asarray(v, dtype=np.float32))
+        for k, v in flatten_tree(params, prefix).items()
+    }
 
 
 def unflatten(flat: dict[str, np.ndarray]) -> dict:
@@ -130,15 +126,7 @@ def _check_shapes(params: dict, cfg: MPENConfig, path: Path) -> None:
     from mpen.models.mpen import init_params
 
     want = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), cfg))
-    want_shapes = {k: tuple(v.shape) for k, v in _walk(want)}
-    got_shapes = {k: tuple(np.shape(v)) for k, v in _walk(params)}
+    want_shapes = {k: tuple(v.shape) for k, v in flatten_tree(want).items()}
+    got_shapes = {k: tuple(np.shape(v)) for k, v in flatten_tree(params).items()}
     if want_shapes != got_shapes:
         raise ModelFileError(f"weights in {path} do not match the architecture in its config.json")
-
-
-def _walk(tree: dict, prefix: str = ""):
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            yield from _walk(v, f"{prefix}{k}.")
-        else:
-            yield f"{prefix}{k}", v
