@@ -212,7 +212,11 @@ def test_constructors_and_transform_reject_bad_input():
 
 
 def test_rl_layer_does_not_import_jax():
+    # the table stage is NumPy/SciPy only; fitted Q iteration (nfq.py) is the one JAX learner here, and its
+    # deployed form (mpen.policy.head_outputs) is NumPy again
     for path in Path(discretize_module.__file__).parent.glob("*.py"):
+        if path.name == "nfq.py":
+            continue
         for node in ast.walk(ast.parse(path.read_text())):
             names = []
             if isinstance(node, ast.Import):

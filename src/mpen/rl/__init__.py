@@ -1,4 +1,5 @@
-"""Table-based RL layer: state discretization, counted MDP models and exact policy iteration (no JAX).
+"""RL layer: state discretization, counted MDP models and exact policy iteration (NumPy/SciPy, no JAX), and
+neural fitted Q iteration on continuous states (``mpen.rl.nfq``, JAX; import it explicitly).
 
 Names load on first use, so ``mpen.rl.discretize`` (NumPy only) can be imported where SciPy is absent, as on
 a controller that runs a deployed policy.

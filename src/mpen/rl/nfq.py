@@ -1,0 +1,191 @@
+"""Neural fitted Q iteration (NFQ; Riedmiller, ECML 2005) on continuous states, batched over trials.
+
+A Q network maps a continuous state to one value per discrete action (the "all actions out" form of NFQ: one
+forward pass gives every Q(s, a); the original fed the action as an input, which is the same function class).
+Each fitted-Q iteration freezes the current network, builds targets on all transitions so far
+
+    y = r + gamma * max_a' Q_frozen(s', a')      (y = r after a failure: the failure is absorbing)
+
+and fits the network to them by supervised regression on the taken action's output. Everything is a pure
+function of a trial's arrays and is vmapped over trials, so all trials of a condition fit as one program.
+
+The network is an MLP with tanh hidden layers and a linear output; its input is standardized by the mean and
+standard deviation of the states it was fitted on (kept in the parameters, so a policy needs nothing else).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+OPTIMIZERS = ("adam", "rprop")
+
+
+@dataclass(frozen=True)
+class NFQConfig:
+    """Fitted Q iteration: network, iterations and optimizer."""
+
+    gamma: float = 0.9  # discount (the paper's table discount; higher values are an option)
+    hidden: tuple[int, ...] = (32, 32)  # tanh hidden layers of the Q network
+    iterations: int = 20  # fitted-Q iterations per re-fit (each builds new targets)
+    steps: int = 100  # optimizer steps per iteration
+    batch_size: int = 512  # transitions per step ("adam"); "rprop" uses all transitions (full batch)
+    optimizer: str = "adam"  # "adam" (minibatch) or "rprop" (full batch, the original NFQ)
+    learning_rate: float = 1e-3  # Adam step size (Rprop adapts its own)
+    warm_start: bool = True  # continue from the previous network (else every iteration starts afresh)
+    average: float = 0.0  # > 0: targets and actions use a running average of the weights (Polyak, this rate)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"nfq.optimizer must be one of {', '.join(OPTIMIZERS)}, got {self.optimizer!r}")
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"nfq.gamma must be in [0, 1), got {self.gamma}")
+        for name in ("iterations", "steps", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"nfq.{name} must be at least 1, got {getattr(self, name)}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"nfq.hidden must be positive layer widths, got {self.hidden}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def init_q(key: jax.Array, in_dim: int, n_actions: int, hidden: tuple[int, ...]) -> dict:
+    """A fresh Q network (input scaling: identity)."""
+    sizes = (in_dim, *hidden, n_actions)
+    layers = {}
+    keys = jax.random.split(key, len(sizes) - 1)
+    for i, (k, n_in, n_out) in enumerate(zip(keys, sizes[:-1], sizes[1:], strict=True)):
+        scale = 1.0 / jnp.sqrt(n_in) if i < len(sizes) - 2 else 0.01 / jnp.sqrt(n_in)
+        layers[f"l{i}"] = {"w": jax.random.normal(k, (n_in, n_out)) * scale, "b": jnp.zeros(n_out)}
+    return {"mean": jnp.zeros(in_dim), "std": jnp.ones(in_dim), "layers": layers}
+
+
+def q_values(q: dict, x: jax.Array) -> jax.Array:
+    """Q(x, a) for every action: (..., n_actions)."""
+    h = (x - q["mean"]) / q["std"]
+    layers = q["layers"]
+    n = len(layers)
+    for i in range(n):
+        h = h @ layers[f"l{i}"]["w"] + layers[f"l{i}"]["b"]
+        if i < n - 1:
+            h = jnp.tanh(h)
+    return h
+
+
+def greedy_action(q: dict, x: jax.Array) -> jax.Array:
+    return jnp.argmax(q_values(q, x), axis=-1)
+
+
+def _optimizer(cfg: NFQConfig) -> optax.GradientTransformation:
+    if cfg.optimizer == "rprop":
+        return optax.rprop(learning_rate=1e-3)
+    return optax.adam(cfg.learning_rate)
+
+
+def _fit_one(cfg: NFQConfig, q: dict, data: dict, n: jax.Array, key: jax.Array) -> dict:
+    """``cfg.iterations`` fitted-Q iterations for one trial; rows >= n of the (padded) data are ignored."""
+    cap = data["x"].shape[0]
+    valid = (jnp.arange(cap) < n).astype(jnp.float32)
+    x_all = data["x"]
+    mean = jnp.sum(x_all * valid[:, None], 0) / n
+    var = jnp.sum(((x_all - mean) ** 2) * valid[:, None], 0) / n
+    q = {**q, "mean": mean, "std": jnp.sqrt(var) + 1e-6}
+    opt = _optimizer(cfg)
+    not_term = 1.0 - data["terminal"].astype(jnp.float32)
+
+    def loss(layers, frozen_mean, rows, targets, weights):
+        qq = {"mean": frozen_mean, "std": q["std"], "layers": layers}
+        pred = q_values(qq, data["x"][rows])
+        taken = jnp.take_along_axis(pred, data["action"][rows][:, None], axis=-1)[:, 0]
+        return jnp.sum(weights * (taken - targets) ** 2) / jnp.maximum(jnp.sum(weights), 1.0)
+
+    def iteration(carry, _):
+        layers, key = carry
+        frozen = {**q, "layers": layers}
+        q_next = jnp.max(q_values(frozen, data["x_next"]), axis=-1)
+        targets = data["reward"] + cfg.gamma * not_term * q_next
+        key, k_init = jax.random.split(key)
+        start = (
+            layers if cfg.warm_start else init_q(k_init, x_all.shape[1], _n_out(layers), cfg.hidden)["layers"]
+        )
+        state = opt.init(start)
+        rate = cfg.average
+
+        def step(c, _):
+            lay, avg, st, key = c
+            key, k = jax.random.split(key)
+            if cfg.optimizer == "rprop":
+                rows = jnp.arange(cap)
+                w = valid
+            else:
+                rows = jax.random.randint(k, (cfg.batch_size,), 0, n)
+                w = jnp.ones(cfg.batch_size)
+            g = jax.grad(loss)(lay, q["mean"], rows, targets[rows], w)
+            upd, st = opt.update(g, st, lay)
+            lay = optax.apply_updates(lay, upd)
+            if rate > 0:
+                avg = jax.tree.map(lambda a, b: (1 - rate) * a + rate * b, avg, lay)
+            return (lay, avg, st, key), None
+
+        init = (start, layers if cfg.warm_start else start, state, key)
+        (fitted, avg, _, key), _ = jax.lax.scan(step, init, None, length=cfg.steps)
+        return ((avg if rate > 0 else fitted), key), None
+
+    (layers, _), _ = jax.lax.scan(iteration, (q["layers"], key), None, length=cfg.iterations)
+    return {**q, "layers": layers}
+
+
+def _n_out(layers: dict) -> int:
+    return layers[f"l{len(layers) - 1}"]["b"].shape[-1]
+
+
+@partial(jax.jit, static_argnums=(0,))
+def _fit_batch(cfg: NFQConfig, q: dict, data: dict, n: jax.Array, keys: jax.Array) -> dict:
+    return jax.vmap(partial(_fit_one, cfg))(q, data, n, keys)
+
+
+def pad_rows(a: np.ndarray, cap: int) -> np.ndarray:
+    """``a`` padded with zero rows to ``cap`` rows (fixed shapes: one compiled program for every re-fit)."""
+    out = np.zeros((cap, *a.shape[1:]), a.dtype)
+    out[: len(a)] = a
+    return out
+
+
+def fit_q(
+    cfg: NFQConfig,
+    q: dict,
+    data: list[dict],
+    keys: jax.Array,
+    capacity: int | None = None,
+) -> dict:
+    """Fitted Q iteration for every trial at once.
+
+    q: stacked Q networks (leading axis = trial), the starting point (warm start) of each trial's fit.
+    data: per trial transitions with "x", "action", "reward", "terminal", "x_next" (x_next is ignored where
+    terminal). capacity: rows to pad to (default: the longest trial), so repeated fits reuse one program.
+    """
+    sizes = [len(d["x"]) for d in data]
+    if min(sizes) < 1:
+        raise ValueError("fitted Q iteration needs at least one transition per trial")
+    cap = max(capacity or 0, max(sizes))
+    stacked = {
+        "x": np.stack([pad_rows(np.asarray(d["x"], np.float32), cap) for d in data]),
+        "x_next": np.stack([pad_rows(np.asarray(d["x_next"], np.float32), cap) for d in data]),
+        "action": np.stack([pad_rows(np.asarray(d["action"], np.int32), cap) for d in data]),
+        "reward": np.stack([pad_rows(np.asarray(d["reward"], np.float32), cap) for d in data]),
+        "terminal": np.stack([pad_rows(np.asarray(d["terminal"], bool), cap) for d in data]),
+    }
+    # The rows beyond a trial's size are zeros; x_next of a padded row is 0 and its target is never used.
+    return _fit_batch(cfg, q, stacked, jnp.asarray(sizes, jnp.int32), keys)
+
+
+def init_batch(keys: jax.Array, in_dim: int, n_actions: int, cfg: NFQConfig) -> dict:
+    """Fresh Q networks, one per key (leading axis = trial)."""
+    return jax.vmap(lambda k: init_q(k, in_dim, n_actions, cfg.hidden))(keys)
