@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from mpen.data.io import write_table
+from mpen.envs import distractors as dist
 from mpen.envs.cartpole import DEFAULT_PARAMS, N_ACTIONS, PARTIAL_INDICES, STATE_NAMES, step_numpy
 
 CONTROLLER_GAINS = np.array([1.0, 1.5, 18.0, 3.0])
@@ -26,6 +27,20 @@ LEFT, NONE, RIGHT = 0, 1, 2
 
 #: extra(states (N, 4), rng) -> {column name: values (N,)}: observables added to the file (e.g. distractors).
 ExtraColumns = Callable[[np.ndarray, np.random.Generator], Mapping[str, np.ndarray]]
+
+
+def distractor_columns(d: int, seed: int = 0) -> ExtraColumns:
+    """``extra`` for :func:`simulate_cartpole`: ``d`` distractor observables (:mod:`mpen.envs.distractors`,
+    columns ``d_cp0_x, ..., d_osc0, d_ar0, d_ou0, ...``) from one continuous run over all rows in file order
+    (they keep running across episodes), drawn from their own generator (``seed``): the cart-pole columns of
+    the file are the same with and without them."""
+    params = dist.make_params(d)
+
+    def extra(states: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        values = dist.simulate_numpy(len(states), params, seed=seed)
+        return dict(zip(dist.column_names(params), values.T, strict=True))
+
+    return extra
 
 
 def controller_action(state: np.ndarray) -> int:
@@ -128,12 +143,16 @@ def balanced_steps(
     seed: int = 0,
     view: str = "partial",
     obs_columns: list[int] | None = None,
+    distractors: int = 0,
 ) -> np.ndarray:
     """Run ``policy`` (``reset()``, ``act(observation) -> action``) from fresh starts; balanced steps per run.
 
     A run counts its transitions that did not fail, up to ``cap``. The policy sees the ``view`` of the state
-    (or the state entries ``obs_columns``).
+    (or the state entries ``obs_columns``), followed by ``distractors`` distractor observables (restarted
+    with every run, from their own generator).
     """
+    d_params = dist.make_params(distractors)
+    d_rng = np.random.default_rng([seed, 0x5D157])
     idx = (
         obs_columns
         if obs_columns is not None
@@ -145,9 +164,13 @@ def balanced_steps(
         state = _reset(rng)
         policy.reset()
         steps = 0
+        d_state = dist.reset_numpy(d_rng, d_params) if distractors else None
         while steps < cap:
-            action = int(policy.act(state[idx]))
+            obs = state[idx] if d_state is None else np.r_[state[idx], dist.observe(d_state)]
+            action = int(policy.act(obs))
             state, _, term = step_numpy(state, action)
+            if d_state is not None:
+                d_state = dist.step_numpy(d_state, d_rng, d_params)
             if term:
                 break
             steps += 1

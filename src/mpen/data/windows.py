@@ -67,7 +67,8 @@ class Windows:
     prev_action: np.ndarray  # (M, P+1, action_dim) float32
     valid: np.ndarray  # (M, P+1) float32
     future_action: np.ndarray  # (M, F+1, action_dim) float32
-    reward: np.ndarray  # (M, F+1) float32, as given (normalize before if wanted)
+    reward: np.ndarray  # (M, F+1) float32, as given (normalize before if wanted); (M, F+1, Z) observations
+    # z_{t+j} (normalized) for target="observation"
     mask: np.ndarray  # (M, F+1) float32
     episode: np.ndarray  # (M,) episode id of the present row
 
@@ -88,11 +89,15 @@ def make_windows(
     normalizer: Normalizer,
     n_actions: int | None,
     reward_scale: tuple[float, float] = (0.0, 1.0),
+    target: str = "reward",
 ) -> Windows:
     """Build one window per row of ``data`` without ever mixing two episodes.
 
-    ``reward_scale = (offset, scale)`` maps the targets to (r - offset) / scale.
+    ``reward_scale = (offset, scale)`` maps the targets to (r - offset) / scale. ``target="observation"``
+    puts the normalized observations z_{t+j} (j = 0..F, same mask) into ``reward`` instead of the rewards.
     """
+    if target not in ("reward", "observation"):
+        raise ValueError(f"unknown target {target!r}: use 'reward' or 'observation'")
     n = data.n
     pos = data.position
     start = np.arange(n) - pos
@@ -116,7 +121,10 @@ def make_windows(
     failed_before = np.cumsum(term, axis=1) - term > 0
     mask = inside & ~failed_before
     offset, scale = reward_scale
-    reward = np.where(mask, (data.reward[f_clip] - offset) / scale, 0.0).astype(np.float32)
+    if target == "observation":
+        reward = np.where(mask[..., None], obs[f_clip], 0.0).astype(np.float32)
+    else:
+        reward = np.where(mask, (data.reward[f_clip] - offset) / scale, 0.0).astype(np.float32)
     f_act = np.where(mask[..., None], act[f_clip], 0.0).astype(np.float32)
     return Windows(
         obs=w_obs,

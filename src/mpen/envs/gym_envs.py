@@ -8,6 +8,7 @@ import gymnasium
 import numpy as np
 from gymnasium import logger, spaces
 
+from mpen.envs import distractors as dist
 from mpen.envs.cartpole import DEFAULT_PARAMS, N_ACTIONS, PARTIAL_INDICES, STATE_DIM, VIEWS, step_numpy
 
 
@@ -16,11 +17,17 @@ class CartPoleEnv(gymnasium.Env[np.ndarray, np.int64]):
 
     ``observation="full"`` gives (x, x_dot, theta, theta_dot); ``"partial"`` drops theta_dot.
     ``info["state"]`` always holds a float64 copy of the true 4-D state. No time limit of its own.
+
+    ``distractors=D`` appends D irrelevant observables (:mod:`mpen.envs.distractors`, NumPy twin) that
+    neither see the actions nor change the reward. They draw from their own generator (seeded from the
+    ``reset`` seed) and keep running across episodes; a ``reset`` with a seed restarts them.
     """
 
     metadata = {"render_modes": [], "render_fps": 50}  # noqa: RUF012  (gymnasium convention)
 
-    def __init__(self, observation: str = "full", render_mode: str | None = None) -> None:
+    def __init__(
+        self, observation: str = "full", render_mode: str | None = None, distractors: int = 0
+    ) -> None:
         if observation not in VIEWS:
             raise ValueError(f"unknown observation {observation!r}, expected one of {VIEWS}")
         if render_mode is not None:
@@ -32,6 +39,11 @@ class CartPoleEnv(gymnasium.Env[np.ndarray, np.int64]):
         p = self.params
         high = np.array([p.x_threshold * 2, np.inf, p.theta_threshold * 2, np.inf], dtype=np.float32)
         high = high[self._indices]
+        self.distractor_params = dist.make_params(distractors)  # validates distractors
+        self.distractors = int(distractors)
+        high = np.r_[high, np.full(self.distractors, np.inf, np.float32)]
+        self._d_rng: np.random.Generator | None = None
+        self._d_state: dict | None = None
         self.action_space = spaces.Discrete(N_ACTIONS)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self.state: np.ndarray | None = None
@@ -39,7 +51,11 @@ class CartPoleEnv(gymnasium.Env[np.ndarray, np.int64]):
 
     def _obs(self) -> np.ndarray:
         assert self.state is not None
-        return self.state[self._indices].astype(np.float32)
+        obs = self.state[self._indices]
+        if self.distractors:
+            assert self._d_state is not None
+            obs = np.r_[obs, dist.observe(self._d_state)]
+        return obs.astype(np.float32)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -48,6 +64,10 @@ class CartPoleEnv(gymnasium.Env[np.ndarray, np.int64]):
         super().reset(seed=seed)
         b = self.params.reset_bound
         self.state = self.np_random.uniform(low=-b, high=b, size=(STATE_DIM,))
+        if self.distractors and (seed is not None or self._d_rng is None):
+            d_seed = seed if seed is not None else int(self.np_random.integers(2**63))
+            self._d_rng = np.random.default_rng([d_seed, 0x5D157])
+            self._d_state = dist.reset_numpy(self._d_rng, self.distractor_params)
         self._steps_beyond_terminated = None
         return self._obs(), {"state": self.state.copy()}
 
@@ -58,6 +78,9 @@ class CartPoleEnv(gymnasium.Env[np.ndarray, np.int64]):
         if self.state is None:
             raise RuntimeError("Call reset() before step().")
         self.state, reward, terminated = step_numpy(self.state, int(action), self.params)
+        if self.distractors:
+            assert self._d_rng is not None and self._d_state is not None
+            self._d_state = dist.step_numpy(self._d_state, self._d_rng, self.distractor_params)
         if self._steps_beyond_terminated is not None:  # a previous step already returned terminated
             if self._steps_beyond_terminated == 0:
                 logger.warn(

@@ -43,3 +43,35 @@ def reward_error_per_horizon(params: dict, windows: Windows, rows: np.ndarray | 
         "mse_mean": ((w.reward - mean_r) ** 2 * m).sum(0) / n,
         "count": m.sum(0),
     }
+
+
+def quadratic_features(x: np.ndarray) -> np.ndarray:
+    """[x, all products x_i x_j (i <= j), 1] per row."""
+    iu = np.triu_indices(x.shape[1])
+    return np.c_[x, (x[:, :, None] * x[:, None, :])[:, iu[0], iu[1]], np.ones(len(x))]
+
+
+def reward_readout_r2(
+    states: np.ndarray,
+    action: np.ndarray,
+    windows: Windows,
+    val: np.ndarray,
+    n_actions: int,
+    alpha: float = 1e-3,
+) -> np.ndarray:
+    """How much of the future rewards a state holds, for any state estimator (also one not trained on them):
+    per horizon h = 0..F the held-out R^2 (against the held-out mean) of a ridge regression of r_{t+h} on the
+    quadratic features of the standardized state times the one-hot action a_t (later actions are the
+    behaviour's), fitted on the rows with ``val`` false. Rows whose target is masked are left out."""
+    train = ~np.asarray(val, bool)
+    mu, sd = states[train].mean(0), states[train].std(0) + 1e-8
+    phi = quadratic_features((states - mu) / sd)
+    feats = (phi[:, :, None] * np.eye(n_actions)[action][:, None, :]).reshape(len(phi), -1)
+    out = []
+    for h in range(windows.reward.shape[1]):
+        tr, te = train & (windows.mask[:, h] > 0), ~train & (windows.mask[:, h] > 0)
+        a = feats[tr]
+        coef = np.linalg.solve(a.T @ a + alpha * len(a) * np.eye(a.shape[1]), a.T @ windows.reward[tr, h])
+        y = windows.reward[te, h]
+        out.append(1 - np.mean((feats[te] @ coef - y) ** 2) / max(float(np.var(y)), 1e-12))
+    return np.array(out)

@@ -42,6 +42,10 @@ class MPENConfig:
     connector: Literal["linear", "mlp"] = "linear"  # transition connectors: matrix + tanh, or small MLP
     mlp_hidden: int = 16  # hidden width of "mlp" connectors
     reward_hidden: int = 16  # hidden width of the reward output g(s, a)
+    # "reward": the MPEN (eq. 5-6); "observation": the observation-predicting baseline of eq. 3 (the
+    # dynamically consistent RNN of the paper's refs [2, 4]): same past/future structure, but the output
+    # g(u_k, a_k) predicts the normalized observation z_{t+k} (all obs_dim of them) at k = 0..F
+    target: Literal["reward", "observation"] = "reward"
 
     def __post_init__(self) -> None:
         for name in (
@@ -62,6 +66,8 @@ class MPENConfig:
                 raise ValueError(f"MPEN setting {name} must be at least 1")
         if self.connector not in ("linear", "mlp"):
             raise ValueError(f"unknown connector {self.connector!r}: use 'linear' or 'mlp'")
+        if self.target not in ("reward", "observation"):
+            raise ValueError(f"unknown target {self.target!r}: use 'reward' or 'observation'")
 
     @property
     def width(self) -> int:
@@ -69,7 +75,12 @@ class MPENConfig:
         return self.hidden_dim or self.state_dim
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """Every field; ``target`` only when it is not the default (model files and cache keys of reward
+        networks stay as they were before the field existed)."""
+        d = asdict(self)
+        if d["target"] == "reward":
+            del d["target"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> MPENConfig:
@@ -103,13 +114,14 @@ def init_params(key: jax.Array, cfg: MPENConfig) -> Params:
     """Fresh weights: normal / sqrt(fan_in), zero biases."""
     ks = jax.random.split(key, 7)
     h, s, z, a = cfg.width, cfg.state_dim, cfg.obs_dim, cfg.action_dim
+    head = "reward" if cfg.target == "reward" else "observation"
     params: Params = {
         "past": _connector_init(ks[0], h + z + a + 1, h, cfg),
         "present": _connector_init(ks[1], h + a, h, cfg),
         "future": _connector_init(ks[2], h + a, h, cfg),
-        "reward": {
+        head: {
             "hid": _dense(ks[3], h + a, cfg.reward_hidden),
-            "out": _dense(ks[4], cfg.reward_hidden, 1),
+            "out": _dense(ks[4], cfg.reward_hidden, 1 if head == "reward" else z),
         },
     }
     if h != s:
@@ -132,10 +144,12 @@ def encode(params: Params, obs: jax.Array, prev_action: jax.Array, valid: jax.Ar
 
 
 def reward_head(params: Params, s: jax.Array, a: jax.Array) -> jax.Array:
-    """g(s_t, a_t): the predicted reward of one transition."""
-    p = params["reward"]
+    """g(s_t, a_t): the predicted reward of one transition (the predicted observation z_t, shape (Z,), for
+    a network with ``target="observation"``, whose head is stored as ``params["observation"]``)."""
+    p = params["reward"] if "reward" in params else params["observation"]
     x = jnp.tanh(jnp.concatenate([s, a], axis=-1) @ p["hid"]["w"] + p["hid"]["b"])
-    return (x @ p["out"]["w"] + p["out"]["b"])[..., 0]
+    out = x @ p["out"]["w"] + p["out"]["b"]
+    return out[..., 0] if "reward" in params else out
 
 
 def transition(params: Params, s: jax.Array, a: jax.Array, present: bool) -> jax.Array:
@@ -167,9 +181,15 @@ def predict(params: Params, obs, prev_action, valid, future_action) -> jax.Array
 
 
 def masked_sq_error(params: Params, batch: dict, weight: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Sum of weighted, masked squared reward errors (eq. 6) over a batch, and the sum of the weights."""
+    """Sum of weighted, masked squared reward errors (eq. 6) over a batch, and the sum of the weights.
+
+    For an observation-predicting network ``batch["reward"]`` holds the targets z (B, F+1, Z) and the error
+    of a step is the mean over the Z observables (eq. 3)."""
     pred = jax.vmap(predict, in_axes=(None, 0, 0, 0, 0))(
         params, batch["obs"], batch["prev_action"], batch["valid"], batch["future_action"]
     )
     w = batch["mask"] * weight[:, None]
-    return jnp.sum(w * (pred - batch["reward"]) ** 2), jnp.sum(w)
+    err = (pred - batch["reward"]) ** 2
+    if err.ndim == 3:
+        err = err.mean(-1)
+    return jnp.sum(w * err), jnp.sum(w)
