@@ -28,6 +28,8 @@ ARGS = [
     f"protocol.eval_cap={CAP}",
     "--set",
     f" protocol.random_steps = {RANDOM_STEPS} ",
+    "--workers",
+    "1",  # in this process (worker processes: tests/test_runner.py)
 ]
 POINT_KEYS = {"transitions", "balanced_mean", "balanced_min", "balanced_median", "solved_runs"}
 
@@ -62,7 +64,9 @@ def test_writes_all_files(runs):
         "curves.csv",
         "figure.png",
         "results.json",
+        "run.json",  # the run's identity and its finished trials (mpen.experiments.runner)
         "summary.json",
+        "trials",
     ]
 
 
@@ -160,11 +164,13 @@ def test_same_seed_identical_results(runs):
 def no_run(monkeypatch):
     """Make sure rejected input never reaches the experiment (and that nothing can hang)."""
     import mpen.experiments.reproduce as rep
+    import mpen.experiments.runner as runner
 
     def refuse(*args, **kwargs):
         raise AssertionError("the experiment must not start for invalid input")
 
     monkeypatch.setattr(rep, "run", refuse)
+    monkeypatch.setattr(runner, "run_many", refuse)
 
 
 @pytest.mark.parametrize(

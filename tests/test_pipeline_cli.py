@@ -19,6 +19,7 @@ import mpen
 from mpen.cli import app
 from mpen.data.io import Columns, read_dataset, read_table
 from mpen.data.simulate import simulate_cartpole, write_dataset
+from mpen.files import flatten_tree
 from mpen.models.checkpoint import MPENModel, load_model
 from mpen.models.recall import encode_transitions
 from mpen.models.training import TrainConfig
@@ -213,6 +214,33 @@ def test_plan_writes_a_loadable_policy(work, tmp_path):
         "plan", "--data", work["csv"], "--model", work["model"], "--out", tmp_path / "p", "--gamma", "0.5"
     )
     assert res.exit_code == 0 and mpen.load_policy(tmp_path / "p").meta["table"]["gamma"] == 0.5
+
+
+@pytest.mark.parametrize("method", ["nfq", "rcnn"])
+def test_plan_with_a_network_controller(work, tmp_path, method):
+    args = ["plan", "--data", work["csv"], "--model", work["model"], "--method", method, "--steps", "5"]
+    args += ["--iterations", "2"] if method == "nfq" else ["--horizon", "4"]
+    res = invoke(*args, "--out", tmp_path / "p")
+    assert res.exit_code == 0, res.stderr
+    assert f"{method} policy in" in res.stderr
+    policy = mpen.load_policy(tmp_path / "p")
+    assert policy.controller == "network" and policy.meta["method"] == method
+    policy.reset()
+    assert all(policy.act(z) in (0, 1, 2) for z in work["df"][OBS].to_numpy()[:20])
+    again = invoke(*args, "--out", tmp_path / "q")
+    assert again.exit_code == 0
+    for k, v in flatten_tree(policy.head).items():
+        np.testing.assert_array_equal(flatten_tree(mpen.load_policy(tmp_path / "q").head)[k], v)
+    # table settings do not apply, and nothing is written
+    res = invoke(*args, "--bins", "4", "--out", tmp_path / "r")
+    assert_refused(res, "apply to the grid methods only", tmp_path / "r")
+
+
+def test_plan_refuses_network_options_for_a_grid(work, tmp_path):
+    res = invoke(
+        "plan", "--data", work["csv"], "--model", work["model"], "--iterations", "3", "--out", tmp_path / "p"
+    )
+    assert_refused(res, "apply to --method nfq or rcnn only", tmp_path / "p")
 
 
 def test_plan_refuses_an_unknown_action_label(work, tmp_path):

@@ -278,8 +278,8 @@ def _corrupt(kind: str, path: Path) -> None:
         cfg.write_text("[1, 2]")
     elif kind == "other-format":
         cfg.write_text(json.dumps({**doc, "format": "mpen-model"}))
-    elif kind == "version-2":
-        cfg.write_text(json.dumps({**doc, "format_version": 2}))
+    elif kind == "version-3":
+        cfg.write_text(json.dumps({**doc, "format_version": 3}))
     elif kind == "planted-pickle":
         (path / WEIGHTS).write_bytes(pickle.dumps(Planted()))
     elif kind == "truncated":
@@ -314,7 +314,7 @@ CORRUPTIONS = {
     "bad-json": "is not valid JSON",
     "json-list": "does not hold a JSON object",
     "other-format": "is not an mpen-policy file",
-    "version-2": "has format version 2; this mpen reads version 1",
+    "version-3": "has format version 3; this mpen reads versions 1, 2",
     "planted-pickle": "are corrupt or not safetensors",
     "truncated": "are corrupt or not safetensors",
     "no-weights": "policy weights .* not found",
@@ -497,3 +497,66 @@ def test_wrapper_passes_the_gymnasium_env_checker():
         warnings.simplefilter("always")
         check_env(env, skip_render_check=True)
     assert [str(w.message) for w in caught if "different from the unwrapped" not in str(w.message)] == []
+
+
+# --------------------------------------------------------------------------------------------------------
+# network controllers (plan --method nfq / rcnn)
+
+
+@pytest.fixture(scope="module", params=["nfq", "rcnn"])
+def network_planned(request, csv_data):
+    from mpen.models.rcnn import ControlConfig
+    from mpen.pipeline import plan_nfq, plan_rcnn
+    from mpen.rl.nfq import NFQConfig
+
+    name = "mlp-bridge" if request.param == "rcnn" else "merged-linear"
+    model = make_model(name)
+    if request.param == "nfq":
+        return model, plan_nfq(model, csv_data, NFQConfig(iterations=2, steps=5, hidden=(6, 5)))
+    return model, plan_rcnn(model, csv_data, ControlConfig(hidden=7, steps=5, batch_size=16))
+
+
+def test_network_policy_acts_like_its_jax_controller(network_planned, csv_data):
+    from mpen.models.rcnn import greedy_action as rcnn_greedy
+    from mpen.rl.nfq import greedy_action as q_greedy
+
+    model, policy = network_planned
+    assert policy.controller == "network" and policy.n_states is None
+    states, chosen = run_policy(policy, csv_data.transitions, LABELS)
+    np.testing.assert_allclose(states, encode_transitions(model, csv_data.transitions), atol=1e-5)
+    head = policy.head
+    if policy.meta["method"] == "nfq":
+        want = q_greedy(jax.tree.map(np.float32, head), states.astype(np.float32))
+    else:
+        pi = {"hid": head["layers"]["l0"], "out": head["layers"]["l1"]}
+        want = rcnn_greedy(model.params, jax.tree.map(np.float32, pi), states.astype(np.float32))
+    assert chosen == [LABELS[i] for i in np.asarray(want)]
+    assert len(set(chosen)) >= 1
+
+
+def test_network_policy_round_trip_and_refusals(tmp_path, network_planned, csv_data):
+    from safetensors.numpy import load_file, save_file
+
+    _, policy = network_planned
+    save_policy(tmp_path / "p", policy)
+    back = load_policy(tmp_path / "p")
+    assert back.controller == "network" and back.meta["method"] == policy.meta["method"]
+    obs = csv_data.transitions.obs
+    policy.reset()
+    back.reset()
+    assert [policy.act(z) for z in obs[:30]] == [back.act(z) for z in obs[:30]]
+    tensors = load_file(str(tmp_path / "p" / WEIGHTS))
+    last = max(k for k in tensors if k.startswith("head.layers.") and k.endswith(".b"))
+    for name, change in [
+        ("wrong output width", lambda t: t.__setitem__(last, np.zeros(5))),
+        ("missing layer", lambda t: t.pop("head.layers.l0.w")),
+        ("NaN weight", lambda t: t["head.layers.l0.w"].__setitem__((0, 0), np.nan)),
+        ("extra tensor", lambda t: t.__setitem__("head.evil", np.zeros(1))),
+    ]:
+        bad = {k: v.copy() for k, v in tensors.items()}
+        change(bad)
+        (tmp_path / name).mkdir()
+        save_file(bad, str(tmp_path / name / WEIGHTS))
+        (tmp_path / name / CONFIG).write_text((tmp_path / "p" / CONFIG).read_text())
+        with pytest.raises(PolicyFileError):
+            load_policy(tmp_path / name)

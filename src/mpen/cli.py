@@ -33,12 +33,36 @@ def reproduce(
     quick: Annotated[bool, typer.Option("--quick", help="reduced but honest run in a few minutes")] = False,
     budget: Annotated[int | None, typer.Option(help="online transitions per trial")] = None,
     eval_runs: Annotated[int | None, typer.Option(help="greedy evaluation runs per curve point")] = None,
+    distractors: Annotated[
+        int | None, typer.Option(help="irrelevant observables after the partial view (protocol.distractors)")
+    ] = None,
     cache: Annotated[
         Path | None, typer.Option(help="keep trained MPENs here and reuse them (same settings and seed)")
     ] = None,
     workers: Annotated[
-        int, typer.Option(help="parallel training batches (default: one per CPU core; results do not change)")
+        int,
+        typer.Option(
+            help="tasks in parallel: local processes, or CPUs of a local Ray (default: one per CPU core; "
+            "1 = in this process; results do not change)"
+        ),
     ] = 0,
+    executor: Annotated[str, typer.Option(help="local (processes) or ray (needs mpen[ray])")] = "local",
+    ray_address: Annotated[
+        str | None, typer.Option(help="with --executor ray: an existing cluster (default: start a local one)")
+    ] = None,
+    chunk: Annotated[
+        int, typer.Option(help="trials per task, stepped as one vmapped batch (part of the run's identity)")
+    ] = 5,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="discard a previous run in --out with other settings")
+    ] = False,
+    grid: Annotated[
+        list[str] | None,
+        typer.Option(help="sweep: KEY=V1,V2 (repeatable; the grid's product, one run per point under --out)"),
+    ] = None,
+    sweep: Annotated[
+        Path | None, typer.Option(help="sweep file (.toml or .json): [grid] KEY = [values], optional [set]")
+    ] = None,
     set_: Annotated[
         list[str] | None,
         typer.Option("--set", help="override any setting, e.g. --set table.gamma=0.99 (repeatable)"),
@@ -58,6 +82,8 @@ def reproduce(
             cfg = override(cfg, "trials", str(trials))
         if budget is not None:
             cfg = override(cfg, "protocol.budget", str(budget))
+        if distractors is not None:
+            cfg = override(cfg, "protocol.distractors", str(distractors))
         if eval_runs is not None:
             cfg = override(cfg, "protocol.eval_runs", str(eval_runs))
         for item in set_ or []:
@@ -65,21 +91,60 @@ def reproduce(
             if not eq:
                 raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
             cfg = override(cfg, key.strip(), value.strip())
-        from mpen.experiments.conditions import CONDITIONS
+        from mpen.experiments import runner
 
-        bad = [c for c in cfg.conditions if c not in CONDITIONS]
-        if not cfg.conditions:
-            raise ValueError(f"--conditions is empty; choose from {', '.join(CONDITIONS)}")
-        if bad:
-            raise ValueError(f"unknown condition(s) {', '.join(bad)}; choose from {', '.join(CONDITIONS)}")
-        if cfg.trials < 1:
-            raise ValueError("--trials must be at least 1")
+        points = None
+        if grid or sweep:
+            axes = runner.parse_grid(grid or [])
+            if sweep is not None:
+                file_grid, file_set = runner.load_sweep(sweep)
+                for key, value in file_set.items():
+                    cfg = override(cfg, key, value)
+                both = set(axes) & set(file_grid)
+                if both:
+                    raise ValueError(f"{', '.join(sorted(both))} in both --grid and the sweep file")
+                axes = {**file_grid, **axes}
+            points = runner.sweep_configs(cfg, axes, _check_run_config)
+        _check_run_config(cfg)
+        if executor not in runner.EXECUTORS:
+            raise ValueError(f"--executor must be one of {', '.join(runner.EXECUTORS)}, got {executor!r}")
+        if chunk < 1 or workers < 0:
+            raise ValueError("--chunk must be at least 1 and --workers at least 0")
     except ValueError as e:
         fail(str(e))
-    from mpen.experiments.reproduce import run
-
-    run(cfg, out, cache_dir=cache, workers=workers or os.cpu_count() or 1)
+    options = dict(
+        cache_dir=cache,
+        executor=executor,
+        workers=workers or os.cpu_count() or 1,
+        ray_address=ray_address,
+        chunk=chunk,
+        overwrite=overwrite,
+    )
+    try:
+        if points is not None:
+            rows = runner.sweep(cfg, axes, out, check=_check_run_config, **options)
+            typer.echo(runner.sweep_table(rows, list(axes))[1], nl=False)
+            typer.echo(
+                f"sweep of {len(points)} runs in {out}/ (sweep.csv, sweep.md, one folder per run)", err=True
+            )
+            return
+        runner.run(cfg, out, **options)
+    except runner.RunDirError as e:
+        fail(str(e))
     typer.echo(f"results in {out}/ (results.json, curves.csv, summary.json, figure.png)", err=True)
+
+
+def _check_run_config(cfg) -> None:
+    """Conditions known and not empty, at least one trial (ValueError with a one-line message)."""
+    from mpen.experiments.conditions import CONDITIONS
+
+    bad = [c for c in cfg.conditions if c not in CONDITIONS]
+    if not cfg.conditions:
+        raise ValueError(f"--conditions is empty; choose from {', '.join(CONDITIONS)}")
+    if bad:
+        raise ValueError(f"unknown condition(s) {', '.join(bad)}; choose from {', '.join(CONDITIONS)}")
+    if cfg.trials < 1:
+        raise ValueError("--trials must be at least 1")
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -354,13 +419,21 @@ def plan(
     data: DataOpt,
     model: ModelOpt,
     out: Annotated[Path, Opt(help="policy directory to write (load it with mpen.load_policy)")],
-    gamma: Annotated[float | None, Opt(help="discount (default 0.9)")] = None,
+    gamma: Annotated[float | None, Opt(help="discount (default 0.9; rcnn: 1.0)")] = None,
     bins: Annotated[int | None, Opt(help="bins per state dimension (default 8)")] = None,
     method: Annotated[
-        str | None, Opt(help="grid: fixed (= robust uniform), uniform, sigma or quantile")
+        str | None,
+        Opt(
+            help="policy iteration on a grid: fixed (= robust uniform, default), uniform, sigma or quantile; "
+            "or nfq (fitted Q iteration) or rcnn (a policy trained through the MPEN)"
+        ),
     ] = None,
     min_count: Annotated[int | None, Opt(help="pairs tried fewer times count as failure (default 5)")] = None,
     failure_prior: Annotated[float | None, Opt(help="failure pseudo-counts per pair (default 0.02)")] = None,
+    iterations: Annotated[int | None, Opt(help="nfq: fitted Q iterations (default 100)")] = None,
+    horizon: Annotated[int | None, Opt(help="rcnn: steps through the future network (default F+1)")] = None,
+    steps: Annotated[int | None, Opt(help="nfq: optimizer steps per iteration; rcnn: policy steps")] = None,
+    seed: Annotated[int, Opt(help="random seed of the nfq / rcnn network (same seed, same policy)")] = 0,
     obs: ObsOverride = None,
     action: ActionOverride = None,
     reward: RewardOverride = None,
@@ -368,28 +441,50 @@ def plan(
     time: TimeOpt = None,
     terminal: TerminalOpt = None,
 ) -> None:
-    """Discretize the recalled states, estimate a tabular model, run policy iteration; write a policy dir."""
+    """Plan on the recalled states and write a policy directory: a grid with policy iteration (pi), neural
+    fitted Q iteration (nfq) or a policy trained through the MPEN's future network (rcnn)."""
 
     def body() -> None:
         import dataclasses
 
         from mpen.experiments.protocol import TableConfig
+        from mpen.models.rcnn import ControlConfig
         from mpen.pipeline import plan as plan_policy
+        from mpen.pipeline import plan_nfq, plan_rcnn
         from mpen.policy import save_policy
+        from mpen.rl.nfq import NFQConfig
 
-        settings = {"gamma": gamma, "bins": bins, "method": method}
-        settings |= {"min_count": min_count, "failure_prior": failure_prior}
-        table = dataclasses.replace(TableConfig(), **{k: v for k, v in settings.items() if v is not None})
+        table_only = {"bins": bins, "min_count": min_count, "failure_prior": failure_prior}
+        if method in ("nfq", "rcnn") and any(v is not None for v in table_only.values()):
+            raise ValueError("--bins, --min-count and --failure-prior apply to the grid methods only")
+        if method not in ("nfq", "rcnn") and any(v is not None for v in (iterations, horizon, steps)):
+            raise ValueError("--iterations, --horizon and --steps apply to --method nfq or rcnn only")
         _check_out_dir(out, "policy.json", "mpen-policy")
         m = _load_model(model)
         dataset = _read_for_model(data, m, obs, action, reward, episode, time, terminal)
-        policy = plan_policy(m, dataset, table)
+        if method == "nfq":
+            settings = {"gamma": gamma, "iterations": iterations or 100, "steps": steps}
+            cfg = dataclasses.replace(NFQConfig(), **{k: v for k, v in settings.items() if v is not None})
+            policy = plan_nfq(m, dataset, cfg, seed)
+        elif method == "rcnn":
+            settings = {"gamma": gamma, "horizon": horizon, "steps": steps}
+            ctl = dataclasses.replace(ControlConfig(), **{k: v for k, v in settings.items() if v is not None})
+            policy = plan_rcnn(m, dataset, ctl, seed)
+        else:
+            settings = {"gamma": gamma, "bins": bins, "method": method}
+            settings |= {"min_count": min_count, "failure_prior": failure_prior}
+            table = dataclasses.replace(TableConfig(), **{k: v for k, v in settings.items() if v is not None})
+            policy = plan_policy(m, dataset, table)
         save_policy(out, policy)
         meta = policy.meta
-        _info(
-            f"policy in {out} ({meta['visited_cells']:,} of {meta['cells']:,} cells visited, "
-            f"{meta['transitions']:,} transitions, {meta['iterations']} policy iterations)"
-        )
+        if method not in ("nfq", "rcnn"):
+            _info(
+                f"policy in {out} ({meta['visited_cells']:,} of {meta['cells']:,} cells visited, "
+                f"{meta['transitions']:,} transitions, {meta['iterations']} policy iterations)"
+            )
+        else:
+            used = meta.get("transitions", meta.get("start_states"))
+            _info(f"{method} policy in {out} (trained on {used:,} rows)")
 
     _run(body)
 
@@ -403,15 +498,21 @@ def simulate(
     max_steps: Annotated[int, Opt(help="episodes are truncated after this many rows")] = 500,
     view: Annotated[str, Opt(help="partial (x, x_dot, theta) or full (also theta_dot)")] = "partial",
     seed: Annotated[int, Opt(help="random seed (same seed, same file)")] = 0,
+    distractors: Annotated[
+        int, Opt(help="irrelevant observables appended as columns d_* (mpen.envs.distractors)")
+    ] = 0,
 ) -> None:
     """Write a cart-pole log (episode, t, observations, action, reward, terminal) from mpen's simulator."""
 
     def body() -> None:
         from mpen.data.io import file_format
-        from mpen.data.simulate import simulate_cartpole, write_dataset
+        from mpen.data.simulate import distractor_columns, simulate_cartpole, write_dataset
 
         file_format(out)
-        df = simulate_cartpole(episodes, behaviour_episodes, epsilon, max_steps, seed, view)
+        if distractors < 0:
+            raise ValueError(f"--distractors must be at least 0, got {distractors}")
+        extra = distractor_columns(distractors, seed) if distractors else None
+        df = simulate_cartpole(episodes, behaviour_episodes, epsilon, max_steps, seed, view, extra)
         write_dataset(out, df)
         _info(f"{len(df):,} rows, {df['episode'].nunique():,} episodes in {out}")
 

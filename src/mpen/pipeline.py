@@ -5,6 +5,8 @@
     report = evaluate(model, data)          # MSE and R^2 per horizon against two references
     states = encode(model, data)            # the recalled state for every row
     policy = plan(model, data)              # discretize, count, policy iteration: a deployable Policy
+    policy = plan_nfq(model, data)          # or neural fitted Q iteration on the continuous state
+    policy = plan_rcnn(model, data)         # or a policy trained through the MPEN (recurrent control)
 
 Later commands read files with the column settings stored in the model (``model_columns``).
 """
@@ -25,9 +27,12 @@ from mpen.data.windows import Normalizer, Windows, make_windows
 from mpen.experiments.protocol import TableConfig, fit_grid
 from mpen.models.checkpoint import MPENModel
 from mpen.models.mpen import MPENConfig, predict
+from mpen.models.rcnn import ControlConfig, train_policies
 from mpen.models.recall import encode_transitions
 from mpen.models.training import TrainConfig, train_mpens
 from mpen.policy import Policy, RecallNet
+from mpen.rl import nfq as nfq_
+from mpen.rl.nfq import NFQConfig
 from mpen.rl.policy_iteration import policy_iteration
 from mpen.rl.tabular import estimate_model
 
@@ -347,3 +352,76 @@ def plan(model: MPENModel, data: Dataset, table: TableConfig | None = None) -> P
         q=pi.q,
         meta=meta,
     )
+
+
+def _network_policy(model: MPENModel, data: Dataset, head: dict, meta: dict) -> Policy:
+    return Policy(
+        net=RecallNet.from_model(model),
+        action_labels=list(model.action_labels),
+        obs_names=list(data.columns.obs),
+        meta=meta | {"data_file": Path(data.path).name if data.path else None},
+        head=jax.tree.map(lambda v: np.asarray(v, np.float64), head),
+    )
+
+
+def _check_discrete(model: MPENModel) -> None:
+    if not model.discrete:
+        raise ValueError("plan needs discrete actions; this model was trained on continuous actions")
+
+
+def plan_nfq(model: MPENModel, data: Dataset, nfq: NFQConfig | None = None, seed: int = 0) -> Policy:
+    """Neural fitted Q iteration on the recalled (continuous) states: a Policy with a Q network.
+
+    Rewards are divided by their largest magnitude for fitting (the greedy policy does not change under a
+    positive scale). A truncated episode's last row has no successor and is left out; failures are absorbing.
+    """
+    nfq = nfq or NFQConfig()
+    _check_discrete(model)
+    t = data.transitions
+    states = encode(model, data)
+    last = np.zeros(t.n, bool)
+    last[np.r_[t.episode_starts[1:], t.n] - 1] = True
+    keep = ~last | t.terminal
+    if not keep.any():
+        raise DataError("no transitions to plan with (every episode has a single row)")
+    scale = float(np.max(np.abs(t.reward))) or 1.0
+    rows = {
+        "x": states[keep],
+        "x_next": np.r_[states[1:], states[-1:]][keep],
+        "action": t.action[keep].astype(np.int64),
+        "reward": t.reward[keep] / scale,
+        "terminal": t.terminal[keep],
+    }
+    key = jax.random.PRNGKey(seed)[None]
+    q = nfq_.init_batch(key, states.shape[1], len(model.action_labels), nfq)
+    q = jax.tree.map(lambda v: v[0], nfq_.fit_q(nfq, q, [rows], key))
+    meta = {
+        "method": "nfq",
+        "nfq": nfq.to_dict(),
+        "transitions": int(keep.sum()),
+        "reward_scale": scale,
+        "model": {"best_epoch": model.meta.get("best_epoch"), "columns": model.meta.get("columns")},
+    }
+    return _network_policy(model, data, q, meta)
+
+
+def plan_rcnn(model: MPENModel, data: Dataset, control: ControlConfig | None = None, seed: int = 0) -> Policy:
+    """Recurrent control: a policy network trained through the frozen MPEN's future network (no plant
+    interaction), started from the recalled states of ``data``."""
+    control = control or ControlConfig()
+    _check_discrete(model)
+    states = encode(model, data).astype(np.float32)
+    params = jax.tree.map(lambda v: np.asarray(v)[None], model.params)
+    pi = train_policies(params, states[None], control, [seed], len(model.action_labels), model.config.future)
+    pi = jax.tree.map(lambda v: np.asarray(v[0], np.float64), pi)
+    s = model.config.state_dim
+    head = {"mean": np.zeros(s), "std": np.ones(s), "layers": {"l0": pi["hid"], "l1": pi["out"]}}
+    if "expand" in model.params:
+        head["expand"] = model.params["expand"]
+    meta = {
+        "method": "rcnn",
+        "rcnn": control.to_dict(),
+        "start_states": len(states),
+        "model": {"best_epoch": model.meta.get("best_epoch"), "columns": model.meta.get("columns")},
+    }
+    return _network_policy(model, data, head, meta)

@@ -1,13 +1,18 @@
-"""The deployable policy: MPEN recall, grid and policy table in plain NumPy (no JAX), to run on a controller.
+"""The deployable policy: MPEN recall and a controller in plain NumPy (no JAX), to run on a plant's computer.
+
+The controller is a grid with a policy table (``mpen plan``, policy iteration) or a small network on the
+recalled state: a Q network (``--method nfq``, the action with the largest Q value) or the recurrent-control
+policy network behind the MPEN's expand layer (``--method rcnn``, the action with the largest logit).
 
     policy = load_policy("policy/")
     policy.reset()                          # at every episode start
     label = policy.act(observation)         # one row of the observation columns, in training order
     label = policy.act(observation, last_action=applied)   # when the plant applied another action
 
-A policy directory holds ``policy.json`` (format "mpen-policy", version 1: the recall network's architecture,
-the observation normalization, column names, action labels and planning settings) and ``weights.safetensors``
-(past-network weights, grid, policy and Q tables). Loading reads JSON and safetensors only (no pickle, no
+A policy directory holds ``policy.json`` (format "mpen-policy", version 2: the recall network's architecture,
+the observation normalization, column names, action labels, the controller kind and planning settings) and
+``weights.safetensors`` (past-network weights; grid, policy and Q tables, or the controller network).
+Version 1 directories (always a table) still load. Loading reads JSON and safetensors only (no pickle, no
 code), and refuses a directory that is corrupt, incomplete or of another format version.
 
 The recall is the NumPy twin of :func:`mpen.models.mpen.encode` with the padding rule of
@@ -29,7 +34,9 @@ from mpen.files import ModelFileError, flatten_tree, label_key, read_json, write
 from mpen.rl.discretize import bin_index
 
 FORMAT = "mpen-policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+CONTROLLERS = ("table", "network")
 CONFIG = "policy.json"
 WEIGHTS = "weights.safetensors"
 
@@ -175,21 +182,45 @@ def _float_vector(value: Any, dim: int, what: str, names: str = "") -> np.ndarra
 # the policy
 
 
+def head_outputs(head: dict, states: np.ndarray) -> np.ndarray:
+    """The controller network's outputs (..., A) for MPEN states (..., S).
+
+    head = {"mean", "std": input standardization; "expand": connector (optional, the MPEN's expand layer);
+    "layers": {"l0": {"w", "b"}, ...}: tanh hidden layers and a linear output}.
+    """
+    x = (np.asarray(states, np.float64) - head["mean"]) / head["std"]
+    if "expand" in head:
+        x = _connector(head["expand"], x)
+    layers = head["layers"]
+    for i in range(len(layers)):
+        x = x @ layers[f"l{i}"]["w"] + layers[f"l{i}"]["b"]
+        if i < len(layers) - 1:
+            x = np.tanh(x)
+    return x
+
+
 @dataclass
 class Policy:
-    """Recall + grid + policy table: ``reset()``, then ``act(observation, last_action=None)`` per step."""
+    """Recall + controller: ``reset()``, then ``act(observation, last_action=None)`` per step.
+
+    The controller is a grid and a policy table (``edges``, ``center``, ``rotation``, ``table``), or, when
+    ``head`` is given, a network whose largest output picks the action (see :func:`head_outputs`).
+    """
 
     net: RecallNet
     action_labels: list
     obs_names: list[str]
-    edges: np.ndarray  # (D, B-1) inner bin edges
-    center: np.ndarray  # (D,)
-    rotation: np.ndarray  # (D, D)
-    table: np.ndarray  # (B**D,) action index per grid cell
+    edges: np.ndarray | None = None  # (D, B-1) inner bin edges
+    center: np.ndarray | None = None  # (D,)
+    rotation: np.ndarray | None = None  # (D, D)
+    table: np.ndarray | None = None  # (B**D,) action index per grid cell
     q: np.ndarray | None = None  # (B**D, A) Q values of the planned model
     meta: dict = field(default_factory=dict)  # planning settings and statistics
+    head: dict | None = None  # controller network (float64 NumPy), instead of the grid and table
 
     def __post_init__(self) -> None:
+        if self.head is None and self.table is None:
+            raise ValueError("a policy needs a table (with its grid) or a controller network")
         self.action_labels = [label_key(v) for v in self.action_labels]
         self._filter = StateFilter(self.net, self.action_labels, self.obs_names)
         self._last: Any = None
@@ -201,8 +232,13 @@ class Policy:
         return self._filter.state
 
     @property
-    def n_states(self) -> int:
-        return len(self.table)
+    def controller(self) -> str:
+        return "table" if self.head is None else "network"
+
+    @property
+    def n_states(self) -> int | None:
+        """Grid cells of a table policy (None for a network controller)."""
+        return None if self.table is None else len(self.table)
 
     def reset(self) -> None:
         """Forget the history: call at every episode start."""
@@ -222,14 +258,18 @@ class Policy:
         return label
 
     def action_for_state(self, state: np.ndarray) -> Any:
-        """The table's action label for a given MPEN state (S,)."""
+        """The controller's action label for a given MPEN state (S,)."""
+        if self.head is not None:
+            return self.action_labels[int(np.argmax(head_outputs(self.head, state)))]
         self.state_index = int(
             bin_index(np.asarray(state, np.float64), self.edges, self.center, self.rotation)
         )
         return self.action_labels[int(self.table[self.state_index])]
 
     def state_indices(self, states: np.ndarray) -> np.ndarray:
-        """Grid cells of many states (N, S)."""
+        """Grid cells of many states (N, S) (table policies only)."""
+        if self.table is None:
+            raise ValueError("this policy has a controller network, not a grid")
         return np.asarray(bin_index(np.asarray(states, np.float64), self.edges, self.center, self.rotation))
 
 
@@ -245,14 +285,19 @@ def save_policy(path: str | Path, policy: Policy) -> None:
     tensors = {
         f"recall.{k}": np.ascontiguousarray(v, np.float64) for k, v in flatten_tree(net.params).items()
     }
-    tensors.update(
-        {
-            "grid.edges": np.ascontiguousarray(policy.edges, np.float64),
-            "grid.center": np.ascontiguousarray(policy.center, np.float64),
-            "grid.rotation": np.ascontiguousarray(policy.rotation, np.float64),
-            "table.policy": np.ascontiguousarray(policy.table, np.int64),
-        }
-    )
+    if policy.head is not None:
+        tensors.update(
+            {f"head.{k}": np.ascontiguousarray(v, np.float64) for k, v in flatten_tree(policy.head).items()}
+        )
+    else:
+        tensors.update(
+            {
+                "grid.edges": np.ascontiguousarray(policy.edges, np.float64),
+                "grid.center": np.ascontiguousarray(policy.center, np.float64),
+                "grid.rotation": np.ascontiguousarray(policy.rotation, np.float64),
+                "table.policy": np.ascontiguousarray(policy.table, np.int64),
+            }
+        )
     if policy.q is not None:
         tensors["table.q"] = np.ascontiguousarray(policy.q, np.float64)
     doc = {
@@ -270,6 +315,7 @@ def save_policy(path: str | Path, policy: Policy) -> None:
         "obs_normalizer": {"mean": np.asarray(net.mean).tolist(), "std": np.asarray(net.std).tolist()},
         "obs_names": list(policy.obs_names),
         "action_labels": list(policy.action_labels),
+        "controller": policy.controller,
         "meta": policy.meta,
     }
 
@@ -288,10 +334,10 @@ def load_policy(path: str | Path) -> Policy:
     doc = read_json(path / CONFIG, "policy config", PolicyFileError)
     if doc.get("format") != FORMAT:
         raise PolicyFileError(f"{path / CONFIG} is not an {FORMAT} file (format {doc.get('format')!r})")
-    if doc.get("format_version") != FORMAT_VERSION:
+    if doc.get("format_version") not in READABLE_VERSIONS:
         raise PolicyFileError(
-            f"{path / CONFIG} has format version {doc.get('format_version')!r}; this mpen reads version "
-            f"{FORMAT_VERSION}"
+            f"{path / CONFIG} has format version {doc.get('format_version')!r}; this mpen reads versions "
+            f"{', '.join(map(str, READABLE_VERSIONS))}"
         )
     tensors = _read_tensors(path / WEIGHTS)
     try:
@@ -381,6 +427,19 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
     names = doc["obs_names"]
     if not isinstance(names, list) or len(names) != z or not all(isinstance(v, str) for v in names):
         raise ValueError(f"obs_names must be a list of {z} strings")
+    meta = doc.get("meta", {})
+    net = RecallNet(_as_float64(params), p, z, a, s, mean, std)
+    controller = doc.get("controller", "table")
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+    if controller == "network":
+        return Policy(
+            net=net,
+            action_labels=labels,
+            obs_names=names,
+            meta=meta if isinstance(meta, dict) else {},
+            head=_head(t, s, a),
+        )
     edges = t.get("grid.edges")
     if edges is None or edges.ndim != 2 or edges.shape[0] != s or edges.shape[1] < 1:
         raise ValueError(f"grid.edges must have shape ({s}, bins - 1)")
@@ -391,8 +450,6 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
     if not np.issubdtype(table.dtype, np.integer) or table.min() < 0 or table.max() >= a:
         raise ValueError(f"table.policy must hold action indices in [0, {a})")
     q = _tensor(t, "table.q", (n_states, a)) if "table.q" in t else None
-    meta = doc.get("meta", {})
-    net = RecallNet(_as_float64(params), p, z, a, s, mean, std)
     return Policy(
         net=net,
         action_labels=labels,
@@ -404,3 +461,52 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
         q=None if q is None else q.astype(np.float64),
         meta=meta if isinstance(meta, dict) else {},
     )
+
+
+def _head(t: dict[str, np.ndarray], s: int, a: int) -> dict:
+    """The controller network from its tensors, every shape checked against the chain S -> ... -> A."""
+    head = {"mean": _tensor(t, "head.mean", (s,)), "std": _tensor(t, "head.std", (s,))}
+    if not np.all(head["std"] > 0):
+        raise ValueError("head.std must be positive")
+    width = s
+    if any(k.startswith("head.expand.") for k in t):
+        hid = "head.expand.hid.b" in t
+        out_b = t.get("head.expand.out.b")
+        if out_b is None or out_b.ndim != 1:
+            raise KeyError("weights lack a valid 'head.expand.out.b'")
+        expand: dict = {}
+        n_in = s
+        if hid:
+            m = t["head.expand.hid.b"].shape[0]
+            expand["hid"] = {
+                "w": _tensor(t, "head.expand.hid.w", (s, m)),
+                "b": _tensor(t, "head.expand.hid.b", (m,)),
+            }
+            n_in = m
+        width = out_b.shape[0]
+        expand["out"] = {
+            "w": _tensor(t, "head.expand.out.w", (n_in, width)),
+            "b": _tensor(t, "head.expand.out.b", (width,)),
+        }
+        head["expand"] = expand
+    n_layers = len({k.split(".")[2] for k in t if k.startswith("head.layers.l")})
+    if n_layers < 1:
+        raise KeyError("weights lack the controller layers 'head.layers.l0...'")
+    layers = {}
+    for i in range(n_layers):
+        b = t.get(f"head.layers.l{i}.b")
+        if b is None or b.ndim != 1:
+            raise KeyError(f"weights lack a valid 'head.layers.l{i}.b'")
+        layers[f"l{i}"] = {
+            "w": _tensor(t, f"head.layers.l{i}.w", (width, b.shape[0])),
+            "b": _tensor(t, f"head.layers.l{i}.b", b.shape),
+        }
+        width = b.shape[0]
+    if width != a:
+        raise ValueError(f"the controller network has {width} outputs for {a} actions")
+    head["layers"] = layers
+    expected = {f"head.{k}" for k in flatten_tree(head)}
+    extra = {k for k in t if k.startswith("head.")} - expected
+    if extra:
+        raise ValueError(f"unexpected controller weights {sorted(extra)}")
+    return _as_float64(head)

@@ -6,7 +6,8 @@ Everything here is a pure function of one trial's ``agent`` arrays (a dict pytre
 
 agent = {"mean", "std": observation normalization (Z,); "mpen": MPEN params or {};
          "edges" (D, B-1), "center" (D,), "rotation" (D, D): the grid; "policy" (S,) int32;
-         "pi": policy-network params (only for the "network" controller)}
+         "pi": policy-network params (only for the "network" controller);
+         "q": Q-network params (only for the "q" controller)}
 """
 
 from __future__ import annotations
@@ -18,9 +19,11 @@ import jax
 import jax.numpy as jnp
 
 from mpen.envs import cartpole
+from mpen.envs import distractors as dist
 from mpen.models.mpen import encode
 from mpen.models.rcnn import greedy_action
 from mpen.models.recall import FilterBuffer, filter_push, filter_reset
+from mpen.rl import nfq
 from mpen.rl.discretize import bin_index
 
 
@@ -32,22 +35,70 @@ class AgentSpec:
     past: int  # past slots the agent remembers besides the current observation (MPEN lags)
     use_mpen: bool  # features = MPEN state (else the raw observation)
     n_actions: int = cartpole.N_ACTIONS
-    controller: str = "table"  # "table": policy table on the grid; "network": policy net on the MPEN state
+    controller: str = "table"  # "table": policy table on the grid; "network": policy net on the MPEN state;
+    # "q": argmax of a fitted Q network on the continuous features (neural fitted Q iteration)
+
+    distractors: int = 0  # extra observables from mpen.envs.distractors appended to the view (0 = none)
+    stack: int = 0  # features = the last ``stack`` observations and actions, projected (the stack baseline)
+    with_obs: bool = False  # MPEN features followed by the current raw observation (for the Q network)
 
     @property
     def obs_dim(self) -> int:
-        return 4 if self.view == "full" else len(cartpole.PARTIAL_INDICES)
+        return (4 if self.view == "full" else len(cartpole.PARTIAL_INDICES)) + self.distractors
 
 
-def _observe(spec: AgentSpec, agent: dict, state: jax.Array) -> jax.Array:
-    return (cartpole.observe(state, spec.view) - agent["mean"]) / agent["std"]
+# The plant is the cart-pole state (4,), or with distractors {"cart": (4,), "dist": distractor state, "dkey":
+# the distractors' own key}: the distractors draw from their own stream, never from the exploration keys,
+# and keep running when the cart-pole restarts after a failure.
+DISTRACTOR_STREAM = 0x5D157  # fold_in constant that separates the distractor stream from the reset key
+
+
+def _dparams(spec: AgentSpec) -> dist.DistractorParams:
+    return dist.make_params(spec.distractors)
+
+
+def _plant_reset(spec: AgentSpec, key: jax.Array):
+    cart = cartpole.reset(key)
+    if not spec.distractors:
+        return cart
+    k0, k1 = jax.random.split(jax.random.fold_in(key, DISTRACTOR_STREAM))
+    return {"cart": cart, "dist": dist.reset(k0, _dparams(spec)), "dkey": k1}
+
+
+def _plant_step(spec: AgentSpec, plant, action):
+    if not spec.distractors:
+        return cartpole.step(plant, action)
+    nxt, reward, term = cartpole.step(plant["cart"], action)
+    dkey, k = jax.random.split(plant["dkey"])
+    return {"cart": nxt, "dist": dist.step(plant["dist"], k, _dparams(spec)), "dkey": dkey}, reward, term
+
+
+def true_state(spec: AgentSpec, plant) -> jax.Array:
+    """The cart-pole's own 4-D state inside a plant state."""
+    return plant["cart"] if spec.distractors else plant
+
+
+def plant_observation(spec: AgentSpec, plant) -> jax.Array:
+    """What the plant shows: the view of the cart-pole, then the distractors."""
+    if not spec.distractors:
+        return cartpole.observe(plant, spec.view)
+    return jnp.concatenate([cartpole.observe(plant["cart"], spec.view), dist.observe(plant["dist"])])
+
+
+def _observe(spec: AgentSpec, agent: dict, state) -> jax.Array:
+    return (plant_observation(spec, state) - agent["mean"]) / agent["std"]
 
 
 def features(spec: AgentSpec, agent: dict, buf: FilterBuffer) -> jax.Array:
     """The continuous state the table is built on."""
+    if spec.stack:  # agent["stack_mean"] (K,), agent["stack_proj"] (K, d): a projection fitted on data
+        flat = jnp.concatenate([buf.obs.reshape(-1), buf.prev_action.reshape(-1)])
+        return (flat - agent["stack_mean"]) @ agent["stack_proj"]
+    obs = buf.obs[-1] * agent["std"] + agent["mean"]
     if spec.use_mpen:
-        return encode(agent["mpen"], buf.obs, buf.prev_action, buf.valid)
-    return buf.obs[-1] * agent["std"] + agent["mean"]
+        state = encode(agent["mpen"], buf.obs, buf.prev_action, buf.valid)
+        return jnp.concatenate([state, obs]) if spec.with_obs else state
+    return obs
 
 
 def state_index(agent: dict, x: jax.Array) -> jax.Array:
@@ -58,12 +109,14 @@ def greedy(spec: AgentSpec, agent: dict, x: jax.Array) -> jax.Array:
     """The current policy's action for features x: table lookup, or the policy network (recurrent control)."""
     if spec.controller == "network":
         return greedy_action(agent["mpen"], agent["pi"], x)
+    if spec.controller == "q":
+        return nfq.greedy_action(agent["q"], x)
     return agent["policy"][state_index(agent, x)]
 
 
 def start(spec: AgentSpec, agent: dict, key: jax.Array) -> tuple[jax.Array, FilterBuffer]:
     """A fresh episode: reset the plant and the agent's memory, and take in the first observation."""
-    state = cartpole.reset(key)
+    state = _plant_reset(spec, key)
     buf = filter_reset(spec.past, spec.obs_dim, spec.n_actions)
     buf = filter_push(buf, _observe(spec, agent, state), jnp.zeros(spec.n_actions))
     return state, buf
@@ -71,8 +124,18 @@ def start(spec: AgentSpec, agent: dict, key: jax.Array) -> tuple[jax.Array, Filt
 
 def _advance(spec: AgentSpec, agent: dict, state, buf, action, key):
     """One plant step; on failure a new episode starts. Returns the new (state, buf), reward, terminal."""
-    nxt, reward, term = cartpole.step(state, action)
+    nxt, reward, term = _plant_step(spec, state, action)
     pushed = filter_push(buf, _observe(spec, agent, nxt), jax.nn.one_hot(action, spec.n_actions))
+    if spec.distractors:  # a new cart-pole episode; the distractors run on
+        r_state = {**nxt, "cart": cartpole.reset(key)}
+        r_buf = filter_push(
+            filter_reset(spec.past, spec.obs_dim, spec.n_actions),
+            _observe(spec, agent, r_state),
+            jnp.zeros(spec.n_actions),
+        )
+        state = jax.tree.map(lambda a, b: jnp.where(term, a, b), r_state, nxt)
+        buf = jax.tree.map(lambda a, b: jnp.where(term, a, b), r_buf, pushed)
+        return state, buf, reward, term
     r_state, r_buf = start(spec, agent, key)
     state = jnp.where(term, r_state, nxt)
     buf = jax.tree.map(lambda a, b: jnp.where(term, a, b), r_buf, pushed)
@@ -94,9 +157,10 @@ def explore(spec: AgentSpec, agent: dict, state, buf, key, n_steps: int, epsilon
             x = features(spec, agent, buf)
             rand = jax.random.randint(k_act, (), 0, spec.n_actions)
             action = jnp.where(jax.random.uniform(k_eps) < epsilon, rand, greedy(spec, agent, x))
-            obs = cartpole.observe(state, spec.view)
+            obs = plant_observation(spec, state)
             new_state, new_buf, reward, term = _advance(spec, agent, state, buf, action, k_reset)
-            rec = {"x": x, "action": action, "reward": reward, "terminal": term, "obs": obs, "state": state}
+            rec = {"x": x, "action": action, "reward": reward, "terminal": term, "obs": obs}
+            rec["state"] = true_state(spec, state)
             return (new_state, new_buf, key), rec
 
         (state, buf, key), rec = jax.lax.scan(body, (state, buf, key), None, length=n_steps)
@@ -129,7 +193,7 @@ def evaluate(spec: AgentSpec, agent: dict, keys: jax.Array, cap: int) -> jax.Arr
 
     def one(agent, state, buf, alive, steps):
         action = greedy(spec, agent, features(spec, agent, buf))
-        nxt, _, term = cartpole.step(state, action)
+        nxt, _, term = _plant_step(spec, state, action)
         pushed = filter_push(buf, _observe(spec, agent, nxt), jax.nn.one_hot(action, spec.n_actions))
         ok = alive & ~term
         return nxt, pushed, ok, steps + ok.astype(steps.dtype)

@@ -4,6 +4,13 @@
 - ``observed``: the raw partial observation (x, x_dot, angle), 16 bins per dimension (4,096 states);
 - ``mpen``: the 4-D MPEN state recalled online from the partial observation, 8 bins per dimension, the
   network trained per trial on ``mpen_transitions`` random-action transitions (the paper's 25,000).
+
+Beyond the paper, the same online protocol with neural fitted Q iteration instead of the grid
+(:mod:`mpen.rl.nfq`): ``full-nfq``, ``observed-nfq`` and ``mpen-nfq`` (the continuous MPEN state; with
+``mpen.features=state+obs`` also the current raw observation), ``stack-nfq`` (the last ``mpen.stack``
+observations and actions, unreduced); ``mpen-rcnn``: a policy trained through the
+frozen MPEN (:mod:`mpen.experiments.recurrent_control`); and the baselines ``dcrnn`` and ``stack``
+(:mod:`mpen.experiments.baselines`).
 """
 
 from __future__ import annotations
@@ -29,12 +36,24 @@ from mpen.experiments.protocol import (
     random_transitions,
     run_online,
 )
+from mpen.experiments.recurrent_control import RCNNSettings, run_rcnn
 from mpen.models.checkpoint import MPENModel, load_model, save_model
 from mpen.models.mpen import MPENConfig
 from mpen.models.recall import encode_windows
 from mpen.models.training import TrainConfig, TrainResult, train_mpens
+from mpen.rl.nfq import NFQConfig
 
-CONDITIONS = ("full", "observed", "mpen")
+PAPER_CONDITIONS = ("full", "observed", "mpen")  # what `mpen reproduce` runs by default (Fig. 2)
+BASELINES = ("dcrnn", "stack")  # the baselines the paper argues against (mpen.experiments.baselines)
+NFQ_CONDITIONS = (
+    "full-nfq",
+    "observed-nfq",
+    "stack-nfq",
+    "mpen-nfq",
+)  # neural fitted Q iteration instead of the table
+CONTROL_CONDITIONS = ("mpen-rcnn",)  # a policy trained through the frozen MPEN (recurrent control)
+CONDITIONS = (*PAPER_CONDITIONS, *BASELINES, *NFQ_CONDITIONS, *CONTROL_CONDITIONS)
+MPEN_CONDITIONS = ("mpen", "mpen-nfq", "mpen-rcnn")  # the conditions that train the MPEN (shared cache)
 
 
 @dataclass(frozen=True)
@@ -49,8 +68,13 @@ class MPENSettings:
         int, ...
     ] = ()  # online transition counts at which to retrain on all data so far (option)
     retrain_epochs: int = 60  # epoch cap of each warm-started retraining
+    features: str = "state"  # what mpen-nfq's Q network reads: "state", or "state+obs" (also the current
+    # raw observation: the MPEN adds the hidden variables, the observation keeps the cart position exact)
+    stack: int = 4  # the stack baseline: the last this many observations and actions, PCA to state_dim
 
     def __post_init__(self) -> None:
+        if self.features not in ("state", "state+obs"):
+            raise ValueError(f"mpen.features must be 'state' or 'state+obs', got {self.features!r}")
         try:
             at = tuple(sorted(int(v) for v in self.retrain_at))
         except (TypeError, ValueError):
@@ -58,17 +82,27 @@ class MPENSettings:
         object.__setattr__(self, "retrain_at", at)
 
 
+def with_plant_inputs(mpen: MPENSettings, protocol: ProtocolConfig) -> MPENSettings:
+    """The network settings for the plant: obs_dim = the partial view (3) plus the distractors."""
+    z = len(cartpole.PARTIAL_INDICES) + protocol.distractors
+    if mpen.network.obs_dim == z:
+        return mpen
+    return dataclasses.replace(mpen, network=dataclasses.replace(mpen.network, obs_dim=z))
+
+
 def raw_agents(z: int, t: int) -> list[dict]:
     return [{"mean": np.zeros(z), "std": np.ones(z), "mpen": {}} for _ in range(t)]
 
 
-def network_key(mpen: MPENSettings, seed: int) -> str:
+def network_key(mpen: MPENSettings, seed: int, distractors: int = 0) -> str:
     """A name for the network one trial trains: equal settings and seed give the same network."""
     settings = {
         "transitions": mpen.transitions,
-        "network": asdict(mpen.network),
+        "network": mpen.network.to_dict(),  # = asdict, less a default target (keys of reward networks stay)
         "training": asdict(mpen.training),
     }
+    if distractors:
+        settings["distractors"] = distractors
     digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
     return f"{digest}-seed{seed}"
 
@@ -79,22 +113,25 @@ def train_condition_mpens(
     progress: Callable | None = None,
     cache_dir: Path | None = None,
     workers: int = 1,
+    distractors: int = 0,
 ):
     """Per trial: random data, windows and a trained network (all trials as one vmapped program).
 
     With ``cache_dir``, networks trained before with the same settings and seed are loaded from there (model
-    directories, no pickle) and only the missing ones are trained and stored.
+    directories, no pickle) and only the missing ones are trained and stored. ``distractors``: the plant's
+    irrelevant observables (``mpen.network.obs_dim`` must be 3 + distractors).
     """
-    data = random_transitions(seeds, mpen.transitions, "partial")
+    data = random_transitions(seeds, mpen.transitions, "partial", distractors)
     norms = [Normalizer.fit(d.obs) for d in data]
     cfg = mpen.network
     windows = [
-        make_windows(d, cfg.past, cfg.future, n, cartpole.N_ACTIONS) for d, n in zip(data, norms, strict=True)
+        make_windows(d, cfg.past, cfg.future, n, cartpole.N_ACTIONS, target=cfg.target)
+        for d, n in zip(data, norms, strict=True)
     ]
     results: list[TrainResult | None] = [None] * len(seeds)
     if cache_dir is not None:
         for i, s in enumerate(seeds):
-            path = Path(cache_dir) / network_key(mpen, s)
+            path = Path(cache_dir) / network_key(mpen, s, distractors)
             if path.exists():
                 m = load_model(path)
                 results[i] = TrainResult(
@@ -121,7 +158,7 @@ def train_condition_mpens(
                     "seed": seeds[i],
                 }
                 model = MPENModel(cfg, r.params, norms[i], list(range(cartpole.N_ACTIONS)), meta=meta)
-                save_model(Path(cache_dir) / network_key(mpen, seeds[i]), model)
+                save_model(Path(cache_dir) / network_key(mpen, seeds[i], distractors), model)
     return data, norms, windows, results
 
 
@@ -134,8 +171,13 @@ def run_condition(
     progress: Callable[[str, dict], None] | None = None,
     cache_dir: Path | None = None,
     workers: int = 1,
+    nfq: NFQConfig | None = None,
+    rcnn: RCNNSettings | None = None,
 ) -> list[TrialResult]:
     """All trials of one condition. ``progress(stage, info)`` reports training epochs and curve points.
+
+    ``nfq`` configures the fitted Q iteration of the ``*-nfq`` conditions, ``rcnn`` the policy training and
+    data rounds of ``mpen-rcnn`` (defaults when None).
 
     ``cache_dir`` keeps trained networks for reuse (see :func:`train_condition_mpens`); ``workers`` trains
     them in that many parallel batches (same results).
@@ -150,21 +192,62 @@ def run_condition(
         return run_online(
             ag.AgentSpec("partial", 0, False), raw_agents(3, t), seeds, protocol, table, progress=point_cb
         )
-    if name != "mpen":
+    if name in ("full-nfq", "observed-nfq"):
+        view, z = ("full", 4) if name == "full-nfq" else ("partial", 3)
+        spec = ag.AgentSpec(view, 0, False, controller="q", distractors=protocol.distractors)
+        return run_online(spec, raw_agents(z, t), seeds, protocol, table, progress=point_cb, nfq=nfq)
+    if name == "stack-nfq":  # the last mpen.stack observations and actions, unreduced, into the Q network
+        k = mpen.stack
+        if k < 1:
+            raise ValueError(f"mpen.stack must be at least 1, got {k}")
+        spec = ag.AgentSpec(
+            "partial", k - 1, False, controller="q", distractors=protocol.distractors, stack=k
+        )
+        width = k * (spec.obs_dim + spec.n_actions)
+        agents = [
+            {**a, "stack_mean": np.zeros(width), "stack_proj": np.eye(width)}
+            for a in raw_agents(spec.obs_dim, t)
+        ]
+        return run_online(spec, agents, seeds, protocol, table, progress=point_cb, nfq=nfq)
+    if name in BASELINES:  # dcrnn, stack: mpen.experiments.baselines
+        from mpen.experiments import baselines
+
+        return baselines.run_baseline(name, seeds, protocol, table, mpen, progress, cache_dir, workers)
+    if name not in MPEN_CONDITIONS:
         raise ValueError(f"unknown condition {name!r}; choose from {', '.join(CONDITIONS)}")
+    mpen = with_plant_inputs(mpen, protocol)
 
     epoch_cb = (
         (lambda e, best, active: progress("epoch", {"epoch": e, "best": best, "active": active}))
         if progress
         else None
     )
-    data, norms, windows, trained = train_condition_mpens(seeds, mpen, epoch_cb, cache_dir, workers)
+    data, norms, windows, trained = train_condition_mpens(
+        seeds, mpen, epoch_cb, cache_dir, workers, protocol.distractors
+    )
     cfg = mpen.network
+    if name == "mpen-rcnn":
+        results = run_rcnn(
+            seeds,
+            protocol,
+            mpen,
+            rcnn or RCNNSettings(),
+            (data, norms, windows, trained),
+            epoch_cb,
+            point_cb,
+            workers,
+        )
+        return _with_training_info(results, trained)
+    with_obs = name == "mpen-nfq" and mpen.features == "state+obs"  # the table conditions use the state
+    if with_obs and mpen.retrain_at:
+        raise ValueError("mpen.features=state+obs cannot be combined with mpen.retrain_at yet")
     agents, grids, prior = [], [], []
     for d, n, w, r in zip(data, norms, windows, trained, strict=True):
         states = encode_windows(r.params, w.obs, w.prev_action, w.valid)
         grids.append(fit_grid(states, "partial", table.bins or 8, table, use_mpen=True))
         agents.append({"mean": n.mean, "std": n.std, "mpen": r.params})
+        if with_obs:
+            states = np.concatenate([states, d.obs.astype(states.dtype)], axis=1)
         if mpen.table_seed:
             prior.append(
                 {
@@ -178,7 +261,10 @@ def run_condition(
                     "first": d.position == 0,
                 }
             )
-    spec = ag.AgentSpec("partial", cfg.past, True)
+    controller = "q" if name == "mpen-nfq" else "table"
+    spec = ag.AgentSpec(
+        "partial", cfg.past, True, controller=controller, distractors=protocol.distractors, with_obs=with_obs
+    )
     refresh = None
     if mpen.retrain_at:
         refresh = make_retrainer(
@@ -195,7 +281,12 @@ def run_condition(
         progress=point_cb,
         refresh=refresh,
         refresh_at=tuple(mpen.retrain_at),
+        nfq=nfq,
     )
+    return _with_training_info(results, trained)
+
+
+def _with_training_info(results: list[TrialResult], trained: list[TrainResult]) -> list[TrialResult]:
     for res, r in zip(results, trained, strict=True):
         res.extra["mpen"] = {
             "best_epoch": r.best_epoch,
@@ -237,7 +328,7 @@ def make_retrainer(mpen, seeds, random_data, norms, params, table: TableConfig, 
             for d, o in zip(random_data, online, strict=True)
         ]
         windows = [
-            make_windows(ts, cfg.past, cfg.future, n, cartpole.N_ACTIONS)
+            make_windows(ts, cfg.past, cfg.future, n, cartpole.N_ACTIONS, target=cfg.target)
             for ts, n in zip(train_sets, norms, strict=True)
         ]
         tcfg = dataclasses.replace(mpen.training, max_epochs=mpen.retrain_epochs)

@@ -7,20 +7,24 @@ import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from mpen.experiments.conditions import CONDITIONS, MPENSettings
+from mpen.experiments.conditions import PAPER_CONDITIONS, MPENSettings
 from mpen.experiments.protocol import ProtocolConfig, TableConfig
+from mpen.experiments.recurrent_control import RCNNSettings
+from mpen.rl.nfq import NFQConfig
 
 
 @dataclass(frozen=True)
 class ExperimentConfig:
     """Everything `mpen reproduce` runs with (written to results.json)."""
 
-    conditions: tuple[str, ...] = CONDITIONS
+    conditions: tuple[str, ...] = PAPER_CONDITIONS
     trials: int = 25  # the paper averages 25 trials
     seed: int = 0  # trial i uses seed + i
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     table: TableConfig = field(default_factory=TableConfig)
     mpen: MPENSettings = field(default_factory=MPENSettings)
+    nfq: NFQConfig = field(default_factory=NFQConfig)  # the RL stage of the *-nfq conditions
+    rcnn: RCNNSettings = field(default_factory=RCNNSettings)  # policy training and data rounds of mpen-rcnn
 
     def to_dict(self) -> dict:
         return asdict(self)

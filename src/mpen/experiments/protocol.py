@@ -17,6 +17,7 @@ import numpy as np
 
 from mpen.data.transitions import Transitions
 from mpen.experiments import agent as ag
+from mpen.rl import nfq as nfq_
 from mpen.rl.discretize import Discretizer
 from mpen.rl.policy_iteration import policy_iteration
 from mpen.rl.tabular import estimate_model
@@ -39,11 +40,14 @@ class ProtocolConfig:
     epsilon: float = 0.15  # random-action probability while exploring
     eval_runs: int = 10  # greedy runs from fresh starts per curve point
     eval_cap: int = 100_000  # a run that balances this long counts as solved
+    distractors: int = 0  # irrelevant observables appended to the partial view (mpen.envs.distractors)
 
     def __post_init__(self) -> None:
         for name in ("budget", "random_steps", "replan_every", "eval_runs", "eval_cap"):
             if getattr(self, name) < 1:
                 raise ValueError(f"protocol.{name} must be at least 1, got {getattr(self, name)}")
+        if self.distractors < 0:
+            raise ValueError(f"protocol.distractors must be at least 0, got {self.distractors}")
         if self.budget < self.random_steps:
             raise ValueError(
                 f"protocol.budget ({self.budget}) must be at least random_steps ({self.random_steps})"
@@ -134,7 +138,8 @@ def summarize(steps: np.ndarray, cap: int, transitions: int) -> dict:
 
 def trial_keys(seed: int) -> dict:
     base = jax.random.PRNGKey(seed)
-    return {name: jax.random.fold_in(base, i) for i, name in enumerate(["explore", "eval", "mpen_data"])}
+    names = ["explore", "eval", "mpen_data", "nfq"]
+    return {name: jax.random.fold_in(base, i) for i, name in enumerate(names)}
 
 
 def run_online(
@@ -148,6 +153,7 @@ def run_online(
     progress: Callable[[int], None] | None = None,
     refresh: Callable[[int, list[dict]], tuple[list[dict], list[Discretizer], list[dict]]] | None = None,
     refresh_at: tuple[int, ...] = (),
+    nfq: nfq_.NFQConfig | None = None,
 ) -> list[TrialResult]:
     """Run the online protocol for all trials of one condition in lockstep.
 
@@ -158,13 +164,22 @@ def run_online(
     refresh(done, data) -> (base_agents, grids, data): called before planning when ``done`` (transitions so
     far) is in ``refresh_at``, with every trial's records so far (prior first; "first" marks episode starts);
     it may retrain the feature extractor and must return the records with "x" and "x_next" recomputed.
+    nfq: with ``spec.controller == "q"``, every re-plan is a warm-started neural fitted Q iteration on the
+    continuous features of all transitions so far (no grid), with these settings.
     """
     t = len(seeds)
-    bins = table.bins or (16 if spec.obs_dim == 3 and not spec.use_mpen else 8)
+    bins = table.bins or (16 if spec.obs_dim == 3 and not (spec.use_mpen or spec.stack) else 8)
     keys = [trial_keys(s) for s in seeds]
     grids = list(fixed_grids) if fixed_grids is not None else [None] * t
     dims = feature_dim(spec, base_agents[0])
-    n_states = bins**dims
+    n_states = 1 if spec.controller == "q" else bins**dims  # a Q network needs no policy table
+
+    use_q = spec.controller == "q"
+    if use_q and nfq is None:
+        nfq = nfq_.NFQConfig()
+    q_keys = jnp.stack([k["nfq"] for k in keys])
+    q_params = nfq_.init_batch(q_keys, dims, spec.n_actions, nfq) if use_q else None
+    capacity = protocol.budget + (len(prior_data[0]["x"]) if prior_data is not None else 0)
 
     def agents_with(policies: list[np.ndarray]) -> dict:
         out = []
@@ -175,7 +190,10 @@ def run_online(
                 else Discretizer.from_ranges(-np.ones(dims), np.ones(dims), bins)
             )
             out.append({**base_agents[i], **grid_arrays(grid), "policy": policies[i].astype(np.int32)})
-        return stack_agents(out)
+        stacked = stack_agents(out)
+        if use_q:
+            stacked["q"] = q_params
+        return stacked
 
     policies = [np.zeros(n_states, np.int64) for _ in range(t)]
     agents = agents_with(policies)
@@ -216,11 +234,16 @@ def run_online(
     while True:
         if refresh is not None and done in refresh_at:
             do_refresh(done)
-        for i in range(t):
-            d = {k: np.concatenate(v) for k, v in data[i].items()}
-            if fixed_grids is None and (grids[i] is None or table.refit):
-                grids[i] = fit_grid(d["x"], spec.view, bins, table, spec.use_mpen)
-            policies[i] = plan(d, grids[i], table, spec.n_actions, init_policy=None)
+        if use_q:
+            joined = [{k: np.concatenate(v) for k, v in d.items()} for d in data]
+            fit_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(q_keys, point)
+            q_params = nfq_.fit_q(nfq, q_params, joined, fit_keys, capacity=capacity)
+        else:
+            for i in range(t):
+                d = {k: np.concatenate(v) for k, v in data[i].items()}
+                if fixed_grids is None and (grids[i] is None or table.refit):
+                    grids[i] = fit_grid(d["x"], spec.view, bins, table, spec.use_mpen)
+                policies[i] = plan(d, grids[i], table, spec.n_actions, init_policy=None)
         agents = agents_with(policies)
         eval_keys = jnp.stack(
             [jax.random.split(jax.random.fold_in(k["eval"], point), protocol.eval_runs) for k in keys]
@@ -247,17 +270,17 @@ def feature_dim(spec: ag.AgentSpec, agent: dict) -> int:
     return int(np.asarray(ag.features(spec, jax.tree.map(jnp.asarray, agent), buf)).shape[0])
 
 
-def random_rollouts(seeds: list[int], n: int, view: str = "partial") -> dict:
+def random_rollouts(seeds: list[int], n: int, view: str = "partial", distractors: int = 0) -> dict:
     """``n`` steps with uniformly random actions per seed: the explore records (leading axis = seed),
     including the true states behind the observations."""
-    spec = ag.AgentSpec(view=view, past=0, use_mpen=False)
+    spec = ag.AgentSpec(view=view, past=0, use_mpen=False, distractors=distractors)
     z = spec.obs_dim
     agent = {
         "mean": np.zeros(z),
         "std": np.ones(z),
         "mpen": {},
         **grid_arrays(Discretizer.from_ranges(-np.ones(z), np.ones(z), 2)),
-        "policy": np.zeros(2**z, np.int32),  # unused: epsilon = 1
+        "policy": np.zeros(2**z if not distractors else 1, np.int32),  # unused: epsilon = 1
     }
     agents = stack_agents([agent] * len(seeds))
     keys = jnp.stack([trial_keys(s)["mpen_data"] for s in seeds])
@@ -266,9 +289,11 @@ def random_rollouts(seeds: list[int], n: int, view: str = "partial") -> dict:
     return jax.tree.map(np.asarray, ag.explore(spec, agents, state, buf, keys, n, 1.0)[3])
 
 
-def random_transitions(seeds: list[int], n: int, view: str = "partial") -> list[Transitions]:
+def random_transitions(
+    seeds: list[int], n: int, view: str = "partial", distractors: int = 0
+) -> list[Transitions]:
     """``n`` transitions with uniformly random actions per seed (the MPEN's training data)."""
-    rec = random_rollouts(seeds, n, view)
+    rec = random_rollouts(seeds, n, view, distractors)
     out = []
     for i in range(len(seeds)):
         term = rec["terminal"][i]

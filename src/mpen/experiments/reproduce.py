@@ -64,7 +64,16 @@ def run(
 
             t0 = time.perf_counter()
             results = run_condition(
-                name, cfg.seeds, cfg.protocol, cfg.table, cfg.mpen, progress, cache_dir, workers
+                name,
+                cfg.seeds,
+                cfg.protocol,
+                cfg.table,
+                cfg.mpen,
+                progress,
+                cache_dir,
+                workers,
+                nfq=cfg.nfq,
+                rcnn=cfg.rcnn,
             )
             doc["wall_seconds"][name] = time.perf_counter() - t0
             doc["conditions"][name] = {"trials": [r.to_dict() for r in results]}

@@ -17,7 +17,8 @@ LATE_POINTS = 10  # curve points averaged for the less noisy "late" statistics
 def summary_rows(doc: dict, cap: int) -> list[dict]:
     """Per condition: fraction of trials solved, median transitions to solve, final balanced steps, and the
     late balanced steps (each trial's mean over its last LATE_POINTS curve points; less noisy than the final
-    point alone)."""
+    point alone); whether trials are still solved at their last point, and ``kept_solved``: over the solved
+    trials, the mean share of curve points from the first solved one on that are still solved."""
     rows = []
     for name, cond in doc["conditions"].items():
         trials = cond["trials"]
@@ -28,6 +29,8 @@ def summary_rows(doc: dict, cap: int) -> list[dict]:
         late = np.array([np.mean([p["balanced_mean"] for p in t["curve"][-LATE_POINTS:]]) for t in trials])
         late_runs = np.array([np.mean([p["solved_runs"] for p in t["curve"][-LATE_POINTS:]]) for t in trials])
         med = float(np.median(at)) if len(at) else np.inf
+        end_solved = [t["curve"][-1]["balanced_min"] >= cap for t in trials]
+        kept = [_kept_solved(t["curve"], cap) for t in trials if t["solved_at"] is not None]
         rows.append(
             {
                 "condition": name,
@@ -40,10 +43,19 @@ def summary_rows(doc: dict, cap: int) -> list[dict]:
                 "late_balanced_mean": float(late.mean()),
                 "late_balanced_median": float(np.median(late)),
                 "late_runs_at_cap": float(late_runs.mean()),
+                "final_solved_fraction": float(np.mean(end_solved)) if trials else 0.0,
+                "kept_solved": float(np.mean(kept)) if kept else None,
                 "cap": cap,
             }
         )
     return rows
+
+
+def _kept_solved(curve: list[dict], cap: int) -> float:
+    """Share of the curve points from the first solved one on that are still solved (1.0 = never lost)."""
+    flags = [p["balanced_min"] >= cap for p in curve]
+    first = flags.index(True)
+    return float(np.mean(flags[first:]))
 
 
 def curves_csv(doc: dict) -> str:
@@ -75,9 +87,9 @@ def figure_png(doc: dict, cap: int) -> bytes:
     ax.axhline(cap, color="k", ls=":", lw=1, label=f"solved ({cap:,} steps)")
     ax.set_yscale("log")
     ax.set_ylim(10, cap * 2)
-    ax.set_xlabel("transitions (online protocol)")
+    ax.set_xlabel("transitions (plant interactions so far)")
     ax.set_ylabel("balanced steps (greedy policy)")
-    ax.set_title("Table-based policy iteration on cart-pole (band: trials' interquartile range)")
+    ax.set_title("Cart-pole, greedy evaluation (band: trials' interquartile range)")
     ax.legend(loc="upper left", fontsize=8)
     ax.grid(alpha=0.3, which="both")
     fig.tight_layout()

@@ -87,7 +87,7 @@ def train_policies(
     """Train one policy per trial (leading axis of ``mpen_params`` and ``start_states``) as one program."""
     horizon = cfg.horizon or future + 1
     opt = optax.adam(cfg.learning_rate)
-    width = jax.tree.leaves(mpen_params["future"])[0].shape[-1]
+    width = mpen_params["future"]["out"]["b"].shape[-1]
 
     def loss(pi, mp, s0, ent_w):
         ret, ent = jax.vmap(predicted_return, in_axes=(None, None, 0, None, None))(

@@ -1,0 +1,134 @@
+"""The ``mpen-rcnn`` condition: a policy trained through each trial's frozen MPEN (batch RL, no table).
+
+Per trial: the MPEN's random-action transitions, the trained MPEN (shared with the ``mpen`` condition and its
+cache), then a policy network trained on the predicted rewards of the future network (see
+:mod:`mpen.models.rcnn`), evaluated greedily with online recall. Optionally ``rounds`` of closed-loop data:
+collect ``round_transitions`` epsilon-greedy transitions with the current policy, retrain the MPEN on all data
+so far (warm start), retrain the policy, evaluate again. Every evaluation is one curve point at the total
+number of plant transitions used so far (random data included).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpen.data.transitions import Transitions
+from mpen.data.windows import make_windows
+from mpen.envs import cartpole
+from mpen.experiments import agent as ag
+from mpen.experiments.protocol import ProtocolConfig, TrialResult, stack_agents, summarize, trial_keys
+from mpen.models.rcnn import ControlConfig, train_policies
+from mpen.models.recall import encode_windows
+from mpen.models.training import train_mpens
+
+
+@dataclass(frozen=True)
+class RCNNSettings:
+    """Recurrent control on the MPEN state: the policy's training and the closed-loop data rounds."""
+
+    control: ControlConfig = field(default_factory=ControlConfig)
+    rounds: int = 0  # closed-loop rounds after the first policy (0 = pure batch RL on the random data)
+    round_transitions: int = 2_500  # plant transitions collected with the current policy per round
+    epsilon: float = 0.1  # random-action probability while collecting
+    start_states: int = 8_192  # start states per trial for policy training (sampled from the recalled states)
+
+    def __post_init__(self) -> None:
+        if self.rounds < 0 or self.round_transitions < 1 or self.start_states < 1:
+            raise ValueError("rcnn.rounds must be >= 0, rcnn.round_transitions and start_states >= 1")
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"rcnn.epsilon must be in [0, 1], got {self.epsilon}")
+
+
+def _start_states(params_list, windows, n: int, seeds: list[int]) -> np.ndarray:
+    """Per trial ``n`` recalled states from its training windows (equal shapes for the vmapped training)."""
+    out = []
+    for p, w, s in zip(params_list, windows, seeds, strict=True):
+        states = encode_windows(p, w.obs, w.prev_action, w.valid)
+        rows = np.random.default_rng(s + 31).choice(len(states), n, replace=len(states) < n)
+        out.append(states[rows])
+    return np.stack(out)
+
+
+def _as_transitions(rec: dict, i: int, fresh: bool) -> Transitions:
+    term = np.asarray(rec["terminal"][i], bool)
+    first = np.r_[fresh, term[:-1]]
+    return Transitions(
+        obs=np.asarray(rec["obs"][i], np.float64),
+        action=np.asarray(rec["action"][i], np.int64),
+        reward=np.asarray(rec["reward"][i], np.float64),
+        terminal=term,
+        episode=np.cumsum(first) - 1,
+    )
+
+
+def run_rcnn(
+    seeds: list[int],
+    protocol: ProtocolConfig,
+    mpen,
+    rcnn: RCNNSettings,
+    trained_setup: tuple,
+    epoch_cb: Callable | None = None,
+    point_cb: Callable[[int], None] | None = None,
+    workers: int = 1,
+) -> list[TrialResult]:
+    """All trials of ``mpen-rcnn`` in lockstep. ``trained_setup`` = (data, norms, windows, trained) as
+    returned by :func:`mpen.experiments.conditions.train_condition_mpens`."""
+    data, norms, windows, trained = trained_setup
+    cfg = mpen.network
+    t = len(seeds)
+    params = [r.params for r in trained]
+    spec = ag.AgentSpec(
+        "partial", cfg.past, True, controller="network", distractors=getattr(protocol, "distractors", 0)
+    )
+    keys = [trial_keys(s) for s in seeds]
+    collect_keys = jnp.stack([jax.random.fold_in(k["explore"], 1) for k in keys])
+    collected: list[list[Transitions]] = [[] for _ in range(t)]
+    results = [TrialResult(seed=s) for s in seeds]
+    used = mpen.transitions
+    for rnd in range(rcnn.rounds + 1):
+        starts = _start_states(params, windows, rcnn.start_states, [s + 1_000 * rnd for s in seeds])
+        stacked_mpen = stack_agents(params)
+        pis = train_policies(
+            stacked_mpen, starts, rcnn.control, [s + 1_000 * rnd for s in seeds], spec.n_actions, cfg.future
+        )
+        agents = stack_agents([{"mean": n.mean, "std": n.std} for n in norms])
+        agents["mpen"], agents["pi"] = stacked_mpen, pis
+        eval_keys = jnp.stack(
+            [jax.random.split(jax.random.fold_in(k["eval"], rnd), protocol.eval_runs) for k in keys]
+        )
+        steps = np.asarray(ag.evaluate(spec, agents, eval_keys, protocol.eval_cap))
+        for i in range(t):
+            results[i].curve.append({**summarize(steps[i], protocol.eval_cap, used), "round": rnd})
+            if results[i].solved_at is None and steps[i].min() >= protocol.eval_cap:
+                results[i].solved_at = used
+        if point_cb is not None:
+            point_cb(used)
+        if rnd == rcnn.rounds:
+            break
+        # closed loop: fresh episodes with the current policy, then retrain the MPEN on everything so far
+        collect_keys, start_keys = jax.vmap(jax.random.split, out_axes=1)(collect_keys)
+        state, buf = ag.start_batch(spec, agents, start_keys)
+        _, _, collect_keys, rec = ag.explore(
+            spec, agents, state, buf, collect_keys, rcnn.round_transitions, rcnn.epsilon
+        )
+        rec = jax.tree.map(np.asarray, rec)
+        for i in range(t):
+            collected[i].append(_as_transitions(rec, i, True))
+        used += rcnn.round_transitions
+        train_sets = [Transitions.concatenate([data[i], *collected[i]]) for i in range(t)]
+        windows = [
+            make_windows(ts, cfg.past, cfg.future, n, cartpole.N_ACTIONS)
+            for ts, n in zip(train_sets, norms, strict=True)
+        ]
+        tcfg = dataclasses.replace(mpen.training, max_epochs=mpen.retrain_epochs)
+        retrained = train_mpens(windows, cfg, tcfg, seeds, epoch_cb, init=params, workers=workers)
+        params = [r.params for r in retrained]
+    for res in results:
+        res.extra["rcnn"] = {"rounds": rcnn.rounds, "transitions_total": used}
+    return results

@@ -1,0 +1,96 @@
+"""The conditions beyond the table: fitted Q iteration (full-nfq, observed-nfq, mpen-nfq) and recurrent
+control (mpen-rcnn) through `run_condition`: bookkeeping, determinism, and a small learning check."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from mpen.experiments.conditions import CONDITIONS, PAPER_CONDITIONS, MPENSettings, run_condition
+from mpen.experiments.protocol import ProtocolConfig, TableConfig
+from mpen.experiments.recurrent_control import RCNNSettings
+from mpen.models.mpen import MPENConfig
+from mpen.models.rcnn import ControlConfig
+from mpen.models.training import TrainConfig
+from mpen.rl.nfq import NFQConfig
+
+PC = ProtocolConfig(budget=600, random_steps=200, replan_every=200, eval_runs=2, eval_cap=300)
+NFQ = NFQConfig(hidden=(8,), iterations=2, steps=10, batch_size=32)
+MPEN = MPENSettings(
+    transitions=600,
+    network=MPENConfig(obs_dim=3, action_dim=3, past=2, future=3),
+    training=TrainConfig(max_epochs=2, batch_size=64),
+    retrain_epochs=1,
+)
+RCNN = RCNNSettings(
+    control=ControlConfig(hidden=8, steps=5, batch_size=16), rounds=1, round_transitions=200, start_states=64
+)
+SEEDS = [0, 1]
+
+
+def run(name, seeds=SEEDS, **kw):
+    args = {"nfq": NFQ, "rcnn": RCNN} | kw
+    return [r.to_dict() for r in run_condition(name, seeds, PC, TableConfig(), MPEN, **args)]
+
+
+def test_new_conditions_are_listed_but_not_run_by_default():
+    assert {"full-nfq", "observed-nfq", "stack-nfq", "mpen-nfq", "mpen-rcnn"} <= set(CONDITIONS)
+    assert PAPER_CONDITIONS == ("full", "observed", "mpen")
+
+
+@pytest.mark.parametrize("name", ["full-nfq", "observed-nfq", "stack-nfq", "mpen-nfq"])
+def test_nfq_conditions_follow_the_online_protocol(name):
+    res = run(name)
+    assert [r["seed"] for r in res] == SEEDS
+    for r in res:
+        assert [c["transitions"] for c in r["curve"]] == [200, 400, 600]
+        assert all(0 <= c["balanced_min"] <= c["balanced_mean"] <= PC.eval_cap for c in r["curve"])
+    assert res == run(name), "same seeds, same results"
+    assert run(name, seeds=[1])[0]["curve"] == res[1]["curve"], "a trial does not depend on the others"
+
+
+def test_mpen_rcnn_rounds_count_every_transition():
+    res = run("mpen-rcnn")
+    for r in res:
+        assert [c["transitions"] for c in r["curve"]] == [600, 800]
+        assert [c["round"] for c in r["curve"]] == [0, 1]
+        assert r["rcnn"]["transitions_total"] == 800
+        assert r["mpen"]["epochs"] >= 1
+    assert res == run("mpen-rcnn")
+    once = run("mpen-rcnn", rcnn=dataclasses.replace(RCNN, rounds=0))
+    assert [len(r["curve"]) for r in once] == [1, 1]
+    assert once[0]["curve"][0] == res[0]["curve"][0], "round 0 is the pure batch policy"
+
+
+@pytest.mark.slow
+def test_full_nfq_learns_to_balance_on_a_small_budget():
+    # fitted Q iteration on the true state: within 5,000 transitions the greedy policy of every trial
+    # balances at least 7x as long as uniformly random actions (about 20 steps) at its best curve point
+    protocol = ProtocolConfig(budget=5_000, replan_every=1_000, eval_runs=3, eval_cap=2_000)
+    res = run_condition("full-nfq", [5, 6], protocol, TableConfig(), MPEN, nfq=NFQConfig(gamma=0.99))
+    best = [max(c["balanced_median"] for c in r.curve) for r in res]
+    print("best medians", best)
+    assert min(best) >= 150 and np.mean(best) >= 250, best
+
+
+def test_summary_counts_trials_that_stay_solved():
+    from mpen.experiments.results import summary_rows
+
+    def trial(mins, solved_at):
+        curve = [
+            {"transitions": i, "balanced_mean": m, "balanced_min": m, "solved_runs": 0.0}
+            for i, m in enumerate(mins)
+        ]
+        return {"seed": 0, "curve": curve, "solved_at": solved_at}
+
+    doc = {
+        "conditions": {
+            "c": {"trials": [trial([5, 10, 10, 5], 1), trial([5, 5, 5, 10], 3), trial([5] * 4, None)]}
+        }
+    }
+    row = summary_rows(doc, cap=10)[0]
+    assert row["solved_fraction"] == pytest.approx(2 / 3)
+    assert row["final_solved_fraction"] == pytest.approx(1 / 3)
+    assert row["kept_solved"] == pytest.approx((2 / 3 + 1.0) / 2)
