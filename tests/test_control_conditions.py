@@ -40,7 +40,7 @@ def test_new_conditions_are_listed_but_not_run_by_default():
     assert PAPER_CONDITIONS == ("full", "observed", "mpen")
 
 
-@pytest.mark.parametrize("name", ["full-nfq", "observed-nfq", "stack-nfq", "mpen-nfq"])
+@pytest.mark.parametrize("name", ["full-nfq", "observed-nfq", "stack-nfq", "mpen-nfq", "dcrnn-nfq"])
 def test_nfq_conditions_follow_the_online_protocol(name):
     res = run(name)
     assert [r["seed"] for r in res] == SEEDS

@@ -6,11 +6,11 @@
   network trained per trial on ``mpen_transitions`` random-action transitions (the paper's 25,000).
 
 Beyond the paper, the same online protocol with neural fitted Q iteration instead of the grid
-(:mod:`mpen.rl.nfq`): ``full-nfq``, ``observed-nfq`` and ``mpen-nfq`` (the continuous MPEN state; with
+(:mod:`mpen.rl.nfq`): ``full-nfq``, ``observed-nfq``, ``mpen-nfq`` (the continuous MPEN state; with
 ``mpen.features=state+obs`` also the current raw observation), ``stack-nfq`` (the last ``mpen.stack``
-observations and actions, unreduced); ``mpen-rcnn``: a policy trained through the
-frozen MPEN (:mod:`mpen.experiments.recurrent_control`); and the baselines ``dcrnn`` and ``stack``
-(:mod:`mpen.experiments.baselines`).
+observations and actions, unreduced) and ``dcrnn-nfq`` (the observation-predicting baseline's state);
+``mpen-rcnn``: a policy trained through the frozen MPEN (:mod:`mpen.experiments.recurrent_control`); and
+the baselines ``dcrnn`` and ``stack`` (:mod:`mpen.experiments.baselines`).
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ NFQ_CONDITIONS = (
     "observed-nfq",
     "stack-nfq",
     "mpen-nfq",
+    "dcrnn-nfq",
 )  # neural fitted Q iteration instead of the table
 CONTROL_CONDITIONS = ("mpen-rcnn",)  # a policy trained through the frozen MPEN (recurrent control)
 CONDITIONS = (*PAPER_CONDITIONS, *BASELINES, *NFQ_CONDITIONS, *CONTROL_CONDITIONS)
@@ -209,6 +210,19 @@ def run_condition(
             for a in raw_agents(spec.obs_dim, t)
         ]
         return run_online(spec, agents, seeds, protocol, table, progress=point_cb, nfq=nfq)
+    if name == "dcrnn-nfq":  # the observation-predicting network's state into the Q network
+        net = dataclasses.replace(mpen.network, target="observation")
+        return run_condition(
+            "mpen-nfq",
+            seeds,
+            protocol,
+            table,
+            dataclasses.replace(mpen, network=net),
+            progress,
+            cache_dir,
+            workers,
+            nfq=nfq,
+        )
     if name in BASELINES:  # dcrnn, stack: mpen.experiments.baselines
         from mpen.experiments import baselines
 
