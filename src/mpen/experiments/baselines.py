@@ -87,7 +87,7 @@ def stack_features(data, k: int, dims: int) -> tuple[Normalizer, np.ndarray, np.
 
 
 def run_stack(seeds, protocol: ProtocolConfig, table: TableConfig, mpen, progress=None) -> list[TrialResult]:
-    from mpen.experiments.conditions import next_states
+    from mpen.experiments.conditions import seed_records
 
     k, dims = mpen.stack, mpen.network.state_dim
     if k < 1:
@@ -101,18 +101,7 @@ def run_stack(seeds, protocol: ProtocolConfig, table: TableConfig, mpen, progres
         agents.append(
             {"mean": norm.mean, "std": norm.std, "mpen": {}, "stack_mean": mean, "stack_proj": axes}
         )
-        prior.append(
-            {
-                "x": states,
-                "action": d.action,
-                "reward": d.reward,
-                "terminal": d.terminal,
-                "x_next": next_states(states),
-                "obs": d.obs,
-                "state": np.zeros((d.n, 4)),
-                "first": d.position == 0,
-            }
-        )
+        prior.append(seed_records(d, states))
     spec = ag.AgentSpec("partial", k - 1, False, distractors=protocol.distractors, stack=k)
     return run_online(
         spec,

@@ -263,18 +263,7 @@ def run_condition(
         if with_obs:
             states = np.concatenate([states, d.obs.astype(states.dtype)], axis=1)
         if mpen.table_seed:
-            prior.append(
-                {
-                    "x": states,
-                    "action": d.action,
-                    "reward": d.reward,
-                    "terminal": d.terminal,
-                    "x_next": next_states(states),
-                    "obs": d.obs,
-                    "state": np.zeros((d.n, 4)),
-                    "first": d.position == 0,
-                }
-            )
+            prior.append(seed_records(d, states))
     controller = "q" if name == "mpen-nfq" else "table"
     spec = ag.AgentSpec(
         "partial", cfg.past, True, controller=controller, distractors=protocol.distractors, with_obs=with_obs
@@ -308,6 +297,21 @@ def _with_training_info(results: list[TrialResult], trained: list[TrainResult]) 
             "epochs": len(r.val_loss),
         }
     return results
+
+
+def seed_records(d: Transitions, states: np.ndarray) -> dict:
+    """A trial's random data as online-protocol records (``prior_data`` of :func:`run_online`), with
+    features ``states``; the true state is not kept (zeros)."""
+    return {
+        "x": states,
+        "action": d.action,
+        "reward": d.reward,
+        "terminal": d.terminal,
+        "x_next": next_states(states),
+        "obs": d.obs,
+        "state": np.zeros((d.n, 4)),
+        "first": d.position == 0,
+    }
 
 
 def next_states(states: np.ndarray) -> np.ndarray:
