@@ -103,3 +103,23 @@ def test_input_standardization_uses_only_real_rows():
     q = nfq.fit_q(cfg, nfq.init_batch(keys, 1, 3, cfg), [d], keys, capacity=50)
     np.testing.assert_allclose(np.asarray(q["mean"])[0], [2.0], atol=1e-6)
     np.testing.assert_allclose(np.asarray(q["std"])[0], [1.0], atol=1e-5)
+
+
+def test_an_ensemble_fits_the_chain_and_acts_on_its_mean():
+    cfg = nfq.NFQConfig(
+        gamma=0.8, hidden=(16,), iterations=30, steps=150, batch_size=36, learning_rate=1e-2, ensemble=3
+    )
+    d = chain_transitions()
+    keys = jax.random.split(jax.random.PRNGKey(1), 1)
+    q0 = nfq.init_batch(keys, N_CHAIN, 3, cfg)
+    assert q0["layers"]["l0"]["w"].shape == (1, 3, N_CHAIN, 16)
+    fitted = jax.tree.map(lambda v: v[0], nfq.fit_q(cfg, q0, [d], keys))
+    x = np.eye(N_CHAIN, dtype=np.float32)
+    got = np.asarray(nfq.q_values(fitted, x))
+    assert np.abs(got - exact_q(0.8)).max() < 0.05
+    members = [
+        np.asarray(nfq.q_values({**fitted, "layers": jax.tree.map(lambda v, i=i: v[i], fitted["layers"])}, x))
+        for i in range(3)
+    ]
+    np.testing.assert_allclose(got, np.mean(members, 0), atol=1e-6)
+    assert not np.allclose(members[0], members[1]), "members start and sample differently"

@@ -39,6 +39,8 @@ class NFQConfig:
     learning_rate: float = 1e-3  # Adam step size (Rprop adapts its own)
     warm_start: bool = True  # continue from the previous network (else every iteration starts afresh)
     average: float = 0.0  # > 0: targets and actions use a running average of the weights (Polyak, this rate)
+    ensemble: int = 1  # Q networks fitted side by side (own init and minibatches); targets and actions use
+    # their mean Q (online conditions; `mpen plan --method nfq` uses one)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
@@ -46,7 +48,7 @@ class NFQConfig:
             raise ValueError(f"nfq.optimizer must be one of {', '.join(OPTIMIZERS)}, got {self.optimizer!r}")
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"nfq.gamma must be in [0, 1), got {self.gamma}")
-        for name in ("iterations", "steps", "batch_size"):
+        for name in ("iterations", "steps", "batch_size", "ensemble"):
             if getattr(self, name) < 1:
                 raise ValueError(f"nfq.{name} must be at least 1, got {getattr(self, name)}")
         if not self.hidden or min(self.hidden) < 1:
@@ -68,7 +70,11 @@ def init_q(key: jax.Array, in_dim: int, n_actions: int, hidden: tuple[int, ...])
 
 
 def q_values(q: dict, x: jax.Array) -> jax.Array:
-    """Q(x, a) for every action: (..., n_actions)."""
+    """Q(x, a) for every action: (..., n_actions); the mean over the members of an ensemble (weights with a
+    leading member axis)."""
+    if q["layers"]["l0"]["w"].ndim == 3:
+        members = jax.vmap(lambda lay: q_values({**q, "layers": lay}, x))(q["layers"])
+        return members.mean(0)
     h = (x - q["mean"]) / q["std"]
     layers = q["layers"]
     n = len(layers)
@@ -112,10 +118,7 @@ def _fit_one(cfg: NFQConfig, q: dict, data: dict, n: jax.Array, key: jax.Array) 
         q_next = jnp.max(q_values(frozen, data["x_next"]), axis=-1)
         targets = data["reward"] + cfg.gamma * not_term * q_next
         key, k_init = jax.random.split(key)
-        start = (
-            layers if cfg.warm_start else init_q(k_init, x_all.shape[1], _n_out(layers), cfg.hidden)["layers"]
-        )
-        state = opt.init(start)
+        start = layers if cfg.warm_start else _init_layers(k_init, x_all.shape[1], _n_out(layers), cfg)
         rate = cfg.average
 
         def step(c, _):
@@ -134,9 +137,17 @@ def _fit_one(cfg: NFQConfig, q: dict, data: dict, n: jax.Array, key: jax.Array) 
                 avg = jax.tree.map(lambda a, b: (1 - rate) * a + rate * b, avg, lay)
             return (lay, avg, st, key), None
 
-        init = (start, layers if cfg.warm_start else start, state, key)
-        (fitted, avg, _, key), _ = jax.lax.scan(step, init, None, length=cfg.steps)
-        return ((avg if rate > 0 else fitted), key), None
+        def fit_member(start, key):
+            init = (start, start, opt.init(start), key)
+            (fitted, avg, _, key), _ = jax.lax.scan(step, init, None, length=cfg.steps)
+            return (avg if rate > 0 else fitted), key
+
+        if cfg.ensemble > 1:
+            key, k_fit = jax.random.split(key)
+            layers, _ = jax.vmap(fit_member)(start, jax.random.split(k_fit, cfg.ensemble))
+        else:
+            layers, key = fit_member(start, key)
+        return (layers, key), None
 
     (layers, _), _ = jax.lax.scan(iteration, (q["layers"], key), None, length=cfg.iterations)
     return {**q, "layers": layers}
@@ -144,6 +155,14 @@ def _fit_one(cfg: NFQConfig, q: dict, data: dict, n: jax.Array, key: jax.Array) 
 
 def _n_out(layers: dict) -> int:
     return layers[f"l{len(layers) - 1}"]["b"].shape[-1]
+
+
+def _init_layers(key: jax.Array, in_dim: int, n_actions: int, cfg: NFQConfig) -> dict:
+    """Fresh layers: one network, or ``cfg.ensemble`` of them stacked on a leading member axis."""
+    if cfg.ensemble > 1:
+        keys = jax.random.split(key, cfg.ensemble)
+        return jax.vmap(lambda k: init_q(k, in_dim, n_actions, cfg.hidden)["layers"])(keys)
+    return init_q(key, in_dim, n_actions, cfg.hidden)["layers"]
 
 
 @partial(jax.jit, static_argnums=(0,))
@@ -188,4 +207,8 @@ def fit_q(
 
 def init_batch(keys: jax.Array, in_dim: int, n_actions: int, cfg: NFQConfig) -> dict:
     """Fresh Q networks, one per key (leading axis = trial)."""
-    return jax.vmap(lambda k: init_q(k, in_dim, n_actions, cfg.hidden))(keys)
+
+    def one(k):
+        return {**init_q(k, in_dim, n_actions, cfg.hidden), "layers": _init_layers(k, in_dim, n_actions, cfg)}
+
+    return jax.vmap(one)(keys)
