@@ -168,6 +168,13 @@ def _warn(message: str) -> None:
     typer.echo(f"mpen: warning: {message}", err=True)
 
 
+def _with_given(defaults, settings: dict):
+    """``defaults`` (a dataclass) with every option the user gave (not None) in ``settings`` set."""
+    import dataclasses
+
+    return dataclasses.replace(defaults, **{k: v for k, v in settings.items() if v is not None})
+
+
 def _check_out_dir(out: Path, marker: str, fmt: str) -> None:
     """Refuse to replace a file, or a directory that is neither empty nor an mpen ``fmt`` directory."""
     if out.exists() and not out.is_dir():
@@ -268,7 +275,6 @@ def fit(
     """Train an MPEN on a file to predict present and future rewards; write a model directory."""
 
     def body() -> None:
-        import dataclasses
 
         from mpen.data.io import Columns, read_dataset
 
@@ -306,7 +312,7 @@ def fit(
         from mpen.models.training import TrainConfig
         from mpen.pipeline import prepare_fit, train_prepared
 
-        tcfg = dataclasses.replace(TrainConfig(), **{k: v for k, v in train_set.items() if v is not None})
+        tcfg = _with_given(TrainConfig(), train_set)
         setup = prepare_fit(dataset, network, tcfg, min_episode_length, warn=_warn)
         t = setup.data.transitions
         _info(f"{data}: {t.n:,} rows, {setup.data.n_episodes:,} episodes, {int(t.terminal.sum()):,} failures")
@@ -445,7 +451,6 @@ def plan(
     fitted Q iteration (nfq) or a policy trained through the MPEN's future network (rcnn)."""
 
     def body() -> None:
-        import dataclasses
 
         from mpen.experiments.protocol import TableConfig
         from mpen.models.rcnn import ControlConfig
@@ -464,16 +469,16 @@ def plan(
         dataset = _read_for_model(data, m, obs, action, reward, episode, time, terminal)
         if method == "nfq":
             settings = {"gamma": gamma, "iterations": iterations or 100, "steps": steps}
-            cfg = dataclasses.replace(NFQConfig(), **{k: v for k, v in settings.items() if v is not None})
+            cfg = _with_given(NFQConfig(), settings)
             policy = plan_nfq(m, dataset, cfg, seed)
         elif method == "rcnn":
             settings = {"gamma": gamma, "horizon": horizon, "steps": steps}
-            ctl = dataclasses.replace(ControlConfig(), **{k: v for k, v in settings.items() if v is not None})
+            ctl = _with_given(ControlConfig(), settings)
             policy = plan_rcnn(m, dataset, ctl, seed)
         else:
             settings = {"gamma": gamma, "bins": bins, "method": method}
             settings |= {"min_count": min_count, "failure_prior": failure_prior}
-            table = dataclasses.replace(TableConfig(), **{k: v for k, v in settings.items() if v is not None})
+            table = _with_given(TableConfig(), settings)
             policy = plan_policy(m, dataset, table)
         save_policy(out, policy)
         meta = policy.meta

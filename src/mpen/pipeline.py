@@ -271,13 +271,15 @@ def encode(model: MPENModel, data: Dataset) -> np.ndarray:
 
 def table_transitions(t: Transitions, cells: np.ndarray) -> dict[str, np.ndarray]:
     """(s, a, r, s_next, terminal) per row that has a successor or failed (a truncated episode's last row has
-    neither and is left out)."""
+    neither and is left out). ``cells``: one grid cell (N,) or one continuous state (N, D) per row; after a
+    failure s_next is the row's own s (failures are absorbing)."""
     n = t.n
     last = np.zeros(n, bool)
     last[np.r_[t.episode_starts[1:], n] - 1] = True
     keep = ~last | t.terminal
     s_next = np.r_[cells[1:], cells[-1:]]
-    s_next = np.where(t.terminal, cells, s_next)
+    failed = t.terminal.reshape(-1, *([1] * (cells.ndim - 1)))
+    s_next = np.where(failed, cells, s_next)
     return {
         "s": cells[keep],
         "a": t.action[keep].astype(np.int64),
@@ -296,8 +298,7 @@ def plan(model: MPENModel, data: Dataset, table: TableConfig | None = None) -> P
     pseudo-counts of failure (see :func:`mpen.rl.tabular.estimate_model`).
     """
     table = table or TableConfig()
-    if not model.discrete:
-        raise ValueError("plan needs discrete actions; this model was trained on continuous actions")
+    _check_discrete(model)
     bins = table.bins or DEFAULT_BINS
     if bins < 2:
         raise ValueError(f"bins must be at least 2, got {bins}")
@@ -379,18 +380,16 @@ def plan_nfq(model: MPENModel, data: Dataset, nfq: NFQConfig | None = None, seed
     _check_discrete(model)
     t = data.transitions
     states = encode(model, data)
-    last = np.zeros(t.n, bool)
-    last[np.r_[t.episode_starts[1:], t.n] - 1] = True
-    keep = ~last | t.terminal
-    if not keep.any():
+    tr = table_transitions(t, states)
+    if len(tr["s"]) == 0:
         raise DataError("no transitions to plan with (every episode has a single row)")
     scale = float(np.max(np.abs(t.reward))) or 1.0
     rows = {
-        "x": states[keep],
-        "x_next": np.r_[states[1:], states[-1:]][keep],
-        "action": t.action[keep].astype(np.int64),
-        "reward": t.reward[keep] / scale,
-        "terminal": t.terminal[keep],
+        "x": tr["s"],
+        "x_next": tr["s_next"],
+        "action": tr["a"],
+        "reward": tr["r"] / scale,
+        "terminal": tr["terminal"],
     }
     key = jax.random.PRNGKey(seed)[None]
     q = nfq_.init_batch(key, states.shape[1], len(model.action_labels), nfq)
@@ -398,7 +397,7 @@ def plan_nfq(model: MPENModel, data: Dataset, nfq: NFQConfig | None = None, seed
     meta = {
         "method": "nfq",
         "nfq": nfq.to_dict(),
-        "transitions": int(keep.sum()),
+        "transitions": len(tr["s"]),
         "reward_scale": scale,
         "model": {"best_epoch": model.meta.get("best_epoch"), "columns": model.meta.get("columns")},
     }

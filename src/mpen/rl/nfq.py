@@ -106,9 +106,8 @@ def _fit_one(cfg: NFQConfig, q: dict, data: dict, n: jax.Array, key: jax.Array) 
     opt = _optimizer(cfg)
     not_term = 1.0 - data["terminal"].astype(jnp.float32)
 
-    def loss(layers, frozen_mean, rows, targets, weights):
-        qq = {"mean": frozen_mean, "std": q["std"], "layers": layers}
-        pred = q_values(qq, data["x"][rows])
+    def loss(layers, rows, targets, weights):
+        pred = q_values({**q, "layers": layers}, data["x"][rows])
         taken = jnp.take_along_axis(pred, data["action"][rows][:, None], axis=-1)[:, 0]
         return jnp.sum(weights * (taken - targets) ** 2) / jnp.maximum(jnp.sum(weights), 1.0)
 
@@ -130,7 +129,7 @@ def _fit_one(cfg: NFQConfig, q: dict, data: dict, n: jax.Array, key: jax.Array) 
             else:
                 rows = jax.random.randint(k, (cfg.batch_size,), 0, n)
                 w = jnp.ones(cfg.batch_size)
-            g = jax.grad(loss)(lay, q["mean"], rows, targets[rows], w)
+            g = jax.grad(loss)(lay, rows, targets[rows], w)
             upd, st = opt.update(g, st, lay)
             lay = optax.apply_updates(lay, upd)
             if rate > 0:
@@ -209,6 +208,7 @@ def init_batch(keys: jax.Array, in_dim: int, n_actions: int, cfg: NFQConfig) -> 
     """Fresh Q networks, one per key (leading axis = trial)."""
 
     def one(k):
-        return {**init_q(k, in_dim, n_actions, cfg.hidden), "layers": _init_layers(k, in_dim, n_actions, cfg)}
+        layers = _init_layers(k, in_dim, n_actions, cfg)
+        return {"mean": jnp.zeros(in_dim), "std": jnp.ones(in_dim), "layers": layers}
 
     return jax.vmap(one)(keys)
