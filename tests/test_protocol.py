@@ -324,12 +324,13 @@ def deploy_runs():
     cfg = NFQConfig(gamma=0.95, hidden=(8,), iterations=2, steps=10, scaling="whiten")
     latest = _records_at_end(Q_PC, cfg)
     trial = _records_at_end(dataclasses.replace(Q_PC, deploy="trial"), cfg)
-    return latest, trial
+    sticky = _records_at_end(dataclasses.replace(Q_PC, deploy="trial", deploy_ties="deployed"), cfg)
+    return latest, trial, sticky
 
 
 @pytest.mark.slow
 def test_explore_failures_count_the_failures_of_each_block(deploy_runs):
-    (res, records), _ = deploy_runs
+    (res, records), _, _ = deploy_runs
     edges = [p["transitions"] for p in res[0].curve]
     for r, rec in zip(res, records, strict=True):
         term = np.asarray(rec["terminal"], bool)
@@ -339,9 +340,10 @@ def test_explore_failures_count_the_failures_of_each_block(deploy_runs):
 
 
 @pytest.mark.slow
-def test_trial_rule_deploys_the_policy_whose_block_failed_least(deploy_runs):
-    (latest, _), (trial, _) = deploy_runs
-    for a, b in zip(latest, trial, strict=True):
+@pytest.mark.parametrize("ties", ["newest", "deployed"])
+def test_trial_rule_deploys_the_policy_whose_block_failed_least(deploy_runs, ties):
+    (latest, _), (trial, _), (sticky, _) = deploy_runs
+    for a, b in zip(latest, trial if ties == "newest" else sticky, strict=True):
         # exploration follows the newest policy under every rule: the same blocks, the same failures
         assert [p["explore_failures"] for p in a.curve[:-1]] == [p["explore_failures"] for p in b.curve[:-1]]
         fails = [p["explore_failures"] for p in b.curve[:-1]]
@@ -351,9 +353,16 @@ def test_trial_rule_deploys_the_policy_whose_block_failed_least(deploy_runs):
                 assert p["deployed"] == "newest"
                 continue
             tried = fails[k - 1]
-            take = deployed_fail is None or tried <= deployed_fail
+            if deployed_fail is None:  # the first tried policy is the one deployed so far
+                deployed_fail = tried
+            take = tried <= deployed_fail if ties == "newest" else tried < deployed_fail
             assert p["deployed"] == ("tried" if take else "kept")
             deployed_fail = tried if take else deployed_fail
+
+
+def test_trial_ties_rule_is_checked():
+    with pytest.raises(ValueError, match=r"protocol\.deploy_ties"):
+        ProtocolConfig(deploy="trial", deploy_ties="oldest")
 
 
 def test_fqe_rule_runs_and_reports_both_values():

@@ -8,7 +8,8 @@ starts, each capped at ``eval_cap`` steps, give one curve point.
 Which policy a curve point evaluates is the *deployed* one (``deploy``): with "latest" (the paper) every new
 policy is deployed at once; with "trial" a new policy explores first (its epsilon-greedy block of
 ``replan_every`` transitions, counted like every other) and replaces the deployed one only if that block
-failed no more often than the deployed policy's own block did; with "fqe" the new policy replaces the
+failed no more often than the deployed policy's own block did (``deploy_ties``: whether an equal count goes
+to the newer policy, the default, or keeps the deployed one); with "fqe" the new policy replaces the
 deployed one only if fitted Q evaluation (:mod:`mpen.rl.fqe`) on all data so far rates it at least as high.
 Exploration always follows the newest policy, so learning is the same under every rule.
 """
@@ -32,6 +33,7 @@ from mpen.rl.discretize import Discretizer
 from mpen.rl.table import TableConfig, fit_grid, grid_arrays, grid_dims, plan_table
 
 DEPLOY_RULES = ("latest", "trial", "fqe")
+DEPLOY_TIES = ("newest", "deployed")  # protocol.deploy_ties: who wins a tie of the "trial" rule
 REFRESH_STREAM = 0x2E5E7  # fold_in data of the fresh Q networks' keys after a refresh (+ transitions)
 
 
@@ -48,6 +50,8 @@ class ProtocolConfig:
     distractors: int = 0  # irrelevant observables appended to the partial view (mpen.envs.distractors)
     deploy: str = "latest"  # which policy is deployed and evaluated: "latest" (the paper), "trial", "fqe"
     deploy_tolerance: float = 0.0  # "fqe": the candidate may be rated this much lower and still replace
+    deploy_ties: str = "newest"  # "trial": an equal failure count deploys the "newest" policy or keeps the
+    # "deployed" one
     start_spread: float = 0.0  # > 0: exploration and the networks' data start with the cart uniform in
     # +-start_spread (a change of the plant; evaluation runs start as in the task, +-0.05)
 
@@ -65,6 +69,10 @@ class ProtocolConfig:
             raise ValueError(f"protocol.epsilon must be in [0, 1], got {self.epsilon}")
         if self.deploy not in DEPLOY_RULES:
             raise ValueError(f"protocol.deploy must be one of {', '.join(DEPLOY_RULES)}, got {self.deploy!r}")
+        if self.deploy_ties not in DEPLOY_TIES:
+            raise ValueError(
+                f"protocol.deploy_ties must be one of {', '.join(DEPLOY_TIES)}, got {self.deploy_ties!r}"
+            )
         if not self.deploy_tolerance >= 0:
             raise ValueError(f"protocol.deploy_tolerance must be at least 0, got {self.deploy_tolerance}")
         if not 0.0 <= self.start_spread < 2.4:
@@ -303,6 +311,7 @@ class Deployment:
 
     def __init__(self, protocol: ProtocolConfig, spec: ag.AgentSpec, fqe: fqe_.FQEConfig, capacity: int):
         self.rule, self.tolerance = protocol.deploy, protocol.deploy_tolerance
+        self.ties_to_newest = protocol.deploy_ties == "newest"
         self.spec, self.fqe, self.capacity = spec, fqe, capacity
         self.deployed: dict | None = None
         self.deployed_failures: np.ndarray | None = None  # "trial": failures in the deployed policy's block
@@ -323,7 +332,8 @@ class Deployment:
                 return candidates, [{"deployed": "newest"} for _ in range(t)]
             tried, failures = self.tried
             old = failures if self.deployed_failures is None else self.deployed_failures
-            better = failures <= old  # ties go to the newer policy, which saw more data
+            # ties go to the newer policy, which saw more data (or, with deploy_ties=deployed, stay)
+            better = failures <= old if self.ties_to_newest else failures < old
             self.deployed = _pick(better, tried, self.deployed)
             self.deployed_failures = np.where(better, failures, old)
             return self.deployed, [{"deployed": "tried" if b else "kept"} for b in better]
