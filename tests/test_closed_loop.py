@@ -61,7 +61,11 @@ def test_retrain_schedule_geometric_every_and_explicit():
 
 def test_retrainings_pad_to_eighths_of_the_capacity():
     assert [padded_rows(r, 75_000) for r in (27_000, 28_125, 28_126, 74_000, 75_000)] == [
-        28_125, 28_125, 37_500, 75_000, 75_000
+        28_125,
+        28_125,
+        37_500,
+        75_000,
+        75_000,
     ]
     assert padded_rows(80_000, 75_000) == 80_000 and padded_rows(27_000, 0) == 0
 
@@ -285,15 +289,24 @@ def _doc(curves: list[list[tuple[int, int, float]]], r2: list[list[tuple[int, fl
     trials = []
     for curve, entries in zip(curves, r2, strict=True):
         points = [
-            {"transitions": n, "transitions_total": m, "balanced_mean": b, "balanced_min": b,
-             "balanced_median": b, "solved_runs": float(b >= 100)}
+            {
+                "transitions": n,
+                "transitions_total": m,
+                "balanced_mean": b,
+                "balanced_min": b,
+                "balanced_median": b,
+                "solved_runs": float(b >= 100),
+            }
             for n, m, b in curve
         ]
         solved = next((p["transitions"] for p in points if p["balanced_min"] >= 100), None)
         states = [
-            {"transitions": m - 10, "transitions_total": m,
-             "linear": dict.fromkeys(("x", "x_dot", "theta", "theta_dot"), v / 2),
-             "nonlinear": dict.fromkeys(("x", "x_dot", "theta", "theta_dot"), v)}
+            {
+                "transitions": m - 10,
+                "transitions_total": m,
+                "linear": dict.fromkeys(("x", "x_dot", "theta", "theta_dot"), v / 2),
+                "nonlinear": dict.fromkeys(("x", "x_dot", "theta", "theta_dot"), v),
+            }
             for m, v in entries
         ]
         trial = {"seed": len(trials), "curve": points, "solved_at": solved}

@@ -187,7 +187,5 @@ def run_mpen_rcnn(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> l
     log = StateLog(len(seeds), mpen.diagnose_rows, mpen.transitions, mpen.network.target == "reward")
     first_states(setup, log)
     rcnn = cfg.rcnn or RCNNSettings()
-    results = run_rcnn(
-        seeds, cfg.protocol, mpen, rcnn, setup, ctx.epoch_cb, ctx.point_cb, ctx.workers, log
-    )
+    results = run_rcnn(seeds, cfg.protocol, mpen, rcnn, setup, ctx.epoch_cb, ctx.point_cb, ctx.workers, log)
     return with_training_info(results, setup.trained, log)
