@@ -1,5 +1,7 @@
-"""Shared fixtures: one small cart-pole log and one model fit on it by the CLI (tiny network, 3 epochs), for
-the tests of hostile files, CLI safety and conveniences."""
+"""Shared fixtures and shapes: one small cart-pole log and one model fit on it by the CLI (tiny network,
+3 epochs), for the tests of hostile files, CLI safety and conveniences; the CLI's column mapping and tiny
+network; the tiny experiment configuration of the condition tests (one set of shapes, so their compiled
+programs are shared)."""
 
 from __future__ import annotations
 
@@ -12,6 +14,14 @@ from typer.testing import CliRunner
 
 from mpen.cli import app
 from mpen.data.simulate import simulate_cartpole, write_dataset
+from mpen.experiments.conditions.control import RCNNSettings
+from mpen.experiments.conditions.mpen_state import MPENSettings
+from mpen.experiments.config import ExperimentConfig
+from mpen.experiments.protocol import ProtocolConfig
+from mpen.models.mpen import MPENConfig
+from mpen.models.rcnn import ControlConfig
+from mpen.models.training import TrainConfig
+from mpen.rl.nfq import NFQConfig
 
 OBS = ["x", "x_dot", "theta"]
 PAST, FUTURE, STATE = 3, 4, 3
@@ -19,6 +29,20 @@ MAPPING = ["--obs", ",".join(OBS), "--action", "action", "--reward", "reward"]
 MAPPING += ["--episode", "episode", "--time", "t", "--terminal", "terminal"]
 SMALL_NET = ["--past", str(PAST), "--future", str(FUTURE), "--state-dim", str(STATE)]
 SMALL_NET += ["--max-epochs", "3", "--batch-size", "64"]
+
+# the condition tests' experiment: 600 online transitions, re-plans every 200, a 2-lag network
+TINY_PROTOCOL = ProtocolConfig(budget=600, random_steps=200, replan_every=200, eval_runs=2, eval_cap=300)
+TINY_NFQ = NFQConfig(hidden=(8,), iterations=2, steps=10, batch_size=32)
+TINY_MPEN = MPENSettings(
+    transitions=600,
+    network=MPENConfig(obs_dim=3, action_dim=3, past=2, future=3),
+    training=TrainConfig(max_epochs=2, batch_size=64),
+    retrain_epochs=1,
+)
+TINY_RCNN = RCNNSettings(
+    control=ControlConfig(hidden=8, steps=5, batch_size=16), rounds=1, round_transitions=200, start_states=64
+)
+TINY = ExperimentConfig(protocol=TINY_PROTOCOL, mpen=TINY_MPEN, nfq=TINY_NFQ, rcnn=TINY_RCNN)
 
 
 def invoke(*args, **kwargs):

@@ -9,38 +9,22 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
+from conftest import TINY
 
 from mpen.data.windows import Normalizer
 from mpen.experiments import protocol as protocol_module
 from mpen.experiments.closed_loop import StateLog, padded_rows, retrain_schedule
 from mpen.experiments.conditions import mpen_state, run_condition
-from mpen.experiments.conditions.control import RCNNSettings
 from mpen.experiments.conditions.mpen_state import MPENSettings
-from mpen.experiments.config import ExperimentConfig
-from mpen.experiments.protocol import ProtocolConfig
 from mpen.models.checkpoint import MPENModel
-from mpen.models.mpen import MPENConfig
-from mpen.models.rcnn import ControlConfig
 from mpen.models.recall import OnlineFilter
 from mpen.models.training import TrainConfig
-from mpen.rl.nfq import NFQConfig
 from mpen.rl.table import TableConfig, fit_grid
 
-# the shapes of tests/test_control_conditions.py (compiled programs are shared)
-PC = ProtocolConfig(budget=600, random_steps=200, replan_every=200, eval_runs=2, eval_cap=300)
-NFQ = NFQConfig(hidden=(8,), iterations=2, steps=10, batch_size=32)
-MPEN = MPENSettings(
-    transitions=600,
-    network=MPENConfig(obs_dim=3, action_dim=3, past=2, future=3),
-    training=TrainConfig(max_epochs=2, batch_size=64),
-    retrain_epochs=1,
-    retrain_every=-2,
-    retrain_start=200,  # retrain at 200 and 400 online transitions (800 is past the budget)
-)
-RCNN = RCNNSettings(
-    control=ControlConfig(hidden=8, steps=5, batch_size=16), rounds=1, round_transitions=200, start_states=64
-)
-CFG = ExperimentConfig(protocol=PC, mpen=MPEN, nfq=NFQ, rcnn=RCNN)
+# the shapes of the other condition tests (compiled programs are shared), with the closed loop on:
+# retraining at 200 and 400 online transitions (800 is past the budget)
+MPEN = dataclasses.replace(TINY.mpen, retrain_every=-2, retrain_start=200)
+CFG = dataclasses.replace(TINY, mpen=MPEN)
 
 
 def run(name, seeds=(0,), **kw):

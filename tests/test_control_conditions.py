@@ -7,32 +7,15 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import TINY as CFG
+from conftest import TINY_PROTOCOL as PC
+from conftest import TINY_RCNN as RCNN
 
 from mpen.experiments.conditions import CONDITIONS, PAPER_CONDITIONS, run_condition
-from mpen.experiments.conditions.control import RCNNSettings
-from mpen.experiments.conditions.mpen_state import MPENSettings
-from mpen.experiments.config import ExperimentConfig
 from mpen.experiments.protocol import ProtocolConfig
-from mpen.models.mpen import MPENConfig
-from mpen.models.rcnn import ControlConfig
-from mpen.models.training import TrainConfig
 from mpen.rl.nfq import NFQConfig
 
-PC = ProtocolConfig(budget=600, random_steps=200, replan_every=200, eval_runs=2, eval_cap=300)
-NFQ = NFQConfig(hidden=(8,), iterations=2, steps=10, batch_size=32)
-MPEN = MPENSettings(
-    transitions=600,
-    network=MPENConfig(obs_dim=3, action_dim=3, past=2, future=3),
-    training=TrainConfig(max_epochs=2, batch_size=64),
-    retrain_epochs=1,
-)
-RCNN = RCNNSettings(
-    control=ControlConfig(hidden=8, steps=5, batch_size=16), rounds=1, round_transitions=200, start_states=64
-)
 SEEDS = [0, 1]
-
-
-CFG = ExperimentConfig(protocol=PC, mpen=MPEN, nfq=NFQ, rcnn=RCNN)
 
 
 def run(name, seeds=SEEDS, **kw):

@@ -13,10 +13,9 @@ import jax
 import numpy as np
 import pandas as pd
 import pytest
-from typer.testing import CliRunner
+from conftest import FUTURE, MAPPING, OBS, PAST, SMALL_NET, STATE, invoke
 
 import mpen
-from mpen.cli import app
 from mpen.data.io import Columns, read_dataset, read_table
 from mpen.data.simulate import simulate_cartpole, write_dataset
 from mpen.files import flatten_tree
@@ -24,17 +23,6 @@ from mpen.models.checkpoint import MPENModel, load_model
 from mpen.models.recall import encode_transitions
 from mpen.models.training import TrainConfig
 from mpen.pipeline import evaluate, fit, plan
-
-OBS = ["x", "x_dot", "theta"]
-PAST, FUTURE, STATE = 3, 4, 3
-COLUMNS = ["--obs", ",".join(OBS), "--action", "action", "--reward", "reward"]
-COLUMNS += ["--episode", "episode", "--time", "t", "--terminal", "terminal"]
-NET = ["--past", str(PAST), "--future", str(FUTURE), "--state-dim", str(STATE)]
-NET += ["--max-epochs", "3", "--batch-size", "64"]
-
-
-def invoke(*args):
-    return CliRunner().invoke(app, [str(a) for a in args])
 
 
 def log_frame() -> pd.DataFrame:
@@ -50,7 +38,7 @@ def work(tmp_path_factory):
     base = tmp_path_factory.mktemp("pipeline")
     df = log_frame()
     write_dataset(base / "log.csv", df)
-    res = invoke("fit", "--data", base / "log.csv", *COLUMNS, *NET, "--out", base / "model")
+    res = invoke("fit", "--data", base / "log.csv", *MAPPING, *SMALL_NET, "--out", base / "model")
     assert res.exit_code == 0, (res.stdout, res.stderr, res.exception)
     return {"base": base, "df": df, "csv": base / "log.csv", "model": base / "model", "fit": res}
 
@@ -94,7 +82,7 @@ def test_reward_scale_does_not_matter_and_same_seed_same_model(work, tmp_path):
     df = work["df"].copy()
     df["reward"] = df["reward"] * 1000.0 + 5000.0
     write_dataset(tmp_path / "scaled.parquet", df)
-    res = invoke("fit", "--data", tmp_path / "scaled.parquet", *COLUMNS, *NET, "--out", tmp_path / "m")
+    res = invoke("fit", "--data", tmp_path / "scaled.parquet", *MAPPING, *SMALL_NET, "--out", tmp_path / "m")
     assert res.exit_code == 0, res.stderr
     a, b = load_model(work["model"]), load_model(tmp_path / "m")
     np.testing.assert_allclose(b.meta["val_loss"], a.meta["val_loss"], rtol=1e-4)
@@ -433,24 +421,25 @@ BAD_DATA = {
 def test_fit_refuses_bad_input(work, tmp_path, case):
     edit, extra, match = BAD_DATA[case]
     data = work["csv"] if edit is None else _modified(work, tmp_path, "log.csv", edit)
-    args = dict(zip(COLUMNS[::2], COLUMNS[1::2], strict=True)) | dict(zip(NET[::2], NET[1::2], strict=True))
+    pairs = MAPPING + SMALL_NET
+    args = dict(zip(pairs[::2], pairs[1::2], strict=True))
     args |= dict(zip(extra[::2], extra[1::2], strict=True))
     res = invoke("fit", "--data", data, *[x for kv in args.items() for x in kv], "--out", tmp_path / "m")
     assert_refused(res, match, tmp_path / "m")
 
 
 def test_file_level_refusals(work, tmp_path):
-    res = invoke("fit", "--data", tmp_path / "nope.csv", *COLUMNS, "--out", tmp_path / "m")
+    res = invoke("fit", "--data", tmp_path / "nope.csv", *MAPPING, "--out", tmp_path / "m")
     assert_refused(res, r"data file .*nope\.csv not found", tmp_path / "m")
     (tmp_path / "d.xlsx").write_text("x")
-    res = invoke("fit", "--data", tmp_path / "d.xlsx", *COLUMNS, "--out", tmp_path / "m")
+    res = invoke("fit", "--data", tmp_path / "d.xlsx", *MAPPING, "--out", tmp_path / "m")
     assert_refused(res, r"unknown file type '\.xlsx'; use \.csv, \.parquet or \.npz", tmp_path / "m")
     res = invoke("encode", "--data", work["csv"], "--model", work["model"], "--out", tmp_path / "s.json")
     assert_refused(res, r"unknown file type '\.json'", tmp_path / "s.json")
     # an existing directory that is not a model directory is never replaced
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
-    res = invoke("fit", "--data", work["csv"], *COLUMNS, *NET, "--out", tmp_path / "mine")
+    res = invoke("fit", "--data", work["csv"], *MAPPING, *SMALL_NET, "--out", tmp_path / "mine")
     assert_refused(res, r"non-empty directory that is not an mpen-model directory")
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
     res = invoke("plan", "--data", work["csv"], "--model", work["model"], "--out", tmp_path / "mine")
