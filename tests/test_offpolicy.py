@@ -125,21 +125,11 @@ def table_policy(fitted, tmp_path_factory):
 
 
 def test_evaluate_policy_writes_the_estimate(fitted, table_policy, tmp_path):
-    out = tmp_path / "j.json"
-    res = invoke("evaluate-policy", "--data", fitted["csv"], "--policy", table_policy, "--gamma", "0.9")
+    args = ["evaluate-policy", "--data", fitted["csv"], "--policy", table_policy, "--gamma", "0.9"]
+    res = invoke(*args)
     assert res.exit_code == 2  # --out is required
-    res = invoke(
-        "evaluate-policy",
-        "--data",
-        fitted["csv"],
-        "--policy",
-        table_policy,
-        "--gamma",
-        "0.9",
-        "--out",
-        out,
-        *TINY,
-    )
+    out = tmp_path / "j.json"
+    res = invoke(*args, "--out", out, *TINY)
     assert res.exit_code == 0, res.stderr
     doc = json.loads(out.read_text())
     assert {"gamma", "value", "ci_low", "ci_high", "episodes", "method"} <= set(doc)
@@ -147,18 +137,7 @@ def test_evaluate_policy_writes_the_estimate(fitted, table_policy, tmp_path):
     assert doc["episodes"] == fitted["df"]["episode"].nunique()
     assert -1.0 <= doc["ci_low"] <= doc["ci_high"] <= 0.0 and -1.0 <= doc["value"] <= 0.0
     again = tmp_path / "k.json"
-    invoke(
-        "evaluate-policy",
-        "--data",
-        fitted["csv"],
-        "--policy",
-        table_policy,
-        "--gamma",
-        "0.9",
-        "--out",
-        again,
-        *TINY,
-    )
+    invoke(*args, "--out", again, *TINY)
     assert json.loads(again.read_text())["value"] == doc["value"]  # same seed, same estimate
 
 
