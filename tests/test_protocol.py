@@ -360,6 +360,25 @@ def test_trial_rule_deploys_the_policy_whose_block_failed_least(deploy_runs, tie
             deployed_fail = tried if take else deployed_fail
 
 
+@pytest.mark.slow
+def test_replayed_ties_kept_deploys_what_a_real_run_deploys(deploy_runs):
+    # benchmarks/replay_deploy.py rebuilds deploy_ties=deployed from a default run: the same policies
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "replay_deploy.py"
+    spec = importlib.util.spec_from_file_location("replay_deploy", path)
+    replay = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(replay)
+    _, (trial, _), (sticky, _) = deploy_runs
+    for a, b in zip(trial, sticky, strict=True):
+        assert replay.ties_kept_index(a.curve) == replay.deployed_index(b.curve)
+        base = replay.deployed_index(a.curve)
+        for j, (p, i) in enumerate(zip(replay.replay_ties_kept(a.curve), base, strict=True)):
+            if i == replay.ties_kept_index(a.curve)[j]:  # the same policy as run: its own evaluation
+                assert p == a.curve[j]
+
+
 def test_trial_ties_rule_is_checked():
     with pytest.raises(ValueError, match=r"protocol\.deploy_ties"):
         ProtocolConfig(deploy="trial", deploy_ties="oldest")
