@@ -82,3 +82,16 @@ def test_summary_counts_trials_that_stay_solved():
     assert row["solved_fraction"] == pytest.approx(2 / 3)
     assert row["final_solved_fraction"] == pytest.approx(1 / 3)
     assert row["kept_solved"] == pytest.approx((2 / 3 + 1.0) / 2)
+
+
+@pytest.mark.parametrize(
+    ("name", "own", "other"), [("mpen", "table_seed", "q_seed"), ("mpen-nfq", "q_seed", "table_seed")]
+)
+def test_the_network_data_seed_the_records_of_their_own_stage_only(name, own, other):
+    # table_seed puts the network's 600 random transitions into the table, q_seed into the Q data
+    plain = run(name, seeds=[0])
+    seeded = run(name, seeds=[0], mpen=dataclasses.replace(CFG.mpen, **{own: True}))
+    untouched = run(name, seeds=[0], mpen=dataclasses.replace(CFG.mpen, **{other: True}))
+    assert untouched[0]["curve"] == plain[0]["curve"]
+    assert seeded[0]["curve"] != plain[0]["curve"]
+    assert [c["transitions_total"] for c in seeded[0]["curve"]] == [800, 1000, 1200]  # counted once

@@ -29,8 +29,11 @@ PRESETS: dict[str, dict[str, str]] = {
         # moderate failure prior for rarely tried pairs (late median 4,387 against 3,855)
         "table.gamma": "0.99",
         "table.failure_prior": "0.2",
-        # not here: the closed loop (mpen.retrain_*; measured on 5 dev seeds only, docs/closed-loop.md) and
-        # mpen.table_seed (it would also feed the random data to mpen-nfq's Q fit, measured without it)
+        # the table on the MPEN state, dev seeds 1000-1009 with the settings above (docs/closed-loop.md): the
+        # network's 25,000 random transitions also in the table (late median 14,187 against full's 4,414);
+        # the table stage only (the Q stage's own option, mpen.q_seed, stays off)
+        "mpen.table_seed": "true",
+        # not here: the closed loop (mpen.retrain_*; measured on 5 dev seeds only, docs/closed-loop.md)
     },
 }
 

@@ -58,7 +58,9 @@ class MPENSettings:
     transitions: int = 25_000  # transitions per trial for training the network (before the online protocol)
     network: MPENConfig = field(default_factory=lambda: MPENConfig(obs_dim=3, action_dim=3))
     training: TrainConfig = field(default_factory=TrainConfig)
-    table_seed: bool = False  # also put the network's training transitions into the table (option)
+    table_seed: bool = False  # the table conditions: also put the network's training transitions into the
+    # table (option)
+    q_seed: bool = False  # the *-nfq conditions: also put them into the Q data (option)
     retrain_at: tuple[
         int, ...
     ] = ()  # online transition counts at which to retrain on all data so far (option)
@@ -96,6 +98,11 @@ class MPENSettings:
         if self.grid not in GRIDS:
             raise ValueError(f"mpen.grid must be one of {', '.join(GRIDS)}, got {self.grid!r}")
         InitialData(self.initial, self.persistence, self.behaviour_epsilon)  # validates those three
+
+    def seeds_records(self, controller: str) -> bool:
+        """Whether an agent with ``controller`` ("table" or "q") begins its records with the network's
+        training transitions (``table_seed`` for the table, ``q_seed`` for a Q network)."""
+        return self.q_seed if controller == "q" else self.table_seed
 
     @property
     def initial_data(self) -> InitialData:
@@ -239,6 +246,7 @@ def run_on_state(
     cfg_net = mpen.network
     with_obs = controller == "q" and mpen.features == "state+obs"  # the table conditions use the state
     schedule = mpen.schedule(protocol)
+    seeded = mpen.seeds_records(controller)
     log = StateLog(len(seeds), mpen.diagnose_rows, mpen.transitions, cfg_net.target == "reward")
     agents, grids, prior = [], [], []
     for d, n, r, states in zip(data, norms, trained, first_states(nets, log), strict=True):
@@ -246,7 +254,7 @@ def run_on_state(
         agents.append({"mean": n.mean, "std": n.std, "mpen": r.params})
         if with_obs:
             states = np.concatenate([states, d.obs.astype(states.dtype)], axis=1)
-        if mpen.table_seed:
+        if seeded:
             prior.append(seed_records(d, states))
     spec = ag.AgentSpec(
         "partial",
@@ -257,7 +265,7 @@ def run_on_state(
         with_obs=with_obs,
         input_clip=cfg_net.input_clip,
     )
-    n_prior = mpen.transitions if mpen.table_seed else 0  # with table_seed the records begin with the data
+    n_prior = mpen.transitions if seeded else 0  # seeded: the records begin with the network's data
     retrainer = None
     if schedule:
         retrainer = Retrainer(
@@ -279,9 +287,9 @@ def run_on_state(
         protocol,
         table,
         fixed_grids=grids if mpen.grid == "training" else None,
-        prior_data=prior if mpen.table_seed else None,
+        prior_data=prior if seeded else None,
         progress=ctx.point_cb,
-        refresh=None if retrainer is None else make_retrainer(mpen, retrainer, table, log, with_obs),
+        refresh=None if retrainer is None else make_retrainer(mpen, retrainer, table, log, with_obs, seeded),
         refresh_at=schedule,
         nfq=cfg.nfq,
         fqe=cfg.fqe,
@@ -319,17 +327,19 @@ def make_retrainer(
     table: TableConfig,
     log: StateLog | None = None,
     with_obs: bool = False,
+    seeded: bool = False,
 ):
     """The refresh hook of the online protocol: retrain every trial's MPEN on its first data plus all the
     transitions the agent collected (warm start), then re-encode every record (``with_obs``: the features are
     the state followed by the raw observation), refit the grids on the re-encoded states of the records (the
-    states the agent visited) and record the state diagnostics on the agent's most recent data."""
+    states the agent visited) and record the state diagnostics on the agent's most recent data. ``seeded``:
+    the records begin with the network's training transitions (:meth:`MPENSettings.seeds_records`)."""
     cfg = mpen.network
-    n_prior = mpen.transitions if mpen.table_seed else 0  # with table_seed the records begin with the data
+    n_prior = mpen.transitions if seeded else 0  # seeded: the records begin with the network's data
 
     def refresh(done: int, records: list[dict]):
         own = online_transitions(records)
-        windows = retrainer.retrain(own, done, with_first=not mpen.table_seed)
+        windows = retrainer.retrain(own, done, with_first=not seeded)
         agents, grids, out = [], [], []
         for i, (o, n, params) in enumerate(zip(own, retrainer.norms, retrainer.params, strict=True)):
             w = windows_for(cfg, o, n, cartpole.N_ACTIONS, future=0, target="reward")  # recall only
