@@ -35,7 +35,7 @@ def ties_kept_index(curve: list[dict]) -> list[int]:
     fails = [p.get("explore_failures") for p in curve]
     out, low = [0], fails[0]
     for j in range(1, len(curve)):
-        if j >= 2 and fails[j - 1] < low:
+        if fails[j - 1] < low:  # at j = 1 never: low is the first block's count
             out.append(j - 1)
             low = fails[j - 1]
         else:

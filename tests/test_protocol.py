@@ -372,10 +372,11 @@ def test_replayed_ties_kept_deploys_what_a_real_run_deploys(deploy_runs):
     spec.loader.exec_module(replay)
     _, (trial, _), (sticky, _) = deploy_runs
     for a, b in zip(trial, sticky, strict=True):
-        assert replay.ties_kept_index(a.curve) == replay.deployed_index(b.curve)
+        kept = replay.ties_kept_index(a.curve)
+        assert kept == replay.deployed_index(b.curve)
         base = replay.deployed_index(a.curve)
-        for j, (p, i) in enumerate(zip(replay.replay_ties_kept(a.curve), base, strict=True)):
-            if i == replay.ties_kept_index(a.curve)[j]:  # the same policy as run: its own evaluation
+        for j, (p, i, k) in enumerate(zip(replay.replay_ties_kept(a.curve), base, kept, strict=True)):
+            if i == k:  # the same policy as run: its own evaluation
                 assert p == a.curve[j]
 
 
