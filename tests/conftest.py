@@ -45,6 +45,17 @@ TINY_RCNN = RCNNSettings(
 TINY = ExperimentConfig(protocol=TINY_PROTOCOL, mpen=TINY_MPEN, nfq=TINY_NFQ, rcnn=TINY_RCNN)
 
 
+def load_benchmark(name: str):
+    """The script benchmarks/NAME.py as a module (the benchmarks are scripts, not a package)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def invoke(*args, **kwargs):
     return CliRunner().invoke(app, [str(a) for a in args], **kwargs)
 

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import load_benchmark
 
 from mpen.envs import cartpole
 from mpen.experiments import agent as ag
@@ -363,13 +364,7 @@ def test_trial_rule_deploys_the_policy_whose_block_failed_least(deploy_runs, tie
 @pytest.mark.slow
 def test_replayed_ties_kept_deploys_what_a_real_run_deploys(deploy_runs):
     # benchmarks/replay_deploy.py rebuilds deploy_ties=deployed from a default run: the same policies
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "replay_deploy.py"
-    spec = importlib.util.spec_from_file_location("replay_deploy", path)
-    replay = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(replay)
+    replay = load_benchmark("replay_deploy")
     _, (trial, _), (sticky, _) = deploy_runs
     for a, b in zip(trial, sticky, strict=True):
         kept = replay.ties_kept_index(a.curve)

@@ -3,20 +3,17 @@ as docs/results/NAME.json and refreshed into a page between markers."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
 
 import pytest
+from conftest import load_benchmark
 from typer.testing import CliRunner
 
 from mpen.cli import app
 
-ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("report", ROOT / "benchmarks" / "report.py")
-report = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(report)
+report = load_benchmark("report")
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_benchmark
 from typer.testing import CliRunner
 
 from mpen.cli import app
@@ -389,11 +390,7 @@ def test_grid_points_and_names():
 
 def test_named_points_need_not_form_a_grid(reference, tmp_path):
     """benchmarks/study.py's variants: points of overrides by name, one table with a column per key."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("study", Path(__file__).parents[1] / "benchmarks/study.py")
-    study = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(study)
+    study = load_benchmark("study")
     points = dict(map(study.parse_variant, ["default", "strict:table.min_count=9,table.gamma=0.95"]))
     assert points == {"default": {}, "strict": {"table.min_count": "9", "table.gamma": "0.95"}}
     base = ExperimentConfig()
