@@ -266,7 +266,7 @@ def run_on_state(
         input_clip=cfg_net.input_clip,
     )
     n_prior = mpen.transitions if seeded else 0  # seeded: the records begin with the network's data
-    retrainer = None
+    retrainer = refresh = None
     if schedule:
         retrainer = Retrainer(
             cfg_net,
@@ -280,6 +280,7 @@ def run_on_state(
             epoch_cb,
             ctx.workers,
         )
+        refresh = make_retrainer(mpen, retrainer, table, log, with_obs, seeded=seeded)
     results = run_online(
         spec,
         agents,
@@ -289,7 +290,7 @@ def run_on_state(
         fixed_grids=grids if mpen.grid == "training" else None,
         prior_data=prior if seeded else None,
         progress=ctx.point_cb,
-        refresh=None if retrainer is None else make_retrainer(mpen, retrainer, table, log, with_obs, seeded),
+        refresh=refresh,
         refresh_at=schedule,
         nfq=cfg.nfq,
         fqe=cfg.fqe,
@@ -327,7 +328,8 @@ def make_retrainer(
     table: TableConfig,
     log: StateLog | None = None,
     with_obs: bool = False,
-    seeded: bool = False,
+    *,
+    seeded: bool,
 ):
     """The refresh hook of the online protocol: retrain every trial's MPEN on its first data plus all the
     transitions the agent collected (warm start), then re-encode every record (``with_obs``: the features are
