@@ -152,6 +152,60 @@ def test_evaluate_matches_numpy_simulation():
     assert steps[1].max() < min(steps[0].mean(), steps[2].mean())
 
 
+def pd_agent(gains: tuple[float, float]) -> dict:
+    """A table agent that pushes right when g0 angle + g1 angular velocity > 0 (the grid's one used
+    direction is that combination, through the rotation)."""
+    agent = angle_agent((0, 2))
+    rotation = np.eye(4)
+    rotation[:, 2] = [0.0, 0.0, gains[0], gains[1]]
+    agent["rotation"] = rotation
+    return agent
+
+
+def numpy_pd_balanced(gains, start, cap):
+    s = np.asarray(start, np.float64)
+    for n in range(cap):
+        s, _, term = cartpole.step_numpy(s, 2 if gains[0] * s[2] + gains[1] * s[3] > 0 else 0)
+        if term:
+            return n
+    return cap
+
+
+def test_evaluate_drops_finished_trials_and_equals_the_joint_program(monkeypatch):
+    """Finished runs leave the batch between segments (trials, and runs within a trial); the steps stay those
+    of the one-program evaluation and of a NumPy simulation."""
+    agents = stack_agents(
+        [
+            angle_agent((2, 0)),
+            pd_agent((18.0, 3.0)),
+            angle_agent((1, 1)),
+            angle_agent((0, 2)),
+            pd_agent((18.0, 0.5)),
+        ]
+    )
+    runs, cap = 4, 4_000
+    keys = jax.random.split(jax.random.PRNGKey(4), 5 * runs).reshape(5, runs, 2)
+    sizes = []
+    until = ag._eval_until
+
+    def spy(spec, agent, state, *rest):
+        sizes.append(tuple(jax.tree.leaves(state)[0].shape[:2]))
+        return until(spec, agent, state, *rest)
+
+    monkeypatch.setattr(ag, "_eval_until", spy)
+    steps = ag.evaluate(FULL, agents, keys, cap)
+    monkeypatch.undo()
+    joint = np.asarray(ag.evaluate_joint(FULL, agents, keys, cap))
+    np.testing.assert_array_equal(steps, joint)
+    short = 300  # float32 and float64 trajectories part after several hundred steps (the pole is chaotic)
+    for i, gains in {1: (18.0, 3.0), 4: (18.0, 0.5)}.items():
+        want = [numpy_pd_balanced(gains, cartpole.reset(keys[i, j]), short) for j in range(runs)]
+        np.testing.assert_array_equal(np.minimum(steps[i], short), want)
+    # informative: the batch shrank in trials and in runs while some runs balanced past the first segment
+    assert sizes[0] == (5, runs) and min(t for t, _ in sizes) < 5 and min(k for _, k in sizes) < runs, sizes
+    assert steps.max() > ag.EVAL_FIRST_SEGMENT and steps[[0, 2, 3]].max() < ag.EVAL_FIRST_SEGMENT
+
+
 def test_evaluate_fresh_starts_follow_keys():
     agents = stack_agents([angle_agent((0, 2))])
     keys = jax.random.split(jax.random.PRNGKey(2), 12).reshape(1, 12, 2)

@@ -17,6 +17,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mpen.envs import cartpole
 from mpen.envs.plant import CartPolePlant
@@ -175,14 +176,8 @@ def start_batch(spec: AgentSpec, agent: dict, keys: jax.Array):
     return jax.vmap(partial(start, spec))(agent, keys)
 
 
-@partial(jax.jit, static_argnums=(0, 3))
-def evaluate(spec: AgentSpec, agent: dict, keys: jax.Array, cap: int) -> jax.Array:
-    """Greedy runs from fresh starts: keys (trials, runs). Returns balanced steps (trials, runs), at most cap.
-
-    All runs step together until every one has failed or reached the cap.
-    """
-    start_eval = partial(start, spec, plant=spec.eval_plant)
-    state, buf = jax.vmap(jax.vmap(start_eval, in_axes=(None, 0)))(agent, keys)
+def _eval_step(spec: AgentSpec):
+    """One greedy step of every run of every trial: (agent, state, buf, alive, steps), advanced."""
 
     def one(agent, state, buf, alive, steps):
         action = greedy(spec, agent, features(spec, agent, buf))
@@ -191,21 +186,99 @@ def evaluate(spec: AgentSpec, agent: dict, keys: jax.Array, cap: int) -> jax.Arr
         ok = alive & ~term
         return nxt, pushed, ok, steps + ok.astype(steps.dtype)
 
-    batched = jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0)))
+    return jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0)))
+
+
+@partial(jax.jit, static_argnums=(0,))
+def _eval_start(spec: AgentSpec, agent: dict, keys: jax.Array):
+    start_eval = partial(start, spec, plant=spec.eval_plant)
+    return jax.vmap(jax.vmap(start_eval, in_axes=(None, 0)))(agent, keys)
+
+
+@partial(jax.jit, static_argnums=(0,))
+def _eval_until(spec: AgentSpec, agent: dict, state, buf, alive, steps, i, end):
+    """Step the runs together from step ``i`` until step ``end`` or until every run has failed."""
+    batched = _eval_step(spec)
 
     def cond(c):
-        _, _, alive, _, i = c
-        return (i < cap) & jnp.any(alive)
+        return (c[4] < end) & jnp.any(c[2])
 
     def body(c):
         state, buf, alive, steps, i = c
-        state, buf, alive, steps = batched(agent, state, buf, alive, steps)
-        return state, buf, alive, steps, i + 1
+        return (*batched(agent, state, buf, alive, steps), i + 1)
 
+    return jax.lax.while_loop(cond, body, (state, buf, alive, steps, i))
+
+
+@partial(jax.jit, static_argnums=(0, 3))
+def evaluate_joint(spec: AgentSpec, agent: dict, keys: jax.Array, cap: int) -> jax.Array:
+    """:func:`evaluate` as one program: every trial steps until the last run of all has failed or reached
+    the cap (the reference that :func:`evaluate` must equal)."""
+    state, buf = _eval_start(spec, agent, keys)
     alive = jnp.ones(keys.shape[:2], bool)
     steps = jnp.zeros(keys.shape[:2], jnp.int32)
-    _, _, _, steps, _ = jax.lax.while_loop(cond, body, (state, buf, alive, steps, jnp.int32(0)))
-    return steps
+    return _eval_until(spec, agent, state, buf, alive, steps, jnp.int32(0), jnp.int32(cap))[3]
+
+
+EVAL_FIRST_SEGMENT = 512  # greedy steps before the first look for finished runs; segments then double
+EVAL_MAX_SEGMENT = 16_384
+
+
+def _pow2(n: int) -> int:
+    return 1 << max(0, int(np.ceil(np.log2(n))))
+
+
+def _survivors(alive: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Where the unfinished runs go: batch rows (T',) and columns (T', K) into the current (T, R) batch,
+    T' and K powers of two (or the current sizes), padded with finished runs; None if that is no smaller."""
+    n_rows, n_cols = alive.shape
+    busy = np.flatnonzero(alive.any(axis=1))
+    k = min(n_cols, _pow2(int(alive.sum(axis=1).max())))
+    t = min(n_rows, _pow2(len(busy)))
+    if t * k >= n_rows * n_cols:
+        return None
+    rows = np.concatenate([busy, np.full(t - len(busy), np.flatnonzero(~alive.any(axis=1))[:1])]).astype(int)
+    cols = np.empty((t, k), int)
+    for j, r in enumerate(rows):
+        live, dead = np.flatnonzero(alive[r]), np.flatnonzero(~alive[r])
+        cols[j] = np.concatenate([live, dead])[:k] if len(live) < k else live
+    return rows, cols
+
+
+def evaluate(spec: AgentSpec, agent: dict, keys: jax.Array, cap: int) -> np.ndarray:
+    """Greedy runs from fresh starts: keys (trials, runs). Returns balanced steps (trials, runs), at most cap.
+
+    The runs step together in segments (512 steps, doubling to 16,384); after each, finished runs leave the
+    batch: it shrinks to the trials with a run still going and, per trial, to as many runs as the busiest
+    one has (both rounded up to a power of two, padded with finished runs), so a chunk whose one policy
+    balances no longer steps every run of every trial to the cap. Within a trial the runs share the agent's
+    weights as in :func:`evaluate_joint`, so the steps equal its steps (tested)."""
+    state, buf = _eval_start(spec, agent, keys)
+    alive = jnp.ones(keys.shape[:2], bool)
+    steps = jnp.zeros(keys.shape[:2], jnp.int32)
+    trial = np.repeat(np.arange(keys.shape[0])[:, None], keys.shape[1], axis=1)  # where each lane came from
+    run = np.repeat(np.arange(keys.shape[1])[None, :], keys.shape[0], axis=0)
+    out = np.zeros(keys.shape[:2], np.int32)
+    i, segment = 0, EVAL_FIRST_SEGMENT
+    while True:
+        end = min(cap, i + segment)
+        state, buf, alive, steps, _ = _eval_until(
+            spec, agent, state, buf, alive, steps, jnp.int32(i), jnp.int32(end)
+        )
+        i, segment = end, min(2 * segment, EVAL_MAX_SEGMENT)
+        alive_np = np.asarray(alive)
+        out[trial, run] = np.asarray(steps)  # padding repeats finished lanes, which rewrite their own steps
+        if i >= cap or not alive_np.any():
+            return out
+        where = _survivors(alive_np)
+        if where is not None:
+            rows, cols = where
+            trial, run = trial[rows[:, None], cols], run[rows[:, None], cols]
+            agent = jax.tree.map(lambda a: a[rows], agent)  # noqa: B023 (applied at once)
+            state, buf, alive, steps = jax.tree.map(
+                lambda a: a[rows[:, None], cols],  # noqa: B023
+                (state, buf, alive, steps),
+            )
 
 
 INITIAL_DATA = ("random", "persistent", "behaviour")  # what the MPEN first trains on (mpen.initial)
