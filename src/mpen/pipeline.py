@@ -127,7 +127,7 @@ def _window_bytes(cfg: MPENConfig, n_rows: int, future: bool = True) -> int:
     """Bytes of the float32 windows of ``n_rows`` rows (inputs, and targets when ``future``), times three
     for the NumPy intermediates and the device copy."""
     z, a, p, f = cfg.obs_dim, cfg.action_dim, cfg.past + 1, cfg.future + 1
-    out = 1 if cfg.target == "reward" else z
+    out = (1 if cfg.target == "reward" else z) + (z if cfg.observation_weight else 0)
     per_row = p * (z + a + 1) + (f * (a + 1 + out) + 1 if future else 0)
     return 3 * 4 * n_rows * per_row
 

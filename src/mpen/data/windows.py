@@ -71,6 +71,7 @@ class Windows:
     # z_{t+j} (normalized) for target="observation"
     mask: np.ndarray  # (M, F+1) float32
     episode: np.ndarray  # (M,) episode id of the present row
+    observation: np.ndarray | None = None  # (M, F+1, Z) normalized z_{t+j} beside the rewards (aux targets)
 
     def __len__(self) -> int:
         return len(self.obs)
@@ -79,7 +80,9 @@ class Windows:
         return self.obs, self.prev_action, self.valid
 
     def take(self, rows: np.ndarray) -> Windows:
-        return Windows(*(getattr(self, f)[rows] for f in self.__dataclass_fields__))
+        return Windows(
+            *(None if getattr(self, f) is None else getattr(self, f)[rows] for f in self.__dataclass_fields__)
+        )
 
 
 def make_windows(
@@ -90,11 +93,13 @@ def make_windows(
     n_actions: int | None,
     reward_scale: tuple[float, float] = (0.0, 1.0),
     target: str = "reward",
+    with_observation: bool = False,
 ) -> Windows:
     """Build one window per row of ``data`` without ever mixing two episodes.
 
     ``reward_scale = (offset, scale)`` maps the targets to (r - offset) / scale. ``target="observation"``
-    puts the normalized observations z_{t+j} (j = 0..F, same mask) into ``reward`` instead of the rewards.
+    puts the normalized observations z_{t+j} (j = 0..F, same mask) into ``reward`` instead of the rewards;
+    ``with_observation`` puts them into ``observation`` beside the rewards (the auxiliary head's targets).
     """
     if target not in ("reward", "observation"):
         raise ValueError(f"unknown target {target!r}: use 'reward' or 'observation'")
@@ -121,8 +126,13 @@ def make_windows(
     failed_before = np.cumsum(term, axis=1) - term > 0
     mask = inside & ~failed_before
     offset, scale = reward_scale
+    z_future = (
+        np.where(mask[..., None], obs[f_clip], 0.0).astype(np.float32)
+        if target == "observation" or with_observation
+        else None
+    )
     if target == "observation":
-        reward = np.where(mask[..., None], obs[f_clip], 0.0).astype(np.float32)
+        reward = z_future
     else:
         reward = np.where(mask, (data.reward[f_clip] - offset) / scale, 0.0).astype(np.float32)
     f_act = np.where(mask[..., None], act[f_clip], 0.0).astype(np.float32)
@@ -134,4 +144,5 @@ def make_windows(
         reward=reward,
         mask=mask.astype(np.float32),
         episode=data.episode.copy(),
+        observation=z_future if with_observation and target == "reward" else None,
     )

@@ -39,7 +39,7 @@ from mpen.limits import MAX_LAGS, MAX_PARAMETERS
 
 Params = dict
 # written to config.json only when not at these defaults
-LATER_FIELDS = {"target": "reward", "linear_skip": False, "input_clip": 0.0}
+LATER_FIELDS = {"target": "reward", "linear_skip": False, "input_clip": 0.0, "observation_weight": 0.0}
 
 
 def fields_without_later_defaults(config, later: dict) -> dict:
@@ -69,6 +69,11 @@ class MPENConfig:
     # > 0: the normalized observations entering the past network are clipped at +-input_clip (in sd of the
     # training data), the same in training and in every recall (JAX, NumPy, policy files); 0 = off
     input_clip: float = 0.0
+    # > 0 (with target="reward"): a second output head predicts the normalized observations z_{t+k} at
+    # k = 0..F from the same states, and its mean squared error, times this weight, joins the reward loss:
+    # an auxiliary task that makes the state keep what the observations show even where rewards are rare
+    # (it also pulls irrelevant observables into the state); 0 = the paper's reward-only MPEN
+    observation_weight: float = 0.0
 
     def __post_init__(self) -> None:
         for name in (
@@ -96,6 +101,11 @@ class MPENConfig:
         clip = self.input_clip
         if isinstance(clip, bool) or not isinstance(clip, int | float) or not 0 <= clip < float("inf"):
             raise ValueError(f"MPEN setting input_clip must be a finite number >= 0, got {clip!r}")
+        ow = self.observation_weight
+        if isinstance(ow, bool) or not isinstance(ow, int | float) or not 0 <= ow < float("inf"):
+            raise ValueError(f"MPEN setting observation_weight must be a finite number >= 0, got {ow!r}")
+        if ow and self.target != "reward":
+            raise ValueError("MPEN setting observation_weight is for target='reward' (an auxiliary head)")
         for name in ("past", "future"):
             if getattr(self, name) > MAX_LAGS:
                 raise ValueError(
@@ -121,10 +131,13 @@ class MPENConfig:
                 return n_in * m + m + m * n_out + n_out + lin
             return n_in * n_out + n_out + lin
 
-        out = 1 if self.target == "reward" else z
         rh = self.reward_hidden
-        head = (h + a) * rh + rh + rh * out + out + ((h + a) * out if skip else 0)
-        total = conn(h + z + a + 1, h) + 2 * conn(h + a, h) + head
+
+        def head(out: int) -> int:
+            return (h + a) * rh + rh + rh * out + out + ((h + a) * out if skip else 0)
+
+        heads = head(1 if self.target == "reward" else z) + (head(z) if self.observation_weight else 0)
+        total = conn(h + z + a + 1, h) + 2 * conn(h + a, h) + heads
         return total + (conn(h, s) + conn(s, h) if h != s else 0)
 
     @property
@@ -156,8 +169,9 @@ def windows_for(
     reward_scale: tuple[float, float] = (0.0, 1.0),
 ) -> Windows:
     """The windows network ``cfg`` trains on or recalls from: its past lags, its future lags (``future=0``:
-    recall only) and its target (``target`` overrides it), one window per row of ``data``. With
-    ``cfg.input_clip`` the past observations are clipped at +-input_clip (the targets are not)."""
+    recall only) and its target (``target`` overrides it), one window per row of ``data``, with the
+    auxiliary head's observation targets when ``cfg.observation_weight > 0``. With ``cfg.input_clip`` the
+    past observations are clipped at +-input_clip (the targets are not)."""
     w = make_windows(
         data,
         cfg.past,
@@ -166,6 +180,7 @@ def windows_for(
         n_actions,
         reward_scale=reward_scale,
         target=cfg.target if target is None else target,
+        with_observation=bool(cfg.observation_weight) and (target or cfg.target) == "reward",
     )
     if cfg.input_clip:
         w = dataclasses.replace(w, obs=clip_inputs(w.obs, cfg.input_clip))
@@ -223,6 +238,14 @@ def init_params(key: jax.Array, cfg: MPENConfig) -> Params:
     }
     if cfg.linear_skip:
         params[head]["lin"] = {"w": jnp.zeros((h + a, n_out))}
+    if cfg.observation_weight:  # the auxiliary head, from its own key (the other weights stay as without it)
+        k_hid, k_out = jax.random.split(jax.random.fold_in(key, 7))
+        params["observation"] = {
+            "hid": _dense(k_hid, h + a, cfg.reward_hidden),
+            "out": _dense(k_out, cfg.reward_hidden, z),
+        }
+        if cfg.linear_skip:
+            params["observation"]["lin"] = {"w": jnp.zeros((h + a, z))}
     if h != s:
         params["bridge"] = _connector_init(ks[5], h, s, cfg)
         params["expand"] = _connector_init(ks[6], s, h, cfg)
@@ -253,6 +276,14 @@ def reward_head(params: Params, s: jax.Array, a: jax.Array) -> jax.Array:
     return out[..., 0] if "reward" in params else out
 
 
+def observation_head(params: Params, s: jax.Array, a: jax.Array) -> jax.Array:
+    """The auxiliary head of a network with ``observation_weight > 0``: the predicted z_t, shape (Z,)."""
+    p = params["observation"]
+    x = jnp.concatenate([s, a], axis=-1)
+    out = jnp.tanh(x @ p["hid"]["w"] + p["hid"]["b"]) @ p["out"]["w"] + p["out"]["b"]
+    return out + x @ p["lin"]["w"] if "lin" in p else out
+
+
 def transition(params: Params, s: jax.Array, a: jax.Array, present: bool) -> jax.Array:
     """s_{t+1} from s_t and a_t: f_present at t = 0, f_future afterwards."""
     return _connector(params["present" if present else "future"], jnp.concatenate([s, a], axis=-1))
@@ -276,25 +307,56 @@ def rollout_rewards(params: Params, s0: jax.Array, future_action: jax.Array) -> 
     return jnp.concatenate([r0[None], rs])
 
 
+def rollout_both(params: Params, s0: jax.Array, future_action: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """:func:`rollout_rewards` and, from the same states, the auxiliary head's observations (F+1, Z)."""
+    u0 = expand(params, s0)
+    s1 = transition(params, u0, future_action[0], present=True)
+
+    def step(s, a):
+        return transition(params, s, a, present=False), (
+            reward_head(params, s, a),
+            observation_head(params, s, a),
+        )
+
+    _, (rs, zs) = jax.lax.scan(step, s1, future_action[1:])
+    r0, z0 = reward_head(params, u0, future_action[0]), observation_head(params, u0, future_action[0])
+    return jnp.concatenate([r0[None], rs]), jnp.concatenate([z0[None], zs])
+
+
 def predict(params: Params, obs, prev_action, valid, future_action) -> jax.Array:
     """Predicted rewards for one window (the network of Fig. 1 end to end)."""
     return rollout_rewards(params, encode(params, obs, prev_action, valid), future_action)
 
 
 def masked_sq_error(
-    params: Params, batch: dict, weight: jax.Array, horizon_weight: jax.Array | None = None
+    params: Params,
+    batch: dict,
+    weight: jax.Array,
+    horizon_weight: jax.Array | None = None,
+    observation_weight: float = 0.0,
 ) -> tuple[jax.Array, jax.Array]:
     """Sum of weighted, masked squared reward errors (eq. 6) over a batch, and the sum of the weights.
 
     ``weight`` (B,) weighs the windows, ``horizon_weight`` (F+1,) the horizons 0..F (default all 1).
     For an observation-predicting network ``batch["reward"]`` holds the targets z (B, F+1, Z) and the error
-    of a step is the mean over the Z observables (eq. 3)."""
-    pred = jax.vmap(predict, in_axes=(None, 0, 0, 0, 0))(
-        params, batch["obs"], batch["prev_action"], batch["valid"], batch["future_action"]
-    )
+    of a step is the mean over the Z observables (eq. 3). With ``observation_weight > 0`` (a network with
+    the auxiliary head and ``batch["observation"]`` (B, F+1, Z)) a step's error is the reward's squared
+    error plus ``observation_weight`` times the mean squared error of the observations."""
     w = batch["mask"] * weight[:, None]
     if horizon_weight is not None:
         w = w * horizon_weight[None, :]
+    if observation_weight:
+        s0 = jax.vmap(encode, in_axes=(None, 0, 0, 0))(
+            params, batch["obs"], batch["prev_action"], batch["valid"]
+        )
+        pred, pred_z = jax.vmap(rollout_both, in_axes=(None, 0, 0))(params, s0, batch["future_action"])
+        err = (pred - batch["reward"]) ** 2 + observation_weight * (
+            (pred_z - batch["observation"]) ** 2
+        ).mean(-1)
+        return jnp.sum(w * err), jnp.sum(w)
+    pred = jax.vmap(predict, in_axes=(None, 0, 0, 0, 0))(
+        params, batch["obs"], batch["prev_action"], batch["valid"], batch["future_action"]
+    )
     err = (pred - batch["reward"]) ** 2
     if err.ndim == 3:
         err = err.mean(-1)

@@ -137,7 +137,8 @@ def _stack(datasets: list[Windows], capacity: int = 0) -> tuple[dict, int]:
     ``capacity`` rows) with zero weight."""
     m = max(capacity, max(len(w) for w in datasets))
     out = {}
-    for f in BATCH_FIELDS:
+    aux = all(w.observation is not None for w in datasets)
+    for f in BATCH_FIELDS + (("observation",) if aux else ()):
         arrs = []
         for w in datasets:
             a = getattr(w, f)
@@ -148,19 +149,27 @@ def _stack(datasets: list[Windows], capacity: int = 0) -> tuple[dict, int]:
 
 
 @functools.lru_cache(maxsize=32)
-def make_epoch_fn(tcfg: TrainConfig, n_rows: int, n_train_max: int, input_clip: float = 0.0) -> Callable:
+def make_epoch_fn(
+    tcfg: TrainConfig,
+    n_rows: int,
+    n_train_max: int,
+    input_clip: float = 0.0,
+    observation_weight: float = 0.0,
+) -> Callable:
     """A jitted, trial-vmapped function: one epoch of minibatch updates plus the validation loss.
 
     Cached, so trainings of equal shape (repeated fits, retraining rounds, tests) compile once. With
     ``tcfg.input_noise`` every minibatch's valid past observations get fresh Gaussian noise (then the
-    network's ``input_clip``, as at recall)."""
+    network's ``input_clip``, as at recall). With ``observation_weight`` the loss (training and
+    validation) includes the auxiliary head's observation error (:func:`mpen.models.mpen.masked_sq_error`)."""
     n_steps = steps_per_epoch(tcfg, n_train_max)
     opt = _optimizer(tcfg, n_steps)
     bs = tcfg.batch_size
     noise = float(tcfg.input_noise)
+    fields = BATCH_FIELDS + (("observation",) if observation_weight else ())
 
     def loss_fn(params, batch, weight, hw):
-        se, w = net.masked_sq_error(params, batch, weight, hw)
+        se, w = net.masked_sq_error(params, batch, weight, hw, observation_weight)
         return se / jnp.maximum(w, 1.0)
 
     def one_trial(params, opt_state, data, train_w, val_w, key):
@@ -181,7 +190,7 @@ def make_epoch_fn(tcfg: TrainConfig, n_rows: int, n_train_max: int, input_clip: 
         def step(carry, inputs):
             p, s = carry
             i, rows = inputs
-            batch = {f: data[f][rows] for f in BATCH_FIELDS}
+            batch = {f: data[f][rows] for f in fields}
             if noise:
                 eps = jax.random.normal(jax.random.fold_in(noise_key, i), batch["obs"].shape)
                 noisy = batch["obs"] + noise * eps * batch["valid"][..., None]
@@ -292,7 +301,9 @@ def _train_batch(datasets, cfg, tcfg, seeds, progress, init, history=None, capac
     else:
         params = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *init)
     opt_state = jax.vmap(_optimizer(tcfg, steps_per_epoch(tcfg, n_train_max)).init)(params)
-    epoch_fn = make_epoch_fn(tcfg, m, n_train_max, float(cfg.input_clip))
+    if cfg.observation_weight and "observation" not in data:
+        raise ValueError("observation_weight > 0 needs windows with observation targets (windows_for)")
+    epoch_fn = make_epoch_fn(tcfg, m, n_train_max, float(cfg.input_clip), float(cfg.observation_weight))
     keep = jax.jit(_keep_best)
 
     t = len(seeds)
