@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import invoke
 from test_mpen_model import (
     CONFIGS,
     FUTURE,
@@ -150,3 +151,24 @@ def test_training_with_the_aux_head_end_to_end(log, tmp_path):
     save_model(tmp_path / "broken", broken)
     with pytest.raises(ValueError):
         load_model(tmp_path / "broken")
+
+
+def test_fit_command_trains_the_aux_head(log, tmp_path):
+    cols = ["--obs", "x,x_dot,theta", "--action", "action", "--reward", "reward", "--episode", "episode"]
+    small = ["--past", "2", "--future", "3", "--state-dim", "2", "--max-epochs", "2"]
+    res = invoke(
+        "fit",
+        "--data",
+        log.path,
+        *cols,
+        "--terminal",
+        "terminal",
+        *small,
+        "--observation-weight",
+        "0.5",
+        "--out",
+        tmp_path / "m",
+    )
+    assert res.exit_code == 0, res.stderr
+    model = load_model(tmp_path / "m")
+    assert model.config.observation_weight == 0.5 and model.params["observation"]["out"]["b"].shape == (3,)

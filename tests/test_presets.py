@@ -108,6 +108,7 @@ def test_unknown_preset_is_a_usage_error(ib_log, tmp_path):
         ("--horizon-decay", "1.5", "horizon_decay must be in"),
         ("--weight-decay", "-1", "weight_decay must be >= 0"),
         ("--reward-hidden", "0", "reward_hidden must be at least 1"),
+        ("--observation-weight", "-1", "observation_weight must be a finite number >= 0"),
     ],
 )
 def test_bad_new_settings_are_refused_in_one_line(ib_log, tmp_path, option, value, message):

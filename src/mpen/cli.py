@@ -491,6 +491,13 @@ def fit(
         ),
     ] = None,
     reward_hidden: Annotated[int | None, Opt(help="hidden width of the reward output (default 16)")] = None,
+    observation_weight: Annotated[
+        float | None,
+        Opt(
+            help="> 0: a second head also predicts the observations, its error times this weight added to "
+            "the reward loss (keeps more of them in the state, irrelevant ones too; default 0 = off)"
+        ),
+    ] = None,
     max_epochs: Annotated[int | None, Opt(help="epoch cap (default 300)")] = None,
     patience: Annotated[int | None, Opt(help="early-stopping patience in epochs (default 20)")] = None,
     batch_size: Annotated[int | None, Opt(help="minibatch size (default 128)")] = None,
@@ -543,6 +550,7 @@ def fit(
             connector=None if connector is None else connector.value,
             linear_skip=linear_skip,
             reward_hidden=reward_hidden,
+            observation_weight=observation_weight,
         )
         train_set = dict(
             max_epochs=max_epochs,
