@@ -213,3 +213,18 @@ def test_help_lists_reproduce():
     res = invoke("--help")
     assert res.exit_code == 0
     assert "reproduce" in res.stdout
+
+
+def test_module_entry_point_runs_the_command_only_as_main(monkeypatch):
+    """`python -m mpen`: a worker process that imports the main module (as `__mp_main__`, as the spawn and
+    forkserver start methods do) must not run the command again."""
+    import runpy
+
+    import mpen.cli
+
+    calls = []
+    monkeypatch.setattr(mpen.cli, "app", lambda **kw: calls.append(kw))
+    runpy.run_module("mpen.__main__", run_name="__mp_main__")
+    assert calls == []
+    runpy.run_module("mpen.__main__", run_name="__main__")
+    assert calls == [{"prog_name": "mpen"}]

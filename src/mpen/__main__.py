@@ -2,4 +2,5 @@
 
 from mpen.cli import app
 
-app(prog_name="mpen")
+if __name__ == "__main__":  # not when a spawned worker process imports this module as __mp_main__
+    app(prog_name="mpen")
