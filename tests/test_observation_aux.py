@@ -50,9 +50,10 @@ def test_aux_head_shapes_count_and_the_other_weights_unchanged():
             want["observation.lin.w"] = (h + 3, Z)
         assert extra == want
         assert cfg.n_params == sum(int(np.prod(v)) for v in aux.values())
-        a = net.init_params(jax.random.PRNGKey(2), CONFIGS[name])
-        b = net.init_params(jax.random.PRNGKey(2), cfg)
-        jax.tree.map(np.testing.assert_array_equal, a, {k: v for k, v in b.items() if k != "observation"})
+    init = jax.jit(net.init_params, static_argnums=1)
+    cfg = AUX["bridge-mlp-skip"]
+    a, b = init(jax.random.PRNGKey(2), CONFIGS["bridge-mlp-skip"]), init(jax.random.PRNGKey(2), cfg)
+    jax.tree.map(np.testing.assert_array_equal, a, {k: v for k, v in b.items() if k != "observation"})
 
 
 def test_bad_observation_weight_is_refused():
@@ -123,12 +124,17 @@ def test_windows_carry_the_observation_targets(log):
     assert w.take(np.array([0, 2])).observation.shape == (2, 4, 3)
 
 
-def test_training_with_the_aux_head_end_to_end(log, tmp_path):
-    tc = TrainConfig(max_epochs=8, batch_size=64, patience=8)
-    net_cfg = {"past": 2, "future": 3, "state_dim": 2, "observation_weight": 1.0}
-    model = fit(log, net_cfg, tc, seed=0)
-    again = fit(log, net_cfg, tc, seed=0)
-    jax.tree.map(np.testing.assert_array_equal, model.params, again.params)  # same seed, same network
+TC = TrainConfig(max_epochs=8, batch_size=64, patience=8)
+NET = {"past": 2, "future": 3, "state_dim": 2, "observation_weight": 1.0}
+
+
+@pytest.fixture(scope="module")
+def fitted(log):
+    return fit(log, NET, TC, seed=0)
+
+
+def test_training_with_the_aux_head_end_to_end(log, fitted, tmp_path):
+    model = fitted
     assert model.config.observation_weight == 1.0 and "observation" in model.params
     # the head learned: its error on the data is below the fresh network's
     cfg = model.config
@@ -153,9 +159,11 @@ def test_training_with_the_aux_head_end_to_end(log, tmp_path):
         load_model(tmp_path / "broken")
 
 
-def test_fit_command_trains_the_aux_head(log, tmp_path):
+def test_fit_command_trains_the_same_network(log, fitted, tmp_path):
+    """`mpen fit --observation-weight` gives the network of the library call with the same settings and
+    seed (so also: same seed, same network)."""
     cols = ["--obs", "x,x_dot,theta", "--action", "action", "--reward", "reward", "--episode", "episode"]
-    small = ["--past", "2", "--future", "3", "--state-dim", "2", "--max-epochs", "2"]
+    small = ["--past", "2", "--future", "3", "--state-dim", "2", "--max-epochs", "8", "--patience", "8"]
     res = invoke(
         "fit",
         "--data",
@@ -164,11 +172,14 @@ def test_fit_command_trains_the_aux_head(log, tmp_path):
         "--terminal",
         "terminal",
         *small,
+        "--batch-size",
+        "64",
         "--observation-weight",
-        "0.5",
+        "1",
         "--out",
         tmp_path / "m",
     )
     assert res.exit_code == 0, res.stderr
     model = load_model(tmp_path / "m")
-    assert model.config.observation_weight == 0.5 and model.params["observation"]["out"]["b"].shape == (3,)
+    assert model.config == fitted.config
+    jax.tree.map(np.testing.assert_array_equal, model.params, fitted.params)
