@@ -13,7 +13,7 @@ from mpen.cli import app
 from mpen.data.io import Columns, read_dataset
 from mpen.data.simulate_ib import simulate_ib
 from mpen.models.checkpoint import load_model
-from mpen.models.mpen import MPENConfig
+from mpen.models.mpen import LATER_FIELDS, MPENConfig
 from mpen.models.training import TrainConfig
 from mpen.pipeline import fit
 from mpen.presets import PRESETS, get_preset, presets_help
@@ -87,7 +87,7 @@ def test_default_preset_is_the_old_behaviour(ib_log, tmp_path):
     assert a.exit_code == b.exit_code == 0
     da, db = (json.loads((tmp_path / x / "config.json").read_text()) for x in "ab")
     assert da["mpen"] == db["mpen"] == MPENConfig(6, 3, past=2, future=3).to_dict()
-    assert set(da["mpen"]) == set(MPENConfig.__dataclass_fields__) - {"target", "linear_skip", "input_clip"}
+    assert set(da["mpen"]) == set(MPENConfig.__dataclass_fields__) - set(LATER_FIELDS)  # at defaults
     assert (
         da["meta"]["training"] == db["meta"]["training"] == TrainConfig(max_epochs=1, batch_size=64).to_dict()
     )
