@@ -180,7 +180,7 @@ def windows_for(
         n_actions,
         reward_scale=reward_scale,
         target=cfg.target if target is None else target,
-        with_observation=bool(cfg.observation_weight) and (target or cfg.target) == "reward",
+        with_observation=bool(cfg.observation_weight),  # make_windows: only beside reward targets
     )
     if cfg.input_clip:
         w = dataclasses.replace(w, obs=clip_inputs(w.obs, cfg.input_clip))
@@ -265,23 +265,26 @@ def encode(params: Params, obs: jax.Array, prev_action: jax.Array, valid: jax.Ar
     return _connector(params["bridge"], h0) if "bridge" in params else h0
 
 
-def reward_head(params: Params, s: jax.Array, a: jax.Array) -> jax.Array:
-    """g(s_t, a_t): the predicted reward of one transition (the predicted observation z_t, shape (Z,), for
-    a network with ``target="observation"``, whose head is stored as ``params["observation"]``)."""
-    p = params["reward"] if "reward" in params else params["observation"]
+def _output(p: Params, s: jax.Array, a: jax.Array) -> jax.Array:
+    """An output head g(s, a): one tanh layer, then linear (plus the linear skip path if it has one)."""
     x = jnp.concatenate([s, a], axis=-1)
     out = jnp.tanh(x @ p["hid"]["w"] + p["hid"]["b"]) @ p["out"]["w"] + p["out"]["b"]
     if "lin" in p:
         out = out + x @ p["lin"]["w"]
-    return out[..., 0] if "reward" in params else out
+    return out
+
+
+def reward_head(params: Params, s: jax.Array, a: jax.Array) -> jax.Array:
+    """g(s_t, a_t): the predicted reward of one transition (the predicted observation z_t, shape (Z,), for
+    a network with ``target="observation"``, whose head is stored as ``params["observation"]``)."""
+    if "reward" in params:
+        return _output(params["reward"], s, a)[..., 0]
+    return _output(params["observation"], s, a)
 
 
 def observation_head(params: Params, s: jax.Array, a: jax.Array) -> jax.Array:
     """The auxiliary head of a network with ``observation_weight > 0``: the predicted z_t, shape (Z,)."""
-    p = params["observation"]
-    x = jnp.concatenate([s, a], axis=-1)
-    out = jnp.tanh(x @ p["hid"]["w"] + p["hid"]["b"]) @ p["out"]["w"] + p["out"]["b"]
-    return out + x @ p["lin"]["w"] if "lin" in p else out
+    return _output(params["observation"], s, a)
 
 
 def transition(params: Params, s: jax.Array, a: jax.Array, present: bool) -> jax.Array:
