@@ -256,8 +256,7 @@ def evaluate(spec: AgentSpec, agent: dict, keys: jax.Array, cap: int) -> np.ndar
     state, buf = _eval_start(spec, agent, keys)
     alive = jnp.ones(keys.shape[:2], bool)
     steps = jnp.zeros(keys.shape[:2], jnp.int32)
-    trial = np.repeat(np.arange(keys.shape[0])[:, None], keys.shape[1], axis=1)  # where each lane came from
-    run = np.repeat(np.arange(keys.shape[1])[None, :], keys.shape[0], axis=0)
+    trial, run = np.indices(keys.shape[:2])  # where each lane of the batch came from
     out = np.zeros(keys.shape[:2], np.int32)
     i, segment = 0, EVAL_FIRST_SEGMENT
     while True:
