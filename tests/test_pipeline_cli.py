@@ -99,6 +99,53 @@ def test_reward_scale_does_not_matter_and_same_seed_same_model(work, tmp_path):
         np.testing.assert_allclose(hb["r2"], ha["r2"], atol=1e-3)
 
 
+def test_restarts_keep_the_best_of_independent_trainings_on_one_split(work, tmp_path):
+    """--restarts 3: three networks on the same validation episodes; each equals its own single training
+    (train_mpens with that seed and the fit's split), and the one of lowest validation loss is the model."""
+    from mpen.models.training import split_by_episode, train_mpens
+    from mpen.pipeline import prepare_fit, restart_seeds, windows_for
+
+    res = invoke(
+        "fit",
+        "--data",
+        work["csv"],
+        *MAPPING,
+        *SMALL_NET,
+        "--seed",
+        "5",
+        "--restarts",
+        "3",
+        "--out",
+        tmp_path / "m",
+    )
+    assert res.exit_code == 0, res.stderr
+    model, meta = load_model(tmp_path / "m"), load_model(tmp_path / "m").meta
+    r = meta["restarts"]
+    assert r["seeds"] == restart_seeds(5, 3) and r["seeds"][0] == 5 and len(set(r["seeds"])) == 3
+    assert (
+        r["chosen"] == int(np.argmin(r["best_val_loss"]))
+        and f"kept restart {r['chosen'] + 1} of 3" in res.stderr
+    )
+    assert meta["val_loss"][meta["best_epoch"]] == min(r["best_val_loss"])
+    data = read_dataset(work["csv"], Columns.from_dict(meta["columns"]), model.action_labels)
+    setup = prepare_fit(
+        data, {"past": PAST, "future": FUTURE, "state_dim": STATE}, TrainConfig(max_epochs=3, batch_size=64)
+    )
+    t = setup.data.transitions
+    windows = windows_for(
+        setup.config, t, model.obs_normalizer, len(model.action_labels), reward_scale=model.reward_scale
+    )
+    for k, s in enumerate(r["seeds"]):
+        (one,) = train_mpens([windows], setup.config, setup.training, [s], split_seeds=[5])
+        np.testing.assert_allclose(one.val_loss[one.best_epoch], r["best_val_loss"][k], rtol=1e-4)
+        if k == r["chosen"]:
+            for x, y in zip(jax.tree.leaves(one.params), jax.tree.leaves(model.params), strict=True):
+                np.testing.assert_allclose(x, y, atol=1e-5)
+    held = np.unique(windows.episode[split_by_episode(windows.episode, setup.training.val_fraction, 5)])
+    assert meta["validation_episodes"] == [setup.data.episode_ids[i] for i in held]  # the plain fit's split
+    assert "restarts" not in load_model(work["model"]).meta  # one restart records nothing extra
+
+
 # --------------------------------------------------------------------------------------------------------
 # evaluate
 
@@ -409,6 +456,7 @@ BAD_DATA = {
     "all-short": (None, ["--past", "500"], r"every episode is shorter than 501 rows \(the past window"),
     "bad-setting": (None, ["--connector", "lstm"], r"Invalid value for '--connector'.*'lstm' is not one of"),
     "bad-training": (None, ["--max-epochs", "0"], r"max_epochs must be at least 1"),
+    "bad-restarts": (None, ["--restarts", "0"], r"Invalid value for '--restarts'"),
     "terminal-mid-episode": (
         lambda d: d.__setitem__("terminal", d.index == 4),
         [],

@@ -518,6 +518,15 @@ def fit(
         int | None, Opt(help="skip shorter episodes (default: the past window, P+1 rows)")
     ] = None,
     seed: Annotated[int, Opt(help="initialization, split and minibatch seed")] = 0,
+    restarts: Annotated[
+        int,
+        Opt(
+            min=1,
+            max=64,
+            help="train this many networks from different initializations (one program, the same "
+            "validation episodes) and keep the one of lowest validation loss (default 1)",
+        ),
+    ] = 1,
     tensorboard: Annotated[
         Path | None, Opt(help="also log the losses per epoch here for TensorBoard (needs mpen[tensorboard])")
     ] = None,
@@ -526,6 +535,8 @@ def fit(
     weights.safetensors, metrics.csv, loss.png)."""
 
     def body() -> None:
+        import numpy as np
+
         from mpen.data.io import Columns, read_dataset
 
         cols = Columns(
@@ -578,7 +589,7 @@ def fit(
         from mpen.pipeline import prepare_fit, train_prepared, training_files
 
         tcfg = named.train_config(**train_set)
-        setup = prepare_fit(dataset, network, tcfg, min_episode_length, warn=_warn)
+        setup = prepare_fit(dataset, network, tcfg, min_episode_length, warn=_warn, restarts=restarts)
         setup = replace(setup, preset=None if preset.value == "default" else preset.value)
         t = setup.data.transitions
         _info(f"{data}: {t.n:,} rows, {setup.data.n_episodes:,} episodes, {int(t.terminal.sum()):,} failures")
@@ -587,12 +598,16 @@ def fit(
             with _Progress("training", tcfg.max_epochs, "epoch") as bar:
 
                 def progress(epoch: int, best, active) -> None:
-                    bar.update(epoch + 1, f"best val loss {float(best[0]):.4g}")
+                    bar.update(epoch + 1, f"best val loss {float(np.min(best)):.4g}")
 
                 def history(epoch: int, train_loss, val_loss) -> None:
-                    if writer is not None:
-                        writer.add_scalar("loss/train", float(train_loss[0]), epoch + 1)
-                        writer.add_scalar("loss/validation", float(val_loss[0]), epoch + 1)
+                    if writer is None:
+                        return
+                    for k in range(restarts):  # NaN once a restart has stopped early
+                        tag = "" if restarts == 1 else f"/restart{k}"
+                        if np.isfinite(train_loss[k]):
+                            writer.add_scalar(f"loss/train{tag}", float(train_loss[k]), epoch + 1)
+                            writer.add_scalar(f"loss/validation{tag}", float(val_loss[k]), epoch + 1)
 
                 model = train_prepared(setup, seed, progress, history)
         finally:
@@ -605,6 +620,10 @@ def fit(
             f"validation loss {m['val_loss'][m['best_epoch']]:.4g} in standardized reward units; "
             f"{len(m['validation_episodes']):,} validation episodes)"
         )
+        if "restarts" in m:
+            vals = m["restarts"]["best_val_loss"]
+            losses = ", ".join("diverged" if v is None else f"{v:.4g}" for v in vals)
+            _info(f"kept restart {m['restarts']['chosen'] + 1} of {restarts}; validation losses {losses}")
 
     _run(body)
 

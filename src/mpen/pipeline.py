@@ -174,6 +174,16 @@ class FitSetup:
     min_episode_length: int
     skipped_episodes: int
     preset: str | None = None  # the named settings the others were taken from (mpen.presets)
+    restarts: int = 1  # networks trained from different initializations; the best validation loss is kept
+
+
+MAX_RESTARTS = 64
+
+
+def restart_seeds(seed: int, restarts: int) -> list[int]:
+    """Initialization and minibatch seeds of ``restarts`` networks: ``seed`` itself first (so one restart is
+    the plain fit), then seeds drawn from ``SeedSequence([seed, k])``."""
+    return [seed] + [int(np.random.SeedSequence([seed, k]).generate_state(1)[0]) for k in range(1, restarts)]
 
 
 def prepare_fit(
@@ -183,11 +193,14 @@ def prepare_fit(
     min_episode_length: int | None = None,
     warn: Callable[[str], None] | None = None,
     preset: str | None = None,
+    restarts: int = 1,
 ) -> FitSetup:
     """Check the settings; skip episodes shorter than ``min_episode_length`` (default P+1) with a warning.
 
     ``preset`` (a name in :data:`mpen.presets.PRESETS`): its network fields, overridden by ``network``, and
-    its training settings unless ``training`` is given."""
+    its training settings unless ``training`` is given. ``restarts``: see :func:`fit`."""
+    if not isinstance(restarts, int) or isinstance(restarts, bool) or not 1 <= restarts <= MAX_RESTARTS:
+        raise ValueError(f"restarts must be an integer in 1..{MAX_RESTARTS}, got {restarts!r}")
     named = get_preset(preset) if preset is not None else None
     if named is not None:
         network = named.network_settings(**dict(network or {}))
@@ -199,12 +212,12 @@ def prepare_fit(
     min_len = cfg.past + 1 if min_episode_length is None else int(min_episode_length)
     used = data.drop_short(min_len, warn)
     _check_memory(
-        training_memory(cfg, training, used.transitions.n),
-        f"training on {used.transitions.n:,} rows with batch size {training.batch_size:,}",
-        "use a smaller --batch-size, --past, --future or --hidden-dim, or fewer rows",
+        restarts * training_memory(cfg, training, used.transitions.n),
+        f"training {restarts} network(s) on {used.transitions.n:,} rows, batch size {training.batch_size:,}",
+        "use fewer --restarts, a smaller --batch-size, --past, --future or --hidden-dim, or fewer rows",
     )
     _warn_constant(used, warn)
-    return FitSetup(used, cfg, training, min_len, data.n_episodes - used.n_episodes, preset)
+    return FitSetup(used, cfg, training, min_len, data.n_episodes - used.n_episodes, preset, restarts)
 
 
 def train_prepared(
@@ -212,19 +225,28 @@ def train_prepared(
 ) -> MPENModel:
     """Train the MPEN of a :func:`prepare_fit` result; returns the best-validation model.
 
-    ``history(epoch, train_loss, val_loss)`` gets every epoch's losses (arrays of one network). A training
-    that diverges (non-finite loss or weights) is refused with a ValueError instead of a NaN model."""
+    ``history(epoch, train_loss, val_loss)`` gets every epoch's losses (arrays of ``setup.restarts``
+    networks, one program). A training that diverges (non-finite loss or weights) is refused with a
+    ValueError instead of a NaN model; with restarts, only when every restart diverged."""
     used, cfg, training = setup.data, setup.config, setup.training
     t = used.transitions
     norm = Normalizer.fit(t.obs)
     scale = reward_scale(t.reward)
     n_actions = None if used.continuous else len(used.action_labels)
     windows = windows_for(cfg, t, norm, n_actions, reward_scale=scale)
-    (result,) = train_mpens([windows], cfg, training, [seed], progress, history=history)
-    bad = [i for i, v in enumerate(result.train_loss) if not np.isfinite(v)]
-    if bad or not all(np.all(np.isfinite(v)) for v in jax.tree.leaves(result.params)):
+    seeds = restart_seeds(seed, setup.restarts)
+    same_split = [seed] * len(seeds)
+    results = train_mpens(
+        [windows] * len(seeds), cfg, training, seeds, progress, history=history, split_seeds=same_split
+    )
+    finite = [_finite(r) for r in results]
+    if not any(finite):
+        bad = [i for i, v in enumerate(results[0].train_loss) if not np.isfinite(v)]
         at = f" (first non-finite loss at epoch {bad[0] + 1})" if bad else ""
         raise ValueError(f"training diverged{at}; use a smaller --learning-rate")
+    scores = [r.val_loss[r.best_epoch] if ok else np.inf for r, ok in zip(results, finite, strict=True)]
+    chosen = int(np.argmin(scores))
+    result = results[chosen]
     val_mask = split_by_episode(windows.episode, training.val_fraction, seed)
     val_ids = [used.episode_ids[i] for i in np.unique(windows.episode[val_mask])]
     meta = {
@@ -246,8 +268,21 @@ def train_prepared(
         "val_loss": result.val_loss,
         "best_epoch": result.best_epoch,
     }
+    if setup.restarts > 1:  # which initialization was kept, and how the others did on the same episodes
+        meta["restarts"] = {
+            "seeds": seeds,
+            "best_val_loss": [float(v) if np.isfinite(v) else None for v in scores],
+            "best_epoch": [r.best_epoch for r in results],
+            "chosen": chosen,
+        }
     params = jax.tree.map(np.asarray, result.params)
     return MPENModel(cfg, params, norm, used.action_labels, scale, meta)
+
+
+def _finite(result) -> bool:
+    return bool(np.all(np.isfinite(result.train_loss))) and all(
+        np.all(np.isfinite(v)) for v in jax.tree.leaves(result.params)
+    )
 
 
 def training_files(model: MPENModel) -> dict[str, bytes]:
@@ -270,6 +305,7 @@ def fit(
     warn: Callable[[str], None] | None = None,
     history: History | None = None,
     preset: str | None = None,
+    restarts: int = 1,
 ) -> MPENModel:
     """Train an MPEN on ``data`` to predict the present and future rewards; returns the best-validation model.
 
@@ -280,8 +316,11 @@ def fit(
     warning. Observations are standardized, and so are the reward targets (``reward_scale``), so rewards of
     any scale train alike. ``progress(epoch, best_val, active)`` is called after every epoch. Same seed, same
     model. The validation episodes are recorded in ``model.meta["validation_episodes"]``.
+    ``restarts`` > 1 trains that many networks from different initializations (one vmapped program, the same
+    validation episodes; the first is the plain fit's) and keeps the one of lowest validation loss; all
+    restarts' losses are in ``model.meta["restarts"]``.
     """
-    setup = prepare_fit(data, network, training, min_episode_length, warn, preset)
+    setup = prepare_fit(data, network, training, min_episode_length, warn, preset, restarts)
     return train_prepared(setup, seed, progress, history)
 
 

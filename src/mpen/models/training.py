@@ -225,6 +225,7 @@ def train_mpens(
     workers: int = 1,
     history: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
     capacity: int = 0,
+    split_seeds: list[int] | None = None,
 ) -> list[TrainResult]:
     """Train one MPEN per (dataset, seed) pair as a single vmapped program; returns best-validation weights.
 
@@ -237,17 +238,25 @@ def train_mpens(
     ``capacity``: pad every dataset to at least this many rows and plan the epoch for that many training
     rows, so that trainings on growing data (retraining rounds) share one compiled program; padded rows and
     steps past a network's own minibatches change nothing (only the epoch losses' rounding may differ).
+    ``split_seeds``: per network the seed of its validation split (default its own seed), so that networks
+    of different seeds can hold out the same episodes (restarts, compared by their validation losses).
     """
+    split_seeds = list(seeds) if split_seeds is None else list(split_seeds)
     if len(datasets) != len(seeds):
-        raise ValueError("one seed per dataset")
+        raise ValueError("one seed (and one split seed) per dataset")
+    if len(split_seeds) != len(seeds):
+        raise ValueError("one split seed per seed")
     if workers > 1 and len(seeds) > 1:
         if history is not None:
             raise ValueError("history is given for one batch of networks (workers=1) only")
-        return _train_in_threads(datasets, cfg, tcfg, seeds, progress, init, workers, capacity)
-    return _train_batch(datasets, cfg, tcfg, seeds, progress, init, history, capacity)
+        return _train_in_threads(datasets, cfg, tcfg, seeds, progress, init, workers, capacity, split_seeds)
+    return _train_batch(datasets, cfg, tcfg, seeds, progress, init, history, capacity, split_seeds)
 
 
-def _train_in_threads(datasets, cfg, tcfg, seeds, progress, init, workers, capacity=0) -> list[TrainResult]:
+def _train_in_threads(
+    datasets, cfg, tcfg, seeds, progress, init, workers, capacity=0, split_seeds=None
+) -> list[TrainResult]:
+    split_seeds = list(seeds) if split_seeds is None else split_seeds
     chunks = [c for c in np.array_split(np.arange(len(seeds)), min(workers, len(seeds))) if len(c)]
     best_val = np.full(len(seeds), np.inf)
     active = np.ones(len(seeds), dtype=bool)
@@ -268,6 +277,7 @@ def _train_in_threads(datasets, cfg, tcfg, seeds, progress, init, workers, capac
             report,
             None if init is None else [init[i] for i in chunk],
             capacity=capacity,
+            split_seeds=[split_seeds[i] for i in chunk],
         )
 
     with ThreadPoolExecutor(len(chunks)) as pool:
@@ -279,11 +289,14 @@ def _train_in_threads(datasets, cfg, tcfg, seeds, progress, init, workers, capac
     return out  # type: ignore[return-value]
 
 
-def _train_batch(datasets, cfg, tcfg, seeds, progress, init, history=None, capacity=0) -> list[TrainResult]:
+def _train_batch(
+    datasets, cfg, tcfg, seeds, progress, init, history=None, capacity=0, split_seeds=None
+) -> list[TrainResult]:
     """One vmapped batch of networks (see :func:`train_mpens`)."""
     data, m = _stack(datasets, capacity)
+    split_seeds = list(seeds) if split_seeds is None else split_seeds
     val_masks = [
-        split_by_episode(w.episode, tcfg.val_fraction, s) for w, s in zip(datasets, seeds, strict=True)
+        split_by_episode(w.episode, tcfg.val_fraction, s) for w, s in zip(datasets, split_seeds, strict=True)
     ]
     train_w = np.zeros((len(seeds), m), np.float32)
     val_w = np.zeros((len(seeds), m), np.float32)
