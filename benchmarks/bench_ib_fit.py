@@ -38,6 +38,7 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "defaults": [],
     "state 8, hidden 32": ["--state-dim", "8", "--hidden-dim", "32"],
     "plant": ["--preset", "plant"],
+    "plant, 4 restarts": ["--preset", "plant", "--restarts", "4"],
     "plant, no linear skip": ["--preset", "plant", "--no-linear-skip"],
     "plant, all horizons alike": ["--preset", "plant", "--horizon-decay", "1"],
     "plant, constant step size (patience 50)": [
@@ -93,6 +94,7 @@ def run_variant(work: Path, name: str, options: list[str], seed: int, train: Pat
         "fit_seconds": fit_s,
         "epochs": len(meta["val_loss"]),
         "best_epoch": meta["best_epoch"] + 1,
+        "restarts": meta.get("restarts"),
         "mse": [h["mse"] for h in doc["horizons"]],
         "mse_ridge": [h["mse_ridge"] for h in doc["horizons"]],
         "mse_ridge_train": [h["mse_ridge_train"] for h in doc["horizons"]],
