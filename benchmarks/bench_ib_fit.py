@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import statistics
 import subprocess
 import sys
@@ -69,7 +70,7 @@ def make_log(work: Path, log_seed: int, episodes: int, train: int, steps: int) -
 
 
 def run_variant(work: Path, name: str, options: list[str], seed: int, train: Path, test: Path) -> dict:
-    out = work / f"model-{abs(hash((name, seed)))}"
+    out = work / f"model-{''.join(c if c.isalnum() else '-' for c in name)}-seed{seed}"
     start = time.perf_counter()
     mpen("fit", "--data", str(train), *COLUMNS, *options, "--seed", str(seed), "--out", str(out))
     fit_s = time.perf_counter() - start
@@ -91,6 +92,7 @@ def run_variant(work: Path, name: str, options: list[str], seed: int, train: Pat
         "variant": name,
         "options": options,
         "seed": seed,
+        "model": out.name,
         "fit_seconds": fit_s,
         "epochs": len(meta["val_loss"]),
         "best_epoch": meta["best_epoch"] + 1,
@@ -145,6 +147,7 @@ def main() -> None:
     parser.add_argument("--floor", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--continuations", type=int, default=64, help="noise paths per row for the floor")
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--keep", type=Path, default=None, help="copy logs and models to this new folder")
     args = parser.parse_args()
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in names if v not in VARIANTS]
@@ -160,6 +163,8 @@ def main() -> None:
                 results.append(run_variant(work, name, VARIANTS[name], seed, train, test))
                 r = results[-1]
                 print(f"{name} seed {seed}: h0 {r['mse'][0]:,.0f}, {r['fit_seconds']:.0f} s", file=sys.stderr)
+        if args.keep is not None:
+            shutil.copytree(work, args.keep)
     floor = (
         test_floor(args.log_seed, args.episodes, args.train, args.steps, args.continuations)
         if args.floor
