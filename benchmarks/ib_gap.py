@@ -1,0 +1,127 @@
+"""Where an Industrial Benchmark forecaster loses to the floor: the horizon-0 reward error split by the
+hidden fatigue regime of each test row.
+
+    python benchmarks/bench_ib_fit.py --log-seed 1 --variants plant --no-floor --keep kept1
+    python benchmarks/ib_gap.py --kept kept1 --log-seed 1 --model model-plant-seed0
+
+The test rows of ``bench_ib_fit.py``'s protocol (episodes 21-29 of ``mpen simulate --plant ib --setpoint
+10,50,90 --episodes 30 --seed S``) are rebuilt with their hidden states (``ib_episodes``); each row's floor
+is Var(r_t | s_t, a_t) by Monte Carlo (:func:`mpen.envs.ib_floor.conditional_reward_variance`). Regimes by
+the larger fatigue latent max(h_v, h_g) at the row: "calm" (< 1.2: no amplification under way), "rising"
+(1.2 to 5: the latent grows by 10 % a step, not yet seen in f) and "amplified" (at 5: the fatigue is
+amplified). Per regime: its share of the rows, the MSE of the model, of the ridge fitted on train.csv
+(``mse_ridge_train`` of ``mpen evaluate``) and the floor, and the regime's share of the model's excess over
+the floor. Prints JSON and a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+
+REGIMES = {"calm": (0.0, 1.2), "rising": (1.2, 5.0 - 1e-9), "amplified": (5.0 - 1e-9, np.inf)}
+
+
+def row_errors(kept: Path, model_name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per scored test row at horizon 0: its (episode, t), the model's and the ridge's squared errors."""
+    import pandas as pd
+
+    from mpen.models.checkpoint import load_model
+    from mpen.pipeline import (
+        _n_actions,
+        _ridge_features,
+        _ridge_fit,
+        as_dataset,
+        make_windows,
+        predict_rewards,
+        windows_for,
+    )
+
+    model = load_model(kept / model_name)
+    test = as_dataset(kept / "test.csv", model)
+    train = as_dataset(kept / "train.csv", model)
+    t = test.transitions
+    w = windows_for(model.config, t, model.obs_normalizer, _n_actions(model), target="reward")
+    rows = np.flatnonzero(w.mask[:, 0] > 0)
+    y = t.reward[rows]
+    model_err = (predict_rewards(model, w)[rows, 0] - y) ** 2
+    lags = model.config.past + 1
+    tr = train.transitions
+    w_tr = make_windows(tr, lags - 1, model.config.future, model.obs_normalizer, _n_actions(model))
+    tr_rows = np.flatnonzero(w_tr.mask[:, 0] > 0)
+    xm, ym, coef = _ridge_fit(_ridge_features(w_tr.take(tr_rows), lags, 0), tr.reward[tr_rows], 1.0)
+    x = _ridge_features(w.take(rows), lags, 0).astype(np.float64)
+    ridge_err = (y - ym - (x - xm) @ coef) ** 2
+    df = pd.read_csv(kept / "test.csv")
+    file_rows = np.asarray(test.rows)[rows]
+    return df.episode.to_numpy()[file_rows], df.t.to_numpy()[file_rows], model_err, ridge_err
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--kept", type=Path, required=True, help="a bench_ib_fit.py --keep folder")
+    parser.add_argument("--model", required=True, help="the model folder's name inside --kept")
+    parser.add_argument("--log-seed", type=int, required=True)
+    parser.add_argument("--episodes", type=int, default=30)
+    parser.add_argument("--train", type=int, default=21)
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--continuations", type=int, default=64)
+    args = parser.parse_args()
+
+    from mpen.data.simulate_ib import ib_episodes
+    from mpen.envs import industrial_benchmark as ib
+    from mpen.envs.ib_floor import conditional_reward_variance
+
+    episode, t, model_err, ridge_err = row_errors(args.kept, args.model)
+    states, actions, _ = ib_episodes(args.episodes, args.steps, [10.0, 50.0, 90.0], args.log_seed)
+    s, a = states[episode, t], actions[episode, t][:, None, :]
+    with jax.enable_x64(True):
+        var = np.concatenate(
+            [
+                np.asarray(
+                    conditional_reward_variance(
+                        jax.numpy.asarray(s[i : i + 1024]),
+                        jax.numpy.asarray(a[i : i + 1024]),
+                        jax.random.key(i),
+                        args.continuations,
+                    )
+                )[:, 0]
+                for i in range(0, len(s), 1024)
+            ]
+        )
+    names = list(ib.STATE_NAMES)
+    latent = np.maximum(s[:, names.index("hidden_v")], s[:, names.index("hidden_g")])
+    excess = model_err.sum() - var.sum()
+    out = {"log_seed": args.log_seed, "model": args.model, "rows": len(var), "regimes": {}}
+    for name, (lo, hi) in REGIMES.items():
+        m = (latent >= lo) & (latent < hi)
+        if not m.any():
+            continue
+        out["regimes"][name] = {
+            "share": float(m.mean()),
+            "mse_model": float(model_err[m].mean()),
+            "mse_ridge_train": float(ridge_err[m].mean()),
+            "floor": float(var[m].mean()),
+            "share_of_excess": float((model_err[m].sum() - var[m].sum()) / excess),
+        }
+    out["all"] = {
+        "mse_model": float(model_err.mean()),
+        "mse_ridge_train": float(ridge_err.mean()),
+        "floor": float(var.mean()),
+    }
+    print(json.dumps(out, indent=1))
+    print("| regime | rows | MPEN | ridge (train.csv) | floor | MPEN / floor | share of MPEN's excess |")
+    print("|---|---|---|---|---|---|---|")
+    for name, r in [*out["regimes"].items(), ("all", out["all"] | {"share": 1.0, "share_of_excess": 1.0})]:
+        print(
+            f"| {name} | {r['share']:.1%} | {r['mse_model']:,.0f} | {r['mse_ridge_train']:,.0f} | "
+            f"{r['floor']:,.0f} | {r['mse_model'] / r['floor']:.2f} | {r['share_of_excess']:.0%} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
