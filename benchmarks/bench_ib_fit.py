@@ -53,6 +53,24 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
 }
 
 
+def variant_names(text: str) -> list[str] | None:
+    """The variants of a comma-separated list whose names may hold commas ("defaults,plant, 4 restarts"),
+    the longest name first; None when the list does not split into names."""
+    tokens = text.split(",")
+
+    def split(i: int) -> list[str] | None:
+        if i == len(tokens):
+            return []
+        for j in range(len(tokens), i, -1):
+            name = ",".join(tokens[i:j]).strip()
+            rest = split(j) if name in VARIANTS else None
+            if rest is not None:
+                return [name, *rest]
+        return None
+
+    return split(0) or None
+
+
 def mpen(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "mpen", *args], check=True, capture_output=True, text=True)
 
@@ -149,10 +167,9 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--keep", type=Path, default=None, help="copy logs and models to this new folder")
     args = parser.parse_args()
-    names = [v.strip() for v in args.variants.split(",") if v.strip()]
-    unknown = [v for v in names if v not in VARIANTS]
-    if unknown:
-        parser.error(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
+    names = variant_names(args.variants)
+    if names is None:
+        parser.error(f"unknown variants in {args.variants!r}; choose from {'; '.join(VARIANTS)}")
     seeds = [int(s) for s in args.seeds.split(",")]
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
