@@ -25,7 +25,7 @@ from mpen.data.windows import Normalizer, make_windows
 from mpen.experiments import agent as ag
 from mpen.experiments.protocol import random_transitions, stack_agents
 from mpen.models import mpen as net
-from mpen.models.training import BATCH_FIELDS, TrainConfig, _stack, make_epoch_fn
+from mpen.models.training import BATCH_FIELDS, TrainConfig, _stack, _val_rows, make_epoch_fn
 from mpen.rl.discretize import Discretizer
 from mpen.rl.table import grid_arrays
 
@@ -33,17 +33,19 @@ from mpen.rl.table import grid_arrays
 def epoch_seconds(windows, cfg, tcfg, repeats):
     data, m = _stack(windows)
     t = len(windows)
-    w = jax.numpy.ones((t, m))
-    fn = make_epoch_fn(tcfg, m, m)
+    held = np.tile(np.arange(m) % 5 == 0, (t, 1))  # a fifth of the rows validate, as by default
+    w = jax.numpy.asarray(~held, jax.numpy.float32)
+    val = _val_rows(held.astype(np.float32))
+    fn = make_epoch_fn(tcfg, m, int(w.sum(1).max()))
     params = jax.vmap(net.init_params, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), t), cfg)
     opt = optax.chain(optax.clip_by_global_norm(tcfg.grad_clip), optax.adam(tcfg.learning_rate))
     state = jax.vmap(opt.init)(params)
     keys = jax.random.split(jax.random.PRNGKey(1), t)
-    jax.block_until_ready(fn(params, state, data, w, w, keys))  # compile
+    jax.block_until_ready(fn(params, state, data, w, *val, keys))  # compile
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(params, state, data, w, w, keys))
+        jax.block_until_ready(fn(params, state, data, w, *val, keys))
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
 

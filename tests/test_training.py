@@ -77,12 +77,16 @@ INIT = jax.jit(net.init_params, static_argnums=1)
 LOSS = jax.jit(net.masked_sq_error)
 
 
-def val_loss_of(params, w, seed, val_fraction):
-    vm = split_by_episode(w.episode, val_fraction, seed)
+def val_loss_of(params, w, seed, val_fraction, train=False):
+    vm = split_by_episode(w.episode, val_fraction, seed) != train
     fields = ("obs", "prev_action", "valid", "future_action", "reward", "mask")
     batch = {f: jnp.asarray(getattr(w, f)) for f in fields}
     se, wsum = LOSS(params, batch, jnp.asarray(vm.astype(np.float32)))
     return float(se / max(float(wsum), 1.0))
+
+
+def train_loss_of(params, w, seed, val_fraction):
+    return val_loss_of(params, w, seed, val_fraction, train=True)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -209,11 +213,13 @@ def test_early_stopping_respects_patience(win_a, win_same_shape):
         init = INIT(jax.vmap(jax.random.split)(jax.random.PRNGKey(seed)[None])[0, 0], CFG)
         assert_same_params(r.params, init, atol=1e-6)
         assert val_loss_of(r.params, w, seed, tcfg.val_fraction) == pytest.approx(r.val_loss[0], rel=1e-4)
+        # the training loss, summed over the epoch's minibatches, is the loss of every training row once
+        assert train_loss_of(r.params, w, seed, tcfg.val_fraction) == pytest.approx(r.train_loss[0], rel=1e-4)
     np.testing.assert_allclose(calls[-1][1], [r.val_loss[0] for r in res], rtol=1e-6)
 
 
 def test_train_mpens_rejects_seed_count_mismatch(win_a):
-    with pytest.raises(ValueError, match="one seed .* per dataset"):
+    with pytest.raises(ValueError, match=r"one seed .* per dataset"):
         train_mpens([win_a], CFG, TCFG, [0, 1])
     with pytest.raises(ValueError, match="one split seed"):
         train_mpens([win_a], CFG, TCFG, [0], split_seeds=[0, 1])
@@ -269,7 +275,7 @@ def test_cosine_schedule_values():
 
 def _epoch_moves(win, tcfg: TrainConfig, epochs: int) -> list[float]:
     """How far the weights move in each epoch (the sum of absolute changes), through the epoch function."""
-    from mpen.models.training import BATCH_FIELDS, _optimizer, make_epoch_fn, steps_per_epoch
+    from mpen.models.training import BATCH_FIELDS, _optimizer, _val_rows, make_epoch_fn, steps_per_epoch
 
     n = len(win)
     data = {f: jnp.asarray(getattr(win, f))[None] for f in BATCH_FIELDS}
@@ -280,7 +286,8 @@ def _epoch_moves(win, tcfg: TrainConfig, epochs: int) -> list[float]:
     fn = make_epoch_fn(tcfg, n, n_train)
     moves = []
     for e in range(epochs):
-        new, state, _, _ = fn(params, state, data, train_w, 1.0 - train_w, jax.random.PRNGKey(e)[None])
+        val = _val_rows(np.asarray(1.0 - train_w))
+        new, state, _, _ = fn(params, state, data, train_w, *val, jax.random.PRNGKey(e)[None])
         moves.append(
             sum(
                 float(jnp.abs(a - b).sum())

@@ -158,6 +158,10 @@ def make_epoch_fn(
 ) -> Callable:
     """A jitted, trial-vmapped function: one epoch of minibatch updates plus the validation loss.
 
+    ``fn(params, opt_state, data, train_w, val_idx, val_wt, key)`` returns the new weights and optimizer
+    state, the epoch's training loss (over its minibatches, each taken before its update) and the
+    validation loss over the rows ``val_idx`` (any equal count per trial) weighted by ``val_wt`` (0 on
+    padding): only those rows are recalled, not the whole data set.
     Cached, so trainings of equal shape (repeated fits, retraining rounds, tests) compile once. With
     ``tcfg.input_noise`` every minibatch's valid past observations get fresh Gaussian noise (then the
     network's ``input_clip``, as at recall). With ``observation_weight`` the loss (training and
@@ -170,9 +174,9 @@ def make_epoch_fn(
 
     def loss_fn(params, batch, weight, hw):
         se, w = net.masked_sq_error(params, batch, weight, hw, observation_weight)
-        return se / jnp.maximum(w, 1.0)
+        return se / jnp.maximum(w, 1.0), (se, w)
 
-    def one_trial(params, opt_state, data, train_w, val_w, key):
+    def one_trial(params, opt_state, data, train_w, val_idx, val_wt, key):
         hw = horizon_weights(tcfg, data["mask"].shape[-1])
         # Train rows first in random order, then the others (weight 0 in the train loss). Each row's sort key
         # depends only on its own index, and steps past this trial's own number of minibatches leave the
@@ -195,18 +199,32 @@ def make_epoch_fn(
                 eps = jax.random.normal(jax.random.fold_in(noise_key, i), batch["obs"].shape)
                 noisy = batch["obs"] + noise * eps * batch["valid"][..., None]
                 batch["obs"] = net.clip_inputs(noisy, input_clip)
-            loss, grads = jax.value_and_grad(loss_fn)(p, batch, train_w[rows], hw)
+            (_, sums), grads = jax.value_and_grad(loss_fn, has_aux=True)(p, batch, train_w[rows], hw)
             updates, s_new = opt.update(grads, s, p)
             p_new = optax.apply_updates(p, updates)
             keep = i < own_steps
             p, s = jax.tree.map(lambda a, b: jnp.where(keep, a, b), (p_new, s_new), (p, s))
-            return (p, s), loss
+            return (p, s), jnp.where(keep, jnp.stack(sums), 0.0)
 
-        (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), (jnp.arange(n_steps), idx))
-        del losses
-        return params, opt_state, loss_fn(params, data, train_w, hw), loss_fn(params, data, val_w, hw)
+        (params, opt_state), sums = jax.lax.scan(step, (params, opt_state), (jnp.arange(n_steps), idx))
+        se, w = sums.sum(0)  # over the network's own minibatches: each training row once
+        val = {f: data[f][val_idx] for f in fields}
+        return params, opt_state, se / jnp.maximum(w, 1.0), loss_fn(params, val, val_wt, hw)[0]
 
     return jax.jit(jax.vmap(one_trial))
+
+
+def _val_rows(val_w: np.ndarray, pad_to: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per trial the indices of its validation rows and their weights, (T, n) each, padded with row 0 at
+    weight 0 to the largest count (or to ``pad_to``, so that trainings on growing data share one shape)."""
+    counts = (val_w > 0).sum(1)
+    n = max(1, int(counts.max())) if pad_to is None else pad_to
+    idx = np.zeros((len(val_w), n), np.int32)
+    wt = np.zeros((len(val_w), n), np.float32)
+    for i, row in enumerate(val_w):
+        rows = np.flatnonzero(row > 0)
+        idx[i, : len(rows)], wt[i, : len(rows)] = rows, row[rows]
+    return idx, wt
 
 
 def _keep_best(best, params, improved):
@@ -305,6 +323,7 @@ def _train_batch(
         val_w[i, : len(w)] = vm
     if np.any(val_w.sum(1) == 0):  # no held-out episode: early-stop on the training loss
         val_w = np.where(val_w.sum(1, keepdims=True) == 0, train_w, val_w)
+    val_idx, val_wt = _val_rows(val_w, m if capacity else None)
     n_train_max = max(int(train_w.sum(1).max()), capacity)
 
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
@@ -328,10 +347,10 @@ def _train_batch(
     hist_t: list[list[float]] = [[] for _ in range(t)]
     hist_v: list[list[float]] = [[] for _ in range(t)]
     final: dict[int, dict] = {}
-    train_w_j, val_w_j = jnp.asarray(train_w), jnp.asarray(val_w)
+    train_w_j, val_idx_j, val_wt_j = jnp.asarray(train_w), jnp.asarray(val_idx), jnp.asarray(val_wt)
     for epoch in range(tcfg.max_epochs):
         loop_keys, ek = jax.vmap(jax.random.split, out_axes=1)(loop_keys)
-        params, opt_state, lt, lv = epoch_fn(params, opt_state, data, train_w_j, val_w_j, ek)
+        params, opt_state, lt, lv = epoch_fn(params, opt_state, data, train_w_j, val_idx_j, val_wt_j, ek)
         lt, lv = np.asarray(lt), np.asarray(lv)
         for j, i in enumerate(rows):
             if active[i]:
@@ -359,7 +378,7 @@ def _train_batch(
             params, opt_state, best, data, loop_keys = jax.tree.map(
                 lambda x, k=keep_j: x[k], (params, opt_state, best, data, loop_keys)
             )
-            train_w_j, val_w_j = train_w_j[keep_j], val_w_j[keep_j]
+            train_w_j, val_idx_j, val_wt_j = train_w_j[keep_j], val_idx_j[keep_j], val_wt_j[keep_j]
             rows = rows[active[rows]]
     for j, i in enumerate(rows):
         final[i] = jax.tree.map(lambda x, j=j: np.asarray(x[j]), best)
