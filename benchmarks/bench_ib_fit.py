@@ -197,7 +197,7 @@ def main() -> None:
         },
         "results": results,
         "floor": floor,
-        "config": vars(args) | {"json": None if args.json is None else str(args.json)},
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
         "machine": {
             "platform": platform.platform(),
             "cpu_count": os.cpu_count(),
