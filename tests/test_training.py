@@ -219,7 +219,7 @@ def test_early_stopping_respects_patience(win_a, win_same_shape):
 
 
 def test_train_mpens_rejects_seed_count_mismatch(win_a):
-    with pytest.raises(ValueError, match=r"one seed .* per dataset"):
+    with pytest.raises(ValueError, match="one seed per dataset"):
         train_mpens([win_a], CFG, TCFG, [0, 1])
     with pytest.raises(ValueError, match="one split seed"):
         train_mpens([win_a], CFG, TCFG, [0], split_seeds=[0, 1])

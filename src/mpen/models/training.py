@@ -261,7 +261,7 @@ def train_mpens(
     """
     split_seeds = list(seeds) if split_seeds is None else list(split_seeds)
     if len(datasets) != len(seeds):
-        raise ValueError("one seed (and one split seed) per dataset")
+        raise ValueError("one seed per dataset")
     if len(split_seeds) != len(seeds):
         raise ValueError("one split seed per seed")
     if workers > 1 and len(seeds) > 1:
