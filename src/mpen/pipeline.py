@@ -211,10 +211,12 @@ def prepare_fit(
     cfg = MPENConfig(obs_dim=data.transitions.obs_dim, action_dim=action_dim, **dict(network or {}))
     min_len = cfg.past + 1 if min_episode_length is None else int(min_episode_length)
     used = data.drop_short(min_len, warn)
+    networks = f" {restarts} networks" if restarts > 1 else ""
     _check_memory(
         restarts * training_memory(cfg, training, used.transitions.n),
-        f"training {restarts} network(s) on {used.transitions.n:,} rows, batch size {training.batch_size:,}",
-        "use fewer --restarts, a smaller --batch-size, --past, --future or --hidden-dim, or fewer rows",
+        f"training{networks} on {used.transitions.n:,} rows with batch size {training.batch_size:,}",
+        ("use fewer --restarts, " if restarts > 1 else "use ")
+        + "a smaller --batch-size, --past, --future or --hidden-dim, or fewer rows",
     )
     _warn_constant(used, warn)
     return FitSetup(used, cfg, training, min_len, data.n_episodes - used.n_episodes, preset, restarts)
