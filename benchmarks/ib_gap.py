@@ -34,7 +34,7 @@ def row_errors(kept: Path, model_name: str) -> tuple[np.ndarray, np.ndarray, np.
     from mpen.pipeline import (
         _n_actions,
         _ridge_features,
-        _ridge_fit,
+        _ridge_sq_errors,
         as_dataset,
         make_windows,
         predict_rewards,
@@ -53,9 +53,8 @@ def row_errors(kept: Path, model_name: str) -> tuple[np.ndarray, np.ndarray, np.
     tr = train.transitions
     w_tr = make_windows(tr, lags - 1, model.config.future, model.obs_normalizer, _n_actions(model))
     tr_rows = np.flatnonzero(w_tr.mask[:, 0] > 0)
-    xm, ym, coef = _ridge_fit(_ridge_features(w_tr.take(tr_rows), lags, 0), tr.reward[tr_rows], 1.0)
-    x = _ridge_features(w.take(rows), lags, 0).astype(np.float64)
-    ridge_err = (y - ym - (x - xm) @ coef) ** 2
+    fit_on = (_ridge_features(w_tr.take(tr_rows), lags, 0), tr.reward[tr_rows])
+    ridge_err = _ridge_sq_errors(_ridge_features(w.take(rows), lags, 0), y, 1.0, fit_on)
     df = pd.read_csv(kept / "test.csv")
     file_rows = np.asarray(test.rows)[rows]
     return df.episode.to_numpy()[file_rows], df.t.to_numpy()[file_rows], model_err, ridge_err

@@ -119,7 +119,8 @@ def test_restarts_keep_the_best_of_independent_trainings_on_one_split(work, tmp_
         tmp_path / "m",
     )
     assert res.exit_code == 0, res.stderr
-    model, meta = load_model(tmp_path / "m"), load_model(tmp_path / "m").meta
+    model = load_model(tmp_path / "m")
+    meta = model.meta
     r = meta["restarts"]
     assert r["seeds"] == restart_seeds(5, 3) and r["seeds"][0] == 5 and len(set(r["seeds"])) == 3
     assert (

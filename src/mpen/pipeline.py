@@ -365,10 +365,16 @@ def _ridge_fit(x: np.ndarray, y: np.ndarray, alpha: float) -> tuple[np.ndarray, 
     return xm, ym, coef
 
 
+def _ridge_sq_errors(x: np.ndarray, y: np.ndarray, alpha: float, fit_on: tuple | None = None) -> np.ndarray:
+    """Per-row squared errors of a ridge regression on (x, y): in sample, or of the one fitted on
+    ``fit_on`` = (x, y)."""
+    xm, ym, coef = _ridge_fit(*(fit_on or (x, y)), alpha)
+    return (y - ym - (x.astype(np.float64) - xm) @ coef) ** 2
+
+
 def _ridge_mse(x: np.ndarray, y: np.ndarray, alpha: float, fit_on: tuple | None = None) -> float:
     """MSE of a ridge regression on (x, y): in sample, or of the one fitted on ``fit_on`` = (x, y)."""
-    xm, ym, coef = _ridge_fit(*(fit_on or (x, y)), alpha)
-    return float(np.mean((y - ym - (x.astype(np.float64) - xm) @ coef) ** 2))
+    return float(np.mean(_ridge_sq_errors(x, y, alpha, fit_on)))
 
 
 def select_split(model: MPENModel, data: Dataset, split: str = "auto") -> tuple[Dataset, str, str]:
