@@ -226,6 +226,29 @@ def test_changed_settings_refused_unless_overwrite(ref_copy):
     assert json.loads((ref_copy / "run.json").read_text())["config"]["table"]["gamma"] == 0.99
 
 
+def test_settings_for_one_condition_change_that_condition_only(ref_copy, reference, tmp_path):
+    """``--set observed:KEY=V``: observed's trials are those of a run with ``--set KEY=V``, full's are the
+    reference's, results.json names what observed ran with, and a directory without it is not resumed."""
+    one = ["reproduce", "--conditions", "full,observed", "--trials", "1", *TINY, "--workers", "1"]
+    scoped = ok(invoke(*one, "--set", "observed:table.gamma=0.5", "--out", tmp_path / "scoped"))
+    assert scoped.exit_code == 0
+    ok(invoke(*one, "--set", "table.gamma=0.5", "--out", tmp_path / "global"))
+    doc, glob, ref = results(tmp_path / "scoped"), results(tmp_path / "global"), results(reference)
+    assert doc["conditions"]["observed"]["trials"] == glob["conditions"]["observed"]["trials"]
+    assert trials_by_seed(doc, "observed")[0] != trials_by_seed(ref, "observed")[0]
+    assert trials_by_seed(doc, "full")[0] == trials_by_seed(ref, "full")[0]
+    assert doc["conditions"]["observed"]["settings"] == {"table.gamma": "0.5"}
+    assert "settings" not in doc["conditions"]["full"]
+    assert doc["config"]["condition_sets"] == [["observed", "table.gamma", "0.5"]]
+    res = invoke(*REF, "--workers", "1", "--set", "observed:table.gamma=0.5", "--out", ref_copy)
+    assert res.exit_code == 2 and "condition_sets" in res.stderr
+    run = json.loads((ref_copy / "run.json").read_text())
+    del run["config"]["condition_sets"]  # a run directory from before the setting existed is resumed
+    (ref_copy / "run.json").write_text(json.dumps(run))
+    again = ok(invoke(*REF, "--workers", "1", "--out", ref_copy))
+    assert "4 of 4 tasks already finished" in " ".join(again.stderr.split())
+
+
 def test_directory_of_something_else_refused(tmp_path):
     out = tmp_path / "other"
     out.mkdir()

@@ -6,6 +6,7 @@ spread starts, and the named presets of `mpen reproduce`."""
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
@@ -19,7 +20,13 @@ from mpen.data.windows import Normalizer
 from mpen.envs import cartpole
 from mpen.envs.plant import CartPolePlant
 from mpen.experiments import agent as ag
-from mpen.experiments.config import ExperimentConfig, override
+from mpen.experiments.config import (
+    ExperimentConfig,
+    condition_settings,
+    for_condition,
+    override,
+    setting_keys,
+)
 from mpen.experiments.presets import PRESETS, apply_preset
 from mpen.experiments.protocol import initial_rollouts, random_transitions
 from mpen.models.checkpoint import MPENModel
@@ -208,14 +215,47 @@ def test_presets():
     assert rec.protocol.deploy == "trial" and rec.mpen.stack == 2 and rec.mpen.features == "state+obs"
     assert rec.mpen.network.hidden_dim == 24 and rec.mpen.training.max_epochs == 150
     assert rec.mpen.retrain_every == 0 and rec.mpen.retrain_at == (), "the loop joins once measured"
-    from mpen.experiments.config import setting_keys
-
-    assert set(PRESETS["recommended"]) <= {k for k, _, _ in setting_keys(base)}, "every entry is a --set key"
+    keys = {k.rpartition(":")[2] for k in PRESETS["recommended"]}
+    assert keys <= {k for k, _, _ in setting_keys(base)}, "every entry is a --set key"
+    assert rec.mpen.network.observation_weight == 0.0, "the observation head is mpen-nfq's alone"
+    assert for_condition(rec, "mpen-nfq").mpen.network.observation_weight == 0.1
+    assert for_condition(rec, "mpen").mpen == rec.mpen
+    off = override(rec, "mpen.network.observation_weight", "0")  # --set after the preset: for every one
+    assert for_condition(off, "mpen-nfq").mpen.network.observation_weight == 0.0
     assert override(rec, "nfq.gamma", "0.9").preset == "recommended"
     with pytest.raises(ValueError, match="unknown preset"):
         apply_preset(base, "best")
     with pytest.raises(ValueError, match="--preset"):
         override(base, "preset", "recommended")
+
+
+def test_settings_for_one_condition():
+    """``CONDITION:KEY=VALUE`` changes that condition's configuration only, is checked when given, and the
+    later of ``KEY`` and ``CONDITION:KEY`` wins (so ``--set KEY`` replaces what a preset set for one)."""
+    base = ExperimentConfig()
+    cfg = override(base, "mpen-nfq:nfq.gamma", "0.5")
+    cfg = override(cfg, "nfq.gamma", "0.9")  # later, for the whole run: replaces mpen-nfq's own
+    assert cfg.condition_sets == () and for_condition(cfg, "mpen-nfq").nfq.gamma == 0.9
+    cfg = override(cfg, "mpen-nfq:nfq.gamma", "0.95")  # later still: mpen-nfq's own again
+    cfg = override(cfg, "full:table.gamma", "0.5")
+    cfg = override(cfg, "full:table.gamma", "0.7")
+    assert cfg.condition_sets == (("mpen-nfq", "nfq.gamma", "0.95"), ("full", "table.gamma", "0.7"))
+    assert condition_settings(cfg, "full") == {"table.gamma": "0.7"} and condition_settings(cfg, "x") == {}
+    nfq, full, other = (for_condition(cfg, c) for c in ("mpen-nfq", "full", "observed"))
+    assert (nfq.nfq.gamma, nfq.table.gamma, nfq.condition_sets) == (0.95, base.table.gamma, ())
+    assert (full.nfq.gamma, full.table.gamma) == (0.9, 0.7)
+    assert other == dataclasses.replace(cfg, condition_sets=())
+    assert "condition_sets" not in {k for k, _, _ in setting_keys(base)}
+    for key, value, message in [
+        ("fulll:table.gamma", "0.5", "unknown condition 'fulll'; choose from full"),
+        ("full:table.gama", "0.5", "did you mean 'table.gamma'"),
+        ("full:table.gamma", "high", "'table.gamma' expects a float"),
+        ("full:trials", "3", "'trials' belongs to the whole run"),
+        ("full:protocol.eval_cap", "10", "belongs to the whole run"),
+        ("condition_sets", "full", "CONDITION:KEY=VALUE"),
+    ]:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            override(base, key, value)
 
 
 def test_cli_refuses_an_unknown_preset(tmp_path):

@@ -175,7 +175,11 @@ def reproduce(
     ] = None,
     set_: Annotated[
         list[str] | None,
-        typer.Option("--set", help="override any setting, e.g. --set table.gamma=0.99 (repeatable)"),
+        typer.Option(
+            "--set",
+            help="override any setting, e.g. --set table.gamma=0.99 (repeatable); CONDITION:KEY=VALUE sets "
+            "it for one condition only, e.g. --set mpen-nfq:nfq.gamma=0.95",
+        ),
     ] = None,
 ) -> None:
     """The paper's experiment (Fig. 2): policy iteration on the full state, raw observation, MPEN state."""

@@ -17,6 +17,8 @@ from mpen.rl.nfq import NFQConfig
 from mpen.rl.table import TableConfig
 
 AXES = ("transitions", "transitions_total")
+SCOPE = ":"  # --set CONDITION:KEY=VALUE sets KEY for that condition only
+WHOLE_RUN = ("conditions", "trials", "seed", "axis", "protocol.eval_cap")  # never for one condition only
 
 
 @dataclass(frozen=True)
@@ -35,6 +37,8 @@ class ExperimentConfig:
     preset: str = "paper"  # the named settings this configuration started from (mpen reproduce --preset)
     axis: str = "transitions"  # the summary's and figure's count: "transitions" (online, the paper's) or
     # "transitions_total" (every plant transition, the networks' own training data included)
+    condition_sets: tuple[tuple[str, str, str], ...] = ()  # (condition, key, value): settings of one
+    # condition only (--set CONDITION:KEY=VALUE), applied over the others when that condition runs
 
     def __post_init__(self) -> None:
         if self.axis not in AXES:
@@ -87,7 +91,7 @@ def setting_keys(cfg: Any, _prefix: str = "") -> list[tuple[str, str, str]]:
     the preset's name: --preset chooses it)."""
     out = []
     for f in dataclasses.fields(cfg):
-        if f"{_prefix}{f.name}" == "preset":
+        if f"{_prefix}{f.name}" in ("preset", "condition_sets"):
             continue
         value = getattr(cfg, f.name)
         if dataclasses.is_dataclass(value):
@@ -100,11 +104,21 @@ def setting_keys(cfg: Any, _prefix: str = "") -> list[tuple[str, str, str]]:
 
 def override(cfg: Any, key: str, value: str, _prefix: str = "") -> Any:
     """A copy of ``cfg`` with the dotted field ``key`` (e.g. ``table.gamma``) set from the string; an
-    unknown key names the closest known one."""
+    unknown key names the closest known one. ``CONDITION:KEY`` (e.g. ``mpen-nfq:nfq.gamma``) records the
+    setting for that condition only (:func:`for_condition` applies it); the later of ``KEY`` and
+    ``CONDITION:KEY`` wins, so ``KEY`` also replaces what a preset set for one condition."""
+    if not _prefix and isinstance(cfg, ExperimentConfig):
+        if SCOPE in key:
+            return _override_for_condition(cfg, key, value)
+        if any(k == key for _, k, _ in cfg.condition_sets):  # the later setting wins, for every condition
+            kept = tuple(s for s in cfg.condition_sets if s[1] != key)
+            cfg = dataclasses.replace(cfg, condition_sets=kept)
     head, _, rest = key.partition(".")
     full = f"{_prefix}{head}"
     if full == "preset":
         raise ValueError("the preset is chosen with --preset NAME (mpen reproduce), not --set")
+    if full == "condition_sets":
+        raise ValueError("settings of one condition are given as --set CONDITION:KEY=VALUE")
     fields = {f.name for f in dataclasses.fields(cfg)}
     if head not in fields:
         keys = [k for k, _, _ in setting_keys(cfg, _prefix)]
@@ -128,6 +142,34 @@ def override(cfg: Any, key: str, value: str, _prefix: str = "") -> Any:
         kind = "true or false" if isinstance(current, bool) else f"a {type(current).__name__}"
         raise ValueError(f"setting {full!r} expects {kind}, got {value!r}") from e
     return dataclasses.replace(cfg, **{head: parsed})
+
+
+def _override_for_condition(cfg: ExperimentConfig, key: str, value: str) -> ExperimentConfig:
+    """``cfg`` with ``CONDITION:KEY=value`` recorded (checked now against that condition's configuration; a
+    later one for the same condition and key replaces it)."""
+    from mpen.experiments.conditions import get
+
+    name, _, inner = (part.strip() for part in key.partition(SCOPE))
+    get(name)  # an unknown condition names the choices
+    if inner in WHOLE_RUN or inner == "preset" or SCOPE in inner:
+        raise ValueError(f"{inner!r} belongs to the whole run; it cannot be set for {name!r} alone")
+    override(for_condition(cfg, name), inner, value)  # the key and the value must be valid there
+    kept = tuple(s for s in cfg.condition_sets if (s[0], s[1]) != (name, inner))
+    return dataclasses.replace(cfg, condition_sets=(*kept, (name, inner, value)))
+
+
+def condition_settings(cfg: ExperimentConfig, name: str) -> dict[str, str]:
+    """The settings given for condition ``name`` alone (key -> value as --set takes it), in order."""
+    return {key: value for cond, key, value in cfg.condition_sets if cond == name}
+
+
+def for_condition(cfg: ExperimentConfig, name: str) -> ExperimentConfig:
+    """The configuration condition ``name`` runs with: ``cfg`` with that condition's own settings applied
+    over the run's, and no per-condition ones left."""
+    out = dataclasses.replace(cfg, condition_sets=())
+    for key, value in condition_settings(cfg, name).items():
+        out = override(out, key, value)
+    return out
 
 
 def dumps(cfg: ExperimentConfig) -> str:

@@ -3,7 +3,8 @@
 "paper" (the default) changes nothing: the paper's settings. "recommended" collects the best settings
 measured on the development seeds (1000 on), and only measured ones. A preset is applied first;
 ``--quick``, the options and ``--set`` then change what they name. The preset's name is written into
-results.json's config ("preset").
+results.json's config ("preset"). A key ``CONDITION:KEY`` applies to that condition only (as ``--set``
+takes it; it wins over ``KEY`` for that condition).
 """
 
 from __future__ import annotations
@@ -33,6 +34,11 @@ PRESETS: dict[str, dict[str, str]] = {
         # network's 25,000 random transitions also in the table (late median 14,187 against full's 4,414);
         # the table stage only (the Q stage's own option, mpen.q_seed, stays off)
         "mpen.table_seed": "true",
+        # NFQ on the MPEN state only, dev seeds 1000-1009, 20,000 online (docs/closed-loop.md): a head that
+        # also predicts the observations, weight 0.1 (solved at the end 10 of 10 against 6 of 10, kept 98 %
+        # against 94 %; the state then knows x and theta_dot on the agent's data); not for the table, where
+        # the same head cost 20x (late median 674 against 14,187)
+        "mpen-nfq:mpen.network.observation_weight": "0.1",
         # not here: the closed loop (mpen.retrain_*; measured on 5 dev seeds only, docs/closed-loop.md)
     },
 }
@@ -53,4 +59,8 @@ def preset_table() -> list[tuple[str, str, str]]:
 
     defaults = {k: v for k, _, v in setting_keys(ExperimentConfig())}
     keys = sorted({k for p in PRESETS.values() for k in p})
-    return [(k, defaults.get(k, ""), PRESETS["recommended"].get(k, defaults.get(k, ""))) for k in keys]
+    rows = []
+    for k in keys:
+        paper = defaults.get(k.rpartition(":")[2], "")  # CONDITION:KEY: the paper's value of KEY
+        rows.append((k, paper, PRESETS["recommended"].get(k, paper)))
+    return rows

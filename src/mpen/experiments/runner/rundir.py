@@ -57,9 +57,19 @@ def chunk_seeds(seeds: list[int], chunk: int) -> list[tuple[int, ...]]:
     return [tuple(seeds[i : i + chunk]) for i in range(0, len(seeds), chunk)]
 
 
+def _deciding(config: dict) -> dict:
+    """The part of a configuration (as a dict) that decides a trial's result; no per-condition settings
+    is the same as none recorded (run directories from before they existed)."""
+    return {
+        k: v
+        for k, v in config.items()
+        if k not in SELECTION + PRESENTATION and not (k == "condition_sets" and not v)
+    }
+
+
 def trial_settings(cfg) -> dict:
     """The part of the configuration that decides a trial's result."""
-    return {k: v for k, v in cfg.to_dict().items() if k not in SELECTION + PRESENTATION}
+    return _deciding(cfg.to_dict())
 
 
 def settings_digest(cfg, chunk: int) -> str:
@@ -113,7 +123,7 @@ class RunDir:
             raise RunDirError(
                 f"{marker} is not a version-{VERSION} mpen run file; use --overwrite to replace"
             )
-        old = {k: v for k, v in doc.get("config", {}).items() if k not in SELECTION + PRESENTATION}
+        old = _deciding(doc.get("config", {}))
         changed = _diff(old, plain(trial_settings(self.cfg)))
         if changed:
             shown = ", ".join(changed[:4]) + (f" and {len(changed) - 4} more" if len(changed) > 4 else "")
@@ -194,6 +204,8 @@ class RunDir:
     # ---------------------------------------------------------------------------------- results
     def assemble(self) -> dict:
         """The results document from the trial files (every task must be finished)."""
+        from mpen.experiments.config import condition_settings
+
         doc: dict = {"config": plain(self.cfg.to_dict()), "chunk": self.chunk, "conditions": {}}
         doc["wall_seconds"] = {}
         for name in self.cfg.conditions:
@@ -205,6 +217,9 @@ class RunDir:
                 trials += part["trials"]
                 seconds += part["seconds"]
             doc["conditions"][name] = {"trials": trials}
+            own = condition_settings(self.cfg, name)
+            if own:  # what this condition ran with beyond the run's settings
+                doc["conditions"][name]["settings"] = own
             doc["wall_seconds"][name] = seconds  # summed over its tasks (parallel workers overlap)
         return doc
 
