@@ -38,13 +38,16 @@ COLUMNS += ["--episode", "episode", "--time", "t"]
 VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "defaults": [],
     "state 8, hidden 32": ["--state-dim", "8", "--hidden-dim", "32"],
-    "plant": ["--preset", "plant"],
-    "plant, 4 restarts": ["--preset", "plant", "--restarts", "4"],
-    "plant, no linear skip": ["--preset", "plant", "--no-linear-skip"],
-    "plant, all horizons alike": ["--preset", "plant", "--horizon-decay", "1"],
+    "plant": ["--preset", "plant"],  # four restarts since the preset has them
+    "plant, 4 restarts": ["--preset", "plant", "--restarts", "4"],  # the same, by name (older tables)
+    "plant, 1 restart": ["--preset", "plant", "--restarts", "1"],  # the preset before it had restarts
+    "plant, no linear skip": ["--preset", "plant", "--restarts", "1", "--no-linear-skip"],
+    "plant, all horizons alike": ["--preset", "plant", "--restarts", "1", "--horizon-decay", "1"],
     "plant, constant step size (patience 50)": [
         "--preset",
         "plant",
+        "--restarts",
+        "1",
         "--lr-schedule",
         "constant",
         "--patience",
@@ -159,7 +162,9 @@ def main() -> None:
     parser.add_argument("--train", type=int, default=21, help="episodes 0..train-1 train, the rest test")
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument(
-        "--variants", default=",".join(VARIANTS), help=f"comma-separated of: {', '.join(VARIANTS)}"
+        "--variants",
+        default=",".join(v for v in VARIANTS if v != "plant, 4 restarts"),
+        help=f"comma-separated of: {', '.join(VARIANTS)}",
     )
     parser.add_argument("--seeds", default="0", help="model seeds (`mpen fit --seed`)")
     parser.add_argument("--floor", action=argparse.BooleanOptionalAction, default=True)

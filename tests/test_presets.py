@@ -64,21 +64,24 @@ def test_cli_preset_writes_its_settings_and_options_override(ib_log, tmp_path):
     for k, v in want_training.items():
         assert doc["meta"]["training"][k] == v
     assert doc["meta"]["preset"] == "plant" and doc["mpen"]["past"] == 2
+    assert len(doc["meta"]["restarts"]["seeds"]) == plant.restarts == 4
     # an explicit option beats the preset
     res = invoke(
         "fit", "--data", ib_log, *COLS, *SMALL, "--preset", "plant", "--no-linear-skip", "--state-dim", "3",
-        "--horizon-decay", "1", "--out", tmp_path / "m2",
+        "--horizon-decay", "1", "--restarts", "1", "--out", tmp_path / "m2",
     )  # fmt: skip
     assert res.exit_code == 0, res.stderr
     m2 = load_model(tmp_path / "m2")
     assert not m2.config.linear_skip and m2.config.state_dim == 3
     assert m2.config.hidden_dim == plant.network["hidden_dim"]
     assert "horizon_decay" not in m2.meta["training"]  # back at the default, so not recorded
+    assert "restarts" not in m2.meta
     # the library gives the same network from the same preset, seed and data
     data = read_dataset(ib_log, Columns.from_dict(m2.meta["columns"]))
     lib = fit(data, {"past": 2, "future": 3}, preset="plant", training=TrainConfig(**want_training))
     assert lib.config == load_model(tmp_path / "m").config and lib.meta["preset"] == "plant"
     assert lib.meta["val_loss"] == pytest.approx(load_model(tmp_path / "m").meta["val_loss"], rel=1e-5)
+    assert lib.meta["restarts"]["chosen"] == doc["meta"]["restarts"]["chosen"]
 
 
 def test_default_preset_is_the_old_behaviour(ib_log, tmp_path):

@@ -523,14 +523,15 @@ def fit(
     ] = None,
     seed: Annotated[int, Opt(help="initialization, split and minibatch seed")] = 0,
     restarts: Annotated[
-        int,
+        int | None,
         Opt(
             min=1,
             max=64,
             help="train this many networks from different initializations (one program, the same "
-            "validation episodes) and keep the one of lowest validation loss (default 1)",
+            "validation episodes) and keep the one of lowest validation loss (default: the preset's; "
+            "plant 4, else 1)",
         ),
-    ] = 1,
+    ] = None,
     tensorboard: Annotated[
         Path | None, Opt(help="also log the losses per epoch here for TensorBoard (needs mpen[tensorboard])")
     ] = None,
@@ -593,7 +594,8 @@ def fit(
         from mpen.pipeline import prepare_fit, train_prepared, training_files
 
         tcfg = named.train_config(**train_set)
-        setup = prepare_fit(dataset, network, tcfg, min_episode_length, warn=_warn, restarts=restarts)
+        restarts_used = named.restarts if restarts is None else restarts
+        setup = prepare_fit(dataset, network, tcfg, min_episode_length, warn=_warn, restarts=restarts_used)
         setup = replace(setup, preset=None if preset.value == "default" else preset.value)
         t = setup.data.transitions
         _info(f"{data}: {t.n:,} rows, {setup.data.n_episodes:,} episodes, {int(t.terminal.sum()):,} failures")
@@ -607,8 +609,8 @@ def fit(
                 def history(epoch: int, train_loss, val_loss) -> None:
                     if writer is None:
                         return
-                    for k in range(restarts):  # NaN once a restart has stopped early
-                        tag = "" if restarts == 1 else f"/restart{k}"
+                    for k in range(setup.restarts):  # NaN once a restart has stopped early
+                        tag = "" if setup.restarts == 1 else f"/restart{k}"
                         if np.isfinite(train_loss[k]):
                             writer.add_scalar(f"loss/train{tag}", float(train_loss[k]), epoch + 1)
                             writer.add_scalar(f"loss/validation{tag}", float(val_loss[k]), epoch + 1)
@@ -627,7 +629,8 @@ def fit(
         if "restarts" in m:
             vals = m["restarts"]["best_val_loss"]
             losses = ", ".join("diverged" if v is None else f"{v:.4g}" for v in vals)
-            _info(f"kept restart {m['restarts']['chosen'] + 1} of {restarts}; validation losses {losses}")
+            kept = m["restarts"]["chosen"] + 1
+            _info(f"kept restart {kept} of {setup.restarts}; validation losses {losses}")
 
     _run(body)
 

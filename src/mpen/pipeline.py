@@ -193,15 +193,18 @@ def prepare_fit(
     min_episode_length: int | None = None,
     warn: Callable[[str], None] | None = None,
     preset: str | None = None,
-    restarts: int = 1,
+    restarts: int | None = None,
 ) -> FitSetup:
     """Check the settings; skip episodes shorter than ``min_episode_length`` (default P+1) with a warning.
 
     ``preset`` (a name in :data:`mpen.presets.PRESETS`): its network fields, overridden by ``network``, and
-    its training settings unless ``training`` is given. ``restarts``: see :func:`fit`."""
+    its training settings unless ``training`` is given. ``restarts``: see :func:`fit` (None: the preset's,
+    else 1)."""
+    named = get_preset(preset) if preset is not None else None
+    if restarts is None:
+        restarts = named.restarts if named is not None else 1
     if not isinstance(restarts, int) or isinstance(restarts, bool) or not 1 <= restarts <= MAX_RESTARTS:
         raise ValueError(f"restarts must be an integer in 1..{MAX_RESTARTS}, got {restarts!r}")
-    named = get_preset(preset) if preset is not None else None
     if named is not None:
         network = named.network_settings(**dict(network or {}))
         training = training or named.train_config()
@@ -307,7 +310,7 @@ def fit(
     warn: Callable[[str], None] | None = None,
     history: History | None = None,
     preset: str | None = None,
-    restarts: int = 1,
+    restarts: int | None = None,
 ) -> MPENModel:
     """Train an MPEN on ``data`` to predict the present and future rewards; returns the best-validation model.
 
@@ -320,7 +323,7 @@ def fit(
     model. The validation episodes are recorded in ``model.meta["validation_episodes"]``.
     ``restarts`` > 1 trains that many networks from different initializations (one vmapped program, the same
     validation episodes; the first is the plain fit's) and keeps the one of lowest validation loss; all
-    restarts' losses are in ``model.meta["restarts"]``.
+    restarts' losses are in ``model.meta["restarts"]``; None: the preset's (``plant``: 4), else 1.
     """
     setup = prepare_fit(data, network, training, min_episode_length, warn, preset, restarts)
     return train_prepared(setup, seed, progress, history)

@@ -12,7 +12,9 @@ the Industrial Benchmark and is reported on held-out episodes in docs/industrial
 - ``horizon_decay`` 0.7: the near horizons count most in the loss (otherwise the large errors of the far
   horizons decide the fit and the present reward is forecast worse than by a linear regression);
 - a cosine learning-rate schedule over all 300 epochs (``patience`` 300: the best validation epoch of the
-  whole schedule is kept).
+  whole schedule is kept);
+- four restarts (``restarts`` 4): four initializations as one program, the lowest validation loss kept
+  (on every log the far horizons 11-14 % better; the fit costs nearly four times one).
 
 Options given explicitly (on the command line, or in ``network`` / ``training``) override a preset's values.
 """
@@ -31,11 +33,13 @@ if TYPE_CHECKING:  # this module stays light: the CLI builds its help text from 
 
 @dataclass(frozen=True)
 class Preset:
-    """A named set of MPENConfig fields (``network``) and TrainConfig fields (``training``)."""
+    """A named set of MPENConfig fields (``network``), TrainConfig fields (``training``) and how many
+    networks the fit trains (``restarts``, the best validation loss kept)."""
 
     summary: str
     network: Mapping[str, Any] = field(default_factory=dict)
     training: Mapping[str, Any] = field(default_factory=dict)
+    restarts: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "network", MappingProxyType(dict(self.network)))
@@ -52,6 +56,8 @@ class Preset:
         bad |= set(self.training) - trains
         if bad:
             raise ValueError(f"a preset cannot set {sorted(bad)}")
+        if not isinstance(self.restarts, int) or self.restarts < 1:
+            raise ValueError(f"a preset's restarts must be a positive integer, got {self.restarts!r}")
 
     def train_config(self, **given: Any) -> TrainConfig:
         """The preset's TrainConfig with the given fields (None = not given) replaced."""
@@ -71,6 +77,8 @@ class Preset:
         for k, v in [*self.network.items(), *self.training.items()]:
             flag = "--" + k.replace("_", "-")
             out.append((flag if v else f"--no-{flag[2:]}") if isinstance(v, bool) else f"{flag} {v}")
+        if self.restarts != 1:
+            out.append(f"--restarts {self.restarts}")
         return " ".join(out)
 
 
@@ -82,6 +90,7 @@ PRESETS: Mapping[str, Preset] = MappingProxyType(
             "(measured on the Industrial Benchmark)",
             network={"state_dim": 8, "hidden_dim": 32, "linear_skip": True},
             training={"horizon_decay": 0.7, "lr_schedule": "cosine", "patience": 300},
+            restarts=4,
         ),
     }
 )
