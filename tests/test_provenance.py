@@ -20,7 +20,7 @@ from mpen.data.windows import Normalizer
 from mpen.models.checkpoint import CONFIG, MPENModel, load_model, save_model
 from mpen.models.mpen import MPENConfig, init_params
 from mpen.policy import Policy, RecallNet, load_policy, save_policy
-from mpen.provenance import PACKAGES, command_line, git_state, provenance
+from mpen.provenance import PACKAGES, command_line, cpu_model, git_state, provenance
 
 ROOT = Path(__file__).resolve().parents[1]
 HAS_GIT = shutil.which("git") is not None
@@ -33,6 +33,15 @@ def test_the_record():
     assert p["jax"]["backend"] == jax.default_backend() and p["jax"]["device_count"] == len(jax.devices())
     assert "jax" not in provenance(jax=False)
     json.dumps(p)  # plain JSON
+
+
+def test_the_cpu_model(tmp_path):
+    info = tmp_path / "cpuinfo"
+    info.write_text(
+        "processor\t: 0\nvendor_id\t: X\nmodel name\t: Some CPU @ 2.0GHz\n\nmodel name\t: other\n"
+    )
+    assert cpu_model(info) == "Some CPU @ 2.0GHz"
+    assert provenance(jax=False)["cpu"] == cpu_model()
 
 
 def test_version_is_the_packages():

@@ -1,7 +1,8 @@
 """Where a result came from, written beside it (``run.json``, a model's ``config.json``, a policy's
 ``policy.json``, each under the key "provenance"): the command line, mpen's version, the git commit of its
-source and whether that tree had changes, the versions of the packages that compute, Python, and JAX's
-backend and devices. Nothing ever reads it back to compute: loading ignores it, old files without it load,
+source and whether that tree had changes, the versions of the packages that compute, Python, the CPU (its
+floating-point rounding can differ between CPU models, and a trained network with it), and JAX's backend
+and devices. Nothing ever reads it back to compute: loading ignores it, old files without it load,
 and a run's identity (what resuming compares) leaves it out.
 
 Only the standard library at import; JAX is imported (and its backend started) only when ``jax=True`` is
@@ -82,6 +83,18 @@ def jax_devices() -> dict | None:
     return {"backend": jax.default_backend(), "devices": kinds, "device_count": len(devices)}
 
 
+def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str | None:
+    """The CPU's model name (Linux: /proc/cpuinfo; elsewhere what ``platform.processor()`` says), or None."""
+    try:
+        for line in cpuinfo.read_text(errors="replace").splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and value.strip():
+                return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
 def command_line(argv: list[str] | None = None) -> str:
     """The command that is running, as one would type it again (``mpen ...`` for the CLI)."""
     argv = list(sys.argv if argv is None else argv)
@@ -107,6 +120,7 @@ def provenance(jax: bool = True) -> dict[str, Any]:
         "git": git_state(),
         "python": platform.python_version(),
         "platform": platform.platform(),
+        "cpu": cpu_model(),
         "packages": package_versions(),
     }
     if jax:

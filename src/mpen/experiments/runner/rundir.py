@@ -158,7 +158,7 @@ class RunDir:
             return []
         earlier = list(old.get("earlier_provenance", []))
         prev = old.get("provenance")
-        same = ("mpen", "git", "packages", "python", "platform")
+        same = ("mpen", "git", "packages", "python", "platform", "cpu")
         if isinstance(prev, dict) and any(prev.get(k) != now.get(k) for k in same):
             earlier.append(prev)
         return earlier
