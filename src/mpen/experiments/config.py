@@ -47,6 +47,10 @@ class ExperimentConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def for_condition(self, name: str) -> ExperimentConfig:
+        """The configuration condition ``name`` runs with (:func:`for_condition`)."""
+        return for_condition(self, name)
+
     @property
     def seeds(self) -> list[int]:
         return [self.seed + i for i in range(self.trials)]

@@ -204,8 +204,12 @@ def _scaled(cfg: NFQConfig, q: dict, x: jax.Array, valid: jax.Array, n: jax.Arra
     std = jnp.sqrt(jnp.sum(((x - mean) ** 2) * valid[:, None], 0) / n) + 1e-6
     new = {"mean": mean, "std": std}
     if "proj" in q:
+        # the principal axes from the SVD of the rows themselves, not the eigenvectors of z.T @ z: forming
+        # the covariance squares the condition number, and in float32 two nearly equal inputs (stacked
+        # positions) then get a direction whose scale depends on the CPU's rounding (ascending, as eigh)
         z = (x - mean) / std * valid[:, None]
-        evals, evecs = jnp.linalg.eigh(z.T @ z / n)
+        _, sv, vt = jnp.linalg.svd(z, full_matrices=False)
+        evals, evecs = (sv**2 / n)[::-1], vt[::-1].T
         new["proj"] = evecs / jnp.sqrt(jnp.maximum(evals, 1e-6))[None, :]
     if cfg.scaling in ("fixed", "whiten"):  # the first fit's scaling stays (a fresh network has none yet)
         fresh = q["scaled"] == 0

@@ -102,12 +102,10 @@ def run_condition(
     ``progress(stage, info)`` reports training epochs ("epoch") and curve points ("point"); ``cache_dir``
     keeps trained networks for reuse (:func:`.mpen_state.train_condition_mpens`); ``workers`` trains them in
     that many parallel batches (same results). The condition runs with its own settings applied
-    (``--set NAME:KEY=VALUE``, :func:`mpen.experiments.config.for_condition`).
+    (``--set NAME:KEY=VALUE``, :meth:`ExperimentConfig.for_condition`).
     """
-    from mpen.experiments.config import for_condition
-
     ctx = RunContext(progress, None if cache_dir is None else Path(cache_dir), workers)
-    return get(name).function()(list(seeds), for_condition(cfg, name), ctx)
+    return get(name).function()(list(seeds), cfg.for_condition(name), ctx)
 
 
 __all__ = [
