@@ -12,17 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mpen.experiments.results import LATE_POINTS
+from mpen.experiments.results import late
 
 
 def late_by_seed(doc: dict, condition: str) -> dict[int, float]:
-    """Per seed: the trial's mean balanced steps over its last LATE_POINTS curve points (the summary's
-    "late" value, whose median over trials is the late median)."""
-    trials = doc["conditions"][condition]["trials"]
-    return {
-        int(t["seed"]): float(np.mean([p["balanced_mean"] for p in t["curve"][-LATE_POINTS:]]))
-        for t in trials
-    }
+    """Per seed: the trial's late balanced steps (:func:`mpen.experiments.results.late`, whose median over
+    trials is the summary's late median)."""
+    return {int(t["seed"]): late(t) for t in doc["conditions"][condition]["trials"]}
 
 
 @dataclass(frozen=True)

@@ -40,6 +40,11 @@ def solved_at(trial: dict, axis: str = "transitions") -> int | None:
     return next((point_count(p, axis) for p in trial["curve"] if p["transitions"] == at), at)
 
 
+def late(trial: dict, key: str = "balanced_mean") -> float:
+    """A trial's mean of ``key`` over its last LATE_POINTS curve points (its "late" value)."""
+    return float(np.mean([p[key] for p in trial["curve"][-LATE_POINTS:]]))
+
+
 def summary_rows(doc: dict, cap: int, axis: str = "transitions") -> list[dict]:
     """Per condition: fraction of trials solved, median transitions to solve (on ``axis``), final balanced
     steps, and the late balanced steps (each trial's mean over its last LATE_POINTS curve points; less noisy
@@ -53,8 +58,8 @@ def summary_rows(doc: dict, cap: int, axis: str = "transitions") -> list[dict]:
         at = np.array([np.inf if s is None else s for s in solved], dtype=float)
         final = np.array([t["curve"][-1]["balanced_mean"] for t in trials])
         final_runs = np.concatenate([[t["curve"][-1]["solved_runs"]] for t in trials])
-        late = np.array([np.mean([p["balanced_mean"] for p in t["curve"][-LATE_POINTS:]]) for t in trials])
-        late_runs = np.array([np.mean([p["solved_runs"] for p in t["curve"][-LATE_POINTS:]]) for t in trials])
+        late_steps = np.array([late(t) for t in trials])
+        late_runs = np.array([late(t, "solved_runs") for t in trials])
         med = float(np.median(at)) if len(at) else np.inf
         end_solved = [t["curve"][-1]["balanced_min"] >= cap for t in trials]
         kept = [_kept_solved(t["curve"], cap) for t in trials if t["solved_at"] is not None]
@@ -67,8 +72,8 @@ def summary_rows(doc: dict, cap: int, axis: str = "transitions") -> list[dict]:
                 "final_balanced_mean": float(final.mean()),
                 "final_balanced_median": float(np.median(final)),
                 "final_runs_at_cap": float(final_runs.mean()),
-                "late_balanced_mean": float(late.mean()),
-                "late_balanced_median": float(np.median(late)),
+                "late_balanced_mean": float(late_steps.mean()),
+                "late_balanced_median": float(np.median(late_steps)),
                 "late_runs_at_cap": float(late_runs.mean()),
                 "final_solved_fraction": float(np.mean(end_solved)) if trials else 0.0,
                 "kept_solved": float(np.mean(kept)) if kept else None,
