@@ -2,7 +2,7 @@
 the share of paired bootstrap resamples in which the MPEN state's late median is at least the true state's
 and at least 10x the raw observation's (``mpen.experiments.claims``).
 
-    python benchmarks/claim_ci.py runs/recommended/results.json [--a mpen --b full --b-factor 1 ...]
+    python benchmarks/claim_ci.py runs/recommended/results.json [--a mpen --against full=1 observed=10]
 
 Prints one markdown table; ``--json OUT`` also writes the numbers.
 """
@@ -40,8 +40,7 @@ def main() -> None:
         holds = "yes" if c.holds else "no"
         print(
             f"| {args.a} >= {c.factor:g} x {b} | {c.median_a:,.0f} | {ia} | {c.median_b:,.0f} | {ib} "
-            f"| {holds} "
-            f"| {c.share:.0%} |"
+            f"| {holds} | {c.share:.0%} |"
         )
     for name in doc["conditions"]:
         late = sorted(late_by_seed(doc, name).values())

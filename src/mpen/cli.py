@@ -594,8 +594,9 @@ def fit(
         from mpen.pipeline import prepare_fit, train_prepared, training_files
 
         tcfg = named.train_config(**train_set)
-        restarts_used = named.restarts if restarts is None else restarts
-        setup = prepare_fit(dataset, network, tcfg, min_episode_length, warn=_warn, restarts=restarts_used)
+        setup = prepare_fit(
+            dataset, network, tcfg, min_episode_length, warn=_warn, restarts=named.restarts_given(restarts)
+        )
         setup = replace(setup, preset=None if preset.value == "default" else preset.value)
         t = setup.data.transitions
         _info(f"{data}: {t.n:,} rows, {setup.data.n_episodes:,} episodes, {int(t.terminal.sum()):,} failures")

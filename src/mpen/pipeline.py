@@ -201,8 +201,7 @@ def prepare_fit(
     its training settings unless ``training`` is given. ``restarts``: see :func:`fit` (None: the preset's,
     else 1)."""
     named = get_preset(preset) if preset is not None else None
-    if restarts is None:
-        restarts = named.restarts if named is not None else 1
+    restarts = (named or get_preset("default")).restarts_given(restarts)
     if not isinstance(restarts, int) or isinstance(restarts, bool) or not 1 <= restarts <= MAX_RESTARTS:
         raise ValueError(f"restarts must be an integer in 1..{MAX_RESTARTS}, got {restarts!r}")
     if named is not None:

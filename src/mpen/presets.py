@@ -71,6 +71,10 @@ class Preset:
         """The preset's network fields with the given ones (None = not given) replaced."""
         return {**self.network, **{k: v for k, v in given.items() if v is not None}}
 
+    def restarts_given(self, given: int | None) -> int:
+        """The preset's restarts unless ``given`` (None = not given)."""
+        return self.restarts if given is None else given
+
     def options(self) -> str:
         """The preset as `mpen fit` options, e.g. ``--state-dim 8 --linear-skip`` (empty for the defaults)."""
         out = []

@@ -114,7 +114,7 @@ def override(cfg: Any, key: str, value: str, _prefix: str = "") -> Any:
     if not _prefix and isinstance(cfg, ExperimentConfig):
         if SCOPE in key:
             return _override_for_condition(cfg, key, value)
-        if any(k == key for _, k, _ in cfg.condition_sets):  # the later setting wins, for every condition
+        if cfg.condition_sets:  # the later setting wins, for every condition
             kept = tuple(s for s in cfg.condition_sets if s[1] != key)
             cfg = dataclasses.replace(cfg, condition_sets=kept)
     head, _, rest = key.partition(".")
