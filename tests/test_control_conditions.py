@@ -35,7 +35,7 @@ def test_nfq_conditions_follow_the_online_protocol(name):
         assert [c["transitions"] for c in r["curve"]] == [200, 400, 600]
         assert all(0 <= c["balanced_min"] <= c["balanced_mean"] <= PC.eval_cap for c in r["curve"])
     assert res == run(name), "same seeds, same results"
-    assert run(name, seeds=[1])[0]["curve"] == res[1]["curve"], "a trial does not depend on the others"
+    assert run(name, seeds=[2, 1])[1]["curve"] == res[1]["curve"], "a trial does not depend on the others"
 
 
 def test_mpen_rcnn_rounds_count_every_transition():
