@@ -98,6 +98,43 @@ def test_other_seeds_other_results(online):
     assert [r.curve for r in other] != [r.curve for r in online]
 
 
+def test_vote_acts_on_the_majority_of_the_last_plans(monkeypatch, online):
+    """protocol.vote=3: every evaluated (and explored) policy is the majority of the last three plans, ties to
+    the newest; vote=1 is the protocol as before."""
+    from mpen.experiments import protocol as protocol_module
+    from mpen.rl.table import majority_policy
+
+    planned, acted = [], []
+    plan = protocol_module.plan_table
+
+    def spying_plan(*args, **kwargs):
+        out = plan(*args, **kwargs)
+        planned.append(np.asarray(out[1].policy))
+        return out
+
+    evaluate = ag.evaluate
+
+    def spying_evaluate(spec, agents, *args):
+        acted.append(np.asarray(agents["policy"]))
+        return evaluate(spec, agents, *args)
+
+    monkeypatch.setattr(protocol_module, "plan_table", spying_plan)
+    monkeypatch.setattr(ag, "evaluate", spying_evaluate)
+    voted = run_online(FULL, raw_agents(4, 2), SEEDS, dataclasses.replace(PC, vote=3), TableConfig())
+    per_trial = [planned[i::2] for i in range(2)]  # the protocol plans trial 0, then trial 1, per point
+    assert len(acted) == len(per_trial[0]) == len(voted[0].curve) >= 3
+    for point, policies in enumerate(acted):
+        for i in range(2):
+            want = majority_policy(per_trial[i][max(0, point - 2) : point + 1], cartpole.N_ACTIONS)
+            assert np.array_equal(policies[i], want)
+    newest = [[per_trial[i][p] for i in range(2)] for p in range(len(acted))]
+    differs = [not np.array_equal(a[i], n[i]) for a, n in zip(acted, newest, strict=True) for i in range(2)]
+    assert any(differs), "the vote never changed the newest plan"
+    assert curve_key(voted)[0]["curve"][:1] == curve_key(online)[0]["curve"][:1]  # the first plan alone
+    monkeypatch.undo()
+    assert curve_key(run_online(FULL, raw_agents(4, 2), SEEDS, PC, TableConfig())) == curve_key(online)
+
+
 @pytest.mark.slow
 def test_trial_independent_of_other_trials(online):
     alone = run_online(FULL, raw_agents(4, 1), [1], PC, TableConfig())

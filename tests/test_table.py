@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mpen.rl.discretize import Discretizer
-from mpen.rl.table import TableConfig, fit_grid, grid_arrays, plan_table
+from mpen.rl.table import TableConfig, fit_grid, grid_arrays, majority_policy, plan_table
 
 
 def test_defaults_and_field_order_are_the_experiments():
@@ -122,3 +122,35 @@ def test_plan_table_is_optimal_for_the_counted_model():
     chosen = q[np.arange(cells), pi.policy]
     np.testing.assert_allclose(chosen, q.max(1), atol=1e-9)
     assert pi.policy[0] != 0 and pi.policy[-1] != 2  # never step off the track
+
+
+def test_majority_policy_matches_a_count_per_cell_with_ties_to_the_newest():
+    rng = np.random.default_rng(0)
+    policies = [rng.integers(0, 3, 200) for _ in range(4)]
+    got = majority_policy(policies, 3)
+    for s in range(200):
+        votes = [int(p[s]) for p in policies]
+        counts = [votes.count(a) for a in range(3)]
+        best = [a for a in range(3) if counts[a] == max(counts)]
+        want = votes[-1] if votes[-1] in best else min(best)
+        assert got[s] == want, (s, votes)
+    assert np.array_equal(majority_policy(policies[:1], 3), policies[0])
+
+
+def test_the_protocol_votes_over_plans_on_one_grid_and_restarts_on_a_new_one():
+    from mpen.experiments.protocol import ProtocolConfig, Voter
+
+    grid = Discretizer.from_ranges(-np.ones(2), np.ones(2), 3)
+    other = Discretizer.from_ranges(-2 * np.ones(2), 2 * np.ones(2), 3)
+    a, b = np.zeros(9, np.int64), np.ones(9, np.int64)
+    voter = Voter(1, 3, 2)
+    assert np.array_equal(voter.add(0, a, grid), a)
+    assert np.array_equal(voter.add(0, b, grid), b)  # one each: the newest wins the tie
+    assert np.array_equal(voter.add(0, a, grid), a)  # a, b, a
+    assert np.array_equal(voter.add(0, b, grid), b)  # b, a, b (the first a dropped out)
+    assert np.array_equal(voter.add(0, a, other), a)  # a new grid: only the new plan counts
+    voter.clear()
+    assert np.array_equal(voter.add(0, b, other), b)
+    assert Voter(1, 1, 2).add(0, a, grid) is a  # the paper: the newest plan itself
+    with pytest.raises(ValueError, match="vote"):
+        ProtocolConfig(vote=0)

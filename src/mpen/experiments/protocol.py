@@ -11,7 +11,9 @@ policy is deployed at once; with "trial" a new policy explores first (its epsilo
 failed no more often than the deployed policy's own block did (``deploy_ties``: whether an equal count goes
 to the newer policy, the default, or keeps the deployed one); with "fqe" the new policy replaces the
 deployed one only if fitted Q evaluation (:mod:`mpen.rl.fqe`) on all data so far rates it at least as high.
-Exploration always follows the newest policy, so learning is the same under every rule.
+Exploration always follows the newest policy, so learning is the same under every rule. With ``vote`` k > 1
+the table conditions' newest policy is itself the per-cell majority of the last k plans on the same grid
+(ties to the newest plan; so k = 2 is k = 1), and it explores and is deployed as above.
 """
 
 from __future__ import annotations
@@ -30,7 +32,15 @@ from mpen.experiments import agent as ag
 from mpen.rl import fqe as fqe_
 from mpen.rl import nfq as nfq_
 from mpen.rl.discretize import Discretizer
-from mpen.rl.table import TableConfig, fit_grid, grid_arrays, grid_dims, plan_table
+from mpen.rl.table import (
+    TableConfig,
+    fit_grid,
+    grid_arrays,
+    grid_dims,
+    majority_policy,
+    plan_table,
+    same_grid,
+)
 
 DEPLOY_RULES = ("latest", "trial", "fqe")
 DEPLOY_TIES = ("newest", "deployed")  # protocol.deploy_ties: who wins a tie of the "trial" rule
@@ -54,9 +64,11 @@ class ProtocolConfig:
     # "deployed" one
     start_spread: float = 0.0  # > 0: exploration and the networks' data start with the cart uniform in
     # +-start_spread (a change of the plant; evaluation runs start as in the task, +-0.05)
+    vote: int = 1  # the table conditions: act on the majority action of the last this many plans on the same
+    # grid (ties: the newest); 1 = the newest plan alone (the paper)
 
     def __post_init__(self) -> None:
-        for name in ("budget", "random_steps", "replan_every", "eval_runs", "eval_cap"):
+        for name in ("budget", "random_steps", "replan_every", "eval_runs", "eval_cap", "vote"):
             if getattr(self, name) < 1:
                 raise ValueError(f"protocol.{name} must be at least 1, got {getattr(self, name)}")
         if self.distractors < 0:
@@ -243,7 +255,9 @@ def run_online(
             joined[i]["x_next"][-1] = last[i]
             data[i] = {k: [v] for k, v in joined[i].items()}
         deployer.refreshed()
+        voter.clear()  # the features changed meaning: earlier tables are not comparable
 
+    voter = Voter(t, protocol.vote, spec.n_actions)
     results = [TrialResult(seed=s) for s in seeds]
     if fqe is None:
         fqe = fqe_.FQEConfig(gamma=nfq.gamma if use_q else table.gamma)
@@ -264,7 +278,8 @@ def run_online(
                 if fixed_grids is None and (grids[i] is None or table.refit):
                     ranges = None if spec.use_mpen else TASK_RANGES[spec.view]
                     grids[i] = fit_grid(d["x"], bins, table, ranges)
-                policies[i] = plan_table(d, grids[i], table, spec.n_actions)[1].policy
+                planned = plan_table(d, grids[i], table, spec.n_actions)[1].policy
+                policies[i] = voter.add(i, planned, grids[i])
         agents = agents_with(policies)
         deployed, notes = deployer.choose(agents, data, point)
         eval_keys = jnp.stack(
@@ -291,6 +306,29 @@ def run_online(
     if finish is not None:
         finish(done, [{k: np.concatenate(v) for k, v in d.items()} for d in data])
     return results
+
+
+class Voter:
+    """``protocol.vote``: per trial the last ``k`` policy tables planned on one grid, and their majority
+    (:func:`mpen.rl.table.majority_policy`); a new grid starts the history afresh."""
+
+    def __init__(self, trials: int, k: int, n_actions: int):
+        self.k, self.n_actions = k, n_actions
+        self.history: list[list[np.ndarray]] = [[] for _ in range(trials)]
+        self.grids: list[Discretizer | None] = [None] * trials
+
+    def clear(self) -> None:
+        self.history = [[] for _ in self.history]
+
+    def add(self, i: int, policy: np.ndarray, grid: Discretizer) -> np.ndarray:
+        """Record trial ``i``'s new plan on ``grid``; returns the policy it acts on."""
+        if self.k == 1:
+            return policy
+        if not same_grid(self.grids[i], grid):
+            self.history[i] = []
+        self.grids[i] = grid
+        self.history[i] = [*self.history[i], policy][-self.k :]
+        return majority_policy(self.history[i], self.n_actions)
 
 
 def _pick(mask: np.ndarray, a: dict, b: dict) -> dict:

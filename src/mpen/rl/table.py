@@ -131,6 +131,23 @@ def plan_table(
     return model, policy_iteration(model, gamma=table.gamma, init_policy=init_policy)
 
 
+def majority_policy(policies: list[np.ndarray], n_actions: int) -> np.ndarray:
+    """Per cell the action most of ``policies`` (tables on the same grid, oldest first) choose; a tie goes
+    to the newest policy's action among the tied ones."""
+    stack = np.stack([np.asarray(p, np.int64) for p in policies])
+    counts = (stack[..., None] == np.arange(n_actions)).sum(axis=0).astype(float)  # (S, A)
+    counts[np.arange(stack.shape[1]), stack[-1]] += 0.5  # the newest breaks ties
+    return counts.argmax(axis=1)
+
+
+def same_grid(a: Discretizer | None, b: Discretizer | None) -> bool:
+    """Whether two grids cut the states into the same cells (so their policy tables are comparable)."""
+    if a is None or b is None:
+        return a is b
+    arrays = (grid_arrays(a), grid_arrays(b))
+    return all(np.array_equal(arrays[0][k], arrays[1][k]) for k in ("edges", "center", "rotation"))
+
+
 def grid_dims(table: TableConfig, state_dim: int) -> int:
     """Dimensions of a grid fitted on ``state_dim``-D states (``table.components`` or all of them)."""
     if table.components > state_dim:

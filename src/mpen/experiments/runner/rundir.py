@@ -34,6 +34,7 @@ VERSION = 1
 DEFAULT_CHUNK = 5
 SELECTION = ("conditions", "trials", "seed")  # which trials to run; everything else defines a trial
 PRESENTATION = ("preset", "axis")  # how the settings were named and the results are shown (not a trial's)
+LATER_DEFAULTS = {"protocol": {"vote": 1}}  # settings added later: at these values as if not recorded
 OUTPUTS = ("results.json", "curves.csv", "summary.json", "figure.png", "state_r2.png")
 
 
@@ -59,12 +60,17 @@ def chunk_seeds(seeds: list[int], chunk: int) -> list[tuple[int, ...]]:
 
 def _deciding(config: dict) -> dict:
     """The part of a configuration (as a dict) that decides a trial's result; no per-condition settings
-    is the same as none recorded (run directories from before they existed)."""
-    return {
+    is the same as none recorded, and so is a later setting at its default (:data:`LATER_DEFAULTS`): run
+    directories from before they existed resume."""
+    out = {
         k: v
         for k, v in config.items()
         if k not in SELECTION + PRESENTATION and not (k == "condition_sets" and not v)
     }
+    for section, defaults in LATER_DEFAULTS.items():
+        if isinstance(out.get(section), dict):
+            out[section] = {k: v for k, v in out[section].items() if defaults.get(k, object()) != v}
+    return out
 
 
 def trial_settings(cfg) -> dict:
