@@ -214,12 +214,16 @@ def test_presets():
     assert (rec.nfq.gamma, rec.nfq.scaling, rec.nfq.ensemble, rec.nfq.pessimism) == (0.99, "whiten", 5, 1)
     assert rec.protocol.deploy == "trial" and rec.mpen.stack == 2 and rec.mpen.features == "state+obs"
     assert rec.mpen.network.hidden_dim == 24 and rec.mpen.training.max_epochs == 150
-    assert rec.mpen.retrain_every == 0 and rec.mpen.retrain_at == (), "the loop joins once measured"
+    assert rec.mpen.retrain_every == 0 and rec.mpen.retrain_at == (), "the loop is the table's alone"
     keys = {k.rpartition(":")[2] for k in PRESETS["recommended"]}
     assert keys <= {k for k, _, _ in setting_keys(base)}, "every entry is a --set key"
     assert rec.mpen.network.observation_weight == 0.0, "the observation head is mpen-nfq's alone"
     assert for_condition(rec, "mpen-nfq").mpen.network.observation_weight == 0.1
-    assert for_condition(rec, "mpen").mpen == rec.mpen
+    loop = for_condition(rec, "mpen").mpen
+    assert (loop.retrain_every, loop.retrain_start) == (-2, 2000)
+    assert loop.schedule(rec.protocol) == (2_000, 4_000, 8_000, 16_000, 32_000)
+    assert dataclasses.replace(loop, retrain_every=0, retrain_start=2000) == rec.mpen
+    assert for_condition(rec, "mpen-nfq").mpen.retrain_every == 0
     off = override(rec, "mpen.network.observation_weight", "0")  # --set after the preset: for every one
     assert for_condition(off, "mpen-nfq").mpen.network.observation_weight == 0.0
     assert override(rec, "nfq.gamma", "0.9").preset == "recommended"
