@@ -185,6 +185,8 @@ def no_run(monkeypatch):
         (["--set", "table.refit=maybe"], "true or false"),
         (["--trials", "0"], "--trials"),
         (["--trials", "-3"], "--trials"),
+        (["--conditions", "full,full-nfq", "--set", "protocol.vote=3"], "full:protocol.vote=K"),
+        (["--conditions", "mpen-rcnn", "--set", "mpen-rcnn:protocol.vote=2"], "'mpen-rcnn' plans without"),
     ],
 )
 def test_bad_input_exit_2_one_line(tmp_path, no_run, extra, expect):

@@ -30,6 +30,21 @@ def test_every_condition_has_a_run_function_and_a_known_category():
     )
 
 
+def test_table_conditions_are_the_papers_and_the_baselines():
+    tables = {n for n, c in reg.REGISTRY.items() if c.uses_table}
+    assert tables == set(reg.names("paper") + reg.names("baseline"))
+    assert not tables & set(reg.names("nfq") + reg.names("control"))
+
+
+def test_a_vote_for_the_table_conditions_alone_is_accepted():
+    from mpen.cli import _check_run_config
+
+    cfg = override(ExperimentConfig(conditions=("full", "full-nfq", "mpen-rcnn")), "full:protocol.vote", "3")
+    _check_run_config(cfg)  # the Q and recurrent conditions keep vote 1
+    with pytest.raises(ValueError, match="'full-nfq' plans without a table"):
+        _check_run_config(override(cfg, "protocol.vote", "3"))
+
+
 def test_registry_refuses_bad_records():
     c = reg.get("full")
     with pytest.raises(ValueError, match="two conditions"):

@@ -66,6 +66,12 @@ class Condition:
         if isinstance(self.run, str) and self.run.count(":") != 1:
             raise ValueError(f"condition {self.name!r}: run must be a function or 'module:function'")
 
+    @property
+    def uses_table(self) -> bool:
+        """Whether the condition plans with the table (policy iteration on a grid): the paper's conditions and
+        the baselines; the ``nfq`` ones use Q networks and the ``control`` ones a recurrent controller."""
+        return self.category in ("paper", "baseline")
+
     def function(self) -> RunFn:
         """The run function (imported on first use when given by name)."""
         if not isinstance(self.run, str):
