@@ -34,7 +34,9 @@ VERSION = 1
 DEFAULT_CHUNK = 5
 SELECTION = ("conditions", "trials", "seed")  # which trials to run; everything else defines a trial
 PRESENTATION = ("preset", "axis")  # how the settings were named and the results are shown (not a trial's)
-LATER_DEFAULTS = {"protocol": {"vote": 1}}  # settings added later: at these values as if not recorded
+# settings added later, by dotted key: at these values (as JSON has them) the same as not recorded, so run
+# directories from before they existed resume
+LATER_DEFAULTS: dict[str, Any] = {"condition_sets": [], "protocol.vote": 1}
 OUTPUTS = ("results.json", "curves.csv", "summary.json", "figure.png", "state_r2.png")
 
 
@@ -59,17 +61,16 @@ def chunk_seeds(seeds: list[int], chunk: int) -> list[tuple[int, ...]]:
 
 
 def _deciding(config: dict) -> dict:
-    """The part of a configuration (as a dict) that decides a trial's result; no per-condition settings
-    is the same as none recorded, and so is a later setting at its default (:data:`LATER_DEFAULTS`): run
-    directories from before they existed resume."""
-    out = {
-        k: v
-        for k, v in config.items()
-        if k not in SELECTION + PRESENTATION and not (k == "condition_sets" and not v)
-    }
-    for section, defaults in LATER_DEFAULTS.items():
-        if isinstance(out.get(section), dict):
-            out[section] = {k: v for k, v in out[section].items() if defaults.get(k, object()) != v}
+    """The part of a configuration (as a dict) that decides a trial's result, without the later settings at
+    their defaults (:data:`LATER_DEFAULTS`)."""
+    out = plain({k: v for k, v in config.items() if k not in SELECTION + PRESENTATION})
+    for key, default in LATER_DEFAULTS.items():
+        *parents, leaf = key.split(".")
+        section = out
+        for name in parents:
+            section = section.get(name) if isinstance(section, dict) else None
+        if isinstance(section, dict) and leaf in section and section[leaf] == default:
+            del section[leaf]
     return out
 
 
