@@ -32,6 +32,7 @@ def test_every_condition_has_a_run_function_and_a_known_category():
 
 def test_table_conditions_are_the_papers_and_the_baselines():
     tables = {n for n, c in reg.REGISTRY.items() if c.uses_table}
+    assert tables == {"full", "observed", "mpen", "dcrnn", "stack"}  # the run functions that plan a table
     assert tables == set(reg.names("paper") + reg.names("baseline"))
     assert not tables & set(reg.names("nfq") + reg.names("control"))
 

@@ -80,7 +80,7 @@ def trial_settings(cfg) -> dict:
 
 
 def settings_digest(cfg, chunk: int) -> str:
-    text = json.dumps({"settings": trial_settings(cfg), "chunk": chunk}, sort_keys=True, default=list)
+    text = json.dumps({"settings": trial_settings(cfg), "chunk": chunk}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -131,7 +131,7 @@ class RunDir:
                 f"{marker} is not a version-{VERSION} mpen run file; use --overwrite to replace"
             )
         old = _deciding(doc.get("config", {}))
-        changed = _diff(old, plain(trial_settings(self.cfg)))
+        changed = _diff(old, trial_settings(self.cfg))
         if changed:
             shown = ", ".join(changed[:4]) + (f" and {len(changed) - 4} more" if len(changed) > 4 else "")
             raise RunDirError(
