@@ -113,9 +113,9 @@ def start(
     return state, buf
 
 
-def _advance(spec: AgentSpec, agent: dict, state, buf, action, key):
-    """One plant step; on failure a new episode starts (a new cart-pole; distractors run on). Returns the new
-    (state, buf), reward, terminal."""
+def _advance(spec: AgentSpec, agent: dict, state, buf, action, key, due=None):
+    """One plant step; on failure (or where ``due``: the episode has run its length and is cut off) a new
+    episode starts (a new cart-pole; distractors run on). Returns the new (state, buf), reward, terminal."""
     nxt, reward, term = spec.plant.step(state, action)
     pushed = filter_push(buf, _observe(spec, agent, nxt), jax.nn.one_hot(action, spec.n_actions))
     r_state = spec.plant.restart(nxt, key)
@@ -124,38 +124,48 @@ def _advance(spec: AgentSpec, agent: dict, state, buf, action, key):
         _observe(spec, agent, r_state),
         jnp.zeros(spec.n_actions),
     )
-    state = jax.tree.map(lambda a, b: jnp.where(term, a, b), r_state, nxt)
-    buf = jax.tree.map(lambda a, b: jnp.where(term, a, b), r_buf, pushed)
+    new = term if due is None else jnp.logical_or(term, due)
+    state = jax.tree.map(lambda a, b: jnp.where(new, a, b), r_state, nxt)
+    buf = jax.tree.map(lambda a, b: jnp.where(new, a, b), r_buf, pushed)
     return state, buf, reward, term
 
 
-@partial(jax.jit, static_argnums=(0, 5))
-def explore(spec: AgentSpec, agent: dict, state, buf, key, n_steps: int, epsilon):
+@partial(jax.jit, static_argnums=(0, 5, 7))
+def explore(spec: AgentSpec, agent: dict, state, buf, key, n_steps: int, epsilon, cap: int = 0, age=None):
     """``n_steps`` epsilon-greedy steps of every trial (leading axis).
 
     Returns the new carry and the records x, action, reward, terminal, x_next (features after the step;
-    meaningless where terminal), obs and the true state.
+    meaningless where terminal), obs and the true state. With ``cap`` > 0 an episode that has run ``cap``
+    steps without failing is cut off and a new one starts (``age``: per trial the steps the current episode
+    has run so far); the records then also hold "truncated", true on the row after which an episode was cut
+    off (its x_next, the next episode's first features, is meaningless too: planners leave such rows out).
     """
 
-    def one_trial(agent, state, buf, key):
+    def one_trial(agent, state, buf, key, age):
         def body(carry, _):
-            state, buf, key = carry
+            state, buf, key, age = carry
             key, k_eps, k_act, k_reset = jax.random.split(key, 4)
             x = features(spec, agent, buf)
             rand = jax.random.randint(k_act, (), 0, spec.n_actions)
             action = jnp.where(jax.random.uniform(k_eps) < epsilon, rand, greedy(spec, agent, x))
             obs = plant_observation(spec, state)
-            new_state, new_buf, reward, term = _advance(spec, agent, state, buf, action, k_reset)
+            due = age + 1 >= cap if cap > 0 else None
+            new_state, new_buf, reward, term = _advance(spec, agent, state, buf, action, k_reset, due)
             rec = {"x": x, "action": action, "reward": reward, "terminal": term, "obs": obs}
+            if cap > 0:
+                rec["truncated"] = jnp.logical_and(due, jnp.logical_not(term))
+                age = jnp.where(jnp.logical_or(term, due), 0, age + 1)
             rec["state"] = true_state(spec, state)
-            return (new_state, new_buf, key), rec
+            return (new_state, new_buf, key, age), rec
 
-        (state, buf, key), rec = jax.lax.scan(body, (state, buf, key), None, length=n_steps)
+        (state, buf, key, age), rec = jax.lax.scan(body, (state, buf, key, age), None, length=n_steps)
         x_last = features(spec, agent, buf)
         rec["x_next"] = jnp.concatenate([rec["x"][1:], x_last[None]])[:n_steps]
         return state, buf, key, rec
 
-    return jax.vmap(one_trial)(agent, state, buf, key)
+    if age is None:
+        age = jnp.zeros(jax.tree.leaves(key)[0].shape[0], jnp.int32)
+    return jax.vmap(one_trial)(agent, state, buf, key, age)
 
 
 @partial(jax.jit, static_argnums=(0,))

@@ -66,6 +66,9 @@ class ProtocolConfig:
     # +-start_spread (a change of the plant; evaluation runs start as in the task, +-0.05)
     vote: int = 1  # the table conditions: act on the majority action of the last this many plans on the same
     # grid (ties: the newest); 1 = the newest plan alone (the paper)
+    explore_cap: int = 0  # > 0: an exploration episode that has run this many steps without failing is cut
+    # off and a fresh one starts (more starts per block; the cut-off row is left out of planning); 0 = episodes
+    # run until they fail (the paper)
 
     def __post_init__(self) -> None:
         for name in ("budget", "random_steps", "replan_every", "eval_runs", "eval_cap", "vote"):
@@ -73,6 +76,8 @@ class ProtocolConfig:
                 raise ValueError(f"protocol.{name} must be at least 1, got {getattr(self, name)}")
         if self.distractors < 0:
             raise ValueError(f"protocol.distractors must be at least 0, got {self.distractors}")
+        if self.explore_cap < 0:
+            raise ValueError(f"protocol.explore_cap must be at least 0 (0 = off), got {self.explore_cap}")
         if self.budget < self.random_steps:
             raise ValueError(
                 f"protocol.budget ({self.budget}) must be at least random_steps ({self.random_steps})"
@@ -120,6 +125,16 @@ def seed_records(d: Transitions, states: np.ndarray) -> dict:
         "state": np.zeros((d.n, 4)),
         "first": d.position == 0,
     }
+
+
+def planning_rows(records: dict) -> dict:
+    """The records a planner learns from: all but the rows after which an exploration episode was cut off
+    (``protocol.explore_cap``), whose next state is not known."""
+    cut = records.get("truncated")
+    if cut is None or not cut.any():
+        return records
+    keep = ~np.asarray(cut, bool)
+    return {k: np.asarray(v)[keep] for k, v in records.items()}
 
 
 def next_states(states: np.ndarray) -> np.ndarray:
@@ -230,16 +245,26 @@ def run_online(
         for i in range(t):
             data[i] = {k: [np.asarray(v)] for k, v in prior_data[i].items()}
     fresh = np.ones(t, dtype=bool)  # the next recorded row starts an episode
+    cap = protocol.explore_cap
+    age = np.zeros(t, np.int32)  # steps the current exploration episode has run (protocol.explore_cap)
 
     def collect(n_steps: int, epsilon: float) -> None:
-        nonlocal state, buf, explore_keys, fresh
-        state, buf, explore_keys, rec = ag.explore(spec, agents, state, buf, explore_keys, n_steps, epsilon)
+        nonlocal state, buf, explore_keys, fresh, age
+        state, buf, explore_keys, rec = ag.explore(
+            spec, agents, state, buf, explore_keys, n_steps, epsilon, cap, jnp.asarray(age) if cap else None
+        )
         rec = jax.tree.map(np.asarray, rec)
+        ends = rec["terminal"] | rec["truncated"] if cap else rec["terminal"]
+        if cap and prior_data is not None and "truncated" not in data[0]:
+            for i in range(t):  # the prior rows were never cut off
+                data[i]["truncated"] = [np.zeros(len(prior_data[i]["x"]), bool)]
         for i in range(t):
             for k, v in rec.items():
                 data[i].setdefault(k, []).append(v[i])
-            data[i].setdefault("first", []).append(np.r_[fresh[i], rec["terminal"][i][:-1]])
-            fresh[i] = rec["terminal"][i][-1]
+            data[i].setdefault("first", []).append(np.r_[fresh[i], ends[i][:-1]])
+            fresh[i] = ends[i][-1]
+            last = np.flatnonzero(ends[i])
+            age[i] = age[i] + n_steps if not len(last) else n_steps - 1 - last[-1]
 
     def do_refresh(done: int) -> None:
         nonlocal base_agents, grids, agents, q_params
@@ -269,12 +294,12 @@ def run_online(
         if refresh is not None and done in refresh_at:
             do_refresh(done)
         if use_q:
-            joined = [{k: np.concatenate(v) for k, v in d.items()} for d in data]
+            joined = [planning_rows({k: np.concatenate(v) for k, v in d.items()}) for d in data]
             fit_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(q_keys, point)
             q_params = nfq_.fit_q(nfq, q_params, joined, fit_keys, capacity=capacity)
         else:
             for i in range(t):
-                d = {k: np.concatenate(v) for k, v in data[i].items()}
+                d = planning_rows({k: np.concatenate(v) for k, v in data[i].items()})
                 if fixed_grids is None and (grids[i] is None or table.refit):
                     ranges = None if spec.use_mpen else TASK_RANGES[spec.view]
                     grids[i] = fit_grid(d["x"], bins, table, ranges)
@@ -380,7 +405,7 @@ class Deployment:
             self.deployed = candidates
             self.deployed_generation = np.full(t, self.generation)
             return candidates, [{"deployed": "newest"} for _ in range(t)]
-        joined = [{k: np.concatenate(v) for k, v in d.items()} for d in data]
+        joined = [planning_rows({k: np.concatenate(v) for k, v in d.items()}) for d in data]
         own = None
         stale = self.deployed_generation < self.generation
         if stale.any():  # the deployed policy's own features of the records (planned before a refresh)
