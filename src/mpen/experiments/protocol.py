@@ -67,8 +67,8 @@ class ProtocolConfig:
     vote: int = 1  # the table conditions: act on the majority action of the last this many plans on the same
     # grid (ties: the newest); 1 = the newest plan alone (the paper)
     explore_cap: int = 0  # > 0: an exploration episode that has run this many steps without failing is cut
-    # off and a fresh one starts (more starts per block; the cut-off row is left out of planning); 0 = episodes
-    # run until they fail (the paper)
+    # off and a fresh one starts (more starts per block; the cut-off row is left out of planning); 0 =
+    # episodes run until they fail (the paper)
 
     def __post_init__(self) -> None:
         for name in ("budget", "random_steps", "replan_every", "eval_runs", "eval_cap", "vote"):
