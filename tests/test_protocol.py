@@ -16,6 +16,8 @@ from mpen.envs import cartpole
 from mpen.experiments import agent as ag
 from mpen.experiments.protocol import (
     ProtocolConfig,
+    episode_ages,
+    planning_rows,
     random_transitions,
     raw_agents,
     run_online,
@@ -352,7 +354,9 @@ def _raise_after(n):
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 @pytest.mark.parametrize(
-    "bad", [{"replan_every": 0}, {"eval_runs": 0}, {"random_steps": 0}], ids=lambda d: next(iter(d))
+    "bad",
+    [{"replan_every": 0}, {"eval_runs": 0}, {"random_steps": 0}, {"explore_cap": -1}],
+    ids=lambda d: next(iter(d)),
 )
 def test_invalid_protocol_settings_rejected_upfront(bad):
     with pytest.raises(ValueError, match="|".join(bad)):
@@ -366,6 +370,72 @@ def test_explore_zero_steps_records_are_aligned():
     state, buf = ag.start_batch(FULL, agents, jax.random.split(jax.random.PRNGKey(0), 1))
     rec = ag.explore(FULL, agents, state, buf, jax.random.split(jax.random.PRNGKey(1), 1), 0, 1.0)[3]
     assert rec["x_next"].shape == rec["x"].shape
+
+
+def _block_ends(rec):
+    return np.asarray(rec["terminal"]) | np.asarray(rec["truncated"])
+
+
+def test_explore_cap_cuts_episodes_and_carries_their_age_across_blocks():
+    cap = 25
+    agents = stack_agents([angle_agent((0, 2))] * 2)  # balances for a while: episodes outlive the cap
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    keys, start_keys = jax.vmap(jax.random.split, out_axes=1)(keys)
+    state, buf = ag.start_batch(FULL, agents, start_keys)
+    zero = jnp.zeros(2, jnp.int32)
+    whole = jax.tree.map(np.asarray, ag.explore(FULL, agents, state, buf, keys, 120, 0.1, cap, zero)[3])
+    # the same steps in two blocks, the episodes' age carried as run_online carries it
+    s1, b1, k1, r1 = ag.explore(FULL, agents, state, buf, keys, 70, 0.1, cap, zero)
+    r1 = jax.tree.map(np.asarray, r1)
+    age = episode_ages(np.zeros(2, np.int32), _block_ends(r1))
+    r2 = jax.tree.map(np.asarray, ag.explore(FULL, agents, s1, b1, k1, 50, 0.1, cap, jnp.asarray(age))[3])
+    for k in whole:
+        np.testing.assert_array_equal(whole[k], np.concatenate([r1[k], r2[k]], axis=1), err_msg=k)
+    for i in range(2):
+        states, actions, term, cut = (whole[k][i] for k in ("state", "action", "terminal", "truncated"))
+        assert cut.sum() >= 2 and not np.any(cut & term)
+        length = 0
+        for t in range(len(actions)):
+            length += 1
+            nxt, _, failed = cartpole.step_numpy(states[t], int(actions[t]))
+            assert bool(term[t]) == failed
+            assert bool(cut[t]) == (not failed and length == cap), t  # cut exactly when it ran cap steps
+            if term[t] or cut[t]:
+                length = 0
+                if t + 1 < len(actions):  # a fresh start follows
+                    assert np.all(np.abs(states[t + 1]) <= cartpole.DEFAULT_PARAMS.reset_bound)
+            elif t + 1 < len(actions):
+                np.testing.assert_allclose(states[t + 1], nxt, rtol=1e-5, atol=1e-5)
+    # without a cap: the same first steps up to the first cut, no "truncated" records
+    plain = jax.tree.map(np.asarray, ag.explore(FULL, agents, state, buf, keys, 120, 0.1)[3])
+    assert "truncated" not in plain
+    first_cut = int(np.flatnonzero(whole["truncated"][0])[0])
+    np.testing.assert_array_equal(plain["state"][0, : first_cut + 1], whole["state"][0, : first_cut + 1])
+
+
+def test_episode_ages_count_the_steps_since_the_last_end():
+    ends = np.array([[0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1]], bool)
+    np.testing.assert_array_equal(episode_ages(np.array([5, 5, 5]), ends), [9, 2, 0])
+
+
+@pytest.mark.slow
+def test_run_online_with_explore_cap_plans_without_the_cut_rows():
+    from mpen.rl.nfq import NFQConfig
+
+    cfg = NFQConfig(gamma=0.95, hidden=(8,), iterations=2, steps=10, scaling="whiten")
+    protocol = dataclasses.replace(Q_PC, explore_cap=40)
+    res, records = _records_at_end(protocol, cfg)
+    _, default_records = _records_at_end(Q_PC, cfg)
+    assert all("truncated" not in r for r in default_records)
+    for r, rec in zip(res, records, strict=True):
+        ends = _block_ends(rec)
+        first = np.asarray(rec["first"], bool)
+        np.testing.assert_array_equal(first, np.r_[True, ends[:-1]])  # a cut starts a new episode
+        starts = np.r_[np.flatnonzero(first), len(first)]
+        assert np.diff(starts).max() <= 40 and rec["truncated"].sum() >= 1
+        kept = planning_rows(rec)
+        assert len(kept["x"]) == len(rec["x"]) - rec["truncated"].sum() and not kept["truncated"].any()
+        assert [p["transitions"] for p in r.curve] == [p["transitions"] for p in res[0].curve]
 
 
 def test_budget_below_random_steps_is_rejected():

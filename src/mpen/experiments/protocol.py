@@ -127,6 +127,14 @@ def seed_records(d: Transitions, states: np.ndarray) -> dict:
     }
 
 
+def episode_ages(age: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Per trial the steps the current episode has run after a block whose rows ``ends`` (trials, n) mark
+    where an episode ended, given the steps ``age`` it had run before the block."""
+    n = ends.shape[1]
+    last = np.where(ends.any(axis=1), n - 1 - np.argmax(ends[:, ::-1], axis=1), -1)
+    return np.where(last < 0, age + n, n - 1 - last).astype(np.int32)
+
+
 def planning_rows(records: dict) -> dict:
     """The records a planner learns from: all but the rows after which an exploration episode was cut off
     (``protocol.explore_cap``), whose next state is not known."""
@@ -263,8 +271,7 @@ def run_online(
                 data[i].setdefault(k, []).append(v[i])
             data[i].setdefault("first", []).append(np.r_[fresh[i], ends[i][:-1]])
             fresh[i] = ends[i][-1]
-            last = np.flatnonzero(ends[i])
-            age[i] = age[i] + n_steps if not len(last) else n_steps - 1 - last[-1]
+        age = episode_ages(age, ends)
 
     def do_refresh(done: int) -> None:
         nonlocal base_agents, grids, agents, q_params
