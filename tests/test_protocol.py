@@ -355,7 +355,7 @@ def _raise_after(n):
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 @pytest.mark.parametrize(
     "bad",
-    [{"replan_every": 0}, {"eval_runs": 0}, {"random_steps": 0}, {"explore_cap": -1}],
+    [{"replan_every": 0}, {"eval_runs": 0}, {"random_steps": 0}, {"explore_cap": -1}, {"q_snapshots": 0}],
     ids=lambda d: next(iter(d)),
 )
 def test_invalid_protocol_settings_rejected_upfront(bad):
@@ -436,6 +436,32 @@ def test_run_online_with_explore_cap_plans_without_the_cut_rows():
         kept = planning_rows(rec)
         assert len(kept["x"]) == len(rec["x"]) - rec["truncated"].sum() and not kept["truncated"].any()
         assert [p["transitions"] for p in r.curve] == [p["transitions"] for p in res[0].curve]
+
+
+@pytest.mark.slow
+def test_q_snapshots_act_on_the_last_fits_together():
+    from mpen.rl.nfq import NFQConfig
+
+    cfg = NFQConfig(
+        gamma=0.95, hidden=(8,), iterations=2, steps=10, scaling="whiten", ensemble=2, pessimism=1
+    )
+    protocol = dataclasses.replace(Q_PC, budget=800, deploy="trial")
+    one = run_online(Q_SPEC, raw_agents(4, 2), SEEDS, protocol, TableConfig(), nfq=cfg)
+    two = run_online(
+        Q_SPEC, raw_agents(4, 2), SEEDS, dataclasses.replace(protocol, q_snapshots=2), TableConfig(), nfq=cfg
+    )
+    # before a second fit the first one stands in for it: the same members' mean and spread, the same policy
+    assert [r.curve[0] for r in one] == [r.curve[0] for r in two]
+    assert [r.curve for r in one] != [r.curve for r in two]  # then two fits act together
+    with pytest.raises(ValueError, match="ensemble"):
+        run_online(
+            Q_SPEC,
+            raw_agents(4, 2),
+            SEEDS,
+            dataclasses.replace(protocol, q_snapshots=2),
+            TableConfig(),
+            nfq=dataclasses.replace(cfg, ensemble=1, pessimism=0),
+        )
 
 
 def test_budget_below_random_steps_is_rejected():

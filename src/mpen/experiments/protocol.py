@@ -66,12 +66,22 @@ class ProtocolConfig:
     # +-start_spread (a change of the plant; evaluation runs start as in the task, +-0.05)
     vote: int = 1  # the table conditions: act on the majority action of the last this many plans on the same
     # grid (ties: the newest); 1 = the newest plan alone (the paper)
+    q_snapshots: int = 1  # the Q conditions: act on the ensemble members of the last this many fits together
+    # (their lower confidence bound with nfq.pessimism); 1 = the newest fit alone
     explore_cap: int = 0  # > 0: an exploration episode that has run this many steps without failing is cut
     # off and a fresh one starts (more starts per block; the cut-off row is left out of planning); 0 =
     # episodes run until they fail (the paper)
 
     def __post_init__(self) -> None:
-        for name in ("budget", "random_steps", "replan_every", "eval_runs", "eval_cap", "vote"):
+        for name in (
+            "budget",
+            "random_steps",
+            "replan_every",
+            "eval_runs",
+            "eval_cap",
+            "vote",
+            "q_snapshots",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"protocol.{name} must be at least 1, got {getattr(self, name)}")
         if self.distractors < 0:
@@ -240,8 +250,23 @@ def run_online(
             out.append({**base_agents[i], **grid_arrays(grid), "policy": policies[i].astype(np.int32)})
         stacked = stack_agents(out)
         if use_q:
-            stacked["q"] = q_params
+            stacked["q"] = acting_q()
         return stacked
+
+    fits: list[dict] = []  # the layers of the last protocol.q_snapshots fits (protocol.q_snapshots > 1)
+
+    def acting_q() -> dict:
+        """The Q networks the policy acts on: the newest fit, or its members beside the fits' before it
+        (always ``q_snapshots`` fits' worth: until there are that many, the oldest counts for the missing
+        ones, which leaves the members' mean and standard deviation as they are)."""
+        if protocol.q_snapshots == 1:
+            return q_params
+        if q_params["layers"]["l0"]["w"].ndim != 4:
+            raise ValueError("protocol.q_snapshots > 1 needs an ensemble (nfq.ensemble > 1)")
+        held = fits or [q_params["layers"]]
+        held = [held[0]] * (protocol.q_snapshots - len(held)) + held
+        layers = jax.tree.map(lambda *ws: jnp.concatenate(ws, axis=1), *held)
+        return {**q_params, "layers": layers}
 
     policies = [np.zeros(n_states, np.int64) for _ in range(t)]
     agents = agents_with(policies)
@@ -281,6 +306,7 @@ def run_online(
         if use_q and reset_q:  # the state changed meaning: fresh Q networks, their scaling refitted
             fresh_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(q_keys, REFRESH_STREAM + done)
             q_params = nfq_.init_batch(fresh_keys, dims, spec.n_actions, nfq)
+            fits.clear()
         agents = agents_with(policies)
         last = np.asarray(ag.features_batch(spec, agents, buf))  # the state after the last recorded row
         for i in range(t):
@@ -304,6 +330,8 @@ def run_online(
             joined = [planning_rows({k: np.concatenate(v) for k, v in d.items()}) for d in data]
             fit_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(q_keys, point)
             q_params = nfq_.fit_q(nfq, q_params, joined, fit_keys, capacity=capacity)
+            if protocol.q_snapshots > 1:
+                fits[:] = [*fits, q_params["layers"]][-protocol.q_snapshots :]
         else:
             for i in range(t):
                 d = planning_rows({k: np.concatenate(v) for k, v in data[i].items()})

@@ -36,7 +36,12 @@ SELECTION = ("conditions", "trials", "seed")  # which trials to run; everything 
 PRESENTATION = ("preset", "axis")  # how the settings were named and the results are shown (not a trial's)
 # settings added later, by dotted key: at these values (as JSON has them) the same as not recorded, so run
 # directories from before they existed resume
-LATER_DEFAULTS: dict[str, Any] = {"condition_sets": [], "protocol.vote": 1, "protocol.explore_cap": 0}
+LATER_DEFAULTS: dict[str, Any] = {
+    "condition_sets": [],
+    "protocol.vote": 1,
+    "protocol.explore_cap": 0,
+    "protocol.q_snapshots": 1,
+}
 OUTPUTS = ("results.json", "curves.csv", "summary.json", "figure.png", "state_r2.png")
 
 
