@@ -244,7 +244,8 @@ def test_settings_for_one_condition_change_that_condition_only(ref_copy, referen
     assert res.exit_code == 2 and "condition_sets" in res.stderr
     run = json.loads((ref_copy / "run.json").read_text())
     del run["config"]["condition_sets"]  # a run directory from before the setting existed is resumed
-    del run["config"]["protocol"]["vote"]  # likewise a later setting at its default
+    for later in ("vote", "explore_cap", "q_snapshots"):  # likewise later settings at their defaults
+        del run["config"]["protocol"][later]
     (ref_copy / "run.json").write_text(json.dumps(run))
     again = ok(invoke(*REF, "--workers", "1", "--out", ref_copy))
     assert "4 of 4 tasks already finished" in " ".join(again.stderr.split())

@@ -286,13 +286,7 @@ def _check_run_config(cfg) -> None:
         raise ValueError(f"unknown condition(s) {', '.join(bad)}; choose from {', '.join(CONDITIONS)}")
     if cfg.trials < 1:
         raise ValueError("--trials must be at least 1")
-    for name in cfg.conditions:  # a table setting is refused where it would be silently without effect
-        if not registry.get(name).uses_table and cfg.for_condition(name).protocol.vote > 1:
-            table = next((c for c in cfg.conditions if registry.get(c).uses_table), "full")
-            raise ValueError(
-                f"protocol.vote acts on table policies and {name!r} plans without a table; give it to the "
-                f"table conditions alone, e.g. --set {table}:protocol.vote=K"
-            )
+    registry.check_settings(cfg)  # a planner's setting refused where it would be silently without effect
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -83,6 +83,30 @@ def get(name: str) -> Condition:
         raise ValueError(f"unknown condition {name!r}; choose from {', '.join(CONDITIONS)}") from None
 
 
+# protocol settings that act on one kind of planner only: (key, the Condition property of those that use it,
+# what it acts on, what a condition without it lacks)
+PLANNER_SETTINGS = (
+    ("vote", "uses_table", "table policies", "a table"),
+    ("q_snapshots", "uses_q", "Q networks", "Q networks"),
+)
+
+
+def check_settings(cfg: ExperimentConfig) -> None:
+    """Refuse (ValueError, one line) a protocol setting given to a condition on which it has no effect
+    (``protocol.vote`` > 1 without a table, ``protocol.q_snapshots`` > 1 without Q networks) instead of
+    running it silently without."""
+    for name in cfg.conditions:
+        protocol = cfg.for_condition(name).protocol
+        for key, uses, what, lacks in PLANNER_SETTINGS:
+            if getattr(protocol, key) > 1 and not getattr(get(name), uses):
+                fits = next((c for c in cfg.conditions if getattr(get(c), uses)), None)
+                fits = fits or next(c for c in CONDITIONS if getattr(get(c), uses))
+                raise ValueError(
+                    f"protocol.{key} acts on {what} and {name!r} plans without {lacks}; give it to the "
+                    f"conditions that use them alone, e.g. --set {fits}:protocol.{key}=K"
+                )
+
+
 def help_text() -> str:
     """The conditions by category, for the CLI help of ``--conditions``."""
     groups = [f"{cat}: {', '.join(names(cat))}" for cat in CATEGORIES if names(cat)]
@@ -115,6 +139,7 @@ __all__ = [
     "REGISTRY",
     "Condition",
     "RunContext",
+    "check_settings",
     "get",
     "help_text",
     "index",

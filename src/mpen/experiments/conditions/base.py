@@ -72,6 +72,11 @@ class Condition:
         the baselines; the ``nfq`` ones use Q networks and the ``control`` ones a recurrent controller."""
         return self.category in ("paper", "baseline")
 
+    @property
+    def uses_q(self) -> bool:
+        """Whether the condition plans with Q networks (fitted Q iteration): the ``nfq`` category."""
+        return self.category == "nfq"
+
     def function(self) -> RunFn:
         """The run function (imported on first use when given by name)."""
         if not isinstance(self.run, str):

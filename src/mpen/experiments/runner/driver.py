@@ -41,6 +41,10 @@ def run_many(
         raise RunDirError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     console = console or Console(stderr=True)
     workers = workers or os.cpu_count() or 1
+    from mpen.experiments.conditions import check_settings
+
+    for cfg, _ in runs:  # a setting without effect on a condition is refused before any work
+        check_settings(cfg)
     dirs = [RunDir(out, cfg, chunk) for cfg, out in runs]
     if len({d.out.resolve() for d in dirs}) != len(dirs):
         raise RunDirError("two runs share an output directory")
