@@ -150,7 +150,45 @@ MODEL_CASES = {
         lambda m: edit_tensors(m / "weights.safetensors", lambda t: t["reward.out.w"].__setitem__(0, np.inf)),
         r"hold NaN, inf or non-float values",
     ),
+    "members-claimed-not-stored": (
+        lambda m: edit_json(m / "config.json", _set("forecast_members", 3)),
+        r"disagree on the forecast's networks",
+    ),
+    "members-count-1": (
+        lambda m: edit_json(m / "config.json", _set("forecast_members", 1)),
+        r"forecast_members must be null or an integer in 2\.\.64",
+    ),
+    "members-count-true": (
+        lambda m: edit_json(m / "config.json", _set("forecast_members", True)),
+        r"forecast_members must be null or an integer",
+    ),
+    "members-stored-not-claimed": (
+        lambda m: edit_tensors(m / "weights.safetensors", lambda t: t.update(_members(t, 2))),
+        r"disagree on the forecast's networks",
+    ),
+    "members-count-mismatch": (
+        lambda m: (
+            edit_tensors(m / "weights.safetensors", lambda t: t.update(_members(t, 2))),
+            edit_json(m / "config.json", _set("forecast_members", 3)),
+        ),
+        r"do not match the architecture",
+    ),
+    "members-nan": (
+        lambda m: (
+            edit_tensors(m / "weights.safetensors", lambda t: t.update(_members(t, 2, bad=True))),
+            edit_json(m / "config.json", _set("forecast_members", 2)),
+        ),
+        r"hold NaN, inf or non-float values \(past\.out\.b\)",
+    ),
 }
+
+
+def _members(tensors: dict, k: int, bad: bool = False) -> dict:
+    """``k`` stacked copies of a model's weights, as ``mpen fit --forecast mean`` stores them."""
+    out = {f"forecast_members.{n}": np.stack([v] * k) for n, v in tensors.items()}
+    if bad:
+        out["forecast_members.past.out.b"][1, 0] = np.nan
+    return out
 
 
 @pytest.fixture

@@ -147,6 +147,48 @@ def test_restarts_keep_the_best_of_independent_trainings_on_one_split(work, tmp_
     assert "restarts" not in load_model(work["model"]).meta  # one restart records nothing extra
 
 
+def test_a_mean_forecast_averages_the_restarts_and_keeps_the_kept_ones_state(work, tmp_path):
+    """--forecast mean: every restart's network is stored; the forecast is their mean (checked against each
+    network's own forecast), the state (encode) and the model's own network are the kept restart's."""
+    from mpen.pipeline import predict_rewards, windows_for
+
+    common = ["--data", work["csv"], *MAPPING, *SMALL_NET, "--seed", "5", "--restarts", "3"]
+    res = invoke("fit", *common, "--forecast", "mean", "--out", tmp_path / "mean")
+    assert res.exit_code == 0, res.stderr
+    assert "reward forecast: the mean of 3 networks" in " ".join(res.stderr.split())
+    assert invoke("fit", *common, "--out", tmp_path / "kept").exit_code == 0
+    mean, kept = load_model(tmp_path / "mean"), load_model(tmp_path / "kept")
+    assert mean.n_forecast_members == 3 and kept.forecast_members is None and kept.n_forecast_members == 1
+    assert mean.meta["forecast"] == {"method": "mean", "restarts": [0, 1, 2]}
+    chosen = mean.meta["restarts"]["chosen"]
+    for a, b in zip(jax.tree.leaves(mean.params), jax.tree.leaves(kept.params), strict=True):
+        np.testing.assert_array_equal(a, b)  # the model's own network: the kept restart, as without
+    t = read_dataset(work["csv"], Columns.from_dict(mean.meta["columns"]), mean.action_labels).transitions
+    w = windows_for(mean.config, t, mean.obs_normalizer, len(mean.action_labels), target="reward")
+    each = [
+        predict_rewards(
+            MPENModel(**{**vars(kept), "params": jax.tree.map(lambda v, k=k: v[k], mean.forecast_members)}), w
+        )
+        for k in range(3)
+    ]
+    np.testing.assert_allclose(predict_rewards(mean, w), np.mean(each, axis=0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(each[chosen], predict_rewards(kept, w), rtol=1e-6)
+    np.testing.assert_allclose(predict_rewards(mean, w, members=False), each[chosen], rtol=1e-6)
+    report, plain = evaluate(mean, work["csv"]), evaluate(kept, work["csv"])
+    for h, p in zip(report["horizons"], plain["horizons"], strict=True):
+        assert h["mse_state_network"] == pytest.approx(p["mse"], rel=1e-5)
+        assert "mse_state_network" not in p
+    enc = [
+        invoke("encode", "--data", work["csv"], "--model", tmp_path / m, "--out", tmp_path / f"{m}.csv")
+        for m in ("mean", "kept")
+    ]
+    assert all(r.exit_code == 0 for r in enc)
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "mean.csv"), pd.read_csv(tmp_path / "kept.csv"))
+    bad = invoke("fit", *common, "--forecast", "median", "--out", tmp_path / "bad")
+    assert bad.exit_code == 2 and "forecast must be one of kept, mean" in bad.stderr
+    assert not (tmp_path / "bad").exists()
+
+
 # --------------------------------------------------------------------------------------------------------
 # evaluate
 

@@ -533,6 +533,14 @@ def fit(
             "plant 4, else 1)",
         ),
     ] = None,
+    forecast: Annotated[
+        str | None,
+        Opt(
+            help="the reward forecast of a fit with restarts: 'kept' (the kept restart's) or 'mean' (the "
+            "mean of every restart's; all networks are stored, the state stays the kept one's) (default: "
+            "the preset's; plant mean, else kept)",
+        ),
+    ] = None,
     tensorboard: Annotated[
         Path | None, Opt(help="also log the losses per epoch here for TensorBoard (needs mpen[tensorboard])")
     ] = None,
@@ -596,7 +604,13 @@ def fit(
 
         tcfg = named.train_config(**train_set)
         setup = prepare_fit(
-            dataset, network, tcfg, min_episode_length, warn=_warn, restarts=named.restarts_given(restarts)
+            dataset,
+            network,
+            tcfg,
+            min_episode_length,
+            warn=_warn,
+            restarts=named.restarts_given(restarts),
+            forecast=named.forecast_given(forecast),
         )
         setup = replace(setup, preset=None if preset.value == "default" else preset.value)
         t = setup.data.transitions
@@ -633,6 +647,9 @@ def fit(
             losses = ", ".join("diverged" if v is None else f"{v:.4g}" for v in vals)
             kept = m["restarts"]["chosen"] + 1
             _info(f"kept restart {kept} of {setup.restarts}; validation losses {losses}")
+        if model.forecast_members is not None:
+            n = model.n_forecast_members
+            _info(f"reward forecast: the mean of {n} networks (the state: restart {kept}'s)")
 
     _run(body)
 

@@ -13,6 +13,9 @@ MAX_LAGS = 1_000  # past lags P and future lags F of an MPEN (the paper: P = 10,
 MAX_PARAMETERS = 10_000_000  # weights of one MPEN (the paper's: about 1,000)
 MAX_TABLE_STATES = 2_000_000  # grid cells of a policy table (bins ** state_dim)
 MAX_ACTIONS = 1_000  # discrete action labels
+MAX_MEMBERS = (
+    64  # restarts of one fit, and so the networks of an ensemble forecast (mpen fit --forecast mean)
+)
 MAX_JSON_BYTES = 64 * 2**20  # config.json / policy.json
 MAX_JSON_DEPTH = 32  # nesting of those JSON documents (mpen writes at most 4)
 MAX_WEIGHTS_BYTES = 512 * 2**20  # weights.safetensors of a model or policy

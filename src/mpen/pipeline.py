@@ -28,13 +28,13 @@ import pandas as pd
 from mpen import planners
 from mpen.data.io import Columns, DataError, Dataset, read_dataset
 from mpen.data.windows import Normalizer, Windows, make_windows
-from mpen.limits import MAX_LAGS, MAX_RIDGE_FEATURES, memory_limit_bytes
+from mpen.limits import MAX_LAGS, MAX_MEMBERS, MAX_RIDGE_FEATURES, memory_limit_bytes
 from mpen.models.checkpoint import MPENModel
 from mpen.models.mpen import MPENConfig, predict, windows_for
 from mpen.models.training import LR_SCHEDULES, TrainConfig, split_by_episode, train_mpens
 from mpen.planners.common import Steps, check_discrete, recalled_states
 from mpen.policy import Policy
-from mpen.presets import get_preset
+from mpen.presets import FORECASTS, get_preset
 
 Progress = Callable[[int, np.ndarray, np.ndarray], None]
 History = Callable[[int, np.ndarray, np.ndarray], None]
@@ -175,9 +175,10 @@ class FitSetup:
     skipped_episodes: int
     preset: str | None = None  # the named settings the others were taken from (mpen.presets)
     restarts: int = 1  # networks trained from different initializations; the best validation loss is kept
+    forecast: str = "kept"  # the reward forecast: the kept restart's, or the "mean" of every restart's
 
 
-MAX_RESTARTS = 64
+MAX_RESTARTS = MAX_MEMBERS
 
 
 def restart_seeds(seed: int, restarts: int) -> list[int]:
@@ -194,16 +195,20 @@ def prepare_fit(
     warn: Callable[[str], None] | None = None,
     preset: str | None = None,
     restarts: int | None = None,
+    forecast: str | None = None,
 ) -> FitSetup:
     """Check the settings; skip episodes shorter than ``min_episode_length`` (default P+1) with a warning.
 
     ``preset`` (a name in :data:`mpen.presets.PRESETS`): its network fields, overridden by ``network``, and
-    its training settings unless ``training`` is given. ``restarts``: see :func:`fit` (None: the preset's,
-    else 1)."""
+    its training settings unless ``training`` is given. ``restarts``, ``forecast``: see :func:`fit` (None:
+    the preset's)."""
     named = get_preset(preset) if preset is not None else None
     restarts = (named or get_preset("default")).restarts_given(restarts)
+    forecast = (named or get_preset("default")).forecast_given(forecast)
     if not isinstance(restarts, int) or isinstance(restarts, bool) or not 1 <= restarts <= MAX_RESTARTS:
         raise ValueError(f"restarts must be an integer in 1..{MAX_RESTARTS}, got {restarts!r}")
+    if forecast not in FORECASTS:
+        raise ValueError(f"forecast must be one of {', '.join(FORECASTS)}, got {forecast!r}")
     if named is not None:
         network = named.network_settings(**dict(network or {}))
         training = training or named.train_config()
@@ -221,7 +226,8 @@ def prepare_fit(
         + "a smaller --batch-size, --past, --future or --hidden-dim, or fewer rows",
     )
     _warn_constant(used, warn)
-    return FitSetup(used, cfg, training, min_len, data.n_episodes - used.n_episodes, preset, restarts)
+    skipped = data.n_episodes - used.n_episodes
+    return FitSetup(used, cfg, training, min_len, skipped, preset, restarts, forecast)
 
 
 def train_prepared(
@@ -280,7 +286,14 @@ def train_prepared(
             "chosen": chosen,
         }
     params = jax.tree.map(np.asarray, result.params)
-    return MPENModel(cfg, params, norm, used.action_labels, scale, meta)
+    members = None
+    kept = [i for i, ok in enumerate(finite) if ok]
+    if setup.forecast == "mean" and len(kept) > 1:  # every restart that trained, in the forecast's mean
+        members = jax.tree.map(
+            lambda *ps: np.stack([np.asarray(p) for p in ps]), *[results[i].params for i in kept]
+        )
+        meta["forecast"] = {"method": "mean", "restarts": kept}
+    return MPENModel(cfg, params, norm, used.action_labels, scale, meta, members)
 
 
 def _finite(result) -> bool:
@@ -310,6 +323,7 @@ def fit(
     history: History | None = None,
     preset: str | None = None,
     restarts: int | None = None,
+    forecast: str | None = None,
 ) -> MPENModel:
     """Train an MPEN on ``data`` to predict the present and future rewards; returns the best-validation model.
 
@@ -323,8 +337,11 @@ def fit(
     ``restarts`` > 1 trains that many networks from different initializations (one vmapped program, the same
     validation episodes; the first is the plain fit's) and keeps the one of lowest validation loss; all
     restarts' losses are in ``model.meta["restarts"]``; None: the preset's (``plant``: 4), else 1.
+    ``forecast``: "kept" (the kept restart forecasts the rewards) or "mean" (the model also holds every
+    restart's network, and its reward forecast, :func:`predict_rewards`, is their mean; its state, for
+    encode and plan, stays the kept restart's); None: the preset's (``plant``: mean), else kept.
     """
-    setup = prepare_fit(data, network, training, min_episode_length, warn, preset, restarts)
+    setup = prepare_fit(data, network, training, min_episode_length, warn, preset, restarts, forecast)
     return train_prepared(setup, seed, progress, history)
 
 
@@ -337,16 +354,28 @@ def _predict_batch(params, obs, prev_action, valid, future_action):
     return jax.vmap(predict, in_axes=(None, 0, 0, 0, 0))(params, obs, prev_action, valid, future_action)
 
 
-def predict_rewards(model: MPENModel, w: Windows, chunk: int = 8192) -> np.ndarray:
-    """Predicted rewards (M, F+1) in the reward's own units, in chunks of one shape (one compile)."""
+@jax.jit
+def _predict_mean(members, obs, prev_action, valid, future_action):
+    each = jax.vmap(_predict_batch, in_axes=(0, None, None, None, None))
+    return each(members, obs, prev_action, valid, future_action).mean(axis=0)
+
+
+def predict_rewards(model: MPENModel, w: Windows, chunk: int = 8192, members: bool = True) -> np.ndarray:
+    """Predicted rewards (M, F+1) in the reward's own units, in chunks of one shape (one compile): the mean
+    of the model's forecast networks where it has several (``mpen fit --forecast mean``; ``members=False``:
+    the network of its state alone)."""
     n = len(w)
     fields = (w.obs, w.prev_action, w.valid, w.future_action)
+    several = members and model.forecast_members is not None
     out = []
     for i in range(0, n, chunk):
         m = min(chunk, n - i)
         pad = chunk - m if n > chunk else 0
         parts = [np.concatenate([x[i : i + m], np.zeros((pad, *x.shape[1:]), x.dtype)]) for x in fields]
-        out.append(np.asarray(_predict_batch(model.params, *parts))[:m])
+        if several:
+            out.append(np.asarray(_predict_mean(model.forecast_members, *parts))[:m])
+        else:
+            out.append(np.asarray(_predict_batch(model.params, *parts))[:m])
     offset, scale = model.reward_scale
     return np.concatenate(out).astype(np.float64) * scale + offset
 
@@ -474,6 +503,7 @@ def evaluate(
         )
         fit_rows = (tr, make_windows(tr, lags - 1, cfg.future, model.obs_normalizer, _n_actions(model)))
     pred = predict_rewards(model, w)
+    alone = predict_rewards(model, w, members=False) if model.forecast_members is not None else None
     horizons = []
     for h in range(cfg.future + 1):
         rows = w.mask[:, h] > 0
@@ -495,6 +525,8 @@ def evaluate(
                 "mse_ridge": _ridge_mse(x, y, ridge_alpha),
             }
         )
+        if alone is not None:  # the network whose state encode and plan use, on its own
+            entry["mse_state_network"] = float(np.mean((alone[rows, h] - y) ** 2))
         if fit_rows is not None:
             tr, w_tr = fit_rows
             keep = np.flatnonzero(w_tr.mask[:, h] > 0)

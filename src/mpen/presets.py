@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
+FORECASTS = ("kept", "mean")  # mpen fit --forecast
+
 if TYPE_CHECKING:  # this module stays light: the CLI builds its help text from it without JAX
     from mpen.models.training import TrainConfig
 
@@ -40,6 +42,7 @@ class Preset:
     network: Mapping[str, Any] = field(default_factory=dict)
     training: Mapping[str, Any] = field(default_factory=dict)
     restarts: int = 1
+    forecast: str = "kept"  # the reward forecast: the kept restart's, or the "mean" of all restarts'
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "network", MappingProxyType(dict(self.network)))
@@ -58,6 +61,10 @@ class Preset:
             raise ValueError(f"a preset cannot set {sorted(bad)}")
         if not isinstance(self.restarts, int) or self.restarts < 1:
             raise ValueError(f"a preset's restarts must be a positive integer, got {self.restarts!r}")
+        if self.forecast not in FORECASTS:
+            raise ValueError(
+                f"a preset's forecast must be one of {', '.join(FORECASTS)}, got {self.forecast!r}"
+            )
 
     def train_config(self, **given: Any) -> TrainConfig:
         """The preset's TrainConfig with the given fields (None = not given) replaced."""
@@ -75,6 +82,10 @@ class Preset:
         """The preset's restarts unless ``given`` (None = not given)."""
         return self.restarts if given is None else given
 
+    def forecast_given(self, given: str | None) -> str:
+        """The preset's forecast unless ``given`` (None = not given)."""
+        return self.forecast if given is None else given
+
     def options(self) -> str:
         """The preset as `mpen fit` options, e.g. ``--state-dim 8 --linear-skip`` (empty for the defaults)."""
         out = []
@@ -83,6 +94,8 @@ class Preset:
             out.append((flag if v else f"--no-{flag[2:]}") if isinstance(v, bool) else f"{flag} {v}")
         if self.restarts != 1:
             out.append(f"--restarts {self.restarts}")
+        if self.forecast != "kept":
+            out.append(f"--forecast {self.forecast}")
         return " ".join(out)
 
 

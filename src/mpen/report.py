@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 HORIZON_FIELDS = ("horizon", "rows", "mse", "r2", "mse_mean", "mse_ridge")
-OPTIONAL_FIELDS = ("mse_ridge_train",)  # evaluate --ridge-train
+OPTIONAL_FIELDS = ("mse_ridge_train", "mse_state_network")  # --ridge-train; a model of a mean forecast
 REPORT_FORMATS = {".json": "json", ".csv": "csv"}
 
 

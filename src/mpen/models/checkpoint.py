@@ -30,7 +30,7 @@ from mpen.files import (
     read_json,
     write_dir_atomically,
 )
-from mpen.limits import MAX_ACTIONS, MAX_WEIGHTS_BYTES
+from mpen.limits import MAX_ACTIONS, MAX_MEMBERS, MAX_WEIGHTS_BYTES
 from mpen.models.mpen import MPENConfig
 from mpen.provenance import provenance
 
@@ -41,6 +41,7 @@ CONFIG = "config.json"
 METRICS = "metrics.csv"
 LOSS_FIGURE = "loss.png"
 OWN_FILES = (CONFIG, WEIGHTS, METRICS, LOSS_FIGURE)  # what a model directory may hold
+MEMBERS = "forecast_members"  # the weights file's prefix of the forecast's networks (mpen fit --forecast)
 
 
 @dataclass
@@ -53,10 +54,19 @@ class MPENModel:
     action_labels: list | None = None  # discrete action labels as in the data (index = one-hot position)
     reward_scale: tuple[float, float] = (0.0, 1.0)  # targets were (r - offset) / scale
     meta: dict = field(default_factory=dict)  # training settings, loss history, column names, ...
+    forecast_members: dict | None = None  # ``mpen fit --forecast mean``: the weights of every restart
+    # stacked (leading axis = restart); the reward forecast is their mean, the state stays ``params``'
 
     @property
     def discrete(self) -> bool:
         return self.action_labels is not None
+
+    @property
+    def n_forecast_members(self) -> int:
+        """How many networks the reward forecast averages (1: the network of ``params`` alone)."""
+        if self.forecast_members is None:
+            return 1
+        return int(np.shape(next(iter(flatten_tree(self.forecast_members).values())))[0])
 
 
 def flatten(params: dict, prefix: str = "") -> dict[str, np.ndarray]:
@@ -99,12 +109,17 @@ def save_model(path: str | Path, model: MPENModel, extra_files: Mapping[str, byt
         "obs_normalizer": model.obs_normalizer.to_dict(),
         "action_labels": None if model.action_labels is None else np.asarray(model.action_labels).tolist(),
         "reward_scale": list(model.reward_scale),
+        "forecast_members": model.n_forecast_members if model.forecast_members is not None else None,
         "meta": model.meta,
         "provenance": provenance(),  # never read back (mpen.provenance)
     }
 
+    weights = flatten(model.params)
+    if model.forecast_members is not None:
+        weights |= flatten(model.forecast_members, f"{MEMBERS}.")
+
     def write(tmp: Path) -> None:
-        save_file(flatten(model.params), str(tmp / WEIGHTS))
+        save_file(weights, str(tmp / WEIGHTS))
         (tmp / CONFIG).write_text(json.dumps(doc, indent=2, allow_nan=False))
         for name, data in extra.items():
             (tmp / name).write_bytes(data)
@@ -153,12 +168,22 @@ def load_model(path: str | Path) -> MPENModel:
         meta = doc.get("meta", {})
         if not isinstance(meta, dict):
             raise ValueError("meta must be a JSON object")
+        members = doc.get("forecast_members")
+        if members is not None and not (
+            isinstance(members, int) and not isinstance(members, bool) and 2 <= members <= MAX_MEMBERS
+        ):
+            raise ValueError(f"forecast_members must be null or an integer in 2..{MAX_MEMBERS}")
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         msg = " ".join(str(e).split())
         raise ModelFileError(f"model config {path / CONFIG} is incomplete or invalid ({msg})") from None
     params = load_weights(path / WEIGHTS, inside=path)
+    stacked = params.pop(MEMBERS, None)
     _check_shapes(params, cfg, path)
-    return MPENModel(cfg, params, norm, labels, reward_scale, meta)
+    if (stacked is None) != (members is None):
+        raise ModelFileError(f"weights in {path} and its config.json disagree on the forecast's networks")
+    if stacked is not None:
+        _check_shapes(stacked, cfg, path, lead=(members,))
+    return MPENModel(cfg, params, norm, labels, reward_scale, meta, stacked)
 
 
 def _action_labels(labels, cfg: MPENConfig) -> list | None:
@@ -176,14 +201,15 @@ def _action_labels(labels, cfg: MPENConfig) -> list | None:
     return labels
 
 
-def _check_shapes(params: dict, cfg: MPENConfig, path: Path) -> None:
-    """Exactly the tensors of the config's architecture (abstract shapes: nothing is allocated), finite."""
+def _check_shapes(params: dict, cfg: MPENConfig, path: Path, lead: tuple[int, ...] = ()) -> None:
+    """Exactly the tensors of the config's architecture (abstract shapes: nothing is allocated), each with
+    the leading axes ``lead`` (stacked networks), finite."""
     import jax
 
     from mpen.models.mpen import init_params
 
     want = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), cfg))
-    want_shapes = {k: tuple(v.shape) for k, v in flatten_tree(want).items()}
+    want_shapes = {k: (*lead, *v.shape) for k, v in flatten_tree(want).items()}
     got = flatten_tree(params)
     got_shapes = {k: tuple(np.shape(v)) for k, v in got.items()}
     if want_shapes != got_shapes:
