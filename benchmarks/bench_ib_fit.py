@@ -38,7 +38,8 @@ COLUMNS += ["--episode", "episode", "--time", "t"]
 VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "defaults": [],
     "state 8, hidden 32": ["--state-dim", "8", "--hidden-dim", "32"],
-    "plant": ["--preset", "plant"],  # four restarts since the preset has them
+    "plant": ["--preset", "plant"],  # four restarts since the preset has them, their mean forecast since then
+    "plant, kept forecast": ["--preset", "plant", "--forecast", "kept"],  # the preset before the mean
     "plant, 4 restarts": ["--preset", "plant", "--restarts", "4"],  # the same, by name (older tables)
     "plant, 1 restart": ["--preset", "plant", "--restarts", "1"],  # the preset before it had restarts
     "plant, no linear skip": ["--preset", "plant", "--restarts", "1", "--no-linear-skip"],
@@ -120,6 +121,7 @@ def run_variant(work: Path, name: str, options: list[str], seed: int, train: Pat
         "restarts": meta.get("restarts"),
         "mse": [h["mse"] for h in doc["horizons"]],
         "mse_ridge": [h["mse_ridge"] for h in doc["horizons"]],
+        "mse_state_network": [h.get("mse_state_network") for h in doc["horizons"]],
         "mse_ridge_train": [h["mse_ridge_train"] for h in doc["horizons"]],
     }
 
@@ -148,6 +150,9 @@ def table(results: list[dict], floor: list[float] | None) -> str:
         seeds = ",".join(str(r["seed"]) for r in runs)
         label = f"MPEN, {name}" + (f" (mean of seeds {seeds})" if len(runs) > 1 else "")
         row(label, mse.tolist(), f"{fit:,.0f}")
+        if runs[0]["mse_state_network"][0] is not None:  # a mean forecast: its state's network alone
+            alone = np.mean([r["mse_state_network"] for r in runs], axis=0)
+            row(f"MPEN, {name}: the state's network alone", alone.tolist())
     row("ridge, in sample (`mse_ridge`)", results[0]["mse_ridge"])
     row("ridge, fitted on train.csv (`mse_ridge_train`)", results[0]["mse_ridge_train"])
     if floor is not None:

@@ -14,7 +14,9 @@ the Industrial Benchmark and is reported on held-out episodes in docs/industrial
 - a cosine learning-rate schedule over all 300 epochs (``patience`` 300: the best validation epoch of the
   whole schedule is kept);
 - four restarts (``restarts`` 4): four initializations as one program, the lowest validation loss kept
-  (on every log the far horizons 11-14 % better; the fit costs nearly four times one).
+  (on every log the far horizons 11-14 % better; the fit costs nearly four times one);
+- the mean of the four restarts' forecasts (``forecast`` "mean"; the state stays the kept restart's): below
+  the in-sample ridge at every horizon on every log, where the kept restart alone was not at horizon 0.
 
 Options given explicitly (on the command line, or in ``network`` / ``training``) override a preset's values.
 """
@@ -108,6 +110,7 @@ PRESETS: Mapping[str, Preset] = MappingProxyType(
             network={"state_dim": 8, "hidden_dim": 32, "linear_skip": True},
             training={"horizon_decay": 0.7, "lr_schedule": "cosine", "patience": 300},
             restarts=4,
+            forecast="mean",
         ),
     }
 )
