@@ -49,12 +49,15 @@ def test_a_vote_for_the_table_conditions_alone_is_accepted():
 def test_q_snapshots_for_the_q_conditions_alone_and_refused_in_the_runner_too(tmp_path):
     from mpen.experiments import runner
 
-    cfg = override(ExperimentConfig(conditions=("full", "full-nfq")), "full-nfq:protocol.q_snapshots", "2")
+    cfg = override(ExperimentConfig(conditions=("full", "full-nfq")), "nfq.ensemble", "5")
+    cfg = override(cfg, "full-nfq:protocol.q_snapshots", "2")
     reg.check_settings(cfg)
     bad = override(cfg, "protocol.q_snapshots", "2")
     expected = r"'full' plans without Q networks.*full-nfq:protocol\.q_snapshots=K"
     with pytest.raises(ValueError, match=expected):
         reg.check_settings(bad)
+    with pytest.raises(ValueError, match=r"needs nfq\.ensemble >= 2"):
+        reg.check_settings(override(cfg, "full-nfq:nfq.ensemble", "1"))
     # a Python caller of the runner is refused as the CLI is, before anything is written
     with pytest.raises(ValueError, match="plans without a table"):
         runner.run(override(cfg, "protocol.vote", "3"), tmp_path / "out")

@@ -184,9 +184,9 @@ def test_a_mean_forecast_averages_the_restarts_and_keeps_the_kept_ones_state(wor
     ]
     assert all(r.exit_code == 0 for r in enc)
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "mean.csv"), pd.read_csv(tmp_path / "kept.csv"))
-    planned = invoke("plan", "--data", work["csv"], "--model", tmp_path / "mean", "--out", tmp_path / "policy")
+    planned = invoke("plan", "--data", work["csv"], "--model", tmp_path / "mean", "--out", tmp_path / "pol")
     assert planned.exit_code == 0, planned.stderr
-    assert mpen.load_policy(tmp_path / "policy") is not None
+    assert mpen.load_policy(tmp_path / "pol") is not None
     bad = invoke("fit", *common, "--forecast", "median", "--out", tmp_path / "bad")
     assert bad.exit_code == 2 and "forecast must be one of kept, mean" in bad.stderr
     assert not (tmp_path / "bad").exists()

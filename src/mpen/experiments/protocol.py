@@ -13,7 +13,10 @@ to the newer policy, the default, or keeps the deployed one); with "fqe" the new
 deployed one only if fitted Q evaluation (:mod:`mpen.rl.fqe`) on all data so far rates it at least as high.
 Exploration always follows the newest policy, so learning is the same under every rule. With ``vote`` k > 1
 the table conditions' newest policy is itself the per-cell majority of the last k plans on the same grid
-(ties to the newest plan; so k = 2 is k = 1), and it explores and is deployed as above.
+(ties to the newest plan; so k = 2 is k = 1), and it explores and is deployed as above; with
+``q_snapshots`` k > 1 the Q conditions act on the ensemble members of their last k fits together. With
+``explore_cap`` N > 0 an exploration episode is cut off after N steps without a failure (more starts per
+block); the cut-off rows are left out of planning (:func:`planning_rows`).
 """
 
 from __future__ import annotations

@@ -94,7 +94,7 @@ PLANNER_SETTINGS = (
 def check_settings(cfg: ExperimentConfig) -> None:
     """Refuse (ValueError, one line) a protocol setting given to a condition on which it has no effect
     (``protocol.vote`` > 1 without a table, ``protocol.q_snapshots`` > 1 without Q networks) instead of
-    running it silently without."""
+    running it silently without, and ``protocol.q_snapshots`` > 1 without an ensemble to join."""
     for name in cfg.conditions:
         protocol = cfg.for_condition(name).protocol
         for key, uses, what, lacks in PLANNER_SETTINGS:
@@ -105,6 +105,8 @@ def check_settings(cfg: ExperimentConfig) -> None:
                     f"protocol.{key} acts on {what} and {name!r} plans without {lacks}; give it to the "
                     f"conditions that use them alone, e.g. --set {fits}:protocol.{key}=K"
                 )
+        if protocol.q_snapshots > 1 and cfg.for_condition(name).nfq.ensemble < 2:
+            raise ValueError(f"protocol.q_snapshots > 1 acts on ensembles; {name!r} needs nfq.ensemble >= 2")
 
 
 def help_text() -> str:
