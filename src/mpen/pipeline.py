@@ -287,12 +287,12 @@ def train_prepared(
         }
     params = jax.tree.map(np.asarray, result.params)
     members = None
-    kept = [i for i, ok in enumerate(finite) if ok]
-    if setup.forecast == "mean" and len(kept) > 1:  # every restart that trained, in the forecast's mean
+    trained = [i for i, ok in enumerate(finite) if ok]
+    if setup.forecast == "mean" and len(trained) > 1:  # every restart that trained, in the forecast's mean
         members = jax.tree.map(
-            lambda *ps: np.stack([np.asarray(p) for p in ps]), *[results[i].params for i in kept]
+            lambda *ps: np.stack([np.asarray(p) for p in ps]), *[results[i].params for i in trained]
         )
-        meta["forecast"] = {"method": "mean", "restarts": kept}
+        meta["forecast"] = {"method": "mean", "restarts": trained}
     return MPENModel(cfg, params, norm, used.action_labels, scale, meta, members)
 
 
@@ -367,15 +367,13 @@ def predict_rewards(model: MPENModel, w: Windows, chunk: int = 8192, members: bo
     n = len(w)
     fields = (w.obs, w.prev_action, w.valid, w.future_action)
     several = members and model.forecast_members is not None
+    run, params = (_predict_mean, model.forecast_members) if several else (_predict_batch, model.params)
     out = []
     for i in range(0, n, chunk):
         m = min(chunk, n - i)
         pad = chunk - m if n > chunk else 0
         parts = [np.concatenate([x[i : i + m], np.zeros((pad, *x.shape[1:]), x.dtype)]) for x in fields]
-        if several:
-            out.append(np.asarray(_predict_mean(model.forecast_members, *parts))[:m])
-        else:
-            out.append(np.asarray(_predict_batch(model.params, *parts))[:m])
+        out.append(np.asarray(run(params, *parts))[:m])
     offset, scale = model.reward_scale
     return np.concatenate(out).astype(np.float64) * scale + offset
 

@@ -164,7 +164,7 @@ def explore(spec: AgentSpec, agent: dict, state, buf, key, n_steps: int, epsilon
         return state, buf, key, rec
 
     if age is None:
-        age = jnp.zeros(jax.tree.leaves(key)[0].shape[0], jnp.int32)
+        age = jnp.zeros(key.shape[0], jnp.int32)
     return jax.vmap(one_trial)(agent, state, buf, key, age)
 
 

@@ -280,6 +280,8 @@ def run_online(
     if prior_data is not None:
         for i in range(t):
             data[i] = {k: [np.asarray(v)] for k, v in prior_data[i].items()}
+            if protocol.explore_cap:  # the prior rows were never cut off
+                data[i]["truncated"] = [np.zeros(len(prior_data[i]["x"]), bool)]
     fresh = np.ones(t, dtype=bool)  # the next recorded row starts an episode
     cap = protocol.explore_cap
     age = np.zeros(t, np.int32)  # steps the current exploration episode has run (protocol.explore_cap)
@@ -291,9 +293,6 @@ def run_online(
         )
         rec = jax.tree.map(np.asarray, rec)
         ends = rec["terminal"] | rec["truncated"] if cap else rec["terminal"]
-        if cap and prior_data is not None and "truncated" not in data[0]:
-            for i in range(t):  # the prior rows were never cut off
-                data[i]["truncated"] = [np.zeros(len(prior_data[i]["x"]), bool)]
         for i in range(t):
             for k, v in rec.items():
                 data[i].setdefault(k, []).append(v[i])

@@ -96,7 +96,8 @@ def check_settings(cfg: ExperimentConfig) -> None:
     (``protocol.vote`` > 1 without a table, ``protocol.q_snapshots`` > 1 without Q networks) instead of
     running it silently without, and ``protocol.q_snapshots`` > 1 without an ensemble to join."""
     for name in cfg.conditions:
-        protocol = cfg.for_condition(name).protocol
+        own = cfg.for_condition(name)
+        protocol = own.protocol
         for key, uses, what, lacks in PLANNER_SETTINGS:
             if getattr(protocol, key) > 1 and not getattr(get(name), uses):
                 fits = next((c for c in cfg.conditions if getattr(get(c), uses)), None)
@@ -105,7 +106,7 @@ def check_settings(cfg: ExperimentConfig) -> None:
                     f"protocol.{key} acts on {what} and {name!r} plans without {lacks}; give it to the "
                     f"conditions that use them alone, e.g. --set {fits}:protocol.{key}=K"
                 )
-        if protocol.q_snapshots > 1 and cfg.for_condition(name).nfq.ensemble < 2:
+        if protocol.q_snapshots > 1 and own.nfq.ensemble < 2:
             raise ValueError(f"protocol.q_snapshots > 1 acts on ensembles; {name!r} needs nfq.ensemble >= 2")
 
 
