@@ -57,6 +57,7 @@ class Sizes:
     eval_greedy: int = 40
     eval_epsilon: float = 0.3  # random-action probability of the held-out log's controller episodes
     eval_max_steps: int = 300
+    eval_spread: float = 0.0  # the held-out controller episodes steer to cart positions in +-this (0: centre)
     past: int = 3
     future: int = 10
     epochs: int = 40
@@ -91,8 +92,10 @@ def columns(view: str) -> Columns:
 def dataset(view: str, random_eps: int, greedy_eps: int, sz: Sizes, seed: int, save: Path | None = None):
     """A simulated log (training files: ``sz.epsilon``, ``sz.max_steps``; ``save``: the held-out log, with
     its own epsilon and length, also written there as CSV for `mpen evaluate-policy`)."""
-    eps, steps = (sz.eval_epsilon, sz.eval_max_steps) if save is not None else (sz.epsilon, sz.max_steps)
-    df = simulate_cartpole(random_eps, greedy_eps, eps, steps, seed, view)
+    held_out = save is not None
+    eps, steps = (sz.eval_epsilon, sz.eval_max_steps) if held_out else (sz.epsilon, sz.max_steps)
+    spread = sz.eval_spread if held_out else 0.0
+    df = simulate_cartpole(random_eps, greedy_eps, eps, steps, seed, view, target_spread=spread)
     if save is not None:
         write_dataset(save, df)
     return read_dataset(df, columns(view), name=f"{view}-{seed}.csv")
@@ -200,9 +203,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10, help="FQE optimizer steps per iteration")
     ap.add_argument("--eval-greedy", type=int, help="controller episodes of the held-out log (default 40)")
     ap.add_argument("--eval-epsilon", type=float, help="their random-action probability (default 0.3)")
+    ap.add_argument(
+        "--eval-spread", type=float, help="their target cart positions, uniform in +-this (default 0: centre)"
+    )
     args = ap.parse_args()
     sz = SMALL if args.small else Sizes()
-    given = {"eval_greedy": args.eval_greedy, "eval_epsilon": args.eval_epsilon}
+    given = {k: getattr(args, k) for k in ("eval_greedy", "eval_epsilon", "eval_spread")}
     sz = dataclasses.replace(sz, **{k: v for k, v in given.items() if v is not None})
     cfg = FQEConfig(gamma=args.gamma, bootstrap=args.bootstrap, steps=args.steps)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -5,6 +5,7 @@ programs are shared)."""
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -43,6 +44,17 @@ TINY_RCNN = RCNNSettings(
     control=ControlConfig(hidden=8, steps=5, batch_size=16), rounds=1, round_transitions=200, start_states=64
 )
 TINY = ExperimentConfig(protocol=TINY_PROTOCOL, mpen=TINY_MPEN, nfq=TINY_NFQ, rcnn=TINY_RCNN)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``heavy`` (the runner's executors: Ray, spawned processes) run only with
+    MPEN_TEST_HEAVY=1: they check the same equivalence as a lighter test beside them, at a minute each."""
+    if os.environ.get("MPEN_TEST_HEAVY") == "1":
+        return
+    skip = pytest.mark.skip(reason="heavy: set MPEN_TEST_HEAVY=1 to run it")
+    for item in items:
+        if "heavy" in item.keywords:
+            item.add_marker(skip)
 
 
 def load_benchmark(name: str):

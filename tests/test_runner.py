@@ -124,7 +124,7 @@ def test_worker_processes_give_the_same_results(reference, tmp_path):
     }
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_ray_gives_the_same_results(reference, tmp_path, monkeypatch):
     pytest.importorskip("ray")
     monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
@@ -145,7 +145,7 @@ def test_table_conditions_do_not_depend_on_chunking(reference, tmp_path):
     assert a["conditions"] == b["conditions"]
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_mpen_trials_independent_of_partners_to_rounding_and_exact_across_processes():
     """The MPEN condition: a trial's curve does not depend on its batch partners, its training agrees to
     float rounding only (why the runner fixes the chunks); the same chunk in a worker process (spawned, as

@@ -11,6 +11,7 @@ full state, ``sign(1.0 x + 1.5 x_dot + 18 theta + 3 theta_dot)`` -> push right, 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -45,15 +46,18 @@ def distractor_columns(d: int, seed: int = 0) -> ExtraColumns:
     return extra
 
 
-def controller_action(state: np.ndarray) -> int:
-    """The hand-made linear controller: push right when the gains' projection of the state is positive."""
-    return RIGHT if float(CONTROLLER_GAINS @ np.asarray(state, np.float64)) > 0 else LEFT
+def controller_action(state: np.ndarray, target: float = 0.0) -> int:
+    """The hand-made linear controller: push right when the gains' projection of the state is positive;
+    ``target``: the cart position it steers to (0: the centre)."""
+    error = np.asarray(state, np.float64) - np.array([target, 0.0, 0.0, 0.0])
+    return RIGHT if float(CONTROLLER_GAINS @ error) > 0 else LEFT
 
 
 def simulate_episode(
-    rng: np.random.Generator, epsilon: float | None, max_steps: int
+    rng: np.random.Generator, epsilon: float | None, max_steps: int, target: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One episode: states (T, 4) before each action, actions (T,), terminal (T,). epsilon None: random."""
+    """One episode: states (T, 4) before each action, actions (T,), terminal (T,). epsilon None: random;
+    else epsilon-greedy of the controller steering to the cart position ``target``."""
     plant = NumpyPlant(CartPolePlant("full"))
     plant.reset_cart(rng)
     states, actions, terms = [], [], []
@@ -62,7 +66,7 @@ def simulate_episode(
         if epsilon is None or rng.random() < epsilon:
             action = int(rng.integers(N_ACTIONS))
         else:
-            action = controller_action(state)
+            action = controller_action(state, target)
         _, term = plant.step(action)
         states.append(state)
         actions.append(action)
@@ -80,11 +84,14 @@ def simulate_cartpole(
     seed: int = 0,
     view: str = "partial",
     extra: ExtraColumns | None = None,
+    target_spread: float = 0.0,
 ) -> pd.DataFrame:
     """A cart-pole log: ``random_episodes`` of random actions, then ``behaviour_episodes`` of the
-    epsilon-greedy controller. Columns: episode, t, the observed state variables (x, x_dot, theta for
-    ``view="partial"``; also theta_dot for ``"full"``), any ``extra`` columns, action (0 left, 1 none,
-    2 right), reward, terminal, behaviour ("random" or "controller"). Same seed, same file.
+    epsilon-greedy controller (``target_spread`` > 0: each steering to its own cart position, uniform in
+    [-target_spread, target_spread], so that the log also holds a balanced pole near the track's ends).
+    Columns: episode, t, the observed state variables (x, x_dot, theta for ``view="partial"``; also
+    theta_dot for ``"full"``), any ``extra`` columns, action (0 left, 1 none, 2 right), reward,
+    terminal, behaviour ("random" or "controller"). Same seed, same file.
     """
     if random_episodes < 0 or behaviour_episodes < 0 or random_episodes + behaviour_episodes < 1:
         raise ValueError("ask for at least one episode (random and behaviour counts must be >= 0)")
@@ -94,11 +101,16 @@ def simulate_cartpole(
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     if view not in ("partial", "full"):
         raise ValueError(f"view must be 'partial' or 'full', got {view!r}")
+    if not 0.0 <= target_spread < math.inf:
+        raise ValueError(f"target_spread must be a finite value >= 0, got {target_spread}")
     rng = np.random.default_rng(seed)
     parts = []
     for i in range(random_episodes + behaviour_episodes):
         eps = None if i < random_episodes else epsilon
-        states, actions, terms = simulate_episode(rng, eps, max_steps)
+        # the target is drawn only when asked for, so that logs without one stay what they were
+        steered = eps is not None and target_spread > 0
+        target = float(rng.uniform(-target_spread, target_spread)) if steered else 0.0
+        states, actions, terms = simulate_episode(rng, eps, max_steps, target)
         parts.append((i, states, actions, terms, "random" if eps is None else "controller"))
     states = np.concatenate([p[1] for p in parts])
     idx = list(PARTIAL_INDICES) if view == "partial" else list(range(4))
