@@ -41,6 +41,7 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "plant": ["--preset", "plant"],  # four restarts since the preset has them, their mean forecast since then
     "plant, kept forecast": ["--preset", "plant", "--forecast", "kept"],  # the preset before the mean
     "plant, 4 restarts": ["--preset", "plant", "--restarts", "4"],  # the same, by name (older tables)
+    "plant, 8 restarts": ["--preset", "plant", "--restarts", "8"],  # twice the networks in the mean
     "plant, 1 restart": ["--preset", "plant", "--restarts", "1"],  # the preset before it had restarts
     "plant, no linear skip": ["--preset", "plant", "--restarts", "1", "--no-linear-skip"],
     "plant, all horizons alike": ["--preset", "plant", "--restarts", "1", "--horizon-decay", "1"],

@@ -17,7 +17,7 @@ def test_steered_controller_episodes_reach_the_track_ends_and_default_logs_are_u
     )
     steered = simulate_cartpole(2, 20, 0.3, 300, seed=1, view="full", target_spread=3.0)
     ctrl = steered[steered.behaviour == "controller"]
-    # balanced poles far from the centre, and failures at the track's end with the pole still up
+    # balanced poles far from the centre, and failures at the track's end
     assert (plain.x.abs() > 1.5).mean() == 0.0
     assert (ctrl.x.abs() > 1.5).mean() > 0.05
     edge = 0.95 * DEFAULT_PARAMS.x_threshold

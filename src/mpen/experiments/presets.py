@@ -39,14 +39,14 @@ PRESETS: dict[str, dict[str, str]] = {
         # against 94 %; the state then knows x and theta_dot on the agent's data); not for the table, where
         # the same head cost 20x (late median 674 against 14,187)
         "mpen-nfq:mpen.network.observation_weight": "0.1",
+        # NFQ on the true state only, dev seeds 1010-1029, 20,000 online (docs/stable-control.md): more
+        # random actions in the candidates' exploration blocks (solved at the end 19 of 20 either way, kept
+        # 93 % against 87 %; reported seeds: 24 of 25 and 95 %); not measured on the other conditions
+        "full-nfq:protocol.epsilon": "0.3",
         # the table on the MPEN state only, dev seeds 1000-1009, 50,000 online (docs/closed-loop.md): the
         # closed loop, the network retrained on all data so far at 2,000, 4,000, ..., 32,000 online
         # transitions (late median 37,492 against 6,801; 9 of 10 trials above 1,000 late steps against 6);
         # not for mpen-nfq, where it cost on 5 dev seeds (1 of 5 solved against 3 of 5)
-        # NFQ on the true state only, dev seeds 1010-1029, 20,000 online (docs/stable-control.md): more
-        # random actions in the candidates' exploration blocks (solved at the end 19 of 20 either way, kept
-        # 93 % against 87 %); not measured on the other conditions
-        "full-nfq:protocol.epsilon": "0.3",
         "mpen:mpen.retrain_every": "-2",
         "mpen:mpen.retrain_start": "2000",
     },
