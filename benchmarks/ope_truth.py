@@ -125,8 +125,11 @@ def truth(policy: Policy, view: str, sz: Sizes, gamma: float, seed: int) -> tupl
     return float(g.mean()), float(g.std(ddof=1) / np.sqrt(len(g))), float(np.median(steps))
 
 
-def run(sz: Sizes, cfg: FQEConfig, seed: int = 0, say=print, out: Path | None = None) -> dict:
-    """The truth check; ``out``: also write the held-out logs (eval-VIEW.csv) and the policies there."""
+def run(
+    sz: Sizes, cfg: FQEConfig, seed: int = 0, say=print, out: Path | None = None, features: str = "state"
+) -> dict:
+    """The truth check; ``out``: also write the held-out logs (eval-VIEW.csv) and the policies there;
+    ``features``: the Q function's inputs (`mpen evaluate-policy --features`)."""
     rows = []
     start = time.monotonic()
     for v, view in enumerate(sz.views):
@@ -137,7 +140,7 @@ def run(sz: Sizes, cfg: FQEConfig, seed: int = 0, say=print, out: Path | None = 
                 save_policy(out / "policies" / name.replace("/", "-"), policy)
         save = out / f"eval-{view}.csv" if out is not None else None
         log = dataset(view, sz.eval_random, sz.eval_greedy, sz, seed + 1000 + v, save)
-        results = evaluate_policies([p for _, p in planned], log, cfg, seed=seed)
+        results = evaluate_policies([p for _, p in planned], log, cfg, seed=seed, features=features)
         say(f"{view}: evaluated, {time.monotonic() - start:.0f} s")
         for (name, policy), r in zip(planned, results, strict=True):
             t, se, med = truth(policy, view, sz, cfg.gamma, seed + 2000)
@@ -167,7 +170,11 @@ def run(sz: Sizes, cfg: FQEConfig, seed: int = 0, say=print, out: Path | None = 
             np.sum([not r["ci_low"] <= r["fit_value"] <= r["ci_high"] for r in rows])
         ),
         "rows": rows,
-        "settings": {"fqe": cfg.to_dict(), "sizes": {k: getattr(sz, k) for k in sz.__dataclass_fields__}},
+        "settings": {
+            "fqe": cfg.to_dict(),
+            "sizes": {k: getattr(sz, k) for k in sz.__dataclass_fields__},
+            "features": features,
+        },
         "seconds": round(time.monotonic() - start, 1),
     }
 
@@ -206,13 +213,16 @@ def main() -> None:
     ap.add_argument(
         "--eval-spread", type=float, help="their target cart positions, uniform in +-this (default 0: centre)"
     )
+    ap.add_argument(
+        "--features", default="state", help="the Q function's inputs (state, state+obs, state+stack)"
+    )
     args = ap.parse_args()
     sz = SMALL if args.small else Sizes()
     given = {k: getattr(args, k) for k in ("eval_greedy", "eval_epsilon", "eval_spread")}
     sz = dataclasses.replace(sz, **{k: v for k, v in given.items() if v is not None})
     cfg = FQEConfig(gamma=args.gamma, bootstrap=args.bootstrap, steps=args.steps)
     args.out.mkdir(parents=True, exist_ok=True)
-    res = run(sz, cfg, args.seed, say=lambda s: print(s, flush=True), out=args.out)
+    res = run(sz, cfg, args.seed, say=lambda s: print(s, flush=True), out=args.out, features=args.features)
     (args.out / "truth.json").write_text(json.dumps(res, indent=2))
     (args.out / "truth.md").write_text(markdown(res))
     print(markdown(res))
