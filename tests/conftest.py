@@ -47,8 +47,10 @@ TINY = ExperimentConfig(protocol=TINY_PROTOCOL, mpen=TINY_MPEN, nfq=TINY_NFQ, rc
 
 
 def pytest_collection_modifyitems(config, items):
-    """Tests marked ``heavy`` (the runner's executors: Ray, spawned processes) run only with
-    MPEN_TEST_HEAVY=1: they check the same equivalence as a lighter test beside them, at a minute each."""
+    """Tests marked ``heavy`` (the runner's executors: Ray, spawned processes; a minute each) run only with
+    MPEN_TEST_HEAVY=1. Lighter checks of the same properties still run: two local worker processes give the
+    table condition's results (test_runner), and an MPEN trains the same beside any batch partner
+    (test_training); what only the heavy ones check is Ray, and the MPEN condition in a spawned process."""
     if os.environ.get("MPEN_TEST_HEAVY") == "1":
         return
     skip = pytest.mark.skip(reason="heavy: set MPEN_TEST_HEAVY=1 to run it")
