@@ -98,8 +98,8 @@ def floor_for_episodes(
 
     Rows t = 0, stride, 2 stride, ...; horizon h averages the rows with t + h < T. Returns ``floor``
     (H + 1,), its standard error ``se`` over episodes, ``rows`` per horizon, ``per_episode`` (E, H + 1),
-    and at horizon 0 ``consumption_part``: the exact Var(c) = (1 + 0.005 c_hat)^2 averaged over the same
-    rows (the rest of the floor is 9 Var(f)).
+    ``per_row`` (E, rows, H + 1; 0 where t + h >= T) and at horizon 0 ``consumption_part``: the exact
+    Var(c) = (1 + 0.005 c_hat)^2 averaged over the same rows (the rest of the floor is 9 Var(f)).
     """
     if min(stride, continuations - 1, chunk) < 1 or horizon < 0:
         raise ValueError("stride, chunk >= 1, horizon >= 0 and continuations >= 2")
@@ -129,5 +129,6 @@ def floor_for_episodes(
         "se": se,
         "rows": valid.sum(0) * episodes,
         "per_episode": per_episode,
+        "per_row": np.where(valid, var, 0.0),
         "consumption_part": np.array(c_var.mean()),
     }
