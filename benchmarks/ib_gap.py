@@ -2,7 +2,7 @@
 hidden fatigue regime of each test row.
 
     python benchmarks/bench_ib_fit.py --log-seed 1 --variants plant --no-floor --keep kept1
-    python benchmarks/ib_gap.py --kept kept1 --log-seed 1 --model model-plant-seed0
+    python benchmarks/ib_gap.py --kept kept1 --log-seed 1 --model model-plant-seed0 [--observed]
 
 The test rows of ``bench_ib_fit.py``'s protocol (episodes 21-29 of ``mpen simulate --plant ib --setpoint
 10,50,90 --episodes 30 --seed S``) are rebuilt with their hidden states (``ib_episodes``); each row's floor
@@ -11,7 +11,9 @@ the larger fatigue latent max(h_v, h_g) at the row: "calm" (< 1.2: no amplificat
 (1.2 to 5: the latent grows by 10 % a step, not yet seen in f) and "amplified" (at 5: the fatigue is
 amplified). Per regime: its share of the rows, the MSE of the model, of the ridge fitted on train.csv
 (``mse_ridge_train`` of ``mpen evaluate``) and the floor, and the regime's share of the model's excess over
-the floor. Prints JSON and a markdown table.
+the floor. Prints JSON and a markdown table. ``--observed`` adds the floor from the observations
+(:mod:`mpen.envs.ib_filter`) and the model's mean squared distance to the best forecast E[r | history]
+(what it could still gain), in all and per regime.
 """
 
 from __future__ import annotations
@@ -26,8 +28,9 @@ import numpy as np
 REGIMES = {"calm": (0.0, 1.2), "rising": (1.2, 5.0 - 1e-9), "amplified": (5.0 - 1e-9, np.inf)}
 
 
-def row_errors(kept: Path, model_name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per scored test row at horizon 0: its (episode, t), the model's and the ridge's squared errors."""
+def row_errors(kept: Path, model_name: str) -> tuple[np.ndarray, ...]:
+    """Per scored test row at horizon 0: its (episode, t), the model's and the ridge's squared errors, and
+    the model's forecast."""
     import pandas as pd
 
     from mpen.models.checkpoint import load_model
@@ -48,7 +51,8 @@ def row_errors(kept: Path, model_name: str) -> tuple[np.ndarray, np.ndarray, np.
     w = windows_for(model.config, t, model.obs_normalizer, _n_actions(model), target="reward")
     rows = np.flatnonzero(w.mask[:, 0] > 0)
     y = t.reward[rows]
-    model_err = (predict_rewards(model, w)[rows, 0] - y) ** 2
+    forecast = predict_rewards(model, w)[rows, 0]
+    model_err = (forecast - y) ** 2
     lags = model.config.past + 1
     tr = train.transitions
     w_tr = make_windows(tr, lags - 1, model.config.future, model.obs_normalizer, _n_actions(model))
@@ -57,7 +61,40 @@ def row_errors(kept: Path, model_name: str) -> tuple[np.ndarray, np.ndarray, np.
     ridge_err = _ridge_sq_errors(_ridge_features(w.take(rows), lags, 0), y, 1.0, fit_on)
     df = pd.read_csv(kept / "test.csv")
     file_rows = np.asarray(test.rows)[rows]
-    return df.episode.to_numpy()[file_rows], df.t.to_numpy()[file_rows], model_err, ridge_err
+    return df.episode.to_numpy()[file_rows], df.t.to_numpy()[file_rows], model_err, ridge_err, forecast
+
+
+def observed_parts(
+    states: np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    episode: np.ndarray,
+    t: np.ndarray,
+    forecast: np.ndarray,
+    latent: np.ndarray,
+) -> dict:
+    """The floor from the observations on the scored rows (:func:`mpen.envs.ib_filter.observation_floor`)
+    and the model's excess over the best forecast E[r | history] (its mean squared distance to it), in all
+    and per regime."""
+    from mpen.envs.ib_filter import observation_floor
+
+    seen = observation_floor(states, actions, horizon=0, stride=1)
+    best, floor = seen["per_row_mean"][episode, t, 0], seen["per_row"][episode, t, 0]
+    deviation = forecast - best
+    regimes = {}
+    for name, (lo, hi) in REGIMES.items():
+        m = (latent >= lo) & (latent < hi)
+        if m.any():
+            regimes[name] = {
+                "floor_observed": float(floor[m].mean()),
+                "excess_over_best": float((deviation[m] ** 2).mean()),
+            }
+    return {
+        "floor": float(floor.mean()),
+        "mse_of_best_forecast": float(((best - rewards[episode, t]) ** 2).mean()),
+        "excess_over_best": float((deviation**2).mean()),
+        "regimes": regimes,
+    }
 
 
 def main() -> None:
@@ -69,14 +106,19 @@ def main() -> None:
     parser.add_argument("--train", type=int, default=21)
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--continuations", type=int, default=64)
+    parser.add_argument(
+        "--observed",
+        action="store_true",
+        help="also the floor from the observations and the excess over the best forecast",
+    )
     args = parser.parse_args()
 
     from mpen.data.simulate_ib import ib_episodes
     from mpen.envs import industrial_benchmark as ib
     from mpen.envs.ib_floor import conditional_reward_variance
 
-    episode, t, model_err, ridge_err = row_errors(args.kept, args.model)
-    states, actions, _ = ib_episodes(args.episodes, args.steps, [10.0, 50.0, 90.0], args.log_seed)
+    episode, t, model_err, ridge_err, forecast = row_errors(args.kept, args.model)
+    states, actions, rewards = ib_episodes(args.episodes, args.steps, [10.0, 50.0, 90.0], args.log_seed)
     s, a = states[episode, t], actions[episode, t][:, None, :]
     with jax.enable_x64(True):
         var = np.concatenate(
@@ -112,6 +154,16 @@ def main() -> None:
         "mse_ridge_train": float(ridge_err.mean()),
         "floor": float(var.mean()),
     }
+    if args.observed:
+        out["observed"] = observed_parts(
+            states[args.train :],
+            actions[args.train :],
+            rewards[args.train :],
+            episode - args.train,
+            t,
+            forecast,
+            latent,
+        )
     print(json.dumps(out, indent=1))
     print("| regime | rows | MPEN | ridge (train.csv) | floor | MPEN / floor | share of MPEN's excess |")
     print("|---|---|---|---|---|---|---|")
