@@ -43,6 +43,10 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "plant, 4 restarts": ["--preset", "plant", "--restarts", "4"],  # the same, by name (older tables)
     "plant, 8 restarts": ["--preset", "plant", "--restarts", "8"],  # twice the networks in the mean
     "plant, 1 restart": ["--preset", "plant", "--restarts", "1"],  # the preset before it had restarts
+    # longer memories: the exact filter shows the fatigue's rise (15 steps) and the goldstone's phase in the
+    # log's history (src/mpen/envs/ib_filter.py); the preset's window of 10 lags holds neither whole
+    "plant, past 20": ["--preset", "plant", "--past", "20"],
+    "plant, past 30": ["--preset", "plant", "--past", "30"],
     "plant, no linear skip": ["--preset", "plant", "--restarts", "1", "--no-linear-skip"],
     "plant, all horizons alike": ["--preset", "plant", "--restarts", "1", "--horizon-decay", "1"],
     "plant, constant step size (patience 50)": [
