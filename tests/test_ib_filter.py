@@ -91,6 +91,14 @@ def test_filter_tracks_the_hidden_fatigue(episode) -> None:
         assert 0 < truth.mean() < 0.9
         assert np.mean((prob - truth) ** 2) < 0.2 * truth.var()  # Brier score far below the base rate's
     assert np.corrcoef(post[..., 1].mean(-1), states[:, ib.HIDDEN_G])[0, 1] > 0.9
+    # a window that starts later, from the true latents before its first row: the same rows' posterior
+    k = 200
+    known = np.repeat(states[k - 1, [ib.HIDDEN_V, ib.HIDDEN_G]][None], 1000, axis=0)
+    later = filter_episode(states[k:, : ib.N_OBS], particles=1000, draws=64, seed=1, initial=known)
+    bad = latent[k:] == 5.0
+    assert np.mean(((later.max(-1) == 5.0).mean(-1) - bad) ** 2) < 0.2 * bad.var()
+    with pytest.raises(ValueError, match="initial must be"):
+        filter_episode(states[:, : ib.N_OBS], particles=10, initial=known)
 
 
 def exact_full_state_variance(states: np.ndarray, actions: np.ndarray) -> np.ndarray:

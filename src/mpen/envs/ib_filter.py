@@ -132,15 +132,24 @@ def filter_episode(
     draws: int = 64,
     seed: int = 0,
     params: ib.IBParams = ib.DEFAULT_PARAMS,
+    initial: np.ndarray | None = None,
 ) -> np.ndarray:
     """Posterior draws of the latents (h_v, h_g) at each row of one episode, (T, ``draws``, 2), given its
     observations (T, 6) up to and including that row, from the known start (latents 0 before the reset's
-    step, whose outcome is row 0). ``particles`` weighted particles; the draws are resampled from them."""
+    step, whose outcome is row 0) or from ``initial`` (particles, 2): draws of the latents before the first
+    row's step (a later stretch of an episode, seen through a window). ``particles`` weighted particles; the
+    draws are resampled from them."""
     obs = np.asarray(observations, np.float64)
     if obs.ndim != 2 or obs.shape[1] < ib.N_OBS or min(particles, draws) < 1:
         raise ValueError("observations must be (T, 6); particles and draws >= 1")
     rng = np.random.default_rng(seed)
-    hv, hg = np.zeros(particles), np.zeros(particles)
+    if initial is None:
+        hv, hg = np.zeros(particles), np.zeros(particles)
+    else:
+        start = np.asarray(initial, np.float64)
+        if start.shape != (particles, 2):
+            raise ValueError(f"initial must be ({particles}, 2), got {start.shape}")
+        hv, hg = start[:, 0].copy(), start[:, 1].copy()
     logw = np.zeros(particles)
     signal = fatigue_signal(obs, params)
     alphas, betas = ib.effective_actions(obs[:, ib.V], obs[:, ib.G], obs[:, ib.P])
