@@ -99,6 +99,11 @@ def pool(paths: list[Path], tie: float) -> dict:
             | {"discordant": discordant(ann, tie)}
         )
     rhos = [s["spearman"] for s in sets.values()]
+    # the share of a policy's log rows whose fitted Q left the feasible range (fqe.evaluate's "outside"; runs
+    # from before it was reported have none)
+    out = {
+        m: [r["outside"] for r in rows if "outside" in r and r["miss"] == m] for m in ("", "below", "above")
+    }
     pooled = summary(rows) | {
         "sets": len(sets),
         "spearman_per_set_mean": float(np.mean(rhos)),
@@ -107,6 +112,11 @@ def pool(paths: list[Path], tie: float) -> dict:
         "discordant": int(sum(s["discordant"]["discordant"] for s in sets.values())),
         "near_tied": int(sum(s["discordant"]["near_tied"] for s in sets.values())),
         "pairs": int(sum(s["discordant"]["pairs"] for s in sets.values())),
+        "outside_median": {
+            {"": "inside", "below": "truth below", "above": "truth above"}[m]: float(np.median(v))
+            for m, v in out.items()
+            if v
+        },
     }
     keep = ("set", "policy", "truth", "value", "ci_low", "ci_high", "miss", "high_at_zero", "rank_error")
     return {
@@ -146,6 +156,11 @@ def markdown(res: dict) -> str:
         f"discordant: pairs ranked the other way (in brackets: of them near-tied, truths within "
         f"{res['tie']} of each other)\n"
     )
+    if p["outside_median"]:
+        shares = ", ".join(f"{k} {v:.2f}" for k, v in p["outside_median"].items())
+        lines.append(
+            f"median share of a policy's log rows with its fitted Q outside the feasible range: {shares}\n"
+        )
     for key in ("by_view", "by_file", "by_planner"):
         lines += [
             f"| {key[3:]} | coverage | Spearman | mean abs. error | median width | mean abs. rank error |",

@@ -146,7 +146,7 @@ def run(
             t, se, med = truth(policy, view, sz, cfg.gamma, seed + 2000)
             rows.append(
                 {"policy": name, "truth": t, "truth_se": se, "median_steps": med}
-                | {k: r[k] for k in ("value", "fit_value", "ci_low", "ci_high", "episodes")}
+                | {k: r[k] for k in ("value", "fit_value", "ci_low", "ci_high", "episodes", "outside")}
                 | {"inside": bool(r["ci_low"] <= t <= r["ci_high"])}
             )
             say(

@@ -3,10 +3,11 @@ bootstrap intervals, padding, and settings."""
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 
-from mpen.rl import fqe
+from mpen.rl import fqe, nfq
 
 N = 6  # chain states 0..5; action 0 left, 1 stay, 2 right; leaving state 0 to the left fails (-1, absorbing)
 GAMMA = 0.9
@@ -115,3 +116,24 @@ def test_episode_weights_resample_whole_episodes():
 def test_bad_settings_are_refused(kw):
     with pytest.raises(ValueError):
         fqe.FQEConfig(**kw)
+
+
+def test_outside_share_is_zero_for_a_converged_fit_and_one_beyond_the_range():
+    log = chain_log(300, seed=4)
+    item = with_policy(log, POLICIES["fails only at 0"])
+    cfg = fqe.FQEConfig(gamma=GAMMA, hidden=(16,), iterations=40, steps=40, learning_rate=3e-3)
+    assert fqe.evaluate(cfg, [item], 3, seed=0)[0]["outside"] < 0.02
+    # the measure itself on a net whose every output is moved: by 0.05 (inside the tolerance) and by 0.5
+    data = {k: np.asarray(item[k], t) for k, t in fqe.FIELDS.items()}
+    data |= {"range": np.asarray(fqe.value_range(item["reward"], item["terminal"], GAMMA), np.float32)}
+    data["n"] = np.int32(len(item["x"]))
+    q0 = nfq.init_q(jax.random.PRNGKey(0), N, 3, (8,))
+    counts = np.ones(len(item["x_start"]), np.int32)
+    last = f"l{len(q0['layers']) - 1}"
+    lo, hi = (float(v) for v in data["range"])
+    width = hi - lo
+    for level, share in ((hi + 0.05 * width, 0.0), (lo - 0.05 * width, 0.0), ((lo + hi) / 2, 0.0),
+                         (hi + 0.5 * width, 1.0), (lo - 0.5 * width, 1.0)):  # fmt: skip
+        moved = {**q0["layers"][last], "b": q0["layers"][last]["b"] + level}
+        got = float(fqe._outside(cfg, q0, data, counts, {**q0["layers"], last: moved}))
+        assert got == pytest.approx(share, abs=1e-6), (level, got)

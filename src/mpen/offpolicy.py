@@ -181,6 +181,7 @@ def evaluate_policies(
                 "method": "fqe",
                 "level": cfg.level,
                 "replicates": r["replicates"],
+                "outside": r["outside"],
                 "transitions": len(item["x"]),
                 "failures": int(np.sum(item["terminal"])),
                 "value_range": [r["low"], r["high"]],

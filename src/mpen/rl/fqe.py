@@ -184,6 +184,24 @@ def _chunk(
     return carry
 
 
+#: a fitted value further than this share of the feasible range's width beyond it counts as outside
+OUTSIDE_TOL = 0.1
+
+
+def _outside(cfg: FQEConfig, q0: dict, data: dict, counts: jax.Array, layers: dict) -> jax.Array:
+    """The share of the rows (weighted by the draw's episode counts) whose fitted Q of the logged action lies
+    outside the feasible range by more than ``OUTSIDE_TOL`` of its width. Every true value lies inside, so
+    a fit with a large share has not found values the rewards allow: it diverged and is held only by the
+    target clip (0 where the range has no width)."""
+    taken, _ = _loss_parts(cfg, q0, data)
+    q = taken(layers, data["x"], data["action"])
+    lo, hi = data["range"][0], data["range"][1]
+    tol = OUTSIDE_TOL * (hi - lo)
+    w = counts[data["episode"]] * (jnp.arange(q.shape[0]) < data["n"])
+    out = ((q < lo - tol) | (q > hi + tol)) & (hi > lo)
+    return jnp.sum(out * w) / jnp.maximum(jnp.sum(w), 1)
+
+
 def _start_value(cfg: FQEConfig, q0: dict, data: dict, counts: jax.Array, layers: dict) -> jax.Array:
     """The count-weighted mean of Q(x_0, pi(x_0)) over the episodes (before the feasible-range clip)."""
     taken, _ = _loss_parts(cfg, q0, data)
@@ -206,6 +224,15 @@ def _run_chunk(cfg: FQEConfig, length: int, q0: dict, data: dict, counts, carry,
 @partial(jax.jit, static_argnums=(0,))
 def _start_values(cfg: FQEConfig, q0: dict, data: dict, counts, layers):
     return _both(partial(_start_value, cfg), (0, None, 0, 0))(q0, data, counts, layers)
+
+
+@partial(jax.jit, static_argnums=(0,))
+def _outsides(cfg: FQEConfig, q0: dict, data: dict, counts, layers):
+    # replicates one at a time (lax.map): a forward pass over every row of every replicate at once is large
+    def per_policy(q, d, c, lay):
+        return jax.lax.map(lambda a: _outside(cfg, a[0], d, a[1], a[2]), (q, c, lay))
+
+    return jax.vmap(per_policy)(q0, data, counts, layers)
 
 
 @partial(jax.jit, static_argnums=(0,))
@@ -271,11 +298,15 @@ def evaluate(
     same episode resamples where the logs have as many episodes): two policies on one log are compared
     pairwise, and the same policy twice gets the same estimate. The iterations run in up to ``chunks`` calls,
     each followed by ``progress(done, total)``. Returns per policy {"value", "fit_value", "ci_low", "ci_high",
-    "replicates", "low", "high"}: ``fit_value`` the fit on all episodes, ``value`` the mean of that fit and
-    the ``cfg.bootstrap`` refits on episode resamples (bagging: one fit's own noise, from its initialization
-    and minibatches, was as large as the data's, so a single fit often fell outside the interval of the
-    others), [ci_low, ci_high] the percentile interval of the refits (the fit itself when ``bootstrap`` is 0),
-    all clipped to the feasible range [low, high] of :func:`value_range`.
+    "replicates", "outside", "low", "high"}: ``fit_value`` the fit on all episodes, ``value`` the mean of
+    that fit and the ``cfg.bootstrap`` refits on episode resamples (bagging: one fit's own noise, from its
+    initialization and minibatches, was as large as the data's, so a single fit often fell outside the
+    interval of the others), [ci_low, ci_high] the percentile interval of the refits (the fit itself when
+    ``bootstrap`` is 0), all clipped to the feasible range [low, high] of :func:`value_range`, and
+    ``outside`` the mean over all fits of the share of the policy's rows whose fitted Q lies outside that
+    range (:func:`_outside`): near 0 for fits that converged to values the rewards allow; a large share says
+    the fits diverged, were held only by the target clip, and their values (often exactly at a bound) are
+    not estimates.
     """
     if not transitions:
         return []
@@ -324,11 +355,12 @@ def evaluate(
             jax.block_until_ready(carry)
             progress(min(first + length, total), total)
     values = np.asarray(_start_values(cfg, q0_stacked, stacked, counts_j, carry[0]), np.float64)
+    outside = np.asarray(_outsides(cfg, q0_stacked, stacked, counts_j, carry[0]), np.float64)
     if not np.all(np.isfinite(values)):
         raise ValueError("fitted Q evaluation diverged (non-finite values); use a smaller learning rate")
     out = []
     alpha = (1.0 - cfg.level) / 2
-    for v, (lo, hi) in zip(values, ranges, strict=True):
+    for v, o, (lo, hi) in zip(values, outside, ranges, strict=True):
         v = np.clip(v, lo, hi)
         boot = v[1:]
         low, high = np.quantile(boot, [alpha, 1 - alpha]) if len(boot) else (v[0], v[0])
@@ -339,6 +371,7 @@ def evaluate(
                 "ci_low": float(low),
                 "ci_high": float(high),
                 "replicates": len(boot),
+                "outside": float(o.mean()),
                 "low": lo,
                 "high": hi,
             }
