@@ -136,6 +136,8 @@ def test_evaluate_policy_writes_the_estimate(fitted, table_policy, tmp_path):
     assert doc["gamma"] == 0.9 and doc["method"] == "fqe" and doc["replicates"] == 3
     assert doc["episodes"] == fitted["df"]["episode"].nunique()
     assert -1.0 <= doc["ci_low"] <= doc["ci_high"] <= 0.0 and -1.0 <= doc["value"] <= 0.0
+    assert 0.0 <= doc["outside"] <= 1.0
+    assert f"feasible values on {100 * doc['outside']:.0f} % of the rows" in " ".join(res.stderr.split())
     again = tmp_path / "k.json"
     invoke(*args, "--out", again, *TINY)
     assert json.loads(again.read_text())["value"] == doc["value"]  # same seed, same estimate

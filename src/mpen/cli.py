@@ -1062,7 +1062,9 @@ def evaluate_policy(
         write_atomically(out, json.dumps(doc, indent=1, allow_nan=False) + "\n", inputs=[data])
         _info(
             f"value {result['value']:.4g} ({100 * cfg.level:.0f} % interval [{result['ci_low']:.4g}, "
-            f"{result['ci_high']:.4g}]) from {result['episodes']:,} episodes in {out}"
+            f"{result['ci_high']:.4g}]) from {result['episodes']:,} episodes in {out}; the Q fits lie "
+            f"outside the feasible values on {100 * result['outside']:.0f} % of the rows (high: a diverged "
+            "fit, see docs/off-policy-evaluation.md)"
         )
 
     _run(body)
