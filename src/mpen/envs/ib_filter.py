@@ -56,29 +56,32 @@ def _spike(effective: float) -> tuple[float, float]:
     return (probability, scale) if scale > 1e-9 else (0.0, 0.0)
 
 
+def _spike_start(x: np.ndarray, e: float) -> np.ndarray:
+    """The lowest base noise from which a spike of scale ``e`` reaches ``x``: max(0, (x - e) / (1 - e))."""
+    return np.maximum(0.0, (x - e) / max(1.0 - e, _TINY))
+
+
 def eta_pdf(x: np.ndarray, effective: float) -> np.ndarray:
     """Density at ``x`` in [0, 1) of a fatigue latent's noise eta under the effective action."""
     x = np.asarray(x, np.float64)
     p, e = _spike(effective)
-    base = _base_pdf(x)
     if p == 0.0:
-        return base
-    lo = np.maximum(0.0, (x - e) / max(1.0 - e, _TINY))
+        return _base_pdf(x)
+    lo = _spike_start(x, e)
     spike = (np.interp(x, _GRID, _G) - np.interp(lo, _GRID, _G)) / e
-    return (1.0 - p) * base + p * spike
+    return (1.0 - p) * _base_pdf(x) + p * spike
 
 
 def eta_cdf(x: np.ndarray, effective: float) -> np.ndarray:
     """P(eta <= x) of a fatigue latent's noise under the effective action."""
     x = np.asarray(x, np.float64)
     p, e = _spike(effective)
-    base = _base_cdf(x)
     if p == 0.0:
-        return base
-    lo = np.maximum(0.0, (x - e) / max(1.0 - e, _TINY))
+        return _base_cdf(x)
+    lo = _spike_start(x, e)
     g = np.interp(x, _GRID, _G) - np.interp(lo, _GRID, _G)
     yg = np.interp(x, _GRID, _YG) - np.interp(lo, _GRID, _YG)
-    return (1.0 - p) * base + p * (_base_cdf(lo) + (x * g - yg) / e)
+    return (1.0 - p) * _base_cdf(x) + p * (_base_cdf(lo) + (x * g - yg) / e)
 
 
 def bad_alpha_pdf(a: np.ndarray, params: ib.IBParams = ib.DEFAULT_PARAMS) -> np.ndarray:
