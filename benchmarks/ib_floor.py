@@ -27,6 +27,7 @@ import time
 
 import jax
 import numpy as np
+from ib_gap import REGIMES  # the fatigue regime of a row by its larger latent
 
 from mpen.data.simulate_ib import ib_episodes
 from mpen.envs import industrial_benchmark as ib
@@ -34,8 +35,6 @@ from mpen.envs.ib_filter import observation_floor
 from mpen.envs.ib_floor import floor_for_episodes, random_action_episodes
 
 SHOWN = (0, 1, 2, 5, 10, 15, 20, 25)
-# the fatigue regime of a row by its larger latent (as benchmarks/ib_gap.py): calm, rising unseen, amplified
-REGIMES = {"calm": (0.0, 1.2), "rising": (1.2, 5.0 - 1e-9), "amplified": (5.0 - 1e-9, np.inf)}
 
 
 def summary(per_episode: np.ndarray) -> dict[str, list[float]]:

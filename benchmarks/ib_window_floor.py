@@ -7,10 +7,9 @@ For the test rows of ``bench_ib_fit.py``'s protocol (episodes 21-29 of ``mpen si
 (:func:`mpen.envs.ib_filter.filter_episode`) sees only the rows t - P .. t, starting from the latents'
 marginal law at the row's setpoint (drawn from all rows of the training episodes 0-20 at that setpoint),
 or from the known start where the window reaches it; "all" is the whole history. Its Var(r_t | window) in
-closed form: 9 (2 f_b / 3)^2 Var(a) + (1 + 0.005 c_hat)^2 of the next state, Var(a) that of the mixture
-of the bad state's sigmoid(N(2.4, 0.4)) (posterior probability of being bad after the step) and
-max(eta_v, eta_g). The rest of the hidden state (goldstone, cost history) is taken as known, so each
-number is a lower bound of that window's floor. An MPEN with ``--past P`` reads P + 1 rows. Prints JSON
+closed form (:func:`mpen.envs.ib_filter.reward_variance_now` of the posterior draws). The rest of the
+hidden state (goldstone, cost history) is taken as known, so each number is a lower bound of that
+window's floor. An MPEN with ``--past P`` reads P + 1 rows. Prints JSON
 and a markdown table.
 """
 
@@ -24,39 +23,7 @@ import numpy as np
 
 from mpen.data.simulate_ib import ib_episodes
 from mpen.envs import industrial_benchmark as ib
-from mpen.envs.ib_filter import _GRID, _is_bad, eta_cdf, filter_episode
-
-
-def bad_moments(params: ib.IBParams = ib.DEFAULT_PARAMS) -> tuple[float, float]:
-    """Mean and variance of sigmoid(N(mean, sd)) (the bad state's noise) by quadrature."""
-    z = np.linspace(-8.0, 8.0, 4001)
-    w = np.exp(-0.5 * z * z)
-    w /= w.sum()
-    a = 1.0 / (1.0 + np.exp(-(params.bad_alpha_mean + params.bad_alpha_sd * z)))
-    mean = float(np.sum(w * a))
-    return mean, float(np.sum(w * a * a) - mean**2)
-
-
-def max_moments(alpha: float, beta: float) -> tuple[float, float]:
-    """Mean and variance of max(eta_v, eta_g) under the effective actions."""
-    tail = 1.0 - eta_cdf(_GRID, alpha) * eta_cdf(_GRID, beta)
-    mean = float(np.trapezoid(tail, _GRID))
-    return mean, float(np.trapezoid(2.0 * _GRID * tail, _GRID) - mean**2)
-
-
-def row_variance(
-    latents: np.ndarray, state: np.ndarray, action: np.ndarray, bad: tuple[float, float]
-) -> float:
-    """Var(r_t | the posterior draws ``latents`` (K, 2) of the row's latents) in closed form."""
-    nxt = ib.transition_numpy(state, action, np.zeros(ib.NOISE_DIM))
-    alpha, beta = ib.effective_actions(nxt[ib.V], nxt[ib.G], nxt[ib.P])
-    p_bad = float(_is_bad(latents[:, 0], latents[:, 1], float(alpha), float(beta), ib.DEFAULT_PARAMS).mean())
-    m_n, v_n = max_moments(float(alpha), float(beta))
-    m_b, v_b = bad
-    var_a = p_bad * v_b + (1.0 - p_bad) * v_n + p_bad * (1.0 - p_bad) * (m_b - m_n) ** 2
-    scale = 2.0 * float(ib.fatigue_base(nxt[ib.V], nxt[ib.G])) / 3.0
-    c_hat = float(ib.hidden_quantities(nxt)["consumption_mean"])
-    return 9.0 * scale**2 * var_a + (1.0 + 0.005 * c_hat) ** 2
+from mpen.envs.ib_filter import filter_episode, reward_variance_now
 
 
 def main() -> None:
@@ -77,13 +44,12 @@ def main() -> None:
         p: states[: args.train][states[: args.train, :, ib.P] == p][:, [ib.HIDDEN_V, ib.HIDDEN_G]]
         for p in np.unique(states[: args.train, 0, ib.P])
     }
-    bad = bad_moments()
     sums = {str(w): [] for w in windows} | {"all": []}
     for e in range(args.train, args.episodes):
         obs, p = states[e, :, : ib.N_OBS], states[e, 0, ib.P]
         whole = filter_episode(obs, args.particles, 64, args.seed + e)
         for t in range(0, len(obs), args.stride):
-            sums["all"].append(row_variance(whole[t], states[e, t], actions[e, t], bad))
+            sums["all"].append(reward_variance_now(states[e, t], actions[e, t], whole[t]))
             for w in windows:
                 first = t - w
                 if first <= 0:
@@ -92,7 +58,7 @@ def main() -> None:
                     pool = latent_pool[p]
                     initial = pool[rng.integers(len(pool), size=args.particles)]
                 post = filter_episode(obs[first : t + 1], args.particles, 64, args.seed + e, initial=initial)
-                sums[str(w)].append(row_variance(post[-1], states[e, t], actions[e, t], bad))
+                sums[str(w)].append(reward_variance_now(states[e, t], actions[e, t], post[-1]))
     out = {
         "log_seed": args.log_seed,
         "rows": len(sums["all"]),

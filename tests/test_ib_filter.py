@@ -15,6 +15,7 @@ from mpen.envs.ib_filter import (
     fatigue_signal,
     filter_episode,
     observation_floor,
+    reward_variance_now,
 )
 
 N = 100_000
@@ -101,31 +102,6 @@ def test_filter_tracks_the_hidden_fatigue(episode) -> None:
         filter_episode(states[:, : ib.N_OBS], particles=10, initial=known)
 
 
-def exact_full_state_variance(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """Var(r_t | s_t, a_t) in closed form: 9 Var(f) + Var(c) of the next state, with Var(f) from the law of
-    a = max(eta_v, eta_g) (or the bad state's sigmoid) and Var(c) = (1 + 0.005 c_hat)^2."""
-    nxt = ib.transition_numpy(states, actions, np.zeros((len(states), ib.NOISE_DIM)))
-    alphas, betas = ib.effective_actions(nxt[:, ib.V], nxt[:, ib.G], nxt[:, ib.P])
-    x = np.linspace(0.0, 1.0, 20001)
-    z = np.linspace(-8.0, 8.0, 4001)
-    bad_a = 1.0 / (1.0 + np.exp(-(2.4 + 0.4 * z)))
-    weights = np.exp(-0.5 * z * z) / np.sum(np.exp(-0.5 * z * z))
-    bad_var = np.sum(weights * bad_a**2) - np.sum(weights * bad_a) ** 2
-    out = []
-    for nx, alpha, beta in zip(nxt, alphas, betas, strict=True):
-        bad = max(nx[ib.HIDDEN_V], nx[ib.HIDDEN_G]) == 5.0
-        if bad:
-            var_a = bad_var
-        else:
-            tail = 1.0 - eta_cdf(x, alpha) * eta_cdf(x, beta)  # P(a > x)
-            mean, second = np.trapezoid(tail, x), np.trapezoid(2.0 * x * tail, x)
-            var_a = second - mean**2
-        f_scale = 2.0 * ib.fatigue_base(nx[ib.V], nx[ib.G]) / 3.0
-        c_hat = ib.hidden_quantities(nx)["consumption_mean"]
-        out.append(9.0 * f_scale**2 * var_a + (1.0 + 0.005 * c_hat) ** 2)
-    return np.array(out)
-
-
 def test_observation_floor_lies_at_the_full_state_floor_for_a_sharp_filter(episode) -> None:
     states, actions = (x[None, :400] for x in episode)  # calm rows and a bad stretch from row 243 on
     seen = observation_floor(
@@ -133,7 +109,8 @@ def test_observation_floor_lies_at_the_full_state_floor_for_a_sharp_filter(episo
     )
     assert seen["floor"].shape == (1,) and seen["rows"].tolist() == [40]
     assert seen["p_bad"].shape == (1, 400) and seen["per_row_mean"].shape == (1, 40, 1)
-    full = exact_full_state_variance(states[0, ::10], actions[0, ::10])
+    rows = zip(states[0, ::10], actions[0, ::10], strict=True)
+    full = np.array([reward_variance_now(s, a, s[[ib.HIDDEN_V, ib.HIDDEN_G]][None]) for s, a in rows])
     # law of total variance: never below the full-state floor (up to Monte Carlo error), and the filter is
     # sharp on these rows, so hardly above it
     assert seen["floor"][0] == pytest.approx(full.mean(), rel=0.1)  # 256 draws a row: ~4 % by chance

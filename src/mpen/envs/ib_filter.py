@@ -19,12 +19,14 @@ of :mod:`mpen.envs.ib_floor` by the variance the hidden fatigue adds.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from mpen.envs import industrial_benchmark as ib
-from mpen.envs.ib_floor import _rewards
+from mpen.envs.ib_floor import _rewards, row_averages, row_plan
 
 _GRID = np.linspace(0.0, 1.0, 8193)
 _TINY = 1e-12
@@ -45,8 +47,9 @@ def _cumulative(y: np.ndarray) -> np.ndarray:
 
 
 # g(y) = base_pdf(y) / (1 - y), the density of a spike started at y per unit of its length, and y g(y)
-_G = _cumulative(20.0 * (1.0 - _GRID) ** 8 / (1.0 + _GRID) ** 11)
-_YG = _cumulative(_GRID * 20.0 * (1.0 - _GRID) ** 8 / (1.0 + _GRID) ** 11)
+_SPIKE_DENSITY = 20.0 * (1.0 - _GRID) ** 8 / (1.0 + _GRID) ** 11
+_G = _cumulative(_SPIKE_DENSITY)
+_YG = _cumulative(_GRID * _SPIKE_DENSITY)
 
 
 def _spike(effective: float) -> tuple[float, float]:
@@ -127,6 +130,43 @@ def _is_bad(hv: np.ndarray, hg: np.ndarray, alpha: float, beta: float, params: i
     zero = np.zeros_like(hv)
     nv, ng = _next_latent(hv, alpha, zero, params), _next_latent(hg, beta, zero, params)
     return np.maximum(nv, ng) == params.amplification_max
+
+
+@lru_cache(maxsize=8)
+def _bad_moments(params: ib.IBParams) -> tuple[float, float]:
+    """Mean and variance of sigmoid(N(mean, sd)) (the bad state's noise) by quadrature."""
+    z = np.linspace(-8.0, 8.0, 4001)
+    w = np.exp(-0.5 * z * z)
+    w /= w.sum()
+    a = 1.0 / (1.0 + np.exp(-(params.bad_alpha_mean + params.bad_alpha_sd * z)))
+    mean = float(np.sum(w * a))
+    return mean, float(np.sum(w * a * a) - mean**2)
+
+
+def _max_moments(alpha: float, beta: float) -> tuple[float, float]:
+    """Mean and variance of max(eta_v, eta_g) under the effective actions."""
+    tail = 1.0 - eta_cdf(_GRID, alpha) * eta_cdf(_GRID, beta)
+    mean = float(np.trapezoid(tail, _GRID))
+    return mean, float(np.trapezoid(2.0 * _GRID * tail, _GRID) - mean**2)
+
+
+def reward_variance_now(
+    state: np.ndarray, action: np.ndarray, latents: np.ndarray, params: ib.IBParams = ib.DEFAULT_PARAMS
+) -> float:
+    """Var(r_t | s_t, a_t) in closed form when the latents of ``state`` are known only as draws ``latents``
+    (K, 2) (one draw: the full-state variance): w_f^2 (2 f_b / 3)^2 Var(a) + (w_c (1 + 0.005 c_hat))^2 of
+    the next state, Var(a) that of the mixture of the bad state's sigmoid (the draws' share that the step
+    makes bad) and max(eta_v, eta_g)."""
+    nxt = ib.transition_numpy(state, action, np.zeros(ib.NOISE_DIM), params)
+    alpha, beta = (float(x) for x in ib.effective_actions(nxt[ib.V], nxt[ib.G], nxt[ib.P]))
+    p_bad = float(_is_bad(latents[:, 0], latents[:, 1], alpha, beta, params).mean())
+    m_n, v_n = _max_moments(alpha, beta)
+    m_b, v_b = _bad_moments(params)
+    var_a = p_bad * v_b + (1.0 - p_bad) * v_n + p_bad * (1.0 - p_bad) * (m_b - m_n) ** 2
+    scale = 2.0 * float(ib.fatigue_base(nxt[ib.V], nxt[ib.G], params)) / 3.0
+    c_hat = float(ib.hidden_quantities(nxt, params)["consumption_mean"])
+    c_sd = params.consumption_weight * (1.0 + params.consumption_noise * c_hat)
+    return params.fatigue_weight**2 * scale**2 * var_a + c_sd**2
 
 
 def filter_episode(
@@ -232,43 +272,25 @@ def observation_floor(
     if min(stride, draws - 1, chunk) < 1 or horizon < 0:
         raise ValueError("stride, chunk >= 1, horizon >= 0 and draws >= 2")
     episodes, steps = actions.shape[:2]
-    rows_t = np.arange(0, steps, stride)
-    padded = np.concatenate([actions, np.zeros((episodes, horizon, ib.ACTION_DIM))], axis=1)
-    valid = rows_t[:, None] + np.arange(horizon + 1)[None, :] < steps  # (rows, H + 1)
+    rows_t, futures, valid = row_plan(actions, horizon, stride)
     key = jax.random.key(seed)
-    per_row = np.zeros((episodes, len(rows_t), horizon + 1))
-    mean_row = np.zeros_like(per_row)
+    var = np.zeros((episodes, len(rows_t), horizon + 1))
+    mean = np.zeros_like(var)
     p_bad = np.zeros((episodes, steps))
     for e in range(episodes):
         post = filter_episode(states[e, :, : ib.N_OBS], particles, draws, seed + e, params)
         p_bad[e] = (post.max(-1) == params.amplification_max).mean(-1)
         start = np.repeat(states[e, rows_t][:, None], draws, axis=1)
         start[..., ib.HIDDEN_V], start[..., ib.HIDDEN_G] = post[rows_t, :, 0], post[rows_t, :, 1]
-        futures = np.stack([padded[e, t : t + horizon + 1] for t in rows_t])
-        means, variances = [], []
         with jax.enable_x64(True):
             for i in range(0, len(rows_t), chunk):
                 key, sub = jax.random.split(key)
-                part = (jnp.asarray(start[i : i + chunk]), jnp.asarray(futures[i : i + chunk]))
-                mean, var = _predictive_moments_jit(*part, sub, params)
-                means.append(np.asarray(mean))
-                variances.append(np.asarray(var))
-        per_row[e] = np.where(valid, np.concatenate(variances), 0.0)
-        mean_row[e] = np.where(valid, np.concatenate(means), 0.0)
-    count = np.maximum(valid.sum(0), 1)
-    per_episode = per_row.sum(1) / count
-    se = per_episode.std(0, ddof=1) / np.sqrt(episodes) if episodes > 1 else np.full(horizon + 1, np.nan)
-    out = {
-        "floor": per_episode.mean(0),
-        "se": se,
-        "rows": valid.sum(0) * episodes,
-        "per_episode": per_episode,
-        "per_row": per_row,
-        "per_row_mean": mean_row,
-        "p_bad": p_bad,
-    }
+                part = (jnp.asarray(start[i : i + chunk]), jnp.asarray(futures[e, i : i + chunk]))
+                m, v = _predictive_moments_jit(*part, sub, params)
+                mean[e, i : i + chunk], var[e, i : i + chunk] = np.asarray(m), np.asarray(v)
+    out = row_averages(var, valid) | {"per_row_mean": np.where(valid, mean, 0.0), "p_bad": p_bad}
     if rewards is not None:
         index = np.minimum(rows_t[:, None] + np.arange(horizon + 1)[None, :], steps - 1)
-        sq_err = np.where(valid, (mean_row - rewards[:, index]) ** 2, 0.0)
-        out["mse"] = (sq_err.sum(1) / count).mean(0)
+        sq_err = np.where(valid, (out["per_row_mean"] - rewards[:, index]) ** 2, 0.0)
+        out["mse"] = (sq_err.sum(1) / np.maximum(valid.sum(0), 1)).mean(0)
     return out

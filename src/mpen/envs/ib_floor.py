@@ -83,6 +83,34 @@ def forecast_floor(
     return floor_for_episodes(states, actions, horizon, stride, continuations, seed, chunk, params)
 
 
+def row_plan(actions: np.ndarray, horizon: int, stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rows a floor averages: their times t = 0, stride, ... (rows,), each row's actions a_t ..
+    a_{t+H} (E, rows, H + 1, 3; zeros past the episode's end) and ``valid`` (rows, H + 1): t + h < T."""
+    episodes, steps = actions.shape[:2]
+    rows_t = np.arange(0, steps, stride)
+    padded = np.concatenate([actions, np.zeros((episodes, horizon, ib.ACTION_DIM))], axis=1)
+    futures = np.stack([padded[:, t : t + horizon + 1] for t in rows_t], axis=1)
+    valid = rows_t[:, None] + np.arange(horizon + 1)[None, :] < steps
+    return rows_t, futures, valid
+
+
+def row_averages(var: np.ndarray, valid: np.ndarray) -> dict[str, np.ndarray]:
+    """A floor from each row's variance ``var`` (E, rows, H + 1): ``floor`` (H + 1,), its standard error
+    ``se`` over episodes, ``rows`` per horizon, ``per_episode`` (E, H + 1) and ``per_row`` (0 where
+    t + h >= T)."""
+    episodes = var.shape[0]
+    per_row = np.where(valid, var, 0.0)
+    per_episode = per_row.sum(1) / np.maximum(valid.sum(0), 1)
+    se = per_episode.std(0, ddof=1) / np.sqrt(episodes) if episodes > 1 else np.full(var.shape[2], np.nan)
+    return {
+        "floor": per_episode.mean(0),
+        "se": se,
+        "rows": valid.sum(0) * episodes,
+        "per_episode": per_episode,
+        "per_row": per_row,
+    }
+
+
 def floor_for_episodes(
     states: np.ndarray,
     actions: np.ndarray,
@@ -103,11 +131,10 @@ def floor_for_episodes(
     """
     if min(stride, continuations - 1, chunk) < 1 or horizon < 0:
         raise ValueError("stride, chunk >= 1, horizon >= 0 and continuations >= 2")
-    episodes, steps = actions.shape[:2]
-    rows_t = np.arange(0, steps, stride)
-    padded = np.concatenate([actions, np.zeros((episodes, horizon, ib.ACTION_DIM))], axis=1)
+    episodes = actions.shape[0]
+    rows_t, futures, valid = row_plan(actions, horizon, stride)
     starts = states[:, rows_t].reshape(-1, ib.STATE_DIM)
-    futures = np.stack([padded[:, t : t + horizon + 1] for t in rows_t], axis=1).reshape(-1, horizon + 1, 3)
+    futures = futures.reshape(-1, horizon + 1, 3)
     key = jax.random.key(seed)
     parts = []
     with jax.enable_x64(True):
@@ -117,18 +144,8 @@ def floor_for_episodes(
             var = conditional_reward_variance(*part, sub, continuations, params)
             parts.append(np.asarray(var))
     var = np.concatenate(parts).reshape(episodes, len(rows_t), horizon + 1)
-    valid = rows_t[:, None] + np.arange(horizon + 1)[None, :] < steps  # (rows, H + 1)
-    per_episode = np.where(valid, var, 0.0).sum(1) / np.maximum(valid.sum(0), 1)  # (E, H + 1)
     # exact consumption variance at horizon 0: c_hat of the next state is deterministic given s_t, a_t
     nxt = ib.transition_numpy(starts, futures[:, 0], np.zeros((len(starts), ib.NOISE_DIM)), params)
     c_hat = ib.hidden_quantities(nxt, params)["consumption_mean"]
     c_var = (params.consumption_weight * (1.0 + params.consumption_noise * c_hat)) ** 2
-    se = per_episode.std(0, ddof=1) / np.sqrt(episodes) if episodes > 1 else np.full(horizon + 1, np.nan)
-    return {
-        "floor": per_episode.mean(0),
-        "se": se,
-        "rows": valid.sum(0) * episodes,
-        "per_episode": per_episode,
-        "per_row": np.where(valid, var, 0.0),
-        "consumption_part": np.array(c_var.mean()),
-    }
+    return row_averages(var, valid) | {"consumption_part": np.array(c_var.mean())}
