@@ -148,3 +148,52 @@ def test_refresh_hook_gets_all_records_with_episode_starts():
         first = rec["first"].astype(bool)
         assert first[0]
         np.testing.assert_array_equal(first[1:], rec["terminal"][:-1])
+
+
+def _numpy_return_on_set(params, pi, s0, horizon, gamma, action_set):
+    """The same loop for continuous actions: the MPEN's input is the probability-weighted mean action."""
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
+    q = jax.tree.map(lambda a: np.asarray(a, np.float64), pi)
+    u, total = np.asarray(s0, np.float64), 0.0
+    for k in range(horizon):
+        logits = np.tanh(u @ q["hid"]["w"] + q["hid"]["b"]) @ q["out"]["w"] + q["out"]["b"]
+        prob = np.exp(logits - logits.max())
+        x = np.concatenate([u, (prob / prob.sum()) @ action_set])
+        hid = np.tanh(x @ p["reward"]["hid"]["w"] + p["reward"]["hid"]["b"])
+        total += gamma**k * (hid @ p["reward"]["out"]["w"] + p["reward"]["out"]["b"])[0]
+        conn = p["present" if k == 0 else "future"]["out"]
+        u = np.tanh(x @ conn["w"] + conn["b"])
+    return total
+
+
+def test_recurrent_control_on_an_action_set_feeds_the_mean_action_and_learns():
+    """Continuous actions planned on a set: the predicted return against a float64 loop, and training that
+    ends on the action the model rewards most (a reward that grows with the first action column)."""
+    from mpen.models.rcnn import init_policy
+
+    cfg = net.MPENConfig(obs_dim=2, action_dim=2, past=3, future=4, state_dim=3, reward_hidden=5)
+    params = net.init_params(jax.random.PRNGKey(0), cfg)
+    aset = np.array([[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    pi = init_policy(jax.random.PRNGKey(3), cfg.state_dim, 4, 6)
+    pi = jax.tree.map(lambda a: a + 0.3 * jax.random.normal(jax.random.PRNGKey(4), a.shape), pi)
+    s0 = jnp.array([0.2, -0.4, 0.1])
+    ret, _ = predicted_return(params, pi, s0, 5, 0.9, jnp.asarray(aset, jnp.float32))
+    assert float(ret) == pytest.approx(_numpy_return_on_set(params, pi, s0, 5, 0.9, aset), rel=1e-5, abs=1e-6)
+    # a reward output that reads the first action column only: r = 2 a_0 (times tanh's slope)
+    reward = {
+        "hid": {"w": np.zeros((5, 5)), "b": np.zeros(5)},
+        "out": {"w": np.zeros((5, 1)), "b": np.zeros(1)},
+    }
+    reward["hid"]["w"][3, 0], reward["out"]["w"][0, 0] = 1.0, 2.0
+    params = {**params, "reward": jax.tree.map(jnp.asarray, reward)}
+    states = np.asarray(jax.random.normal(jax.random.PRNGKey(5), (64, 3)))
+    cc = ControlConfig(hidden=8, steps=200, batch_size=32, learning_rate=1e-2, entropy=0.0)
+    pis = train_policies(
+        jax.tree.map(lambda a: a[None], params), states[None], cc, [0], 4, cfg.future, None, aset
+    )
+    chosen = greedy_action(params, jax.tree.map(lambda a: a[0], pis), jnp.asarray(states))
+    assert np.all(np.asarray(chosen) == 2)  # (1, 0): the largest first column
+    with pytest.raises(ValueError, match="action_set has 4 actions for n_actions 3"):
+        train_policies(
+            jax.tree.map(lambda a: a[None], params), states[None], cc, [0], 3, cfg.future, None, aset
+        )

@@ -1,6 +1,7 @@
 """Planning for continuous actions on a discrete action set (the Industrial Benchmark, tiny): the set and the
-nearest-action map against independent references, the deployed policy's 3-D actions in the env, the
-index-to-action round trip, and refusal of bad action sets (policy.json, options)."""
+nearest-action map against independent references, the deployed policy's 3-D actions in the env (table,
+nfq, recurrent control), the index-to-action round trip, and refusal of bad action sets (policy.json,
+options)."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from mpen.data.io import Columns, read_dataset
 from mpen.data.simulate import write_dataset
 from mpen.data.simulate_ib import simulate_ib
 from mpen.models.checkpoint import save_model
+from mpen.models.rcnn import ControlConfig
 from mpen.models.training import TrainConfig
 from mpen.pipeline import fit, plan
 from mpen.planners.common import action_grid, nearest_action, recalled_states
@@ -48,6 +50,8 @@ def ib(tmp_path_factory):
     nfq = plan(model, data, "nfq", NFQConfig(iterations=2, steps=5), seed=0)
     table = plan(model, data, "fixed", TableConfig(bins=2, method="fixed"))
     seeing = plan(model, data, "nfq", NFQConfig(iterations=2, steps=5), seed=0, observation=True)
+    rcnn = plan(model, data, "rcnn", ControlConfig(steps=5, batch_size=16), seed=0)
+    save_policy(base / "rcnn", rcnn)
     save_policy(base / "nfq", nfq)
     save_policy(base / "table", table)
     save_policy(base / "nfq-obs", seeing)
@@ -75,7 +79,7 @@ def test_nearest_action_is_per_dimension_rounding_on_a_grid():
     np.testing.assert_array_equal(nearest_action(a[:300], aset), brute)
 
 
-@pytest.mark.parametrize("name", ["nfq", "table", "nfq-obs"])
+@pytest.mark.parametrize("name", ["nfq", "table", "nfq-obs", "rcnn"])
 def test_deployed_policy_emits_valid_3d_actions_in_the_env(ib, name):
     policy = load_policy(ib["base"] / name)
     assert policy.action_labels is None and policy.n_actions == 27
@@ -92,7 +96,7 @@ def test_deployed_policy_emits_valid_3d_actions_in_the_env(ib, name):
         )
         k = policy.action_index(a)
         np.testing.assert_array_equal(policy.action_set[k], a)
-        if name == "nfq":  # the emitted action is the row of the largest Q output of the state
+        if name in ("nfq", "rcnn"):  # the emitted action is the row of the largest output of the state
             assert k == int(np.argmax(head_outputs(policy.head, policy.state)))
         elif name == "nfq-obs":  # ... of the state and the normalized observation
             x = np.r_[policy.state, (obs - policy.net.mean) / policy.net.std]
@@ -163,7 +167,7 @@ BAD_SETS = {
 
 
 @pytest.mark.parametrize("kind", list(BAD_SETS))
-@pytest.mark.parametrize("name", ["nfq", "table", "nfq-obs"])
+@pytest.mark.parametrize("name", ["nfq", "table", "nfq-obs", "rcnn"])
 def test_a_bad_action_set_is_refused(ib, tmp_path, name, kind):
     bad = _edit(ib["base"] / name, tmp_path / "bad", BAD_SETS[kind])
     with pytest.raises(PolicyFileError, match="incomplete or invalid"):
@@ -185,13 +189,15 @@ def test_cli_plans_continuous_actions_on_given_levels_and_refuses_bad_ones(ib, t
         "outside": (["--action-levels", "-2,0,2"], "leaves the logged range"),
         "text": (["--action-levels", "-1,x"], "--action-levels expects comma-separated numbers"),
         "nan": (["--action-levels", "nan,1"], "finite numbers"),
-        "rcnn": (["--method", "rcnn"], "--method rcnn needs discrete actions"),
+        "rcnn outside": (["--method", "rcnn", "--action-levels", "-2,0,2"], "leaves the logged range"),
         "table sees no observation": (["--method", "fixed", "--with-observation"], "--with-observation: not"),
         "pessimism alone": (["--pessimism", "1"], "nfq.pessimism needs an ensemble"),
         "pessimism inf": (["--ensemble", "2", "--pessimism", "inf"], "--pessimism must be finite"),
     }
     for name, (extra, match) in refusals.items():
-        cmd = [*args[:-4], *extra] if name in ("rcnn", "table sees no observation") else [*args, *extra]
+        cmd = (
+            [*args[:-4], *extra] if name in ("rcnn outside", "table sees no observation") else [*args, *extra]
+        )
         res = invoke(*cmd, "--out", tmp_path / name)
         assert res.exit_code == 2, (name, res.stderr)
         # one line names the problem (a note on the columns read may come before it), no traceback

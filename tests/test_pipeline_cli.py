@@ -20,6 +20,7 @@ from mpen.data.io import Columns, read_dataset, read_table
 from mpen.data.simulate import simulate_cartpole, write_dataset
 from mpen.files import flatten_tree
 from mpen.models.checkpoint import MPENModel, load_model
+from mpen.models.rcnn import ControlConfig
 from mpen.models.recall import encode_transitions
 from mpen.models.training import TrainConfig
 from mpen.pipeline import evaluate, fit, plan
@@ -430,8 +431,8 @@ def test_continuous_actions_fit_evaluate_and_plan_on_an_action_set(tmp_path):
     policy = plan(model, data, action_set=np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))  # the table
     assert policy.action_labels is None and policy.n_actions == 3
     assert policy.act([0.5]).tolist() in policy.action_set.tolist()
-    with pytest.raises(ValueError, match="--method rcnn needs discrete actions"):
-        plan(model, data, "rcnn")
+    controlled = plan(model, data, "rcnn", ControlConfig(steps=3, batch_size=8), action_set=policy.action_set)
+    assert controlled.n_actions == 3 and controlled.act([0.5]).tolist() in policy.action_set.tolist()
     with pytest.raises(ValueError, match="distinct, finite"):
         plan(model, data, action_set=np.array([[0.0, 0.0], [0.0, 0.0]]))
 

@@ -866,9 +866,10 @@ def plan(
 ) -> None:
     """Plan on the recalled states and write a policy directory: a grid with policy iteration (--method
     fixed, uniform, sigma or quantile), neural fitted Q iteration (nfq) or a policy trained through the
-    MPEN's future network (rcnn); the planners are the table of mpen.planners. Continuous actions (grid
-    methods and nfq): the policy chooses among a discrete set of actions (--action-levels) and emits the
-    chosen action's vector; every logged action counts as the set's nearest."""
+    MPEN's future network (rcnn); the planners are the table of mpen.planners. Continuous actions (every
+    method): the policy chooses among a discrete set of actions (--action-levels) and emits the chosen
+    action's vector; every logged action counts as the set's nearest (rcnn feeds the MPEN the set's actions
+    weighted by the policy's probabilities)."""
 
     def body() -> None:
         from mpen.files import check_not_input
@@ -924,11 +925,6 @@ def plan(
             action_set = action_grid(_levels(action_levels), m.config.action_dim)
         if not m.discrete and incumbent is not None:
             raise ValueError("--incumbent compares policies of discrete actions; this model's are continuous")
-        if not m.discrete and planner.name == "rcnn":
-            raise ValueError(
-                "--method rcnn needs discrete actions; this model was trained on continuous actions "
-                "(use --method nfq or a grid method)"
-            )
         _, dataset, _ = _read_for_model(
             data, m, obs, action, reward, episode, time, terminal, terminal_on_last
         )

@@ -32,7 +32,7 @@ from mpen.limits import MAX_LAGS, MAX_MEMBERS, MAX_RIDGE_FEATURES, memory_limit_
 from mpen.models.checkpoint import MPENModel
 from mpen.models.mpen import MPENConfig, predict, windows_for
 from mpen.models.training import LR_SCHEDULES, TrainConfig, split_by_episode, train_mpens
-from mpen.planners.common import Steps, check_discrete, recalled_states
+from mpen.planners.common import Steps, recalled_states
 from mpen.policy import Policy
 from mpen.presets import FORECASTS, get_preset
 
@@ -571,11 +571,9 @@ def plan(
     planner's), from ``data`` (a Dataset, or a path or DataFrame read with the model's column mapping).
     ``seed`` fixes the nfq / rcnn network; ``progress(done, total)`` follows their iterations or steps.
     A model trained on continuous actions is planned on a discrete ``action_set`` (K, A) (default
-    {-1, 0, 1}^A; table and nfq only): the policy emits the chosen action's vector. ``observation`` (nfq):
+    {-1, 0, 1}^A; every method): the policy emits the chosen action's vector. ``observation`` (nfq):
     the Q network sees the current observation beside the recalled state."""
-    planner, _ = planners.resolve(method)  # an unknown method fails before the data is read
-    if planner.name == "rcnn":
-        check_discrete(model, "--method rcnn")  # before the data is read
+    planners.resolve(method)  # an unknown method fails before the data is read
     data = as_dataset(data, model)
     _check_encoding(model, data)
     return planners.plan(model, data, method, settings, seed, progress, action_set, observation)

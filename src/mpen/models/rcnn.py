@@ -8,8 +8,15 @@ one-hot actions, so the inputs stay inside the convex hull of its training input
 acts greedily (argmax). An entropy bonus, fading linearly to zero, keeps early training from collapsing onto
 one action.
 
+Continuous actions, planned on a discrete set of them (``action_set`` (K, A), e.g. {-1, 0, 1}^3): the
+policy's K probabilities weight the set's actions, and the MPEN's action input is their mean p @ action_set,
+a point inside the set's convex hull (inside the logged range when the set is); greedy at deployment, as for
+discrete actions.
+
     u_0 = expand(s_0),   p_k = softmax(pi(u_k)),   r_k = g(u_k, p_k),   u_{k+1} = f(u_k, p_k)
     objective = sum_k gamma^k r_k  (+ entropy bonus), k = 0..H-1, f = f_present at k = 0, else f_future
+
+with M the identity (discrete actions, one-hot inputs) or the action set (continuous actions).
 """
 
 from __future__ import annotations
@@ -55,20 +62,31 @@ def policy_logits(pi: dict, u: jax.Array) -> jax.Array:
 
 
 def greedy_action(mpen_params: dict, pi: dict, s0: jax.Array) -> jax.Array:
-    """The deployed action for the recalled state s_0."""
+    """The deployed action (its index) for the recalled state s_0."""
     return jnp.argmax(policy_logits(pi, net.expand(mpen_params, s0)), axis=-1)
 
 
-def predicted_return(mpen_params: dict, pi: dict, s0: jax.Array, horizon: int, gamma: float):
-    """Discounted predicted reward of following the soft policy from s_0, and the mean policy entropy."""
+def predicted_return(
+    mpen_params: dict,
+    pi: dict,
+    s0: jax.Array,
+    horizon: int,
+    gamma: float,
+    action_set: jax.Array | None = None,
+):
+    """Discounted predicted reward of following the soft policy from s_0, and the mean policy entropy.
+
+    ``action_set`` (K, A): the MPEN's action input is p @ action_set (continuous actions); None: p itself
+    (one-hot inputs of discrete actions)."""
     u0 = net.expand(mpen_params, s0)
 
     def step(carry, k):
         u, ret, ent = carry
         p = jax.nn.softmax(policy_logits(pi, u))
-        r = net.reward_head(mpen_params, u, p)
+        a = p if action_set is None else p @ action_set
+        r = net.reward_head(mpen_params, u, a)
         nxt = jnp.where(
-            k == 0, net.transition(mpen_params, u, p, True), net.transition(mpen_params, u, p, False)
+            k == 0, net.transition(mpen_params, u, a, True), net.transition(mpen_params, u, a, False)
         )
         ent = ent - jnp.sum(p * jnp.log(p + 1e-9))
         return (nxt, ret + gamma**k * r, ent), None
@@ -85,17 +103,23 @@ def train_policies(
     n_actions: int,
     future: int,
     progress: Callable[[int], None] | None = None,
+    action_set: np.ndarray | None = None,
 ) -> dict:
     """Train one policy per trial (leading axis of ``mpen_params`` and ``start_states``) as one program.
 
-    ``progress(step)`` (optional) is called from inside the program after every gradient step."""
+    ``progress(step)`` (optional) is called from inside the program after every gradient step.
+    ``action_set`` (n_actions, A): the actions the policy chooses among, for an MPEN trained on continuous
+    actions (see the module docstring); None for one-hot discrete actions."""
     horizon = cfg.horizon or future + 1
+    aset = None if action_set is None else jnp.asarray(action_set, jnp.float32)
+    if aset is not None and aset.shape[0] != n_actions:
+        raise ValueError(f"action_set has {aset.shape[0]} actions for n_actions {n_actions}")
     opt = optax.adam(cfg.learning_rate)
     width = mpen_params["future"]["out"]["b"].shape[-1]
 
     def loss(pi, mp, s0, ent_w):
-        ret, ent = jax.vmap(predicted_return, in_axes=(None, None, 0, None, None))(
-            mp, pi, s0, horizon, cfg.gamma
+        ret, ent = jax.vmap(predicted_return, in_axes=(None, None, 0, None, None, None))(
+            mp, pi, s0, horizon, cfg.gamma, aset
         )
         return -(ret.mean() + ent_w * ent.mean())
 

@@ -107,7 +107,7 @@ def plan(
     :data:`PLANNERS`) with its ``settings`` (default: the planner's table defaults); ``seed`` fixes the
     networks of nfq and rcnn (same seed, same policy); ``progress(done, total)`` follows their work.
     ``action_set`` (K, A): for a model trained on continuous actions, the actions to choose among (default
-    {-1, 0, 1}^A); the table and nfq planners take it. ``observation`` (nfq only): the Q network sees the
+    {-1, 0, 1}^A); every planner takes it. ``observation`` (nfq only): the Q network sees the
     current observation beside the recalled state."""
     planner, fixed = resolve(method)
     module = planner.load()

@@ -24,14 +24,6 @@ def recalled_states(model: MPENModel, data: Dataset) -> np.ndarray:
     return np.asarray(encode_transitions(model, data.transitions), np.float64)
 
 
-def check_discrete(model: MPENModel, method: str = "this planner") -> None:
-    if not model.discrete:
-        raise ValueError(
-            f"{method} needs discrete actions; this model was trained on continuous actions "
-            "(use --method nfq or a grid method, which plan on a discrete action set)"
-        )
-
-
 DEFAULT_LEVELS = (-1.0, 0.0, 1.0)  # per action dimension: the default action set {-1, 0, 1}^A
 
 

@@ -1,5 +1,6 @@
 """The recurrent-control planner: a policy network trained through the frozen MPEN's future network
-(:mod:`mpen.models.rcnn`; no plant interaction), started from the recalled states of the file."""
+(:mod:`mpen.models.rcnn`; no plant interaction), started from the recalled states of the file. Continuous
+actions are planned on a discrete set of them (default {-1, 0, 1}^A), as by the other planners."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from mpen.data.io import Dataset
 from mpen.limits import MAX_LAGS
 from mpen.models.checkpoint import MPENModel
 from mpen.models.rcnn import ControlConfig, train_policies
-from mpen.planners.common import Steps, check_discrete, model_summary, network_policy, recalled_states
+from mpen.planners.common import Steps, model_summary, network_policy, planning_actions, recalled_states
 from mpen.policy import Policy
 
 Settings = ControlConfig
@@ -26,17 +27,19 @@ def plan(
 ) -> Policy:
     """Recurrent control: a policy network on the MPEN's expanded state, trained to maximize the future
     network's predicted rewards from the recalled states of ``data``; ``progress(done, total)`` after each
-    step."""
-    check_discrete(model)
+    step. ``action_set`` (K, A): for a model trained on continuous actions, the actions to choose among
+    (default {-1, 0, 1}^A)."""
     if not 0 <= control.horizon <= MAX_LAGS:
         raise ValueError(f"horizon must be in [1, {MAX_LAGS:,}] (0: F+1), got {control.horizon:,}")
     if control.steps < 1 or control.batch_size < 1:
         raise ValueError("steps and batch_size must be at least 1")
+    _, aset = planning_actions(model, data, action_set)  # checks the set against the logged range
     states = recalled_states(model, data).astype(np.float32)
     params = jax.tree.map(lambda v: np.asarray(v)[None], model.params)
     step = None if progress is None else (lambda k: progress(k, control.steps))
-    n_actions, future = len(model.action_labels), model.config.future
-    pi = train_policies(params, states[None], control, [seed], n_actions, future, progress=step)
+    n_actions = len(model.action_labels) if aset is None else len(aset)
+    future = model.config.future
+    pi = train_policies(params, states[None], control, [seed], n_actions, future, step, aset)
     pi = jax.tree.map(lambda v: np.asarray(v[0], np.float64), pi)
     s = model.config.state_dim
     head = {"mean": np.zeros(s), "std": np.ones(s), "layers": {"l0": pi["hid"], "l1": pi["out"]}}
@@ -48,4 +51,4 @@ def plan(
         "start_states": len(states),
         "model": model_summary(model),
     }
-    return network_policy(model, data, head, meta)
+    return network_policy(model, data, head, meta, aset)
