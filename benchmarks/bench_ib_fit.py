@@ -47,6 +47,8 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     # log's history (src/mpen/envs/ib_filter.py); the preset's window of 10 lags holds neither whole
     "plant, past 20": ["--preset", "plant", "--past", "20"],
     "plant, past 30": ["--preset", "plant", "--past", "30"],
+    # a second head that also forecasts the observations: a model for planning (benchmarks/ib_sustained.py)
+    "plant, observation weight 1": ["--preset", "plant", "--observation-weight", "1"],
     "plant, no linear skip": ["--preset", "plant", "--restarts", "1", "--no-linear-skip"],
     "plant, all horizons alike": ["--preset", "plant", "--restarts", "1", "--horizon-decay", "1"],
     "plant, constant step size (patience 50)": [

@@ -3,6 +3,7 @@ on the discrete set {-1, 0, 1}^3) against the random behaviour and the best cons
 
     python benchmarks/ib_policy.py                                    # the protocol of the docs table
     python benchmarks/ib_policy.py --model MODEL                      # plan with an MPEN fitted before
+    python benchmarks/ib_policy.py --fit-options "--preset plant --observation-weight 1" --method rcnn
 
 Protocol (docs/industrial-benchmark.md): ``mpen simulate --plant ib --setpoint 10,50,90 --episodes E
 --max-steps 1000 --seed S`` (uniformly random actions), ``mpen fit --preset plant`` on the whole log,
@@ -81,13 +82,19 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--model", type=Path, default=None, help="an MPEN fitted on the log (skips the fit)")
     parser.add_argument("--fit-options", default="--preset plant", help="options of `mpen fit`")
-    parser.add_argument("--gamma", type=float, default=0.97)
+    parser.add_argument("--method", choices=("nfq", "rcnn"), default="nfq", help="`mpen plan --method`")
+    parser.add_argument("--gamma", type=float, default=0.97, help="nfq's discount")
     parser.add_argument("--iterations", type=int, default=100)
     parser.add_argument("--ensemble", type=int, default=5, help="Q networks of nfq (`mpen plan --ensemble`)")
     parser.add_argument("--pessimism", type=float, default=3.0, help="`mpen plan --pessimism`")
     parser.add_argument(
         "--with-observation", action=argparse.BooleanOptionalAction, default=True, help="`mpen plan` option"
     )
+    parser.add_argument("--rcnn-gamma", type=float, default=None, help="rcnn's discount (default 1)")
+    parser.add_argument("--horizon", type=int, default=None, help="rcnn's horizon (default F+1)")
+    parser.add_argument("--rcnn-steps", type=int, default=None, help="rcnn's policy steps (default 1,500)")
+    parser.add_argument("--members", action="store_true", help="rcnn through every network of the model")
+    parser.add_argument("--rcnn-pessimism", type=float, default=None, help="rcnn --members: pessimism")
     parser.add_argument("--plan-seed", type=int, default=0)
     parser.add_argument("--episodes-per-setpoint", type=int, default=10)
     parser.add_argument("--constant-levels", default="-1,0,1")
@@ -120,10 +127,17 @@ def main() -> None:
             start = time.perf_counter()
             cli(*fit_cmd)
             timings["fit_s"] = time.perf_counter() - start
-        plan_cmd = ["plan", "--data", str(log), "--model", str(model), *COLUMNS, "--method", "nfq"]
-        plan_cmd += ["--gamma", str(args.gamma), "--iterations", str(args.iterations)]
-        plan_cmd += ["--ensemble", str(args.ensemble), "--pessimism", str(args.pessimism)]
-        plan_cmd += ["--with-observation"] if args.with_observation else []
+        plan_cmd = ["plan", "--data", str(log), "--model", str(model), *COLUMNS, "--method", args.method]
+        if args.method == "nfq":
+            plan_cmd += ["--gamma", str(args.gamma), "--iterations", str(args.iterations)]
+            plan_cmd += ["--ensemble", str(args.ensemble), "--pessimism", str(args.pessimism)]
+            plan_cmd += ["--with-observation"] if args.with_observation else []
+        else:  # rcnn: its own defaults (gamma 1 over the model's F+1 steps) unless given
+            plan_cmd += [] if args.rcnn_gamma is None else ["--gamma", str(args.rcnn_gamma)]
+            plan_cmd += [] if args.horizon is None else ["--horizon", str(args.horizon)]
+            plan_cmd += [] if args.rcnn_steps is None else ["--steps", str(args.rcnn_steps)]
+            plan_cmd += ["--members"] if args.members else []
+            plan_cmd += [] if args.rcnn_pessimism is None else ["--pessimism", str(args.rcnn_pessimism)]
         plan_cmd += ["--seed", str(args.plan_seed)]
         start = time.perf_counter()
         cli(*plan_cmd, "--out", str(policy_dir))
@@ -154,6 +168,8 @@ def main() -> None:
                 )
             best = max(constants, key=lambda k: constants[k]["mean"])
             row["best_constant"] = {"action": best, **constants[best]}
+            gain = np.subtract(row["policy"]["episodes"], constants[best]["episodes"])
+            row["paired_gain"] = {**summary(gain), "won": int((gain > 0).sum())}  # over the best constant
             row["constants"] = {k: v["mean"] for k, v in constants.items()}
             results[f"{p:g}"] = row
             print(
@@ -183,18 +199,22 @@ def main() -> None:
         args.json.write_text(text + "\n")
     print(text)
     print()
-    print("| setpoint | MPEN + NFQ policy | random actions | best constant action (grid) |")
-    print("|---|---|---|---|")
+    print(
+        f"| setpoint | MPEN + {args.method} policy | random actions | best constant action (grid) | "
+        "paired gain, episodes won |"
+    )
+    print("|---|---|---|---|---|")
     for p, row in results.items():
-        b = row["best_constant"]
+        b, g = row["best_constant"], row["paired_gain"]
         print(
             f"| {p} | {row['policy']['mean']:.1f} ± {row['policy']['se']:.1f} | "
             f"{row['random']['mean']:.1f} ± {row['random']['se']:.1f} | "
-            f"{b['mean']:.1f} ± {b['se']:.1f} ({b['action']}) |"
+            f"{b['mean']:.1f} ± {b['se']:.1f} ({b['action']}) | {g['mean']:+.1f} ± {g['se']:.1f}, "
+            f"{g['won']} of {n} |"
         )
     means = {k: np.mean([row[k]["mean"] for row in results.values()]) for k in ("policy", "random")}
     best = np.mean([row["best_constant"]["mean"] for row in results.values()])
-    print(f"| all | {means['policy']:.1f} | {means['random']:.1f} | {best:.1f} |")
+    print(f"| all | {means['policy']:.1f} | {means['random']:.1f} | {best:.1f} | |")
 
 
 if __name__ == "__main__":

@@ -197,3 +197,44 @@ def test_recurrent_control_on_an_action_set_feeds_the_mean_action_and_learns():
         train_policies(
             jax.tree.map(lambda a: a[None], params), states[None], cc, [0], 3, cfg.future, None, aset
         )
+
+
+def test_ensemble_return_acts_on_the_lead_and_scores_every_member():
+    """Through two networks: one copy of a network is predicted_return itself; two different ones are the
+    per-step mean less k standard deviations of their rewards under the lead's actions (a float64 loop)."""
+    from mpen.models.rcnn import ensemble_return, init_policy
+
+    cfg = net.MPENConfig(obs_dim=2, action_dim=2, past=3, future=4, state_dim=3, reward_hidden=5)
+    a, b = (net.init_params(jax.random.PRNGKey(k), cfg) for k in (0, 1))
+    aset = jnp.asarray([[-1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    pi = init_policy(jax.random.PRNGKey(3), cfg.state_dim, 3, 6)
+    pi = jax.tree.map(lambda x: x + 0.3 * jax.random.normal(jax.random.PRNGKey(4), x.shape), pi)
+    s_a, s_b = jnp.array([0.2, -0.4, 0.1]), jnp.array([-0.3, 0.5, 0.0])
+    same = jax.tree.map(lambda x, y: jnp.stack([x, y]), a, a)
+    one, _ = predicted_return(a, pi, s_a, 5, 0.9, aset)
+    both, _ = ensemble_return(same, pi, jnp.stack([s_a, s_a]), 1, 5, 0.9, aset, 2.0)
+    assert float(both) == pytest.approx(float(one), rel=1e-6)
+
+    pair = jax.tree.map(lambda x, y: jnp.stack([x, y]), a, b)
+    got, _ = ensemble_return(pair, pi, jnp.stack([s_a, s_b]), 1, 5, 0.9, aset, 1.5)
+    f64 = [jax.tree.map(lambda x: np.asarray(x, np.float64), m) for m in (a, b)]
+    q = jax.tree.map(lambda x: np.asarray(x, np.float64), pi)
+    us = [np.asarray(s_a, np.float64), np.asarray(s_b, np.float64)]
+    total = 0.0
+    for k in range(5):
+        lead = us[1]
+        logits = np.tanh(lead @ q["hid"]["w"] + q["hid"]["b"]) @ q["out"]["w"] + q["out"]["b"]
+        prob = np.exp(logits - logits.max())
+        act = (prob / prob.sum()) @ np.asarray(aset, np.float64)
+        rs, nxt = [], []
+        for m, u in zip(f64, us, strict=True):
+            x = np.concatenate([u, act])
+            rs.append(
+                (np.tanh(x @ m["reward"]["hid"]["w"] + m["reward"]["hid"]["b"]) @ m["reward"]["out"]["w"])[0]
+            )
+            rs[-1] += m["reward"]["out"]["b"][0]
+            conn = m["present" if k == 0 else "future"]["out"]
+            nxt.append(np.tanh(x @ conn["w"] + conn["b"]))
+        total += 0.9**k * (np.mean(rs) - 1.5 * np.std(rs))
+        us = nxt
+    assert float(got) == pytest.approx(total, rel=1e-5, abs=1e-6)

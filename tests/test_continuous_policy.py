@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 
 import gymnasium
+import jax
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -24,6 +25,7 @@ from mpen.models.rcnn import ControlConfig
 from mpen.models.training import TrainConfig
 from mpen.pipeline import fit, plan
 from mpen.planners.common import action_grid, nearest_action, recalled_states
+from mpen.planners.rcnn import _lead
 from mpen.policy import CONFIG, PolicyFileError, PolicyInputError, head_outputs, load_policy, save_policy
 from mpen.rl.nfq import NFQConfig
 from mpen.rl.table import TableConfig
@@ -190,13 +192,20 @@ def test_cli_plans_continuous_actions_on_given_levels_and_refuses_bad_ones(ib, t
         "text": (["--action-levels", "-1,x"], "--action-levels expects comma-separated numbers"),
         "nan": (["--action-levels", "nan,1"], "finite numbers"),
         "rcnn outside": (["--method", "rcnn", "--action-levels", "-2,0,2"], "leaves the logged range"),
+        "rcnn members": (
+            ["--method", "rcnn", "--members"],
+            "rcnn.members needs a model fitted with restarts",
+        ),
+        "nfq members": (["--members"], "--members: not an option of --method nfq"),
         "table sees no observation": (["--method", "fixed", "--with-observation"], "--with-observation: not"),
         "pessimism alone": (["--pessimism", "1"], "nfq.pessimism needs an ensemble"),
         "pessimism inf": (["--ensemble", "2", "--pessimism", "inf"], "--pessimism must be finite"),
     }
     for name, (extra, match) in refusals.items():
         cmd = (
-            [*args[:-4], *extra] if name in ("rcnn outside", "table sees no observation") else [*args, *extra]
+            [*args[:-4], *extra]
+            if name in ("rcnn outside", "rcnn members", "table sees no observation")
+            else [*args, *extra]
         )
         res = invoke(*cmd, "--out", tmp_path / name)
         assert res.exit_code == 2, (name, res.stderr)
@@ -206,3 +215,28 @@ def test_cli_plans_continuous_actions_on_given_levels_and_refuses_bad_ones(ib, t
             res.stderr,
         )
         assert not (tmp_path / name).exists()
+
+
+def test_rcnn_through_the_members_of_a_mean_forecast(ib):
+    """rcnn with members: trained through every restart's network, acting on the kept one's state; refused
+    for a model without members, and pessimism without members is refused."""
+    data = ib["data"]
+    two = fit(
+        data,
+        {"past": 2, "future": 2, "state_dim": 2},
+        TrainConfig(max_epochs=2, batch_size=64),
+        restarts=2,
+        forecast="mean",
+    )
+    cc = ControlConfig(steps=5, batch_size=16, members=True, pessimism=1.0)
+    policy = plan(two, data, "rcnn", cc, seed=0)
+    assert policy.meta["rcnn"]["members"] and policy.meta["rcnn"]["pessimism"] == 1.0
+    members = [jax.tree.map(lambda v, i=i: v[i], two.forecast_members) for i in range(2)]
+    assert _lead(two.params, members) == two.meta["restarts"]["chosen"]  # the kept restart leads
+    assert plan(two, data, "rcnn", cc, seed=0).head["layers"]["l1"]["w"].tolist() == (
+        policy.head["layers"]["l1"]["w"].tolist()
+    )  # same seed, same policy
+    with pytest.raises(ValueError, match=r"rcnn\.members needs a model fitted with restarts"):
+        plan(ib["model"], data, "rcnn", cc, seed=0)
+    with pytest.raises(ValueError, match=r"rcnn\.pessimism needs members"):
+        plan(two, data, "rcnn", ControlConfig(steps=5, pessimism=1.0), seed=0)

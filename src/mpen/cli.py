@@ -830,8 +830,18 @@ def plan(
     ensemble: Annotated[int | None, Opt(help="nfq: Q networks fitted side by side (default 1)")] = None,
     pessimism: Annotated[
         float | None,
-        Opt(help="nfq with --ensemble: act on the members' mean Q less this many standard deviations"),
+        Opt(
+            help="nfq with --ensemble: act on the members' mean Q less this many standard deviations; rcnn "
+            "with --members: maximize the networks' mean predicted reward less this many deviations"
+        ),
     ] = None,
+    members: Annotated[
+        bool,
+        Opt(
+            help="rcnn: train through every network of a model fitted with restarts and --forecast mean "
+            "(--preset plant), acting on the kept one's state"
+        ),
+    ] = False,
     with_observation: Annotated[
         bool, Opt(help="nfq: the Q network sees the current observation beside the recalled state")
     ] = False,
@@ -881,7 +891,7 @@ def plan(
         planner, fixed = planners.resolve(method.value)
         given = {"gamma": gamma, "bins": bins, "min_count": min_count, "failure_prior": failure_prior}
         given |= {"iterations": iterations, "horizon": horizon, "steps": steps}
-        given |= {"ensemble": ensemble, "pessimism": pessimism}
+        given |= {"ensemble": ensemble, "pessimism": pessimism, "members": True if members else None}
         given = {k: v for k, v in given.items() if v is not None}
         wrong = [k for k in given if k not in planner.options]
         if wrong:

@@ -43,6 +43,11 @@ class ControlConfig:
     batch_size: int = 256  # start states per step
     learning_rate: float = 3e-3
     entropy: float = 0.01  # entropy bonus at the start, fading linearly to 0 at the end
+    # train through every network of a model fitted with restarts (``mpen fit --forecast mean``): the policy
+    # reads the kept network's state, every network predicts the rewards of its actions, and the objective is
+    # their mean less ``pessimism`` times their standard deviation per step
+    members: bool = False
+    pessimism: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -95,6 +100,39 @@ def predicted_return(
     return ret, ent / horizon
 
 
+def ensemble_return(
+    members: dict,
+    pi: dict,
+    s0: jax.Array,
+    lead: int,
+    horizon: int,
+    gamma: float,
+    action_set: jax.Array | None = None,
+    pessimism: float = 0.0,
+):
+    """:func:`predicted_return` through M networks at once (``members``: their parameters stacked on a
+    leading axis; ``s0`` (M, S): each one's recalled state of the same history). The policy acts on network
+    ``lead``'s latent, every network predicts the reward of those actions, and step k adds
+    gamma^k (mean - pessimism * sd) of the M predictions: a policy cannot gain from what one network
+    alone believes."""
+    u0 = jax.vmap(net.expand)(members, s0)
+    rewards = jax.vmap(net.reward_head, in_axes=(0, 0, None))
+    present = jax.vmap(lambda m, u, a: net.transition(m, u, a, True), in_axes=(0, 0, None))
+    future = jax.vmap(lambda m, u, a: net.transition(m, u, a, False), in_axes=(0, 0, None))
+
+    def step(carry, k):
+        u, ret, ent = carry
+        p = jax.nn.softmax(policy_logits(pi, u[lead]))
+        a = p if action_set is None else p @ action_set
+        r = rewards(members, u, a)
+        nxt = jnp.where(k == 0, present(members, u, a), future(members, u, a))
+        ent = ent - jnp.sum(p * jnp.log(p + 1e-9))
+        return (nxt, ret + gamma**k * (r.mean() - pessimism * r.std()), ent), None
+
+    (_, ret, ent), _ = jax.lax.scan(step, (u0, 0.0, 0.0), jnp.arange(horizon))
+    return ret, ent / horizon
+
+
 def train_policies(
     mpen_params: dict,
     start_states: np.ndarray,
@@ -104,12 +142,15 @@ def train_policies(
     future: int,
     progress: Callable[[int], None] | None = None,
     action_set: np.ndarray | None = None,
+    lead: int | None = None,
 ) -> dict:
     """Train one policy per trial (leading axis of ``mpen_params`` and ``start_states``) as one program.
 
     ``progress(step)`` (optional) is called from inside the program after every gradient step.
     ``action_set`` (n_actions, A): the actions the policy chooses among, for an MPEN trained on continuous
-    actions (see the module docstring); None for one-hot discrete actions."""
+    actions (see the module docstring); None for one-hot discrete actions. ``lead``: train through several
+    networks (:func:`ensemble_return`, ``cfg.pessimism``): ``mpen_params`` then has a member axis after the
+    trial axis, ``start_states`` is (trials, N, members, S), and the policy reads member ``lead``."""
     horizon = cfg.horizon or future + 1
     aset = None if action_set is None else jnp.asarray(action_set, jnp.float32)
     if aset is not None and aset.shape[0] != n_actions:
@@ -118,9 +159,14 @@ def train_policies(
     width = mpen_params["future"]["out"]["b"].shape[-1]
 
     def loss(pi, mp, s0, ent_w):
-        ret, ent = jax.vmap(predicted_return, in_axes=(None, None, 0, None, None, None))(
-            mp, pi, s0, horizon, cfg.gamma, aset
-        )
+        if lead is None:
+            ret, ent = jax.vmap(predicted_return, in_axes=(None, None, 0, None, None, None))(
+                mp, pi, s0, horizon, cfg.gamma, aset
+            )
+        else:
+            ret, ent = jax.vmap(ensemble_return, in_axes=(None, None, 0, None, None, None, None, None))(
+                mp, pi, s0, lead, horizon, cfg.gamma, aset, cfg.pessimism
+            )
         return -(ret.mean() + ent_w * ent.mean())
 
     def one_trial(mp, states, key):

@@ -64,11 +64,12 @@ def encode_windows(
     return np.concatenate(out) if out else np.zeros((0, 0), np.float32)
 
 
-def encode_transitions(model: MPENModel, data: Transitions) -> np.ndarray:
-    """The recalled state for every row of ``data`` (the state for acting at that row)."""
+def encode_transitions(model: MPENModel, data: Transitions, params: dict | None = None) -> np.ndarray:
+    """The recalled state for every row of ``data`` (the state for acting at that row); ``params``: another
+    network of the same shape (one of the model's forecast members) in place of the model's."""
     n_actions = len(model.action_labels) if model.discrete else None
     w = windows_for(model.config, data, model.obs_normalizer, n_actions, future=0, target="reward")
-    return encode_windows(model.params, w.obs, w.prev_action, w.valid)
+    return encode_windows(model.params if params is None else params, w.obs, w.prev_action, w.valid)
 
 
 class OnlineFilter:

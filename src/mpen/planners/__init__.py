@@ -67,7 +67,7 @@ PLANNERS: dict[str, Planner] = index([
             ("gamma", "iterations", "steps", "ensemble", "pessimism"), {"iterations": 100},
             work=("iterations", "iteration")),
     Planner("rcnn", "rcnn", "a policy network trained through the MPEN's future network (recurrent control)",
-            ("gamma", "horizon", "steps"), work=("steps", "step")),
+            ("gamma", "horizon", "steps", "pessimism", "members"), work=("steps", "step")),
 ])
 # fmt: on
 

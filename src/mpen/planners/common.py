@@ -19,9 +19,10 @@ from mpen.policy import Policy, RecallNet
 Steps = Callable[[int, int], None]  # progress(done, total) of a planner's iterations or steps
 
 
-def recalled_states(model: MPENModel, data: Dataset) -> np.ndarray:
-    """The recalled state (N, state_dim) for every row of ``data``: the state for acting at that row."""
-    return np.asarray(encode_transitions(model, data.transitions), np.float64)
+def recalled_states(model: MPENModel, data: Dataset, params: dict | None = None) -> np.ndarray:
+    """The recalled state (N, state_dim) for every row of ``data``: the state for acting at that row
+    (``params``: by another network of the model's shape, e.g. one of its forecast members)."""
+    return np.asarray(encode_transitions(model, data.transitions, params), np.float64)
 
 
 DEFAULT_LEVELS = (-1.0, 0.0, 1.0)  # per action dimension: the default action set {-1, 0, 1}^A

@@ -8,6 +8,7 @@ import jax
 import numpy as np
 
 from mpen.data.io import Dataset
+from mpen.files import flatten_tree
 from mpen.limits import MAX_LAGS
 from mpen.models.checkpoint import MPENModel
 from mpen.models.rcnn import ControlConfig, train_policies
@@ -15,6 +16,16 @@ from mpen.planners.common import Steps, model_summary, network_policy, planning_
 from mpen.policy import Policy
 
 Settings = ControlConfig
+
+
+def _lead(params: dict, members: list[dict]) -> int:
+    """Which forecast member is the model's own network (the kept restart, whose state the policy reads)."""
+    own = flatten_tree(params)
+    for i, m in enumerate(members):
+        theirs = flatten_tree(m)
+        if theirs.keys() == own.keys() and all(np.array_equal(own[k], theirs[k]) for k in own):
+            return i
+    raise ValueError("none of the model's forecast members is its own network (the kept restart)")
 
 
 def plan(
@@ -33,13 +44,30 @@ def plan(
         raise ValueError(f"horizon must be in [1, {MAX_LAGS:,}] (0: F+1), got {control.horizon:,}")
     if control.steps < 1 or control.batch_size < 1:
         raise ValueError("steps and batch_size must be at least 1")
+    if control.pessimism < 0 or not np.isfinite(control.pessimism):
+        raise ValueError(f"pessimism must be finite and >= 0, got {control.pessimism}")
+    if control.pessimism and not control.members:
+        raise ValueError("rcnn.pessimism needs members (train through every network of the model)")
+    if control.members and model.forecast_members is None:
+        raise ValueError(
+            "rcnn.members needs a model fitted with restarts and a mean forecast (mpen fit --restarts K "
+            "--forecast mean)"
+        )
     _, aset = planning_actions(model, data, action_set)  # checks the set against the logged range
-    states = recalled_states(model, data).astype(np.float32)
-    params = jax.tree.map(lambda v: np.asarray(v)[None], model.params)
     step = None if progress is None else (lambda k: progress(k, control.steps))
     n_actions = len(model.action_labels) if aset is None else len(aset)
     future = model.config.future
-    pi = train_policies(params, states[None], control, [seed], n_actions, future, step, aset)
+    if control.members:
+        members = model.forecast_members
+        each = [jax.tree.map(lambda v, i=i: v[i], members) for i in range(model.n_forecast_members)]
+        lead = _lead(model.params, each)
+        states = np.stack([recalled_states(model, data, m) for m in each], axis=1).astype(np.float32)
+        params = jax.tree.map(lambda v: np.asarray(v)[None], members)
+        pi = train_policies(params, states[None], control, [seed], n_actions, future, step, aset, lead)
+    else:
+        states = recalled_states(model, data).astype(np.float32)
+        params = jax.tree.map(lambda v: np.asarray(v)[None], model.params)
+        pi = train_policies(params, states[None], control, [seed], n_actions, future, step, aset)
     pi = jax.tree.map(lambda v: np.asarray(v[0], np.float64), pi)
     s = model.config.state_dim
     head = {"mean": np.zeros(s), "std": np.ones(s), "layers": {"l0": pi["hid"], "l1": pi["out"]}}
