@@ -10,6 +10,7 @@ networks where it has several), and the first action of the best sum is applied.
 ``ib_policy.py`` scores a policy: the same episodes (``reset(seed=100000 + i)``), against holding still
 (0, 0, 0), the best constant there. It tests whether a model that ranks held actions right
 (``ib_sustained.py``) controls the plant when it is asked only what it is good at.
+(``ib_policy.run_episodes`` runs the episodes.)
 """
 
 from __future__ import annotations
@@ -20,15 +21,10 @@ import json
 import time
 from pathlib import Path
 
-import gymnasium
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-import mpen  # noqa: F401  (registers the environment)
-
-SETPOINTS = (10.0, 50.0, 90.0)
-SEED_BASE = 100_000
+from ib_policy import SETPOINTS, run_episodes  # the same episodes, scored the same way
 
 
 def main() -> None:
@@ -42,6 +38,7 @@ def main() -> None:
 
     from mpen.models import mpen as net
     from mpen.models.checkpoint import load_model
+    from mpen.models.recall import filter_push, filter_reset
 
     model = load_model(args.model)
     cfg = model.config
@@ -53,7 +50,6 @@ def main() -> None:
     first = jnp.asarray(plans[:, 0])
     plans = jnp.asarray(plans)
     members = model.forecast_members or jax.tree.map(lambda v: np.asarray(v)[None], model.params)
-    offset, scale = model.reward_scale
 
     @jax.jit
     def choose(obs, prev, valid):
@@ -63,28 +59,26 @@ def main() -> None:
 
         return first[jnp.argmax(jax.vmap(one)(members).mean(0))]
 
-    past = cfg.past + 1
+    def make_mpc(i: int):
+        """The controller of one episode: the recall window of the deployed policy (normalized, clipped
+        observations; the action before each, zeros at the start), re-planned at every step."""
+        buf, last = filter_reset(cfg.past, cfg.obs_dim, cfg.action_dim), None
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            nonlocal buf, last
+            z = net.clip_inputs(model.obs_normalizer(np.asarray(obs, np.float64)[None])[0], cfg.input_clip)
+            buf = filter_push(buf, jnp.asarray(z), jnp.zeros(3) if last is None else jnp.asarray(last))
+            last = np.asarray(choose(*buf), np.float64)
+            return last
+
+        return act
+
     results: dict = {}
     start = time.perf_counter()
     for p in SETPOINTS:
-        env = gymnasium.make("mpen/IndustrialBenchmark-v0", setpoint=p, max_episode_steps=args.steps)
-        mpc, still = [], []
-        for i in range(args.episodes_per_setpoint):
-            for controller, out in (("mpc", mpc), ("still", still)):
-                obs_w = np.zeros((past, cfg.obs_dim), np.float32)
-                prev_w = np.zeros((past, 3), np.float32)
-                valid = np.zeros(past, np.float32)
-                obs, _ = env.reset(seed=SEED_BASE + i)
-                last, total = np.zeros(3, np.float32), 0.0
-                for t in range(args.steps):
-                    obs_w = np.concatenate([obs_w[1:], model.obs_normalizer(obs[None]).astype(np.float32)])
-                    prev_w = np.concatenate([prev_w[1:], (last if t else np.zeros(3, np.float32))[None]])
-                    valid = np.r_[valid[1:], 1.0].astype(np.float32)
-                    a = np.asarray(choose(obs_w, prev_w, valid)) if controller == "mpc" else np.zeros(3)
-                    obs, r, *_ = env.step(np.asarray(a, np.float64))
-                    total += float(r)
-                    last = np.asarray(a, np.float32)
-                out.append(total / args.steps)
+        n = args.episodes_per_setpoint
+        mpc = run_episodes(make_mpc, p, n, args.steps)
+        still = run_episodes(lambda i: lambda obs: np.zeros(3), p, n, args.steps)
         gain = np.subtract(mpc, still)
         results[f"{p:g}"] = {
             "mpc": float(np.mean(mpc)),
@@ -101,7 +95,6 @@ def main() -> None:
         "results": results,
         "seconds": time.perf_counter() - start,
     }
-    doc["reward_scale"] = [offset, scale]
     if args.json is not None:
         args.json.write_text(json.dumps(doc, indent=1) + "\n")
     print(json.dumps(doc, indent=1))
