@@ -4,6 +4,7 @@ on the discrete set {-1, 0, 1}^3) against the random behaviour and the best cons
     python benchmarks/ib_policy.py                                    # the protocol of the docs table
     python benchmarks/ib_policy.py --model MODEL                      # plan with an MPEN fitted before
     python benchmarks/ib_policy.py --fit-options "--preset plant --observation-weight 1" --method rcnn
+    python benchmarks/ib_policy.py --model MODEL --method mpc --members   # model-predictive control
 
 Protocol (docs/industrial-benchmark.md): ``mpen simulate --plant ib --setpoint 10,50,90 --episodes E
 --max-steps 1000 --seed S`` (uniformly random actions), ``mpen fit --preset plant`` on the whole log,
@@ -82,7 +83,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--model", type=Path, default=None, help="an MPEN fitted on the log (skips the fit)")
     parser.add_argument("--fit-options", default="--preset plant", help="options of `mpen fit`")
-    parser.add_argument("--method", choices=("nfq", "rcnn"), default="nfq", help="`mpen plan --method`")
+    parser.add_argument(
+        "--method", choices=("nfq", "rcnn", "mpc"), default="nfq", help="`mpen plan --method`"
+    )
     parser.add_argument("--gamma", type=float, default=0.97, help="nfq's discount")
     parser.add_argument("--iterations", type=int, default=100)
     parser.add_argument("--ensemble", type=int, default=5, help="Q networks of nfq (`mpen plan --ensemble`)")
@@ -91,10 +94,11 @@ def main() -> None:
         "--with-observation", action=argparse.BooleanOptionalAction, default=True, help="`mpen plan` option"
     )
     parser.add_argument("--rcnn-gamma", type=float, default=None, help="rcnn's discount (default 1)")
-    parser.add_argument("--horizon", type=int, default=None, help="rcnn's horizon (default F+1)")
+    parser.add_argument("--horizon", type=int, default=None, help="rcnn's and mpc's horizon (default F+1)")
     parser.add_argument("--rcnn-steps", type=int, default=None, help="rcnn's policy steps (default 1,500)")
-    parser.add_argument("--members", action="store_true", help="rcnn through every network of the model")
-    parser.add_argument("--rcnn-pessimism", type=float, default=None, help="rcnn --members: pessimism")
+    parser.add_argument("--members", action="store_true", help="rcnn / mpc: every network of the model")
+    parser.add_argument("--rcnn-pessimism", type=float, default=None, help="rcnn / mpc --members: pessimism")
+    parser.add_argument("--candidates", default=None, help="mpc's plans: nudge (default), held or both")
     parser.add_argument("--plan-seed", type=int, default=0)
     parser.add_argument("--episodes-per-setpoint", type=int, default=10)
     parser.add_argument("--constant-levels", default="-1,0,1")
@@ -132,13 +136,14 @@ def main() -> None:
             plan_cmd += ["--gamma", str(args.gamma), "--iterations", str(args.iterations)]
             plan_cmd += ["--ensemble", str(args.ensemble), "--pessimism", str(args.pessimism)]
             plan_cmd += ["--with-observation"] if args.with_observation else []
-        else:  # rcnn: its own defaults (gamma 1 over the model's F+1 steps) unless given
+        else:  # rcnn and mpc: their own defaults (gamma 1 over the model's F+1 steps) unless given
             plan_cmd += [] if args.rcnn_gamma is None else ["--gamma", str(args.rcnn_gamma)]
             plan_cmd += [] if args.horizon is None else ["--horizon", str(args.horizon)]
             plan_cmd += [] if args.rcnn_steps is None else ["--steps", str(args.rcnn_steps)]
+            plan_cmd += [] if args.candidates is None else ["--candidates", args.candidates]
             plan_cmd += ["--members"] if args.members else []
             plan_cmd += [] if args.rcnn_pessimism is None else ["--pessimism", str(args.rcnn_pessimism)]
-        plan_cmd += ["--seed", str(args.plan_seed)]
+        plan_cmd += [] if args.method == "mpc" else ["--seed", str(args.plan_seed)]  # mpc trains nothing
         start = time.perf_counter()
         cli(*plan_cmd, "--out", str(policy_dir))
         timings["plan_s"] = time.perf_counter() - start

@@ -808,11 +808,11 @@ def plan(
         Method,
         Opt(
             help="policy iteration on a grid whose edges are fixed (= the robust uniform range of the "
-            "states), uniform, sigma or quantile; or nfq (fitted Q iteration on the continuous state) or "
-            "rcnn (a policy trained through the MPEN)"
+            "states), uniform, sigma or quantile; or nfq (fitted Q iteration on the continuous state), "
+            "rcnn (a policy trained through the MPEN) or mpc (plans scored through the MPEN at every step)"
         ),
     ] = Method.fixed,
-    gamma: Annotated[float | None, Opt(help="discount (default 0.9; rcnn: 1.0)")] = None,
+    gamma: Annotated[float | None, Opt(help="discount (default 0.9; rcnn, mpc: 1.0)")] = None,
     bins: Annotated[int | None, Opt(help="grid: bins per state dimension (default 8, at least 2)")] = None,
     min_count: Annotated[
         int | None, Opt(help="grid: pairs tried fewer times count as failure (default 5)")
@@ -822,7 +822,7 @@ def plan(
     ] = None,
     iterations: Annotated[int | None, Opt(help="nfq: fitted Q iterations (default 100)")] = None,
     horizon: Annotated[
-        int | None, Opt(help="rcnn: steps through the future network (default F+1, at most 1,000)")
+        int | None, Opt(help="rcnn, mpc: steps through the future network (default F+1, at most 1,000)")
     ] = None,
     steps: Annotated[
         int | None, Opt(help="nfq: optimizer steps per iteration (default 100); rcnn: policy steps (1,500)")
@@ -832,16 +832,30 @@ def plan(
         float | None,
         Opt(
             help="nfq with --ensemble: act on the members' mean Q less this many standard deviations; rcnn "
-            "with --members: maximize the networks' mean predicted reward less this many deviations"
+            "and mpc with --members: maximize the networks' mean predicted reward less this many deviations"
         ),
     ] = None,
     members: Annotated[
         bool,
         Opt(
             help="rcnn: train through every network of a model fitted with restarts and --forecast mean "
-            "(--preset plant), acting on the kept one's state"
+            "(--preset plant), acting on the kept one's state; mpc: score plans by all those networks"
         ),
     ] = False,
+    candidates: Annotated[
+        str | None,
+        Opt(
+            help="mpc: the plans scored at every step: nudge (each action once, then the rest action; the "
+            "default), held (each action throughout) or both"
+        ),
+    ] = None,
+    rest_action: Annotated[
+        str | None,
+        Opt(
+            help="mpc nudge: the action after the first step, a label or comma-separated numbers (default: "
+            "the zero action of a continuous action set)"
+        ),
+    ] = None,
     with_observation: Annotated[
         bool, Opt(help="nfq: the Q network sees the current observation beside the recalled state")
     ] = False,
@@ -892,6 +906,7 @@ def plan(
         given = {"gamma": gamma, "bins": bins, "min_count": min_count, "failure_prior": failure_prior}
         given |= {"iterations": iterations, "horizon": horizon, "steps": steps}
         given |= {"ensemble": ensemble, "pessimism": pessimism, "members": True if members else None}
+        given |= {"candidates": candidates, "rest_action": rest_action}
         given = {k: v for k, v in given.items() if v is not None}
         wrong = [k for k in given if k not in planner.options]
         if wrong:
@@ -911,7 +926,7 @@ def plan(
             raise ValueError(f"--horizon must be at most {MAX_LAGS:,}, got {horizon:,}")
         if failure_prior is not None and not 0 <= failure_prior < float("inf"):
             raise ValueError(f"--failure-prior must be finite and >= 0, got {failure_prior}")
-        undiscounted = planner.name == "rcnn"  # a sum of predicted rewards over a finite horizon
+        undiscounted = planner.name in ("rcnn", "mpc")  # a sum of predicted rewards over a finite horizon
         if gamma is not None and not (0 < gamma <= 1 if undiscounted else 0 <= gamma < 1):
             allowed = "(0, 1]" if undiscounted else "[0, 1)"
             raise ValueError(f"--gamma must be in {allowed} for --method {method.value}, got {gamma}")
@@ -978,6 +993,12 @@ def plan(
             _info(
                 f"policy in {out} ({meta['visited_cells']:,} of {meta['cells']:,} cells visited, "
                 f"{meta['transitions']:,} transitions, {meta['iterations']} policy iterations)"
+            )
+        elif policy.controller == "mpc":
+            c = policy.mpc
+            _info(
+                f"mpc policy in {out} ({len(c.plans):,} plans of {c.horizon} steps, scored by {c.n_members} "
+                f"network{'s' if c.n_members > 1 else ''} at every step)"
             )
         else:
             used = meta.get("transitions", meta.get("start_states"))

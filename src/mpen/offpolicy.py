@@ -125,7 +125,12 @@ def policy_log(policy: Policy, data: Dataset, features: str = "state") -> dict[s
     starts[t.episode_starts] = True
     labels = [policy.action_labels[i] for i in actions]
     states = policy.recall(t.obs, labels, starts)
-    pi = policy.action_indices(states, t.obs)
+    # an mpc controller decides on the recall windows, the others on the recalled state
+    pi = (
+        policy.logged_choices(t.obs, labels, starts)
+        if policy.mpc is not None
+        else policy.action_indices(states, t.obs)
+    )
     x = fqe_features(policy, t.obs, actions, starts, states, features)
     last = np.zeros(t.n, bool)
     last[np.r_[t.episode_starts[1:], t.n] - 1] = True

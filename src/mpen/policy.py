@@ -46,13 +46,14 @@ from mpen.files import (
     write_dir_atomically,
 )
 from mpen.limits import MAX_ACTIONS, MAX_LAGS, MAX_TABLE_STATES, MAX_WEIGHTS_BYTES
+from mpen.mpc import MPCController, member_tree
 from mpen.provenance import provenance
 from mpen.rl.discretize import bin_index
 
 FORMAT = "mpen-policy"
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
-CONTROLLERS = ("table", "network")
+CONTROLLERS = ("table", "network", "mpc")
 CONTROLLER_INPUTS = ("state", "state+observation")
 MAX_ENSEMBLE = 64  # members of an ensemble controller network
 CONFIG = "policy.json"
@@ -188,6 +189,11 @@ class StateFilter:
         self.state = self.net.encode(self._obs, self._prev, self._valid)
         return self.state
 
+    def window(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The recall window behind ``state``: normalized observations (P+1, Z), the action before each
+        (P+1, A) and the valid flags (P+1,) (copies)."""
+        return self._obs.copy(), self._prev.copy(), self._valid.copy()
+
 
 def _float_vector(value: Any, dim: int, what: str, names: str = "") -> np.ndarray:
     try:
@@ -260,10 +266,16 @@ class Policy:
     # what the controller network sees: "state" (the MPEN state), or "state+observation" (the state and the
     # current observation, normalized, side by side)
     controller_input: str = "state"
+    # model-predictive control (mpen plan --method mpc): plans scored by the model's networks at every step,
+    # instead of a table or a controller network
+    mpc: MPCController | None = None
 
     def __post_init__(self) -> None:
-        if self.head is None and self.table is None:
-            raise ValueError("a policy needs a table (with its grid) or a controller network")
+        kinds = (self.table is not None) + (self.head is not None) + (self.mpc is not None)
+        if kinds != 1:
+            raise ValueError(
+                "a policy needs exactly one controller: a table (with its grid), a network or mpc"
+            )
         if self.controller_input not in CONTROLLER_INPUTS or (
             self.head is None and self.controller_input != "state"
         ):
@@ -284,6 +296,8 @@ class Policy:
         else:
             self.action_labels = [label_key(v) for v in self.action_labels]
             self._filter = StateFilter(self.net, self.action_labels, self.obs_names)
+        if self.mpc is not None and self.mpc.action_inputs.shape != (self.n_actions, self.net.action_dim):
+            raise ValueError("the mpc controller's action inputs must be one row per action of the policy")
         self._last: Any = None
         self.state_index: int | None = None
 
@@ -316,7 +330,7 @@ class Policy:
 
     @property
     def controller(self) -> str:
-        return "table" if self.head is None else "network"
+        return "mpc" if self.mpc is not None else "table" if self.head is None else "network"
 
     @property
     def n_states(self) -> int | None:
@@ -335,10 +349,17 @@ class Policy:
         The action it returned last is taken as applied, unless ``last_action`` names what the plant applied.
         """
         prev = self._last if last_action is None else last_action
-        s = self._filter.update(observation, prev)
-        label = self.action_for_state(s, observation)
+        label = self._decide(self._filter, observation, prev)
         self._last = label
         return label
+
+    def _decide(self, f: StateFilter, observation: Any, prev: Any) -> Any:
+        """Take in one step through the filter ``f`` and return the controller's action for it."""
+        s = f.update(observation, prev)
+        if self.mpc is None:
+            return self.action_for_state(s, observation)
+        obs, prev_action, valid = f.window()
+        return self.action(int(self.mpc.choose(obs[None], prev_action[None], valid[None])[0]))
 
     def controller_inputs(self, states: np.ndarray, observations: Any = None) -> np.ndarray:
         """What the controller network sees for MPEN states (..., S): the states, or with
@@ -353,6 +374,10 @@ class Policy:
     def action_for_state(self, state: np.ndarray, observation: Any = None) -> Any:
         """The controller's action (label or vector) for a given MPEN state (S,) (and the observation it was
         recalled at, for a controller that sees it)."""
+        if self.mpc is not None:
+            raise PolicyInputError(
+                "an mpc policy acts on the recall window, not on a state (use act / choose)"
+            )
         if self.head is not None:
             x = self.controller_inputs(state, observation)
             return self.action(int(np.argmax(head_outputs(self.head, x))))
@@ -386,11 +411,10 @@ class Policy:
                 if starts[t]:
                     f.reset()
                     last = None
-                last = self.action_for_state(f.update(obs[t], last), obs[t])
+                last = self._decide(f, obs[t], last)
                 out.append(last)
             return np.asarray(out, dtype=object if any(isinstance(v, str) for v in out) else None)
-        states = self._recall(obs, actions, starts, chunk)
-        labels = [self.action(int(i)) for i in self.action_indices(states, obs)]
+        labels = [self.action(int(i)) for i in self.logged_choices(obs, actions, starts, chunk)]
         return np.asarray(labels, dtype=object if any(isinstance(v, str) for v in labels) else None)
 
     def recall(
@@ -416,7 +440,40 @@ class Policy:
             starts |= given
         return starts
 
+    def logged_choices(
+        self,
+        observations: Any,
+        actions: Sequence | np.ndarray,
+        episode_starts: Sequence[bool] | np.ndarray | None = None,
+        chunk: int = 4096,
+    ) -> np.ndarray:
+        """The controller's action indices (T,) at every row of a log (observations, the action applied at
+        every row, episode starts), as ``act`` would choose them there: every kind of controller."""
+        obs = self._observation_matrix(observations)
+        starts = self._starts(len(obs), episode_starts)
+        if self.mpc is None:
+            return self.action_indices(self._recall(obs, actions, starts, chunk), obs)
+        parts = [self.choose(*w) for w in self._windows(obs, actions, starts, max(1, chunk // 64))]
+        return np.concatenate([np.zeros(0, np.int64), *parts])
+
+    def choose(
+        self, obs: np.ndarray, prev_action: np.ndarray, valid: np.ndarray, observations: Any = None
+    ) -> np.ndarray:
+        """The controller's action indices (N,) for N recall windows (normalized observations (N, P+1, Z),
+        the action before each (N, P+1, A), valid flags (N, P+1)); ``observations`` (N, Z): the current raw
+        observations, for a controller that sees them."""
+        if self.mpc is not None:
+            return self.mpc.choose(obs, prev_action, valid)
+        return self.action_indices(self.net.encode(obs, prev_action, valid), observations)
+
     def _recall(self, obs: np.ndarray, actions: Any, starts: np.ndarray, chunk: int) -> np.ndarray:
+        out = [np.zeros((0, self.net.state_dim))]
+        out += [self.net.encode(*w) for w in self._windows(obs, actions, starts, chunk)]
+        return np.concatenate(out)
+
+    def _windows(self, obs: np.ndarray, actions: Any, starts: np.ndarray, chunk: int):
+        """The recall windows (normalized observations, previous actions, valid flags) of every row, in
+        chunks of ``chunk`` rows."""
         n = len(obs)
         acts = list(actions) if not isinstance(actions, np.ndarray) else actions
         if len(acts) != n:
@@ -430,7 +487,6 @@ class Policy:
         episode = np.cumsum(starts) - 1
         pos = np.arange(n) - np.flatnonzero(starts)[episode] if n else np.zeros(0, int)
         p = self.net.past
-        out = [np.zeros((0, self.net.state_dim))]
         for lo in range(0, n, chunk):
             rows = np.arange(lo, min(n, lo + chunk))
             lag = np.arange(-p, 1)
@@ -439,8 +495,7 @@ class Policy:
             prev_ok = lag[None, :] - 1 >= -pos[rows][:, None]
             w_obs = np.where(valid[..., None], z[np.clip(idx, 0, n - 1)], 0.0)
             w_prev = np.where(prev_ok[..., None], enc[np.clip(idx - 1, 0, n - 1)], 0.0)
-            out.append(self.net.encode(w_obs, w_prev, valid.astype(np.float64)))
-        return np.concatenate(out)
+            yield w_obs, w_prev, valid.astype(np.float64)
 
     def _observation_matrix(self, observations: Any) -> np.ndarray:
         if hasattr(observations, "columns") and hasattr(observations, "to_numpy"):  # a DataFrame
@@ -465,6 +520,8 @@ class Policy:
         """The controller's action indices (N,) (positions in ``action_labels`` or rows of ``action_set``) for
         MPEN states (N, S) (and the observations (N, Z) they were recalled at, for a controller that sees
         them: ``controller_input`` "state+observation")."""
+        if self.mpc is not None:
+            raise PolicyInputError("an mpc policy acts on recall windows, not on states (use logged_choices)")
         states = np.asarray(states, np.float64).reshape(-1, self.net.state_dim)
         if self.head is not None:
             x = self.controller_inputs(states, observations)
@@ -496,6 +553,16 @@ def save_policy(path: str | Path, policy: Policy) -> None:
         tensors.update(
             {f"head.{k}": np.ascontiguousarray(v, np.float64) for k, v in flatten_tree(policy.head).items()}
         )
+    elif policy.mpc is not None:
+        mpc = policy.mpc
+        tensors.update(
+            {
+                f"mpc.members.{k}": np.ascontiguousarray(v, np.float64)
+                for k, v in flatten_tree(mpc.members).items()
+            }
+        )
+        tensors["mpc.plans"] = np.ascontiguousarray(mpc.plans, np.int64)
+        tensors["mpc.weights"] = np.ascontiguousarray(mpc.weights, np.float64)
     else:
         tensors.update(
             {
@@ -531,6 +598,19 @@ def save_policy(path: str | Path, policy: Policy) -> None:
         ),
         "controller": policy.controller,
         **({"controller_input": policy.controller_input} if policy.controller_input != "state" else {}),
+        **(
+            {
+                "mpc": {
+                    "members": policy.mpc.n_members,
+                    "plans": len(policy.mpc.plans),
+                    "horizon": policy.mpc.horizon,
+                    "pessimism": float(policy.mpc.pessimism),
+                    "reward_scale": [float(v) for v in policy.mpc.reward_scale],
+                }
+            }
+            if policy.mpc is not None
+            else {}
+        ),
         "meta": policy.meta,
         "provenance": provenance(),  # never read back (mpen.provenance)
     }
@@ -607,7 +687,7 @@ def _recall_sizes(rc: dict) -> tuple[int, int, int, int, int]:
     )
 
 
-def _tensor(t: dict, name: str, shape: tuple) -> np.ndarray:
+def checked_tensor(t: dict, name: str, shape: tuple) -> np.ndarray:
     if name not in t:
         raise KeyError(f"weights lack {name!r}")
     a = t[name]
@@ -632,20 +712,20 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
     def conn(prefix: str, n_in: int, n_out: int) -> dict:
         out = {}
         if skip:
-            out["lin"] = {"w": _tensor(t, f"{prefix}.lin.w", (n_in, n_out))}
+            out["lin"] = {"w": checked_tensor(t, f"{prefix}.lin.w", (n_in, n_out))}
         if connector == "mlp":
             hid_b = t.get(f"{prefix}.hid.b")
             if hid_b is None or hid_b.ndim != 1 or len(hid_b) < 1:
                 raise KeyError(f"weights lack a valid {prefix + '.hid.b'!r}")
             m = len(hid_b)
             out["hid"] = {
-                "w": _tensor(t, f"{prefix}.hid.w", (n_in, m)),
-                "b": _tensor(t, f"{prefix}.hid.b", (m,)),
+                "w": checked_tensor(t, f"{prefix}.hid.w", (n_in, m)),
+                "b": checked_tensor(t, f"{prefix}.hid.b", (m,)),
             }
             n_in = m
         out["out"] = {
-            "w": _tensor(t, f"{prefix}.out.w", (n_in, n_out)),
-            "b": _tensor(t, f"{prefix}.out.b", (n_out,)),
+            "w": checked_tensor(t, f"{prefix}.out.w", (n_in, n_out)),
+            "b": checked_tensor(t, f"{prefix}.out.b", (n_out,)),
         }
         return out
 
@@ -690,6 +770,19 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
     seen = doc.get("controller_input", "state")
     if seen not in CONTROLLER_INPUTS or (controller == "table" and seen != "state"):
         raise ValueError(f"controller_input must be one of {', '.join(CONTROLLER_INPUTS)} (tables: state)")
+    if controller == "mpc":
+        if seen != "state":
+            raise ValueError("an mpc controller reads the recall window (controller_input: state)")
+        inputs = np.eye(a) if action_set is None else action_set
+        sizes = {"z": z, "a": a, "h": h, "s": s}
+        return Policy(
+            net=net,
+            action_labels=labels,
+            obs_names=names,
+            meta=meta if isinstance(meta, dict) else {},
+            action_set=action_set,
+            mpc=_mpc(doc.get("mpc"), t, sizes, connector, skip, bridge, inputs),
+        )
     if controller == "network":
         return Policy(
             net=net,
@@ -709,17 +802,17 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
     if (edges.shape[1] + 1) ** min(k, 64) > MAX_TABLE_STATES:
         raise ValueError(f"the grid has more than {MAX_TABLE_STATES:,} cells")
     n_states = (edges.shape[1] + 1) ** k
-    table = _tensor(t, "table.policy", (n_states,))
+    table = checked_tensor(t, "table.policy", (n_states,))
     if not np.issubdtype(table.dtype, np.integer) or table.min() < 0 or table.max() >= n_out:
         raise ValueError(f"table.policy must hold action indices in [0, {n_out})")
-    q = _tensor(t, "table.q", (n_states, n_out)) if "table.q" in t else None
+    q = checked_tensor(t, "table.q", (n_states, n_out)) if "table.q" in t else None
     return Policy(
         net=net,
         action_labels=labels,
         obs_names=names,
         edges=edges.astype(np.float64),
-        center=_tensor(t, "grid.center", (s,)).astype(np.float64),
-        rotation=_tensor(t, "grid.rotation", (s, k)).astype(np.float64),
+        center=checked_tensor(t, "grid.center", (s,)).astype(np.float64),
+        rotation=checked_tensor(t, "grid.rotation", (s, k)).astype(np.float64),
         table=table.astype(np.int64),
         q=None if q is None else q.astype(np.float64),
         meta=meta if isinstance(meta, dict) else {},
@@ -747,9 +840,50 @@ def _action_set(value: Any, action_dim: int) -> np.ndarray:
     return a
 
 
+def _mpc(
+    doc: Any,
+    t: dict[str, np.ndarray],
+    sizes: dict,
+    connector: str,
+    skip: bool,
+    bridge: bool,
+    inputs: np.ndarray,
+) -> MPCController:
+    """The mpc controller from policy.json's "mpc" and the tensors "mpc.*", its sizes checked both ways."""
+    if not isinstance(doc, dict):
+        raise KeyError("an mpc policy needs its 'mpc' settings")
+    members = member_tree(t, "mpc.members.", sizes, connector, skip, bridge)
+    expected = {f"mpc.members.{k}" for k in flatten_tree(members)} | {"mpc.plans", "mpc.weights"}
+    extra = {k for k in t if k.startswith("mpc.")} - expected
+    if extra:
+        raise ValueError(f"unexpected mpc weights {sorted(extra)}")
+    plans = t.get("mpc.plans")
+    if plans is None or plans.ndim != 2 or not np.issubdtype(plans.dtype, np.integer):
+        raise KeyError("weights lack a valid 'mpc.plans' (plans, horizon) of action indices")
+    n_members = members["past"]["out"]["b"].shape[0]
+    for key, value in (("members", n_members), ("plans", plans.shape[0]), ("horizon", plans.shape[1])):
+        if doc.get(key) != value or isinstance(doc.get(key), bool):
+            raise ValueError(f"mpc.{key} is {doc.get(key)!r} in policy.json, {value} in the weights")
+    pessimism, scale = doc.get("pessimism", 0.0), doc.get("reward_scale", [0.0, 1.0])
+    numbers = isinstance(scale, list) and len(scale) == 2
+    numbers = numbers and all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in [pessimism, *scale]
+    )
+    if not numbers:
+        raise ValueError("mpc.pessimism must be a number and mpc.reward_scale two numbers")
+    return MPCController(
+        members=_as_float64(members),
+        plans=plans,
+        weights=checked_tensor(t, "mpc.weights", (plans.shape[1],)),
+        action_inputs=np.asarray(inputs, np.float64),
+        pessimism=float(pessimism),
+        reward_scale=(float(scale[0]), float(scale[1])),
+    )
+
+
 def _head(t: dict[str, np.ndarray], s: int, a: int) -> dict:
     """The controller network from its tensors, every shape checked against the chain S -> ... -> A."""
-    head = {"mean": _tensor(t, "head.mean", (s,)), "std": _tensor(t, "head.std", (s,))}
+    head = {"mean": checked_tensor(t, "head.mean", (s,)), "std": checked_tensor(t, "head.std", (s,))}
     if not np.all(head["std"] > 0):
         raise ValueError("head.std must be positive")
     width = s
@@ -761,18 +895,18 @@ def _head(t: dict[str, np.ndarray], s: int, a: int) -> dict:
         expand: dict = {}
         n_in = s
         if "head.expand.lin.w" in t:
-            expand["lin"] = {"w": _tensor(t, "head.expand.lin.w", (s, out_b.shape[0]))}
+            expand["lin"] = {"w": checked_tensor(t, "head.expand.lin.w", (s, out_b.shape[0]))}
         if hid:
             m = t["head.expand.hid.b"].shape[0]
             expand["hid"] = {
-                "w": _tensor(t, "head.expand.hid.w", (s, m)),
-                "b": _tensor(t, "head.expand.hid.b", (m,)),
+                "w": checked_tensor(t, "head.expand.hid.w", (s, m)),
+                "b": checked_tensor(t, "head.expand.hid.b", (m,)),
             }
             n_in = m
         width = out_b.shape[0]
         expand["out"] = {
-            "w": _tensor(t, "head.expand.out.w", (n_in, width)),
-            "b": _tensor(t, "head.expand.out.b", (width,)),
+            "w": checked_tensor(t, "head.expand.out.w", (n_in, width)),
+            "b": checked_tensor(t, "head.expand.out.b", (width,)),
         }
         head["expand"] = expand
     n_layers = len({k.split(".")[2] for k in t if k.startswith("head.layers.l")})
@@ -788,8 +922,8 @@ def _head(t: dict[str, np.ndarray], s: int, a: int) -> dict:
         if b is None or b.ndim != 1 + len(members) or b.shape[: len(members)] != members:
             raise KeyError(f"weights lack a valid 'head.layers.l{i}.b'")
         layers[f"l{i}"] = {
-            "w": _tensor(t, f"head.layers.l{i}.w", (*members, width, b.shape[-1])),
-            "b": _tensor(t, f"head.layers.l{i}.b", b.shape),
+            "w": checked_tensor(t, f"head.layers.l{i}.w", (*members, width, b.shape[-1])),
+            "b": checked_tensor(t, f"head.layers.l{i}.b", b.shape),
         }
         width = b.shape[-1]
     if width != a:
@@ -798,7 +932,7 @@ def _head(t: dict[str, np.ndarray], s: int, a: int) -> dict:
     if "head.pessimism" in t:
         if not members:
             raise ValueError("head.pessimism belongs to an ensemble controller only")
-        head["pessimism"] = _tensor(t, "head.pessimism", (1,))
+        head["pessimism"] = checked_tensor(t, "head.pessimism", (1,))
         if not head["pessimism"] >= 0:
             raise ValueError("head.pessimism must be at least 0")
     expected = {f"head.{k}" for k in flatten_tree(head)}

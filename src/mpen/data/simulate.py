@@ -207,7 +207,7 @@ def run_lengths(
     policy: Any, runs: int, cap: int, seed: int = 0, view: str = "partial", chunk: int = 1000
 ) -> np.ndarray:
     """Balanced steps per run of a deployable policy (:class:`mpen.policy.Policy`: ``net`` and
-    ``action_indices``) from fresh starts, all runs stepped side by side: the batched twin of
+    ``choose``) from fresh starts, all runs stepped side by side: the batched twin of
     :func:`balanced_steps` without distractors (same start states for the same seed, the same recall and
     controller, vectorized over runs; ``chunk`` runs at a time). The policy's action labels must be the
     plant's actions 0, 1, 2 (as in the files of :func:`simulate_cartpole`)."""
@@ -236,7 +236,7 @@ def run_lengths(
             obs = np.concatenate([obs[:, 1:], net.normalize(s[:, idx])[:, None]], axis=1)
             prev = np.concatenate([prev[:, 1:], last[:, None]], axis=1)
             valid = np.concatenate([valid[:, 1:], np.ones((n, 1))], axis=1)
-            action = policy.action_indices(net.encode(obs, prev, valid), s[:, idx])
+            action = policy.choose(obs, prev, valid, s[:, idx])
             last = np.eye(net.action_dim)[action]
             force = (plant_action[action] - 1) * params.force_mag
             nxt = np.stack(cartpole._euler_step(*s.T, force, params, np), axis=1)

@@ -4,6 +4,7 @@
     policy = plan(model, data, "quantile")               # the same on an equal-frequency grid
     policy = plan(model, data, "nfq", NFQConfig(gamma=0.99), seed=0)   # fitted Q iteration
     policy = plan(model, data, "rcnn")                   # a policy trained through the MPEN
+    policy = plan(model, data, "mpc")                    # plans scored through the MPEN at every step
 
 :data:`PLANNERS` is the table `mpen plan --method` reads: one :class:`Planner` line per planner, each
 pointing at its module, which defines ``Settings`` (a dataclass) and ``plan(model, data, settings, seed)``.
@@ -68,6 +69,8 @@ PLANNERS: dict[str, Planner] = index([
             work=("iterations", "iteration")),
     Planner("rcnn", "rcnn", "a policy network trained through the MPEN's future network (recurrent control)",
             ("gamma", "horizon", "steps", "pessimism", "members"), work=("steps", "step")),
+    Planner("mpc", "mpc", "model-predictive control: candidate plans scored by the MPEN at every step",
+            ("gamma", "horizon", "pessimism", "members", "candidates", "rest_action")),
 ])
 # fmt: on
 

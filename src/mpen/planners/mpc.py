@@ -1,0 +1,148 @@
+"""The model-predictive planner: no training at all; the policy carries the model's networks and a set of
+candidate plans, and at every step applies the first action of the plan whose forecast rewards are best
+(:class:`mpen.mpc.MPCController`).
+
+Candidates (``MPCConfig.candidates``): "nudge" (each action once, then the rest action for the remaining
+steps: one step of policy improvement on resting, re-planned at every step), "held" (each action for the
+whole horizon), or "both". The rest action is the action set's zero action for continuous actions, or
+``rest_action`` (a label, or comma-separated numbers)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from mpen.data.io import Dataset
+from mpen.files import label_key
+from mpen.limits import MAX_LAGS
+from mpen.models.checkpoint import MPENModel
+from mpen.mpc import MPCController
+from mpen.planners.common import Steps, model_summary, planning_actions
+from mpen.policy import Policy, RecallNet
+
+CANDIDATES = ("nudge", "held", "both")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What the mpc controller plans over and how it scores a plan."""
+
+    candidates: str = "nudge"
+    horizon: int = 0  # steps of a plan; 0 = the MPEN's own future lags + 1
+    gamma: float = 1.0  # weight gamma^h of the forecast reward h steps ahead
+    members: bool = False  # score by every network of a model fitted with --forecast mean (mean less ...)
+    pessimism: float = 0.0  # ... this many standard deviations of their sums)
+    rest_action: str | None = (
+        None  # the rest action of "nudge" (default: the zero action of a continuous set)
+    )
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def rest_index(model: MPENModel, action_set: np.ndarray | None, rest: str | None) -> int:
+    """The controller index of the rest action ``rest`` (a label, or comma-separated numbers of a
+    continuous action in the set; default for continuous actions: the zero action)."""
+    if action_set is None:
+        if rest is None:
+            labels = ", ".join(repr(v) for v in model.action_labels)
+            raise ValueError(
+                f"mpc candidates 'nudge' need the rest action among the labels {labels} (--rest-action)"
+            )
+        keys = [str(label_key(v)) for v in model.action_labels]
+        if rest not in keys:
+            raise ValueError(f"rest action {rest!r} is not one of the model's labels {', '.join(keys)}")
+        return keys.index(rest)
+    if rest is None:
+        vec = np.zeros(action_set.shape[1])
+    else:
+        try:
+            vec = np.asarray([float(v) for v in rest.split(",")], np.float64)
+        except ValueError:
+            raise ValueError(f"rest action {rest!r} must be comma-separated numbers") from None
+    hit = np.flatnonzero(np.all(action_set == vec, axis=1)) if vec.shape == action_set.shape[1:] else []
+    if len(hit) != 1:
+        raise ValueError(f"rest action {vec.tolist()} is not in the action set (choose one of its rows)")
+    return int(hit[0])
+
+
+def candidate_plans(kind: str, n_actions: int, horizon: int, rest: int | None) -> np.ndarray:
+    """The plans (C, H) of controller action indices: "held" (action k at every step), "nudge" (action k,
+    then ``rest``), or "both" (held, then nudge, without the duplicate plan of resting throughout)."""
+    if kind not in CANDIDATES:
+        raise ValueError(f"mpc candidates must be one of {', '.join(CANDIDATES)}, got {kind!r}")
+    actions = np.arange(n_actions, dtype=np.int64)
+    held = np.repeat(actions[:, None], horizon, axis=1)
+    if kind == "held":
+        return held
+    assert rest is not None
+    nudge = np.full((n_actions, horizon), rest, np.int64)
+    nudge[:, 0] = actions
+    if kind == "nudge":
+        return nudge
+    return np.concatenate([held, np.delete(nudge, rest, axis=0)]) if horizon > 1 else held
+
+
+def plan(
+    model: MPENModel,
+    data: Dataset,
+    settings: Settings,
+    seed: int = 0,
+    progress: Steps | None = None,
+    action_set: np.ndarray | None = None,
+) -> Policy:
+    """An mpc policy: the model's networks (``members``: every forecast member) and the candidate plans.
+    ``data`` only checks the action set against the logged range and names the columns; ``seed`` and
+    ``progress`` are unused (nothing is trained)."""
+    if model.config.target != "reward":
+        raise ValueError("mpc needs a model that forecasts rewards (this one forecasts observations)")
+    if not 0 <= settings.horizon <= MAX_LAGS:
+        raise ValueError(f"horizon must be in [1, {MAX_LAGS:,}] (0: F+1), got {settings.horizon:,}")
+    if not (0 < settings.gamma <= 1):
+        raise ValueError(f"mpc gamma must be in (0, 1], got {settings.gamma}")
+    if settings.pessimism < 0 or not np.isfinite(settings.pessimism):
+        raise ValueError(f"pessimism must be finite and >= 0, got {settings.pessimism}")
+    if settings.pessimism and not settings.members:
+        raise ValueError("mpc pessimism needs members (score by every network of the model)")
+    if settings.members and model.forecast_members is None:
+        raise ValueError(
+            "mpc members needs a model fitted with restarts and a mean forecast (mpen fit --restarts K "
+            "--forecast mean)"
+        )
+    _, aset = planning_actions(model, data, action_set)  # checks the set against the logged range
+    n_actions = len(model.action_labels) if aset is None else len(aset)
+    horizon = settings.horizon or model.config.future + 1
+    rest = None if settings.candidates == "held" else rest_index(model, aset, settings.rest_action)
+    plans = candidate_plans(settings.candidates, n_actions, horizon, rest)
+    parts = ("past", "present", "future", "reward", "bridge", "expand")
+    if settings.members:
+        members = {k: v for k, v in model.forecast_members.items() if k in parts}
+    else:
+        members = {
+            k: jax.tree.map(lambda v: np.asarray(v)[None], v) for k, v in model.params.items() if k in parts
+        }
+    controller = MPCController(
+        members=jax.tree.map(lambda v: np.asarray(v, np.float64), members),
+        plans=plans,
+        weights=settings.gamma ** np.arange(horizon, dtype=np.float64),
+        action_inputs=np.eye(n_actions) if aset is None else aset,
+        pessimism=float(settings.pessimism),
+        reward_scale=tuple(float(v) for v in model.reward_scale),
+    )
+    meta = {
+        "method": "mpc",
+        "mpc": settings.to_dict() | {"horizon": horizon, "plans": len(plans)},
+        "model": model_summary(model),
+        "data_file": Path(data.path).name if data.path else None,
+    }
+    return Policy(
+        net=RecallNet.from_model(model),
+        action_labels=None if aset is not None else list(model.action_labels),
+        action_set=aset,
+        obs_names=list(data.columns.obs),
+        meta=meta,
+        mpc=controller,
+    )
