@@ -1,7 +1,7 @@
 """Planning for continuous actions on a discrete action set (the Industrial Benchmark, tiny): the set and the
 nearest-action map against independent references, the deployed policy's 3-D actions in the env (table,
-nfq, recurrent control), the index-to-action round trip, and refusal of bad action sets (policy.json,
-options)."""
+nfq, recurrent control, model-predictive control), the index-to-action round trip, and refusal of bad
+action sets (policy.json, options)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from pathlib import Path
 
 import gymnasium
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -20,11 +21,13 @@ from mpen.cli import app
 from mpen.data.io import Columns, read_dataset
 from mpen.data.simulate import write_dataset
 from mpen.data.simulate_ib import simulate_ib
+from mpen.models import mpen as mpen_net
 from mpen.models.checkpoint import save_model
 from mpen.models.rcnn import ControlConfig
 from mpen.models.training import TrainConfig
 from mpen.pipeline import fit, plan
 from mpen.planners.common import action_grid, nearest_action, recalled_states
+from mpen.planners.mpc import Settings as MPCSettings
 from mpen.planners.rcnn import _lead
 from mpen.policy import CONFIG, PolicyFileError, PolicyInputError, head_outputs, load_policy, save_policy
 from mpen.rl.nfq import NFQConfig
@@ -54,6 +57,7 @@ def ib(tmp_path_factory):
     seeing = plan(model, data, "nfq", NFQConfig(iterations=2, steps=5), seed=0, observation=True)
     rcnn = plan(model, data, "rcnn", ControlConfig(steps=5, batch_size=16), seed=0)
     save_policy(base / "rcnn", rcnn)
+    save_policy(base / "mpc", plan(model, data, "mpc"))
     save_policy(base / "nfq", nfq)
     save_policy(base / "table", table)
     save_policy(base / "nfq-obs", seeing)
@@ -81,7 +85,7 @@ def test_nearest_action_is_per_dimension_rounding_on_a_grid():
     np.testing.assert_array_equal(nearest_action(a[:300], aset), brute)
 
 
-@pytest.mark.parametrize("name", ["nfq", "table", "nfq-obs", "rcnn"])
+@pytest.mark.parametrize("name", ["nfq", "table", "nfq-obs", "rcnn", "mpc"])
 def test_deployed_policy_emits_valid_3d_actions_in_the_env(ib, name):
     policy = load_policy(ib["base"] / name)
     assert policy.action_labels is None and policy.n_actions == 27
@@ -103,6 +107,10 @@ def test_deployed_policy_emits_valid_3d_actions_in_the_env(ib, name):
         elif name == "nfq-obs":  # ... of the state and the normalized observation
             x = np.r_[policy.state, (obs - policy.net.mean) / policy.net.std]
             assert k == int(np.argmax(head_outputs(policy.head, x)))
+        elif name == "mpc":  # ... the first action of the best plan: each action once, then (0, 0, 0)
+            assert policy.mpc.plans[:, 1:].tolist() == [[policy.action_index(np.zeros(3))] * 2] * 27
+            w = policy._filter.window()
+            assert k == int(np.argmax(policy.mpc.scores(*(x[None] for x in w))[0]))
         else:
             assert k == int(policy.table[policy.state_index])
         chosen.add(k)
@@ -116,7 +124,7 @@ def test_deployed_policy_emits_valid_3d_actions_in_the_env(ib, name):
         policy.action_index([1.0, 0.0])
 
 
-@pytest.mark.parametrize("name", ["nfq", "nfq-obs"])
+@pytest.mark.parametrize("name", ["nfq", "nfq-obs", "mpc"])
 def test_predict_with_logged_actions_equals_acting_row_by_row(ib, name):
     policy = load_policy(ib["base"] / name)
     ep = ib["df"][ib["df"].episode == 1]
@@ -169,7 +177,7 @@ BAD_SETS = {
 
 
 @pytest.mark.parametrize("kind", list(BAD_SETS))
-@pytest.mark.parametrize("name", ["nfq", "table", "nfq-obs", "rcnn"])
+@pytest.mark.parametrize("name", ["nfq", "table", "nfq-obs", "rcnn", "mpc"])
 def test_a_bad_action_set_is_refused(ib, tmp_path, name, kind):
     bad = _edit(ib["base"] / name, tmp_path / "bad", BAD_SETS[kind])
     with pytest.raises(PolicyFileError, match="incomplete or invalid"):
@@ -200,11 +208,17 @@ def test_cli_plans_continuous_actions_on_given_levels_and_refuses_bad_ones(ib, t
         "table sees no observation": (["--method", "fixed", "--with-observation"], "--with-observation: not"),
         "pessimism alone": (["--pessimism", "1"], "nfq.pessimism needs an ensemble"),
         "pessimism inf": (["--ensemble", "2", "--pessimism", "inf"], "--pessimism must be finite"),
+        "mpc members": (["--method", "mpc", "--members"], "mpc members needs a model fitted with restarts"),
+        "mpc steps": (["--method", "mpc", "--steps", "3"], "--steps: not an option of --method mpc"),
+        "mpc candidates": (["--method", "mpc", "--candidates", "all"], "candidates must be one of"),
+        "mpc rest": (["--method", "mpc", "--rest-action", "0.5,0,0"], "is not in the action set"),
+        "mpc rest text": (["--method", "mpc", "--rest-action", "zero"], "comma-separated numbers"),
+        "mpc gamma": (["--method", "mpc", "--gamma", "1.5"], "--gamma must be in (0, 1]"),
     }
     for name, (extra, match) in refusals.items():
         cmd = (
             [*args[:-4], *extra]
-            if name in ("rcnn outside", "rcnn members", "table sees no observation")
+            if name in ("rcnn outside", "rcnn members", "table sees no observation") or name.startswith("mpc")
             else [*args, *extra]
         )
         res = invoke(*cmd, "--out", tmp_path / name)
@@ -215,6 +229,12 @@ def test_cli_plans_continuous_actions_on_given_levels_and_refuses_bad_ones(ib, t
             res.stderr,
         )
         assert not (tmp_path / name).exists()
+    res = invoke(
+        *args[:-4], "--method", "mpc", "--candidates", "held", "--horizon", "2", "--out", tmp_path / "m"
+    )
+    assert res.exit_code == 0, res.stderr
+    assert "27 plans of 2 steps, scored by 1 network at every step" in res.stderr
+    assert mpen.load_policy(tmp_path / "m").mpc.plans.tolist() == [[k, k] for k in range(27)]
 
 
 def test_rcnn_through_the_members_of_a_mean_forecast(ib):
@@ -238,3 +258,16 @@ def test_rcnn_through_the_members_of_a_mean_forecast(ib):
         plan(ib["model"], data, "rcnn", cc, seed=0)
     with pytest.raises(ValueError, match=r"rcnn\.pessimism needs members"):
         plan(two, data, "rcnn", ControlConfig(steps=5, pessimism=1.0), seed=0)
+    # mpc through both networks, continuous actions: each network's forecast of a plan is its own rollout
+    mpc = plan(two, data, "mpc", MPCSettings(candidates="held", members=True, pessimism=1.0)).mpc
+    assert mpc.n_members == 2 and np.array_equal(mpc.action_inputs, policy.action_set)
+    window = [np.asarray(x)[None] for x in (np.zeros((3, 6)), np.zeros((3, 3)), np.r_[0.0, 0.0, 1.0])]
+    window[0][0, -1] = (ib["df"][list(OBS)].to_numpy()[0] - two.obs_normalizer.mean) / two.obs_normalizer.std
+    sums = mpc.forecasts(*window)[:, 0].sum(-1)  # (M, C)
+    for i, m in enumerate(members):
+        s0 = mpen_net.encode(m, *(jnp.asarray(x[0], jnp.float32) for x in window))
+        seqs = jnp.asarray(np.repeat(policy.action_set[:, None], 3, axis=1), jnp.float32)
+        want = jax.vmap(mpen_net.rollout_rewards, in_axes=(None, None, 0))(m, s0, seqs).sum(-1)
+        scale = two.reward_scale
+        np.testing.assert_allclose(sums[i], np.asarray(want) * scale[1] + 3 * scale[0], rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(mpc.scores(*window)[0], sums.mean(0) - sums.std(0), rtol=1e-12)

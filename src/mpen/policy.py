@@ -602,6 +602,7 @@ def save_policy(path: str | Path, policy: Policy) -> None:
             {
                 "mpc": {
                     "members": policy.mpc.n_members,
+                    "actions": policy.n_actions,
                     "plans": len(policy.mpc.plans),
                     "horizon": policy.mpc.horizon,
                     "pessimism": float(policy.mpc.pessimism),
@@ -861,9 +862,17 @@ def _mpc(
     if plans is None or plans.ndim != 2 or not np.issubdtype(plans.dtype, np.integer):
         raise KeyError("weights lack a valid 'mpc.plans' (plans, horizon) of action indices")
     n_members = members["past"]["out"]["b"].shape[0]
-    for key, value in (("members", n_members), ("plans", plans.shape[0]), ("horizon", plans.shape[1])):
+    sizes_seen = {
+        "members": n_members,
+        "actions": len(inputs),
+        "plans": plans.shape[0],
+        "horizon": plans.shape[1],
+    }
+    for key, value in sizes_seen.items():
         if doc.get(key) != value or isinstance(doc.get(key), bool):
-            raise ValueError(f"mpc.{key} is {doc.get(key)!r} in policy.json, {value} in the weights")
+            raise ValueError(
+                f"mpc.{key} is {doc.get(key)!r} in policy.json, {value} in the weights and actions"
+            )
     pessimism, scale = doc.get("pessimism", 0.0), doc.get("reward_scale", [0.0, 1.0])
     numbers = isinstance(scale, list) and len(scale) == 2
     numbers = numbers and all(

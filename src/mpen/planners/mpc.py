@@ -97,6 +97,10 @@ def plan(
     """An mpc policy: the model's networks (``members``: every forecast member) and the candidate plans.
     ``data`` only checks the action set against the logged range and names the columns; ``seed`` and
     ``progress`` are unused (nothing is trained)."""
+    if settings.candidates not in CANDIDATES:
+        raise ValueError(
+            f"mpc candidates must be one of {', '.join(CANDIDATES)}, got {settings.candidates!r}"
+        )
     if model.config.target != "reward":
         raise ValueError("mpc needs a model that forecasts rewards (this one forecasts observations)")
     if not 0 <= settings.horizon <= MAX_LAGS:
