@@ -49,6 +49,15 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "plant, past 30": ["--preset", "plant", "--past", "30"],
     # a second head that also forecasts the observations: a model for planning (benchmarks/ib_sustained.py)
     "plant, observation weight 1": ["--preset", "plant", "--observation-weight", "1"],
+    # both: the head for the far horizons, the longer memory for the near ones
+    "plant, observation weight 1, past 30": [
+        "--preset",
+        "plant",
+        "--observation-weight",
+        "1",
+        "--past",
+        "30",
+    ],
     "plant, no linear skip": ["--preset", "plant", "--restarts", "1", "--no-linear-skip"],
     "plant, all horizons alike": ["--preset", "plant", "--restarts", "1", "--horizon-decay", "1"],
     "plant, constant step size (patience 50)": [
