@@ -889,8 +889,9 @@ def plan(
     terminal_on_last: TerminalOnLastOverride = None,
 ) -> None:
     """Plan on the recalled states and write a policy directory: a grid with policy iteration (--method
-    fixed, uniform, sigma or quantile), neural fitted Q iteration (nfq) or a policy trained through the
-    MPEN's future network (rcnn); the planners are the table of mpen.planners. Continuous actions (every
+    fixed, uniform, sigma or quantile), neural fitted Q iteration (nfq), a policy trained through the
+    MPEN's future network (rcnn), or model-predictive control through the MPEN at every step (mpc); the
+    planners are the table of mpen.planners. Continuous actions (every
     method): the policy chooses among a discrete set of actions (--action-levels) and emits the chosen
     action's vector; every logged action counts as the set's nearest (rcnn feeds the MPEN the set's actions
     weighted by the policy's probabilities)."""

@@ -20,7 +20,8 @@ import numpy as np
 from mpen.limits import MAX_LAGS, MAX_MEMBERS
 
 MAX_MPC_WORK = 2_000_000  # members x plans x horizon: the network steps of one decision
-PARTS = ("past", "present", "future", "reward")  # every member network has them; bridge/expand when h != S
+# the parts of a network an mpc controller keeps (bridge and expand exist when the width differs from S)
+PARTS = ("past", "present", "future", "reward", "bridge", "expand")
 
 
 def _connector(p: dict, x: np.ndarray) -> np.ndarray:
@@ -128,62 +129,3 @@ class MPCController:
     def choose(self, obs: np.ndarray, prev_action: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """The controller action (N,) for N recall windows: the first action of the best-scored plan."""
         return self.plans[np.argmax(self.scores(obs, prev_action, valid), axis=1), 0]
-
-
-def member_tree(
-    t: dict[str, np.ndarray], prefix: str, sizes: dict, connector: str, skip: bool, bridge: bool
-) -> dict:
-    """The member networks stored under ``prefix`` in the tensors ``t``, every shape checked against the
-    chain of the recall's sizes (``sizes``: obs_dim z, action_dim a, width h, state_dim s) with a common
-    member axis M and reward head width taken from the tensors. KeyError / ValueError on any mismatch."""
-    from mpen.policy import checked_tensor as tensor  # the shape and finiteness check
-
-    z, a, h, s = sizes["z"], sizes["a"], sizes["h"], sizes["s"]
-    first = t.get(f"{prefix}past.out.b")
-    if first is None or first.ndim != 2 or not 1 <= first.shape[0] <= MAX_MEMBERS:
-        raise KeyError(f"weights lack a valid {prefix + 'past.out.b'!r} (members, width)")
-    n = first.shape[0]
-
-    def conn(name: str, n_in: int, n_out: int) -> dict:
-        p = f"{prefix}{name}."
-        out: dict = {}
-        if skip:
-            out["lin"] = {"w": tensor(t, p + "lin.w", (n, n_in, n_out))}
-        if connector == "mlp":
-            hid_b = t.get(p + "hid.b")
-            if hid_b is None or hid_b.ndim != 2 or hid_b.shape[0] != n or hid_b.shape[1] < 1:
-                raise KeyError(f"weights lack a valid {p + 'hid.b'!r}")
-            width = hid_b.shape[1]
-            out["hid"] = {
-                "w": tensor(t, p + "hid.w", (n, n_in, width)),
-                "b": tensor(t, p + "hid.b", (n, width)),
-            }
-            n_in = width
-        out["out"] = {"w": tensor(t, p + "out.w", (n, n_in, n_out)), "b": tensor(t, p + "out.b", (n, n_out))}
-        return out
-
-    tree = {
-        "past": conn("past", h + z + a + 1, h),
-        "present": conn("present", h + a, h),
-        "future": conn("future", h + a, h),
-    }
-    if bridge:
-        tree["bridge"] = conn("bridge", h, s)
-        tree["expand"] = conn("expand", s, h)
-    r_b = t.get(f"{prefix}reward.hid.b")
-    if r_b is None or r_b.ndim != 2 or r_b.shape[0] != n or r_b.shape[1] < 1:
-        raise KeyError(f"weights lack a valid {prefix + 'reward.hid.b'!r}")
-    r = r_b.shape[1]
-    tree["reward"] = {
-        "hid": {
-            "w": tensor(t, f"{prefix}reward.hid.w", (n, h + a, r)),
-            "b": tensor(t, f"{prefix}reward.hid.b", (n, r)),
-        },
-        "out": {
-            "w": tensor(t, f"{prefix}reward.out.w", (n, r, 1)),
-            "b": tensor(t, f"{prefix}reward.out.b", (n, 1)),
-        },
-    }
-    if skip:
-        tree["reward"]["lin"] = {"w": tensor(t, f"{prefix}reward.lin.w", (n, h + a, 1))}
-    return tree

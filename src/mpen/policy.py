@@ -45,8 +45,8 @@ from mpen.files import (
     read_json,
     write_dir_atomically,
 )
-from mpen.limits import MAX_ACTIONS, MAX_LAGS, MAX_TABLE_STATES, MAX_WEIGHTS_BYTES
-from mpen.mpc import MPCController, member_tree
+from mpen.limits import MAX_ACTIONS, MAX_LAGS, MAX_MEMBERS, MAX_TABLE_STATES, MAX_WEIGHTS_BYTES
+from mpen.mpc import MPCController
 from mpen.provenance import provenance
 from mpen.rl.discretize import bin_index
 
@@ -853,7 +853,7 @@ def _mpc(
     """The mpc controller from policy.json's "mpc" and the tensors "mpc.*", its sizes checked both ways."""
     if not isinstance(doc, dict):
         raise KeyError("an mpc policy needs its 'mpc' settings")
-    members = member_tree(t, "mpc.members.", sizes, connector, skip, bridge)
+    members = _member_tree(t, "mpc.members.", sizes, connector, skip, bridge)
     expected = {f"mpc.members.{k}" for k in flatten_tree(members)} | {"mpc.plans", "mpc.weights"}
     extra = {k for k in t if k.startswith("mpc.")} - expected
     if extra:
@@ -888,6 +888,66 @@ def _mpc(
         pessimism=float(pessimism),
         reward_scale=(float(scale[0]), float(scale[1])),
     )
+
+
+def _member_tree(
+    t: dict[str, np.ndarray], prefix: str, sizes: dict, connector: str, skip: bool, bridge: bool
+) -> dict:
+    """The member networks stored under ``prefix`` in the tensors ``t``, every shape checked against the
+    chain of the recall's sizes (``sizes``: obs_dim z, action_dim a, width h, state_dim s) with a common
+    member axis M and reward head width taken from the tensors. KeyError / ValueError on any mismatch."""
+    z, a, h, s = sizes["z"], sizes["a"], sizes["h"], sizes["s"]
+    first = t.get(f"{prefix}past.out.b")
+    if first is None or first.ndim != 2 or not 1 <= first.shape[0] <= MAX_MEMBERS:
+        raise KeyError(f"weights lack a valid {prefix + 'past.out.b'!r} (members, width)")
+    n = first.shape[0]
+
+    def conn(name: str, n_in: int, n_out: int) -> dict:
+        p = f"{prefix}{name}."
+        out: dict = {}
+        if skip:
+            out["lin"] = {"w": checked_tensor(t, p + "lin.w", (n, n_in, n_out))}
+        if connector == "mlp":
+            hid_b = t.get(p + "hid.b")
+            if hid_b is None or hid_b.ndim != 2 or hid_b.shape[0] != n or hid_b.shape[1] < 1:
+                raise KeyError(f"weights lack a valid {p + 'hid.b'!r}")
+            width = hid_b.shape[1]
+            out["hid"] = {
+                "w": checked_tensor(t, p + "hid.w", (n, n_in, width)),
+                "b": checked_tensor(t, p + "hid.b", (n, width)),
+            }
+            n_in = width
+        out["out"] = {
+            "w": checked_tensor(t, p + "out.w", (n, n_in, n_out)),
+            "b": checked_tensor(t, p + "out.b", (n, n_out)),
+        }
+        return out
+
+    tree = {
+        "past": conn("past", h + z + a + 1, h),
+        "present": conn("present", h + a, h),
+        "future": conn("future", h + a, h),
+    }
+    if bridge:
+        tree["bridge"] = conn("bridge", h, s)
+        tree["expand"] = conn("expand", s, h)
+    r_b = t.get(f"{prefix}reward.hid.b")
+    if r_b is None or r_b.ndim != 2 or r_b.shape[0] != n or r_b.shape[1] < 1:
+        raise KeyError(f"weights lack a valid {prefix + 'reward.hid.b'!r}")
+    r = r_b.shape[1]
+    tree["reward"] = {
+        "hid": {
+            "w": checked_tensor(t, f"{prefix}reward.hid.w", (n, h + a, r)),
+            "b": checked_tensor(t, f"{prefix}reward.hid.b", (n, r)),
+        },
+        "out": {
+            "w": checked_tensor(t, f"{prefix}reward.out.w", (n, r, 1)),
+            "b": checked_tensor(t, f"{prefix}reward.out.b", (n, 1)),
+        },
+    }
+    if skip:
+        tree["reward"]["lin"] = {"w": checked_tensor(t, f"{prefix}reward.lin.w", (n, h + a, 1))}
+    return tree
 
 
 def _head(t: dict[str, np.ndarray], s: int, a: int) -> dict:

@@ -19,7 +19,7 @@ from mpen.data.io import Dataset
 from mpen.files import label_key
 from mpen.limits import MAX_LAGS
 from mpen.models.checkpoint import MPENModel
-from mpen.mpc import MPCController
+from mpen.mpc import PARTS, MPCController
 from mpen.planners.common import Steps, model_summary, planning_actions
 from mpen.policy import Policy, RecallNet
 
@@ -121,12 +121,11 @@ def plan(
     horizon = settings.horizon or model.config.future + 1
     rest = None if settings.candidates == "held" else rest_index(model, aset, settings.rest_action)
     plans = candidate_plans(settings.candidates, n_actions, horizon, rest)
-    parts = ("past", "present", "future", "reward", "bridge", "expand")
     if settings.members:
-        members = {k: v for k, v in model.forecast_members.items() if k in parts}
+        members = {k: v for k, v in model.forecast_members.items() if k in PARTS}
     else:
         members = {
-            k: jax.tree.map(lambda v: np.asarray(v)[None], v) for k, v in model.params.items() if k in parts
+            k: jax.tree.map(lambda v: np.asarray(v)[None], v) for k, v in model.params.items() if k in PARTS
         }
     controller = MPCController(
         members=jax.tree.map(lambda v: np.asarray(v, np.float64), members),
