@@ -28,12 +28,29 @@ import numpy as np
 REGIMES = {"calm": (0.0, 1.2), "rising": (1.2, 5.0 - 1e-9), "amplified": (5.0 - 1e-9, np.inf)}
 
 
-def row_errors(kept: Path, model_name: str) -> tuple[np.ndarray, ...]:
-    """Per scored test row at horizon 0: its (episode, t), the model's and the ridge's squared errors, and
-    the model's forecast."""
+def test_windows(kept: Path, model_name: str):
+    """A model of a ``bench_ib_fit.py --keep`` directory, its test set, the test set's reward windows, and
+    ``position(rows)``: the (episode, t) of window rows in test.csv."""
     import pandas as pd
 
     from mpen.models.checkpoint import load_model
+    from mpen.pipeline import _n_actions, as_dataset, windows_for
+
+    model = load_model(kept / model_name)
+    test = as_dataset(kept / "test.csv", model)
+    w = windows_for(model.config, test.transitions, model.obs_normalizer, _n_actions(model), target="reward")
+    df = pd.read_csv(kept / "test.csv")
+
+    def position(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        file_rows = np.asarray(test.rows)[rows]
+        return df.episode.to_numpy()[file_rows], df.t.to_numpy()[file_rows]
+
+    return model, test, w, position
+
+
+def row_errors(kept: Path, model_name: str) -> tuple[np.ndarray, ...]:
+    """Per scored test row at horizon 0: its (episode, t), the model's and the ridge's squared errors, and
+    the model's forecast."""
     from mpen.pipeline import (
         _n_actions,
         _ridge_features,
@@ -41,14 +58,11 @@ def row_errors(kept: Path, model_name: str) -> tuple[np.ndarray, ...]:
         as_dataset,
         make_windows,
         predict_rewards,
-        windows_for,
     )
 
-    model = load_model(kept / model_name)
-    test = as_dataset(kept / "test.csv", model)
+    model, test, w, position = test_windows(kept, model_name)
     train = as_dataset(kept / "train.csv", model)
     t = test.transitions
-    w = windows_for(model.config, t, model.obs_normalizer, _n_actions(model), target="reward")
     rows = np.flatnonzero(w.mask[:, 0] > 0)
     y = t.reward[rows]
     forecast = predict_rewards(model, w)[rows, 0]
@@ -59,9 +73,7 @@ def row_errors(kept: Path, model_name: str) -> tuple[np.ndarray, ...]:
     tr_rows = np.flatnonzero(w_tr.mask[:, 0] > 0)
     fit_on = (_ridge_features(w_tr.take(tr_rows), lags, 0), tr.reward[tr_rows])
     ridge_err = _ridge_sq_errors(_ridge_features(w.take(rows), lags, 0), y, 1.0, fit_on)
-    df = pd.read_csv(kept / "test.csv")
-    file_rows = np.asarray(test.rows)[rows]
-    return df.episode.to_numpy()[file_rows], df.t.to_numpy()[file_rows], model_err, ridge_err, forecast
+    return (*position(rows), model_err, ridge_err, forecast)
 
 
 def observed_parts(

@@ -24,6 +24,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from ib_gap import test_windows  # the model's test windows and their rows
 
 
 def main() -> None:
@@ -38,21 +39,14 @@ def main() -> None:
     parser.add_argument("--levels", default="-1,0,1", help="the constant actions: levels^3")
     args = parser.parse_args()
 
-    import pandas as pd
-
     from mpen.data.simulate_ib import ib_episodes
     from mpen.envs import industrial_benchmark as ib
-    from mpen.models.checkpoint import load_model
-    from mpen.pipeline import _n_actions, as_dataset, predict_rewards, windows_for
+    from mpen.pipeline import predict_rewards
 
-    model = load_model(args.kept / args.model)
-    test = as_dataset(args.kept / "test.csv", model)
-    w = windows_for(model.config, test.transitions, model.obs_normalizer, _n_actions(model), target="reward")
+    model, _, w, position = test_windows(args.kept, args.model)
     full = np.flatnonzero(w.mask.min(axis=1) > 0)[:: args.stride]
     w = w.take(full)
-    df = pd.read_csv(args.kept / "test.csv")
-    file_rows = np.asarray(test.rows)[full]
-    episode, t = df.episode.to_numpy()[file_rows], df.t.to_numpy()[file_rows]
+    episode, t = position(full)
     states, _, rewards = ib_episodes(args.episodes, args.steps, [10.0, 50.0, 90.0], args.log_seed)
     s0 = states[episode, t]
     horizon = model.config.future + 1
