@@ -42,31 +42,6 @@ NEVER = 10**9  # steps to failure of a rollout that did not fail within the cap
 BINS = ((0, 3), (3, 10), (10, 20), (20, 50), (50, 100), (100, NEVER), (NEVER, NEVER + 1))
 
 
-def network_fits(cfg: fqe.FQEConfig, d: dict, n_actions: int, seed: int):
-    """fqe.evaluate's fits of one policy (same random numbers), returning the fitted networks too."""
-    reps = cfg.bootstrap + 1
-    n, e, dim = len(d["x"]), len(d["x_start"]), d["x"].shape[1]
-    data = {k: np.asarray(d[k], t)[None] for k, t in (fqe.FIELDS | fqe.START_FIELDS).items()}
-    data |= {"start_valid": np.ones((1, e), np.float32), "n": np.asarray([n], np.int32)}
-    data["range"] = np.asarray([fqe.value_range(d["reward"], d["terminal"], cfg.gamma)], np.float32)
-    counts = jnp.asarray(fqe.episode_counts(e, cfg.bootstrap, np.random.default_rng(seed))[None])
-    root = jax.random.PRNGKey(seed)
-    init_keys = jax.random.split(jax.random.fold_in(root, 1), reps)
-    mean, std, proj = fqe.whitening(d["x"])
-    layers = jax.vmap(lambda k: nfq.init_q(k, dim, n_actions, cfg.hidden)["layers"])(init_keys)
-    scaling = {"mean": mean, "std": std, "proj": proj}
-    q0 = {k: np.broadcast_to(v, (reps, *v.shape)) for k, v in scaling.items()} | {"layers": layers}
-    q0 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32)[None], q0)
-    carry = fqe._init_carry(cfg, q0, jnp.broadcast_to(jax.random.split(root, reps), (1, reps, 2)))
-    length = math.ceil(cfg.n_iterations / min(10, cfg.n_iterations))
-    for first in range(0, cfg.n_iterations, length):
-        carry = fqe._run_chunk(cfg, length, q0, data, counts, carry, jnp.asarray(first, jnp.int32))
-    values = np.asarray(fqe._start_values(cfg, q0, data, counts, carry[0]))[0]
-    outside = np.asarray(fqe._outsides(cfg, q0, data, counts, carry[0]))[0]
-    nets = [scaling | {"layers": jax.tree.map(lambda a, r=r: a[0, r], carry[0])} for r in range(reps)]
-    return values, outside, nets
-
-
 def q_of(nets: list[dict], x: np.ndarray, a: np.ndarray) -> np.ndarray:
     """Q(x, a) of every net (reps, N)."""
     x = jnp.asarray(x, jnp.float32)
@@ -160,7 +135,7 @@ def main() -> None:
     d = policy_log(policy, data, args.features)
     n_actions = len(policy.action_labels)
     cfg = fqe.FQEConfig(gamma=gamma, bootstrap=args.bootstrap, steps=args.steps)
-    values, outside, nets = network_fits(cfg, d, n_actions, args.seed)
+    values, outside, nets = fqe.fitted_networks(cfg, d, n_actions, args.seed)
     lo, hi = fqe.value_range(d["reward"], d["terminal"], gamma)
     print(f"{args.policy} ({args.features}), feasible range [{lo:.2f}, {hi:.2f}]")
     print(f"  network fits, value before the clip: {np.array2string(values, precision=2)}")

@@ -4,6 +4,7 @@ bootstrap intervals, padding, and settings."""
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -89,6 +90,15 @@ def test_bootstrap_interval_holds_the_point_estimate_and_is_reproducible():
     assert a["replicates"] == 8
     assert a["ci_low"] <= a["ci_high"]
     assert a["ci_low"] - 0.05 <= a["value"] <= a["ci_high"] + 0.05
+    # the same fits, with their networks, for diagnosis: the reported numbers are their clipped start values,
+    # and fit 0's network gives its start value at the episodes' first rows
+    values, outside, nets = fqe.fitted_networks(cfg, items[0], 3, seed=3)
+    assert len(values) == len(outside) == len(nets) == 9
+    assert np.clip(values, a["low"], a["high"]).mean() == pytest.approx(a["value"], abs=1e-6)
+    assert float(np.clip(values[0], a["low"], a["high"])) == pytest.approx(a["fit_value"], abs=1e-6)
+    x0, a0 = items[0]["x_start"], items[0]["start_action"]
+    q0 = np.asarray(nfq.q_values(jax.tree.map(jnp.asarray, nets[0]), jnp.asarray(x0, jnp.float32)))
+    assert q0[np.arange(len(a0)), a0].mean() == pytest.approx(values[0], abs=1e-4)
 
 
 def test_padding_does_not_change_the_value():

@@ -279,37 +279,17 @@ FIELDS = {
 START_FIELDS = {"x_start": np.float32, "start_action": np.int32}
 
 
-def evaluate(
+def _fit_all(
     cfg: FQEConfig,
     transitions: list[dict],
     n_actions: int,
-    seed: int = 0,
-    capacity: int | None = None,
-    progress: Callable[[int, int], None] | None = None,
-    chunks: int = 10,
-) -> list[dict]:
-    """FQE of several policies at once, each on its own logged transitions.
-
-    transitions: per policy a dict of "x" (N, D), "action", "reward", "terminal", "x_next", the policy's
-    actions at the next states "next_action" = pi(x_next), "episode" (N,) the episode index in [0, E) of each
-    row, and per episode its first state "x_start" (E, D) and the policy's action there, "start_action" (see
-    :func:`with_starts`). Rows are padded to ``capacity`` (default the longest) so that repeated calls reuse
-    one compiled program. Every policy gets the same random numbers (initializations, minibatch draws; the
-    same episode resamples where the logs have as many episodes): two policies on one log are compared
-    pairwise, and the same policy twice gets the same estimate. The iterations run in up to ``chunks`` calls,
-    each followed by ``progress(done, total)``. Returns per policy {"value", "fit_value", "ci_low", "ci_high",
-    "replicates", "outside", "low", "high"}: ``fit_value`` the fit on all episodes, ``value`` the mean of
-    that fit and the ``cfg.bootstrap`` refits on episode resamples (bagging: one fit's own noise, from its
-    initialization and minibatches, was as large as the data's, so a single fit often fell outside the
-    interval of the others), [ci_low, ci_high] the percentile interval of the refits (the fit itself when
-    ``bootstrap`` is 0), all clipped to the feasible range [low, high] of :func:`value_range`, and
-    ``outside`` the mean over all fits of the share of the policy's rows whose fitted Q lies outside that
-    range (:func:`_outside`): near 0 for fits that converged to values the rewards allow; a large share says
-    the fits diverged, were held only by the target clip, and their values (often exactly at a bound) are
-    not estimates.
-    """
-    if not transitions:
-        return []
+    seed: int,
+    capacity: int | None,
+    progress: Callable[[int, int], None] | None,
+    chunks: int,
+) -> tuple:
+    """The fits of :func:`evaluate` (its arguments): (initial networks, stacked data, episode counts, final
+    carry, feasible ranges)."""
     for d in transitions:
         if len(d["x"]) < 1 or len(d["x_start"]) < 1:
             raise ValueError("fitted Q evaluation needs at least one transition and one episode per policy")
@@ -354,6 +334,61 @@ def evaluate(
         if progress is not None:
             jax.block_until_ready(carry)
             progress(min(first + length, total), total)
+    return q0_stacked, stacked, counts_j, carry, ranges
+
+
+def fitted_networks(
+    cfg: FQEConfig, d: dict, n_actions: int, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, list]:
+    """One policy's fits as :func:`evaluate` makes them (the same random numbers), for diagnosis: every fit's
+    start value before the feasible-range clip (R,), its share of rows outside the range (R,), and its Q
+    network (the input scaling of :func:`whitening` and the fitted layers; fit 0 on all episodes, then the
+    bootstrap refits)."""
+    q0, data, counts, carry, _ = _fit_all(cfg, [d], n_actions, seed, None, None, 10)
+    values = np.asarray(_start_values(cfg, q0, data, counts, carry[0]))[0]
+    outside = np.asarray(_outsides(cfg, q0, data, counts, carry[0]))[0]
+    mean, std, proj = whitening(d["x"])
+    scaling = {"mean": mean, "std": std, "proj": proj}
+    nets = [
+        scaling | {"layers": jax.tree.map(lambda a, r=r: a[0, r], carry[0])} for r in range(cfg.bootstrap + 1)
+    ]
+    return values, outside, nets
+
+
+def evaluate(
+    cfg: FQEConfig,
+    transitions: list[dict],
+    n_actions: int,
+    seed: int = 0,
+    capacity: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    chunks: int = 10,
+) -> list[dict]:
+    """FQE of several policies at once, each on its own logged transitions.
+
+    transitions: per policy a dict of "x" (N, D), "action", "reward", "terminal", "x_next", the policy's
+    actions at the next states "next_action" = pi(x_next), "episode" (N,) the episode index in [0, E) of each
+    row, and per episode its first state "x_start" (E, D) and the policy's action there, "start_action" (see
+    :func:`with_starts`). Rows are padded to ``capacity`` (default the longest) so that repeated calls reuse
+    one compiled program. Every policy gets the same random numbers (initializations, minibatch draws; the
+    same episode resamples where the logs have as many episodes): two policies on one log are compared
+    pairwise, and the same policy twice gets the same estimate. The iterations run in up to ``chunks`` calls,
+    each followed by ``progress(done, total)``. Returns per policy {"value", "fit_value", "ci_low", "ci_high",
+    "replicates", "outside", "low", "high"}: ``fit_value`` the fit on all episodes, ``value`` the mean of
+    that fit and the ``cfg.bootstrap`` refits on episode resamples (bagging: one fit's own noise, from its
+    initialization and minibatches, was as large as the data's, so a single fit often fell outside the
+    interval of the others), [ci_low, ci_high] the percentile interval of the refits (the fit itself when
+    ``bootstrap`` is 0), all clipped to the feasible range [low, high] of :func:`value_range`, and
+    ``outside`` the mean over all fits of the share of the policy's rows whose fitted Q lies outside that
+    range (:func:`_outside`): near 0 for fits that converged to values the rewards allow; a large share says
+    the fits diverged, were held only by the target clip, and their values (often exactly at a bound) are
+    not estimates.
+    """
+    if not transitions:
+        return []
+    q0_stacked, stacked, counts_j, carry, ranges = _fit_all(
+        cfg, transitions, n_actions, seed, capacity, progress, chunks
+    )
     values = np.asarray(_start_values(cfg, q0_stacked, stacked, counts_j, carry[0]), np.float64)
     outside = np.asarray(_outsides(cfg, q0_stacked, stacked, counts_j, carry[0]), np.float64)
     if not np.all(np.isfinite(values)):
