@@ -5,13 +5,13 @@ action sets (policy.json, options)."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 from pathlib import Path
 
 import gymnasium
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -21,7 +21,6 @@ from mpen.cli import app
 from mpen.data.io import Columns, read_dataset
 from mpen.data.simulate import write_dataset
 from mpen.data.simulate_ib import simulate_ib
-from mpen.models import mpen as mpen_net
 from mpen.models.checkpoint import save_model
 from mpen.models.rcnn import ControlConfig
 from mpen.models.training import TrainConfig
@@ -258,16 +257,15 @@ def test_rcnn_through_the_members_of_a_mean_forecast(ib):
         plan(ib["model"], data, "rcnn", cc, seed=0)
     with pytest.raises(ValueError, match=r"rcnn\.pessimism needs members"):
         plan(two, data, "rcnn", ControlConfig(steps=5, pessimism=1.0), seed=0)
-    # mpc through both networks, continuous actions: each network's forecast of a plan is its own rollout
+    # mpc through both networks, continuous actions: each network's forecasts are its own (the networks'
+    # rollouts are checked against the JAX network in test_mpc), and the score is their mean less one sd
     mpc = plan(two, data, "mpc", MPCSettings(candidates="held", members=True, pessimism=1.0)).mpc
     assert mpc.n_members == 2 and np.array_equal(mpc.action_inputs, policy.action_set)
     window = [np.asarray(x)[None] for x in (np.zeros((3, 6)), np.zeros((3, 3)), np.r_[0.0, 0.0, 1.0])]
     window[0][0, -1] = (ib["df"][list(OBS)].to_numpy()[0] - two.obs_normalizer.mean) / two.obs_normalizer.std
     sums = mpc.forecasts(*window)[:, 0].sum(-1)  # (M, C)
-    for i, m in enumerate(members):
-        s0 = mpen_net.encode(m, *(jnp.asarray(x[0], jnp.float32) for x in window))
-        seqs = jnp.asarray(np.repeat(policy.action_set[:, None], 3, axis=1), jnp.float32)
-        want = jax.vmap(mpen_net.rollout_rewards, in_axes=(None, None, 0))(m, s0, seqs).sum(-1)
-        scale = two.reward_scale
-        np.testing.assert_allclose(sums[i], np.asarray(want) * scale[1] + 3 * scale[0], rtol=1e-4, atol=1e-3)
+    for i in range(2):
+        alone = dataclasses.replace(mpc, members=jax.tree.map(lambda v, i=i: v[i : i + 1], mpc.members))
+        np.testing.assert_allclose(alone.forecasts(*window)[0, 0].sum(-1), sums[i], rtol=1e-12)
+    assert not np.allclose(sums[0], sums[1])
     np.testing.assert_allclose(mpc.scores(*window)[0], sums.mean(0) - sums.std(0), rtol=1e-12)
