@@ -207,7 +207,7 @@ def test_cli_plans_continuous_actions_on_given_levels_and_refuses_bad_ones(ib, t
         "table sees no observation": (["--method", "fixed", "--with-observation"], "--with-observation: not"),
         "pessimism alone": (["--pessimism", "1"], "nfq.pessimism needs an ensemble"),
         "pessimism inf": (["--ensemble", "2", "--pessimism", "inf"], "--pessimism must be finite"),
-        "mpc members": (["--method", "mpc", "--members"], "mpc members needs a model fitted with restarts"),
+        "mpc members": (["--method", "mpc", "--members"], "mpc.members needs a model fitted with restarts"),
         "mpc steps": (["--method", "mpc", "--steps", "3"], "--steps: not an option of --method mpc"),
         "mpc candidates": (["--method", "mpc", "--candidates", "all"], "candidates must be one of"),
         "mpc rest": (["--method", "mpc", "--rest-action", "0.5,0,0"], "is not in the action set"),

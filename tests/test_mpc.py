@@ -196,8 +196,8 @@ def test_planner_refusals(csv_data):
     cases = [
         (plain, Settings(), "need the rest action among the labels"),
         (plain, Settings(rest_action="up"), "not one of the model's labels"),
-        (plain, Settings(candidates="held", members=True), "mpc members needs a model fitted with restarts"),
-        (members, Settings(candidates="held", pessimism=1.0), "mpc pessimism needs members"),
+        (plain, Settings(candidates="held", members=True), "mpc.members needs a model fitted with restarts"),
+        (members, Settings(candidates="held", pessimism=1.0), "mpc.pessimism needs members"),
         (members, Settings(candidates="many"), "candidates must be one of"),
         (members, Settings(candidates="held", gamma=0.0), r"gamma must be in \(0, 1\]"),
         (members, Settings(candidates="held", horizon=-1), "horizon must be in"),

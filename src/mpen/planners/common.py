@@ -11,12 +11,29 @@ import numpy as np
 
 from mpen.data.io import DataError, Dataset
 from mpen.data.transitions import Transitions
-from mpen.limits import MAX_ACTIONS
+from mpen.limits import MAX_ACTIONS, MAX_LAGS
 from mpen.models.checkpoint import MPENModel
 from mpen.models.recall import encode_transitions
 from mpen.policy import Policy, RecallNet
 
 Steps = Callable[[int, int], None]  # progress(done, total) of a planner's iterations or steps
+
+
+def check_through_model(model: MPENModel, name: str, horizon: int, pessimism: float, members: bool) -> None:
+    """The settings a planner through the model's networks shares (rcnn, mpc): ``horizon`` in [0, MAX_LAGS]
+    (0: F+1), ``pessimism`` finite and >= 0 and only with ``members``, which needs the model's forecast
+    members. ValueError naming the planner ``name``."""
+    if not 0 <= horizon <= MAX_LAGS:
+        raise ValueError(f"horizon must be in [1, {MAX_LAGS:,}] (0: F+1), got {horizon:,}")
+    if pessimism < 0 or not np.isfinite(pessimism):
+        raise ValueError(f"pessimism must be finite and >= 0, got {pessimism}")
+    if pessimism and not members:
+        raise ValueError(f"{name}.pessimism needs members (through every network of the model)")
+    if members and model.forecast_members is None:
+        raise ValueError(
+            f"{name}.members needs a model fitted with restarts and a mean forecast (mpen fit --restarts K "
+            "--forecast mean)"
+        )
 
 
 def recalled_states(model: MPENModel, data: Dataset, params: dict | None = None) -> np.ndarray:

@@ -17,10 +17,9 @@ import numpy as np
 
 from mpen.data.io import Dataset
 from mpen.files import label_key
-from mpen.limits import MAX_LAGS
 from mpen.models.checkpoint import MPENModel
 from mpen.mpc import PARTS, MPCController
-from mpen.planners.common import Steps, model_summary, planning_actions
+from mpen.planners.common import Steps, check_through_model, model_summary, planning_actions
 from mpen.policy import Policy, RecallNet
 
 CANDIDATES = ("nudge", "held", "both")
@@ -103,19 +102,9 @@ def plan(
         )
     if model.config.target != "reward":
         raise ValueError("mpc needs a model that forecasts rewards (this one forecasts observations)")
-    if not 0 <= settings.horizon <= MAX_LAGS:
-        raise ValueError(f"horizon must be in [1, {MAX_LAGS:,}] (0: F+1), got {settings.horizon:,}")
     if not (0 < settings.gamma <= 1):
         raise ValueError(f"mpc gamma must be in (0, 1], got {settings.gamma}")
-    if settings.pessimism < 0 or not np.isfinite(settings.pessimism):
-        raise ValueError(f"pessimism must be finite and >= 0, got {settings.pessimism}")
-    if settings.pessimism and not settings.members:
-        raise ValueError("mpc pessimism needs members (score by every network of the model)")
-    if settings.members and model.forecast_members is None:
-        raise ValueError(
-            "mpc members needs a model fitted with restarts and a mean forecast (mpen fit --restarts K "
-            "--forecast mean)"
-        )
+    check_through_model(model, "mpc", settings.horizon, settings.pessimism, settings.members)
     _, aset = planning_actions(model, data, action_set)  # checks the set against the logged range
     n_actions = len(model.action_labels) if aset is None else len(aset)
     horizon = settings.horizon or model.config.future + 1

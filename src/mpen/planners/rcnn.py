@@ -9,10 +9,16 @@ import numpy as np
 
 from mpen.data.io import Dataset
 from mpen.files import flatten_tree
-from mpen.limits import MAX_LAGS
 from mpen.models.checkpoint import MPENModel
 from mpen.models.rcnn import ControlConfig, train_policies
-from mpen.planners.common import Steps, model_summary, network_policy, planning_actions, recalled_states
+from mpen.planners.common import (
+    Steps,
+    check_through_model,
+    model_summary,
+    network_policy,
+    planning_actions,
+    recalled_states,
+)
 from mpen.policy import Policy
 
 Settings = ControlConfig
@@ -40,19 +46,9 @@ def plan(
     network's predicted rewards from the recalled states of ``data``; ``progress(done, total)`` after each
     step. ``action_set`` (K, A): for a model trained on continuous actions, the actions to choose among
     (default {-1, 0, 1}^A)."""
-    if not 0 <= control.horizon <= MAX_LAGS:
-        raise ValueError(f"horizon must be in [1, {MAX_LAGS:,}] (0: F+1), got {control.horizon:,}")
     if control.steps < 1 or control.batch_size < 1:
         raise ValueError("steps and batch_size must be at least 1")
-    if control.pessimism < 0 or not np.isfinite(control.pessimism):
-        raise ValueError(f"pessimism must be finite and >= 0, got {control.pessimism}")
-    if control.pessimism and not control.members:
-        raise ValueError("rcnn.pessimism needs members (train through every network of the model)")
-    if control.members and model.forecast_members is None:
-        raise ValueError(
-            "rcnn.members needs a model fitted with restarts and a mean forecast (mpen fit --restarts K "
-            "--forecast mean)"
-        )
+    check_through_model(model, "rcnn", control.horizon, control.pessimism, control.members)
     _, aset = planning_actions(model, data, action_set)  # checks the set against the logged range
     step = None if progress is None else (lambda k: progress(k, control.steps))
     n_actions = len(model.action_labels) if aset is None else len(aset)
