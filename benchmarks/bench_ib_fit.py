@@ -35,41 +35,43 @@ import pandas as pd
 SHOWN = (0, 1, 5, 10, 15, 20, 25)
 COLUMNS = ["--obs", "p,v,g,h,f,c", "--action", "delta_v,delta_g,delta_h", "--reward", "reward"]
 COLUMNS += ["--episode", "episode", "--time", "t"]
+
+
+def before(*extra: str) -> list[str]:
+    """The options of ``--preset plant`` as it was before it took the observation head and 30 lags (10 lags,
+    no head), then ``extra`` (its --past or --observation-weight replaces the value here)."""
+    base, rest = {"--past": "10", "--observation-weight": "0"}, list(extra)
+    for flag in base:
+        if flag in rest:
+            i = rest.index(flag)
+            base[flag] = rest[i + 1]
+            del rest[i : i + 2]
+    return ["--preset", "plant", *[x for kv in base.items() for x in kv], *rest]
+
+
 VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "defaults": [],
     "state 8, hidden 32": ["--state-dim", "8", "--hidden-dim", "32"],
-    "plant": ["--preset", "plant"],  # four restarts since the preset has them, their mean forecast since then
-    "plant, kept forecast": ["--preset", "plant", "--forecast", "kept"],  # the preset before the mean
-    "plant, 4 restarts": ["--preset", "plant", "--restarts", "4"],  # the same, by name (older tables)
-    "plant, 8 restarts": ["--preset", "plant", "--restarts", "8"],  # twice the networks in the mean
-    "plant, 1 restart": ["--preset", "plant", "--restarts", "1"],  # the preset before it had restarts
+    "plant": ["--preset", "plant"],  # the preset as it is now: the observation head and 30 lags since 2026-12
+    # the variants of the tables measured before that: the preset with 10 lags and no observation head
+    "plant, 10 lags, no observation head": before(),  # the preset's rows of those tables
+    "plant, kept forecast": before("--forecast", "kept"),  # the preset before the mean
+    "plant, 4 restarts": before("--restarts", "4"),  # the same, by name (older tables)
+    "plant, 8 restarts": before("--restarts", "8"),  # twice the networks in the mean
+    "plant, 1 restart": before("--restarts", "1"),  # the preset before it had restarts
     # longer memories: the exact filter shows the fatigue's rise (15 steps) and the goldstone's phase in the
-    # log's history (src/mpen/envs/ib_filter.py); the preset's window of 10 lags holds neither whole
-    "plant, past 20": ["--preset", "plant", "--past", "20"],
-    "plant, past 30": ["--preset", "plant", "--past", "30"],
+    # log's history (src/mpen/envs/ib_filter.py); 10 lags hold neither whole
+    "plant, past 20": before("--past", "20"),
+    "plant, past 30": before("--past", "30"),
     # a second head that also forecasts the observations: a model for planning (benchmarks/ib_sustained.py)
-    "plant, observation weight 1": ["--preset", "plant", "--observation-weight", "1"],
-    # both: the head for the far horizons, the longer memory for the near ones
-    "plant, observation weight 1, past 30": [
-        "--preset",
-        "plant",
-        "--observation-weight",
-        "1",
-        "--past",
-        "30",
-    ],
-    "plant, no linear skip": ["--preset", "plant", "--restarts", "1", "--no-linear-skip"],
-    "plant, all horizons alike": ["--preset", "plant", "--restarts", "1", "--horizon-decay", "1"],
-    "plant, constant step size (patience 50)": [
-        "--preset",
-        "plant",
-        "--restarts",
-        "1",
-        "--lr-schedule",
-        "constant",
-        "--patience",
-        "50",
-    ],
+    "plant, observation weight 1": before("--observation-weight", "1"),
+    # both: the head for the far horizons, the longer memory for the near ones (the preset since 2026-12)
+    "plant, observation weight 1, past 30": before("--observation-weight", "1", "--past", "30"),
+    "plant, no linear skip": before("--restarts", "1", "--no-linear-skip"),
+    "plant, all horizons alike": before("--restarts", "1", "--horizon-decay", "1"),
+    "plant, constant step size (patience 50)": before(
+        "--restarts", "1", "--lr-schedule", "constant", "--patience", "50"
+    ),
 }
 
 

@@ -23,8 +23,8 @@ COLS += ["--episode", "episode", "--time", "t"]
 SMALL = ["--past", "2", "--future", "3", "--max-epochs", "1", "--batch-size", "64"]
 
 
-def invoke(*args):
-    return CliRunner().invoke(app, [str(a) for a in args])
+def invoke(*args, **kwargs):
+    return CliRunner().invoke(app, [str(a) for a in args], **kwargs)
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +46,7 @@ def test_every_preset_names_real_settings():
 
 
 def test_help_prints_the_table():
-    res = invoke("fit", "--help")
+    res = invoke("fit", "--help", env={"COLUMNS": "400"})  # wide: no option name broken across lines
     assert res.exit_code == 0
     text = " ".join(re.sub(r"[│╭╮╰╯─]", " ", res.stdout).split())
     assert " ".join(presets_help().split()) in text
@@ -59,7 +59,7 @@ def test_cli_preset_writes_its_settings_and_options_override(ib_log, tmp_path):
     assert res.exit_code == 0, res.stderr
     doc = json.loads((tmp_path / "m" / "config.json").read_text())
     for k, v in plant.network.items():
-        assert doc["mpen"][k] == v
+        assert doc["mpen"][k] == (2 if k == "past" else v)  # --past 2 given beside it wins
     want_training = {**plant.training, "max_epochs": 1, "batch_size": 64}
     for k, v in want_training.items():
         assert doc["meta"]["training"][k] == v

@@ -17,6 +17,10 @@ the Industrial Benchmark and is reported on held-out episodes in docs/industrial
   (on every log the far horizons 11-14 % better; the fit costs nearly four times one);
 - the mean of the four restarts' forecasts (``forecast`` "mean"; the state stays the kept restart's): below
   the in-sample ridge at every horizon on every log, where the kept restart alone was not at horizon 0.
+- a second head that also forecasts the observations (``observation_weight`` 1) and 30 past lags
+  (``past`` 30): lower at horizons 5-25 on all four logs measured (horizon 25 by 37-69 %), at horizon 0
+  on three (by 5-11 %; the fourth +0.7 %), and a model whose forecasts of held actions rank them right,
+  which a planner needs (``mpen plan --method mpc``); the fit takes 879-1,339 s a log on 2 cores.
 
 Options given explicitly (on the command line, or in ``network`` / ``training``) override a preset's values.
 """
@@ -107,7 +111,13 @@ PRESETS: Mapping[str, Preset] = MappingProxyType(
         "plant": Preset(
             "plant data: many observables, continuous actions, delays, large rewards "
             "(measured on the Industrial Benchmark)",
-            network={"state_dim": 8, "hidden_dim": 32, "linear_skip": True},
+            network={
+                "state_dim": 8,
+                "hidden_dim": 32,
+                "linear_skip": True,
+                "past": 30,
+                "observation_weight": 1.0,
+            },
             training={"horizon_decay": 0.7, "lr_schedule": "cosine", "patience": 300},
             restarts=4,
             forecast="mean",
