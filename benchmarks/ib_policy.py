@@ -3,7 +3,7 @@ on the discrete set {-1, 0, 1}^3) against the random behaviour and the best cons
 
     python benchmarks/ib_policy.py                                    # the protocol of the docs table
     python benchmarks/ib_policy.py --model MODEL                      # plan with an MPEN fitted before
-    python benchmarks/ib_policy.py --fit-options "--preset plant --observation-weight 1" --method rcnn
+    python benchmarks/ib_policy.py --fit-options "--preset plant" --method mpc --members   # today's preset
     python benchmarks/ib_policy.py --model MODEL --method mpc --members   # model-predictive control
 
 Protocol (docs/industrial-benchmark.md): ``mpen simulate --plant ib --setpoint 10,50,90 --episodes E
@@ -82,7 +82,11 @@ def main() -> None:
     parser.add_argument("--log-episodes", type=int, default=30, help="episodes of the random-action log")
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--model", type=Path, default=None, help="an MPEN fitted on the log (skips the fit)")
-    parser.add_argument("--fit-options", default="--preset plant", help="options of `mpen fit`")
+    parser.add_argument(
+        "--fit-options",
+        default="--preset plant --past 10 --observation-weight 0",
+        help="options of `mpen fit` (default: the plant preset before 2026-12, that of the docs' nfq tables)",
+    )
     parser.add_argument(
         "--method", choices=("nfq", "rcnn", "mpc"), default="nfq", help="`mpen plan --method`"
     )
