@@ -7,7 +7,8 @@ on the discrete set {-1, 0, 1}^3) against the random behaviour and the best cons
     python benchmarks/ib_policy.py --model MODEL --method mpc --members   # model-predictive control
 
 Protocol (docs/industrial-benchmark.md): ``mpen simulate --plant ib --setpoint 10,50,90 --episodes E
---max-steps 1000 --seed S`` (uniformly random actions), ``mpen fit --preset plant`` on the whole log,
+--max-steps 1000 --seed S`` (uniformly random actions), ``mpen fit --preset plant --past 10
+--observation-weight 0`` on the whole log (the preset as the doc's nfq tables had it; ``--fit-options``),
 ``mpen plan --method nfq --gamma 0.97 --ensemble 5 --pessimism 3 --with-observation`` (the defaults here;
 every command a subprocess, as a user runs it). The policy directory is loaded with ``mpen.load_policy``
 and deployed in ``gymnasium.make("mpen/IndustrialBenchmark-v0", setpoint=p)``, 1,000-step episodes,
