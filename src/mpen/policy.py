@@ -2,7 +2,9 @@
 
 The controller is a grid with a policy table (``mpen plan``, policy iteration) or a small network on the
 recalled state: a Q network (``--method nfq``, the action with the largest Q value) or the recurrent-control
-policy network behind the MPEN's expand layer (``--method rcnn``, the action with the largest logit).
+policy network behind the MPEN's expand layer (``--method rcnn``, the action with the largest logit); or
+model-predictive control (``--method mpc``, :mod:`mpen.mpc`): the model's networks score candidate plans
+from the recall window at every step.
 
     policy = load_policy("policy/")
     policy.reset()                          # at every episode start
@@ -12,7 +14,7 @@ policy network behind the MPEN's expand layer (``--method rcnn``, the action wit
 A policy directory holds ``policy.json`` (format "mpen-policy", version 2: the recall network's architecture,
 the observation normalization, column names, action labels, the controller kind, planning settings and the
 provenance of :mod:`mpen.provenance`, which loading ignores) and ``weights.safetensors`` (past-network
-weights; grid, policy and Q tables, or the controller network).
+weights; grid, policy and Q tables, the controller network, or the mpc controller's networks and plans).
 Version 1 directories (always a table) still load. Loading reads JSON and safetensors only (no pickle, no
 code), and refuses a directory that is corrupt, incomplete or of another format version. A policy directory
 is untrusted input: its files are read only if they are regular files below a size limit, every size in
