@@ -20,7 +20,8 @@ the Industrial Benchmark and is reported on held-out episodes in docs/industrial
 - a second head that also forecasts the observations (``observation_weight`` 1) and 30 past lags
   (``past`` 30): lower at horizons 5-25 on all four logs measured (horizon 25 by 37-69 %), at horizon 0
   on three (by 5-11 %; the fourth +0.7 %), and a model whose forecasts of held actions rank them right,
-  which a planner needs (``mpen plan --method mpc``); the fit takes 879-1,339 s a log on 2 cores.
+  which a planner needs (``mpen plan --method mpc``); the fit takes 879-1,339 s a log on 2 cores, and
+  episodes shorter than the window's 31 rows are skipped (``--past 10`` beside the preset for short ones).
 
 Options given explicitly (on the command line, or in ``network`` / ``training``) override a preset's values.
 """
