@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -146,16 +147,25 @@ def model_summary(model: MPENModel) -> dict:
     return {"best_epoch": model.meta.get("best_epoch"), "columns": model.meta.get("columns")}
 
 
-def network_policy(
-    model: MPENModel, data: Dataset, head: dict, meta: dict, action_set: np.ndarray | None = None
+def model_policy(
+    model: MPENModel, data: Dataset, meta: dict, action_set: np.ndarray | None = None, **controller: Any
 ) -> Policy:
-    """The policy of a controller network ``head`` on the model's recalled state; its outputs are the
-    model's action labels, or the actions of ``action_set`` (continuous models)."""
+    """The policy on the model's recall with the controller given as :class:`mpen.policy.Policy` fields
+    (``head=`` a network, ``mpc=`` an mpc controller); its actions are the model's action labels, or the
+    actions of ``action_set`` (continuous models); ``meta`` gets the data file's name."""
     return Policy(
         net=RecallNet.from_model(model),
         action_labels=None if action_set is not None else list(model.action_labels),
         action_set=action_set,
         obs_names=list(data.columns.obs),
         meta=meta | {"data_file": Path(data.path).name if data.path else None},
-        head=jax.tree.map(lambda v: np.asarray(v, np.float64), head),
+        **controller,
     )
+
+
+def network_policy(
+    model: MPENModel, data: Dataset, head: dict, meta: dict, action_set: np.ndarray | None = None
+) -> Policy:
+    """The policy of a controller network ``head`` on the model's recalled state (:func:`model_policy`)."""
+    head = jax.tree.map(lambda v: np.asarray(v, np.float64), head)
+    return model_policy(model, data, meta, action_set, head=head)

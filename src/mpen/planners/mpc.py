@@ -10,7 +10,6 @@ whole horizon), or "both". The rest action is the action set's zero action for c
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -19,8 +18,15 @@ from mpen.data.io import Dataset
 from mpen.files import label_key
 from mpen.models.checkpoint import MPENModel
 from mpen.mpc import PARTS, MPCController
-from mpen.planners.common import Steps, check_through_model, model_summary, planning_actions
-from mpen.policy import Policy, RecallNet
+from mpen.planners.common import (
+    Steps,
+    check_through_model,
+    model_policy,
+    model_summary,
+    n_actions,
+    planning_actions,
+)
+from mpen.policy import Policy
 
 CANDIDATES = ("nudge", "held", "both")
 
@@ -68,11 +74,15 @@ def rest_index(model: MPENModel, action_set: np.ndarray | None, rest: str | None
     return int(hit[0])
 
 
+def check_candidates(kind: str) -> None:
+    if kind not in CANDIDATES:
+        raise ValueError(f"mpc candidates must be one of {', '.join(CANDIDATES)}, got {kind!r}")
+
+
 def candidate_plans(kind: str, n_actions: int, horizon: int, rest: int | None) -> np.ndarray:
     """The plans (C, H) of controller action indices: "held" (action k at every step), "nudge" (action k,
     then ``rest``), or "both" (held, then nudge, without the duplicate plan of resting throughout)."""
-    if kind not in CANDIDATES:
-        raise ValueError(f"mpc candidates must be one of {', '.join(CANDIDATES)}, got {kind!r}")
+    check_candidates(kind)
     actions = np.arange(n_actions, dtype=np.int64)
     held = np.repeat(actions[:, None], horizon, axis=1)
     if kind == "held":
@@ -96,20 +106,17 @@ def plan(
     """An mpc policy: the model's networks (``members``: every forecast member) and the candidate plans.
     ``data`` only checks the action set against the logged range and names the columns; ``seed`` and
     ``progress`` are unused (nothing is trained)."""
-    if settings.candidates not in CANDIDATES:
-        raise ValueError(
-            f"mpc candidates must be one of {', '.join(CANDIDATES)}, got {settings.candidates!r}"
-        )
+    check_candidates(settings.candidates)  # before the rest action is looked for
     if model.config.target != "reward":
         raise ValueError("mpc needs a model that forecasts rewards (this one forecasts observations)")
     if not (0 < settings.gamma <= 1):
         raise ValueError(f"mpc gamma must be in (0, 1], got {settings.gamma}")
     check_through_model(model, "mpc", settings.horizon, settings.pessimism, settings.members)
     _, aset = planning_actions(model, data, action_set)  # checks the set against the logged range
-    n_actions = len(model.action_labels) if aset is None else len(aset)
+    count = n_actions(model, aset)
     horizon = settings.horizon or model.config.future + 1
     rest = None if settings.candidates == "held" else rest_index(model, aset, settings.rest_action)
-    plans = candidate_plans(settings.candidates, n_actions, horizon, rest)
+    plans = candidate_plans(settings.candidates, count, horizon, rest)
     if settings.members:
         members = {k: v for k, v in model.forecast_members.items() if k in PARTS}
     else:
@@ -120,7 +127,7 @@ def plan(
         members=jax.tree.map(lambda v: np.asarray(v, np.float64), members),
         plans=plans,
         weights=settings.gamma ** np.arange(horizon, dtype=np.float64),
-        action_inputs=np.eye(n_actions) if aset is None else aset,
+        action_inputs=np.eye(count) if aset is None else aset,
         pessimism=float(settings.pessimism),
         reward_scale=tuple(float(v) for v in model.reward_scale),
     )
@@ -128,13 +135,5 @@ def plan(
         "method": "mpc",
         "mpc": settings.to_dict() | {"horizon": horizon, "plans": len(plans)},
         "model": model_summary(model),
-        "data_file": Path(data.path).name if data.path else None,
     }
-    return Policy(
-        net=RecallNet.from_model(model),
-        action_labels=None if aset is not None else list(model.action_labels),
-        action_set=aset,
-        obs_names=list(data.columns.obs),
-        meta=meta,
-        mpc=controller,
-    )
+    return model_policy(model, data, meta, aset, mpc=controller)

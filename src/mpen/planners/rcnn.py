@@ -15,6 +15,7 @@ from mpen.planners.common import (
     Steps,
     check_through_model,
     model_summary,
+    n_actions,
     network_policy,
     planning_actions,
     recalled_states,
@@ -51,7 +52,7 @@ def plan(
     check_through_model(model, "rcnn", control.horizon, control.pessimism, control.members)
     _, aset = planning_actions(model, data, action_set)  # checks the set against the logged range
     step = None if progress is None else (lambda k: progress(k, control.steps))
-    n_actions = len(model.action_labels) if aset is None else len(aset)
+    count = n_actions(model, aset)
     future = model.config.future
     if control.members:
         members = model.forecast_members
@@ -59,11 +60,11 @@ def plan(
         lead = _lead(model.params, each)
         states = np.stack([recalled_states(model, data, m) for m in each], axis=1).astype(np.float32)
         params = jax.tree.map(lambda v: np.asarray(v)[None], members)
-        pi = train_policies(params, states[None], control, [seed], n_actions, future, step, aset, lead)
+        pi = train_policies(params, states[None], control, [seed], count, future, step, aset, lead)
     else:
         states = recalled_states(model, data).astype(np.float32)
         params = jax.tree.map(lambda v: np.asarray(v)[None], model.params)
-        pi = train_policies(params, states[None], control, [seed], n_actions, future, step, aset)
+        pi = train_policies(params, states[None], control, [seed], count, future, step, aset)
     pi = jax.tree.map(lambda v: np.asarray(v[0], np.float64), pi)
     s = model.config.state_dim
     head = {"mean": np.zeros(s), "std": np.ones(s), "layers": {"l0": pi["hid"], "l1": pi["out"]}}
