@@ -1,10 +1,10 @@
 """Off-policy evaluation of deployable policies on a log (`mpen evaluate-policy`, `mpen plan --incumbent`).
 
 The policy's own recall encodes the log (:meth:`mpen.policy.Policy.recall`, with the actions that were
-applied), its controller gives its actions there (:meth:`mpen.policy.Policy.action_indices`), and fitted Q
+applied), its controller gives its actions there (:meth:`mpen.policy.Policy.logged_choices`), and fitted Q
 evaluation (:mod:`mpen.rl.fqe`) estimates its expected discounted return from the log's episode starts, with
 a bootstrap interval over episodes. Nothing here depends on how the policy was planned (a table, a Q
-network, a recurrent-control network): every policy is evaluated the same way.
+network, a recurrent-control network, model-predictive control): every policy is evaluated the same way.
 
     policy = load_policy("policy/")
     data = read_dataset("log.csv", columns, policy.action_labels)
@@ -125,12 +125,7 @@ def policy_log(policy: Policy, data: Dataset, features: str = "state") -> dict[s
     starts[t.episode_starts] = True
     labels = [policy.action_labels[i] for i in actions]
     states = policy.recall(t.obs, labels, starts)
-    # an mpc controller decides on the recall windows, the others on the recalled state
-    pi = (
-        policy.logged_choices(t.obs, labels, starts)
-        if policy.mpc is not None
-        else policy.action_indices(states, t.obs)
-    )
+    pi = policy.logged_choices(t.obs, labels, starts, states=states)
     x = fqe_features(policy, t.obs, actions, starts, states, features)
     last = np.zeros(t.n, bool)
     last[np.r_[t.episode_starts[1:], t.n] - 1] = True

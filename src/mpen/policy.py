@@ -448,13 +448,18 @@ class Policy:
         actions: Sequence | np.ndarray,
         episode_starts: Sequence[bool] | np.ndarray | None = None,
         chunk: int = 4096,
+        states: np.ndarray | None = None,
     ) -> np.ndarray:
         """The controller's action indices (T,) at every row of a log (observations, the action applied at
-        every row, episode starts), as ``act`` would choose them there: every kind of controller."""
+        every row, episode starts), as ``act`` would choose them there: every kind of controller.
+        ``states``: the rows' recalled states (:meth:`recall`) where the caller has them already (a
+        controller on the state decides on them; an mpc controller needs the windows and ignores them)."""
         obs = self._observation_matrix(observations)
         starts = self._starts(len(obs), episode_starts)
         if self.mpc is None:
-            return self.action_indices(self._recall(obs, actions, starts, chunk), obs)
+            if states is None:
+                states = self._recall(obs, actions, starts, chunk)
+            return self.action_indices(states, obs)
         parts = [self.choose(*w) for w in self._windows(obs, actions, starts, max(1, chunk // 64))]
         return np.concatenate([np.zeros(0, np.int64), *parts])
 
