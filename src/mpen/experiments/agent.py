@@ -7,7 +7,9 @@ Everything here is a pure function of one trial's ``agent`` arrays (a dict pytre
 agent = {"mean", "std": observation normalization (Z,); "mpen": MPEN params or {};
          "edges" (D, B-1), "center" (D,), "rotation" (D, D): the grid; "policy" (S,) int32;
          "pi": policy-network params (only for the "network" controller);
-         "q": Q-network params (only for the "q" controller)}
+         "q": Q-network params (only for the "q" controller);
+         "plans" (C, H) int32, "plan_inputs" (C, H, A), "plan_weights" (H,): the candidate plans of the "mpc"
+         controller, their action inputs and the weight of each forecast step}
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 from mpen.envs import cartpole
 from mpen.envs.plant import CartPolePlant
 from mpen.models.mpen import clip_inputs, encode
+from mpen.models.planning import plan_action
 from mpen.models.rcnn import greedy_action
 from mpen.models.recall import FilterBuffer, filter_push, filter_reset
 from mpen.rl import nfq
@@ -37,7 +40,8 @@ class AgentSpec:
     use_mpen: bool  # features = MPEN state (else the raw observation)
     n_actions: int = cartpole.N_ACTIONS
     controller: str = "table"  # "table": policy table on the grid; "network": policy net on the MPEN state;
-    # "q": argmax of a fitted Q network on the continuous features (neural fitted Q iteration)
+    # "q": argmax of a fitted Q network on the continuous features (neural fitted Q iteration); "mpc": the
+    # first action of the candidate plan whose rewards the MPEN forecasts best (model-predictive control)
 
     distractors: int = 0  # extra observables from mpen.envs.distractors appended to the view (0 = none)
     stack: int = 0  # features = the last ``stack`` observations and actions, projected (the stack baseline)
@@ -99,6 +103,8 @@ def greedy(spec: AgentSpec, agent: dict, x: jax.Array) -> jax.Array:
         return greedy_action(agent["mpen"], agent["pi"], x)
     if spec.controller == "q":
         return nfq.greedy_action(agent["q"], x)
+    if spec.controller == "mpc":
+        return plan_action(agent["mpen"], x, agent["plans"], agent["plan_inputs"], agent["plan_weights"])
     return agent["policy"][state_index(agent, x)]
 
 

@@ -9,7 +9,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from mpen.experiments.conditions import PAPER_CONDITIONS
-from mpen.experiments.conditions.control import RCNNSettings
+from mpen.experiments.conditions.control import MPCSettings, RCNNSettings
 from mpen.experiments.conditions.mpen_state import MPENSettings
 from mpen.experiments.protocol import ProtocolConfig
 from mpen.rl.fqe import FQEConfig
@@ -33,6 +33,7 @@ class ExperimentConfig:
     mpen: MPENSettings = field(default_factory=MPENSettings)
     nfq: NFQConfig = field(default_factory=NFQConfig)  # the RL stage of the *-nfq conditions
     rcnn: RCNNSettings = field(default_factory=RCNNSettings)  # policy training and data rounds of mpen-rcnn
+    mpc: MPCSettings = field(default_factory=MPCSettings)  # candidate plans and data rounds of mpen-mpc
     fqe: FQEConfig = field(default_factory=FQEConfig)  # off-policy evaluation for protocol.deploy=fqe
     preset: str = "paper"  # the named settings this configuration started from (mpen reproduce --preset)
     axis: str = "transitions"  # the summary's and figure's count: "transitions" (online, the paper's) or

@@ -55,6 +55,9 @@ REGISTRY: dict[str, Condition] = index([
               "iteration", True, "observation:run_dcrnn_nfq"),
     Condition("mpen-rcnn", "control", "control", "a policy network trained through the frozen MPEN "
               "(recurrent control; rcnn.rounds: closed loop)", True, "control:run_mpen_rcnn"),
+    Condition("mpen-mpc", "control", "control", "model-predictive control: the first action of the plan "
+              "whose rewards the MPEN forecasts best (mpc.rounds: closed loop)", True,
+              "control:run_mpen_mpc"),
 ])
 # fmt: on
 

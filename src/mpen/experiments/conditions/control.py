@@ -1,11 +1,13 @@
-"""Recurrent control: ``mpen-rcnn``, a policy trained through each trial's frozen MPEN (batch RL, no table).
+"""Control through each trial's frozen MPEN, no table: ``mpen-rcnn`` (a policy network trained on the future
+network's predicted rewards, see :mod:`mpen.models.rcnn`) and ``mpen-mpc`` (model-predictive control: at every
+step the first action of the candidate plan whose rewards the MPEN forecasts best, see
+:mod:`mpen.models.planning`; nothing is trained beyond the MPEN).
 
 Per trial: the MPEN's random-action transitions, the trained MPEN (shared with the ``mpen`` condition and its
-cache), then a policy network trained on the predicted rewards of the future network (see
-:mod:`mpen.models.rcnn`), evaluated greedily with online recall. Optionally ``rounds`` of closed-loop data:
-collect ``round_transitions`` epsilon-greedy transitions with the current policy, retrain the MPEN on all data
-so far (warm start), retrain the policy, evaluate again. Every evaluation is one curve point at the total
-number of plant transitions used so far (random data included).
+cache), then the controller, evaluated greedily with online recall. Optionally ``rounds`` of closed-loop data:
+collect ``round_transitions`` epsilon-greedy transitions with the current controller, retrain the MPEN on all
+data so far (warm start), rebuild the controller, evaluate again. Every evaluation is one curve point at the
+total number of plant transitions used so far (random data included).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpen.data.transitions import Transitions
+from mpen.envs.cartpole import N_ACTIONS
 from mpen.experiments import agent as ag
 from mpen.experiments.closed_loop import Retrainer, StateLog
 from mpen.experiments.conditions.base import RunContext
@@ -30,6 +33,7 @@ from mpen.experiments.conditions.mpen_state import (
     with_training_info,
 )
 from mpen.experiments.protocol import ProtocolConfig, TrialResult, stack_agents, summarize, trial_keys
+from mpen.models.planning import plan_inputs
 from mpen.models.rcnn import ControlConfig, train_policies
 from mpen.models.recall import encode_windows
 
@@ -52,6 +56,50 @@ class RCNNSettings:
             raise ValueError("rcnn.rounds must be >= 0, rcnn.round_transitions and start_states >= 1")
         if not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"rcnn.epsilon must be in [0, 1], got {self.epsilon}")
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Model-predictive control on the MPEN (``mpen-mpc``): the candidate plans and the closed-loop rounds.
+
+    The plans are those of ``mpen plan --method mpc`` (:func:`mpen.planners.mpc.candidate_plans`): "nudge"
+    (each action once, then ``rest_action``), "held" (each action throughout) or "both"."""
+
+    candidates: str = "nudge"
+    horizon: int = 0  # steps of a plan; 0 = the MPEN's future lags + 1
+    gamma: float = 1.0  # weight gamma^h of the forecast reward h steps ahead
+    rest_action: int = 1  # the action index of resting (the cart-pole's 1: no push)
+    rounds: int = 0  # closed-loop rounds after the first controller (0 = the MPEN of the random data only)
+    round_transitions: int = 2_500  # plant transitions collected with the current controller per round
+    epsilon: float = 0.1  # random-action probability while collecting
+
+    def __post_init__(self) -> None:
+        from mpen.planners.mpc import check_candidates
+
+        check_candidates(self.candidates)
+        if self.horizon < 0 or self.rounds < 0 or self.round_transitions < 1:
+            raise ValueError("mpc.horizon and mpc.rounds must be >= 0, mpc.round_transitions >= 1")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"mpc.gamma must be in (0, 1], got {self.gamma}")
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"mpc.epsilon must be in [0, 1], got {self.epsilon}")
+
+    def plans(self, n_actions: int, future: int) -> np.ndarray:
+        """The candidate plans (C, H) of action indices for an MPEN with ``future`` future lags."""
+        from mpen.planners.mpc import candidate_plans
+
+        if not 0 <= self.rest_action < n_actions:
+            raise ValueError(
+                f"mpc.rest_action must be an action index in [0, {n_actions}), got {self.rest_action}"
+            )
+        horizon = self.horizon or future + 1
+        rest = None if self.candidates == "held" else self.rest_action
+        return candidate_plans(self.candidates, n_actions, horizon, rest)
+
+
+# builds round ``rnd``'s controller arrays for the stacked agents: (params per trial, their training windows,
+# the stacked MPEN params, rnd) -> the controller's entries of the agent dict
+ControllerFn = Callable[[list, list, dict, int], dict]
 
 
 def _start_states(params_list, windows, n: int, seeds: list[int]) -> np.ndarray:
@@ -91,6 +139,86 @@ def run_rcnn(
     :func:`mpen.experiments.conditions.mpen_state.train_condition_mpens`. Every round's retraining is the
     closed loop's (:class:`mpen.experiments.closed_loop.Retrainer`); ``log`` records the state diagnostics
     after it, on the data collected so far."""
+    n_actions, future = N_ACTIONS, mpen.network.future
+
+    def policies(params: list, windows: list, stacked: dict, rnd: int) -> dict:
+        starts = _start_states(params, windows, rcnn.start_states, [s + 1_000 * rnd for s in seeds])
+        pis = train_policies(
+            stacked, starts, rcnn.control, [s + 1_000 * rnd for s in seeds], n_actions, future
+        )
+        return {"pi": pis}
+
+    return run_rounds(
+        seeds,
+        protocol,
+        mpen,
+        rcnn,
+        "network",
+        "rcnn",
+        policies,
+        trained_setup,
+        epoch_cb,
+        point_cb,
+        workers,
+        log,
+    )
+
+
+def run_mpc(
+    seeds: list[int],
+    protocol: ProtocolConfig,
+    mpen,
+    mpc: MPCSettings,
+    trained_setup: TrainedNetworks,
+    epoch_cb: Callable | None = None,
+    point_cb: Callable[[int], None] | None = None,
+    workers: int = 1,
+    log: StateLog | None = None,
+) -> list[TrialResult]:
+    """All trials of ``mpen-mpc`` in lockstep: as :func:`run_rcnn`, with the plans of ``mpc`` scored through
+    each trial's (re)trained MPEN in place of a trained policy network."""
+    n_actions = N_ACTIONS
+    plans = mpc.plans(n_actions, mpen.network.future)
+    arrays = {
+        "plans": plans.astype(np.int32),
+        "plan_inputs": plan_inputs(plans, n_actions),
+        "plan_weights": (mpc.gamma ** np.arange(plans.shape[1])).astype(np.float32),
+    }
+    shared = stack_agents([arrays] * len(seeds))
+
+    def controller(params: list, windows: list, stacked: dict, rnd: int) -> dict:
+        return dict(shared)
+
+    results = run_rounds(
+        seeds, protocol, mpen, mpc, "mpc", "mpc", controller, trained_setup, epoch_cb, point_cb, workers, log
+    )
+    for res in results:
+        res.extra["mpc"] |= {
+            "plans": len(plans),
+            "horizon": int(plans.shape[1]),
+            "candidates": mpc.candidates,
+        }
+    return results
+
+
+def run_rounds(
+    seeds: list[int],
+    protocol: ProtocolConfig,
+    mpen,
+    rounds: RCNNSettings | MPCSettings,
+    controller: str,
+    key: str,
+    make_controller: ControllerFn,
+    trained_setup: TrainedNetworks,
+    epoch_cb: Callable | None = None,
+    point_cb: Callable[[int], None] | None = None,
+    workers: int = 1,
+    log: StateLog | None = None,
+) -> list[TrialResult]:
+    """The loop of the control conditions: build the ``controller`` (an :class:`AgentSpec` controller) with
+    ``make_controller``, evaluate it, and for ``rounds.rounds`` rounds collect ``rounds.round_transitions``
+    epsilon-greedy transitions with it, retrain the MPEN on everything so far, rebuild and evaluate. Each
+    trial's results carry ``extra[key]`` (the rounds, all transitions and the retrainings)."""
     data, norms, windows, trained = trained_setup[:4]
     cfg = mpen.network
     t = len(seeds)
@@ -99,7 +227,7 @@ def run_rcnn(
         "partial",
         cfg.past,
         True,
-        controller="network",
+        controller=controller,
         distractors=getattr(protocol, "distractors", 0),
         input_clip=cfg.input_clip,
         start_spread=getattr(protocol, "start_spread", 0.0),
@@ -125,14 +253,11 @@ def run_rcnn(
     truth: list[list[np.ndarray]] = [[] for _ in range(t)]
     results = [TrialResult(seed=s) for s in seeds]
     used = mpen.transitions
-    for rnd in range(rcnn.rounds + 1):
-        starts = _start_states(params, windows, rcnn.start_states, [s + 1_000 * rnd for s in seeds])
+    for rnd in range(rounds.rounds + 1):
         stacked_mpen = stack_agents(params)
-        pis = train_policies(
-            stacked_mpen, starts, rcnn.control, [s + 1_000 * rnd for s in seeds], spec.n_actions, cfg.future
-        )
         agents = stack_agents([{"mean": n.mean, "std": n.std} for n in norms])
-        agents["mpen"], agents["pi"] = stacked_mpen, pis
+        agents["mpen"] = stacked_mpen
+        agents |= make_controller(params, windows, stacked_mpen, rnd)
         eval_keys = jnp.stack(
             [jax.random.split(jax.random.fold_in(k["eval"], rnd), protocol.eval_runs) for k in keys]
         )
@@ -144,19 +269,19 @@ def run_rcnn(
                 results[i].solved_at = used
         if point_cb is not None:
             point_cb(used)
-        if rnd == rcnn.rounds:
+        if rnd == rounds.rounds:
             break
         # closed loop: fresh episodes with the current policy, then retrain the MPEN on everything so far
         collect_keys, start_keys = jax.vmap(jax.random.split, out_axes=1)(collect_keys)
         state, buf = ag.start_batch(spec, agents, start_keys)
         _, _, collect_keys, rec = ag.explore(
-            spec, agents, state, buf, collect_keys, rcnn.round_transitions, rcnn.epsilon
+            spec, agents, state, buf, collect_keys, rounds.round_transitions, rounds.epsilon
         )
         rec = jax.tree.map(np.asarray, rec)
         for i in range(t):
             collected[i].append(_as_transitions(rec, i, True))
             truth[i].append(np.asarray(rec["state"][i], np.float64))
-        used += rcnn.round_transitions
+        used += rounds.round_transitions
         own = [Transitions.concatenate(c) for c in collected]
         windows = retrainer.retrain(own, used - mpen.transitions)
         params = retrainer.params
@@ -166,14 +291,27 @@ def run_rcnn(
                 x = encode_windows(p, mine.obs, mine.prev_action, mine.valid)
                 log.record(i, own[i].n, x, np.concatenate(truth[i]), own[i].position == 0, p, mine)
     for i, res in enumerate(results):
-        res.extra["rcnn"] = {"rounds": rcnn.rounds, "transitions_total": used}
-        if rcnn.rounds:
-            res.extra["rcnn"]["retraining"] = retrainer.log[i]
+        res.extra[key] = {"rounds": rounds.rounds, "transitions_total": used}
+        if rounds.rounds:
+            res.extra[key]["retraining"] = retrainer.log[i]
     return results
 
 
 def run_mpen_rcnn(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
     """``mpen-rcnn``: the MPEN condition's networks (same data, same cache), then :func:`run_rcnn`."""
+    return _run_control(seeds, cfg, ctx, run_rcnn, cfg.rcnn or RCNNSettings())
+
+
+def run_mpen_mpc(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
+    """``mpen-mpc``: the MPEN condition's networks (same data, same cache), then :func:`run_mpc`."""
+    return _run_control(seeds, cfg, ctx, run_mpc, cfg.mpc)
+
+
+def _run_control(
+    seeds: list[int], cfg: ExperimentConfig, ctx: RunContext, run: Callable, settings
+) -> list[TrialResult]:
+    """Train (or load) the MPEN condition's networks, record their first state diagnostics, then ``run``
+    (:func:`run_rcnn` or :func:`run_mpc`) with ``settings``."""
     mpen = with_plant_inputs(cfg.mpen, cfg.protocol)
     setup = train_condition_mpens(
         seeds,
@@ -186,6 +324,5 @@ def run_mpen_rcnn(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> l
     )
     log = StateLog(len(seeds), mpen.diagnose_rows, mpen.transitions, mpen.network.target == "reward")
     first_states(setup, log)
-    rcnn = cfg.rcnn or RCNNSettings()
-    results = run_rcnn(seeds, cfg.protocol, mpen, rcnn, setup, ctx.epoch_cb, ctx.point_cb, ctx.workers, log)
+    results = run(seeds, cfg.protocol, mpen, settings, setup, ctx.epoch_cb, ctx.point_cb, ctx.workers, log)
     return with_training_info(results, setup.trained, log)
