@@ -1,5 +1,6 @@
 """The conditions beyond the table: fitted Q iteration (full-nfq, observed-nfq, mpen-nfq) and recurrent
-control (mpen-rcnn) through `run_condition`: bookkeeping, determinism, and a small learning check."""
+control (mpen-rcnn) and model-predictive control (mpen-mpc) through `run_condition`: bookkeeping,
+determinism, and a small learning check."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from conftest import TINY_PROTOCOL as PC
 from conftest import TINY_RCNN as RCNN
 
 from mpen.experiments.conditions import CONDITIONS, PAPER_CONDITIONS, run_condition
+from mpen.experiments.conditions.control import MPCSettings
 from mpen.experiments.protocol import ProtocolConfig
 from mpen.rl.nfq import NFQConfig
 
@@ -23,7 +25,7 @@ def run(name, seeds=SEEDS, **kw):
 
 
 def test_new_conditions_are_listed_but_not_run_by_default():
-    assert {"full-nfq", "observed-nfq", "stack-nfq", "mpen-nfq", "mpen-rcnn"} <= set(CONDITIONS)
+    assert {"full-nfq", "observed-nfq", "stack-nfq", "mpen-nfq", "mpen-rcnn", "mpen-mpc"} <= set(CONDITIONS)
     assert PAPER_CONDITIONS == ("full", "observed", "mpen")
 
 
@@ -49,6 +51,29 @@ def test_mpen_rcnn_rounds_count_every_transition():
     once = run("mpen-rcnn", rcnn=dataclasses.replace(RCNN, rounds=0))
     assert [len(r["curve"]) for r in once] == [1, 1]
     assert once[0]["curve"][0] == res[0]["curve"][0], "round 0 is the pure batch policy"
+
+
+def test_mpen_mpc_rounds_count_every_transition_and_retrain_the_network():
+    mpc = MPCSettings(rounds=1, round_transitions=200)
+    res = run("mpen-mpc", mpc=mpc)
+    for r in res:
+        assert [c["transitions"] for c in r["curve"]] == [600, 800]
+        assert [c["round"] for c in r["curve"]] == [0, 1]
+        assert r["mpc"] | {"retraining": None} == {
+            "rounds": 1, "transitions_total": 800, "plans": 3, "horizon": CFG.mpen.network.future + 1,
+            "candidates": "nudge", "retraining": None,
+        }  # fmt: skip
+        assert [e["transitions"] for e in r["mpc"]["retraining"]] == [200]
+        assert len(r["mpen"]["state_r2"]) == 2, "diagnosed after the first training and the retraining"
+    assert res == run("mpen-mpc", mpc=mpc), "same seeds, same results"
+    once = run("mpen-mpc", mpc=dataclasses.replace(mpc, rounds=0))
+    assert [len(r["curve"]) for r in once] == [1, 1] and "retraining" not in once[0]["mpc"]
+    assert once[0]["curve"][0] == res[0]["curve"][0], "round 0 is the MPEN of the random data"
+    with pytest.raises(ValueError, match="rest_action"):
+        run("mpen-mpc", mpc=MPCSettings(rest_action=3))
+    for bad in ({"candidates": "all"}, {"gamma": 0.0}, {"rounds": -1}, {"epsilon": 2.0}):
+        with pytest.raises(ValueError):
+            MPCSettings(**bad)
 
 
 @pytest.mark.slow

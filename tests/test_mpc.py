@@ -120,6 +120,40 @@ def test_forecasts_equal_the_jax_network_and_the_choice_a_float64_loop(mpc_plann
     assert chosen[:40] == [LABELS[i] for i in best]
 
 
+def test_the_online_decision_is_the_deployable_controllers(mpc_planned, csv_data):
+    """The JAX decision of the ``mpen-mpc`` condition (one network) chooses what the deployable NumPy
+    controller chooses on the same windows, and the agent's "mpc" controller is that decision."""
+    from mpen.experiments import agent as ag
+    from mpen.models.planning import plan_action, plan_inputs, plan_scores
+
+    model, policy = mpc_planned
+    plans = candidate_plans("both", 3, model.config.future + 1, 1)
+    weights = 0.9 ** np.arange(plans.shape[1])
+    own = jax.tree.map(lambda v: np.asarray(v[:1], np.float64), policy.mpc.members)  # member 0 alone
+    numpy_mpc = MPCController(own, plans, weights, np.eye(3), reward_scale=(0.5, 2.0))
+    t = csv_data.transitions
+    labels = [LABELS[a] for a in t.action]
+    (obs, prev, valid), *_ = policy._windows(t.obs[:40], labels[:40], np.r_[True, np.zeros(39, bool)], 64)
+    params = jax.tree.map(lambda v: jnp.asarray(v[0]), model.forecast_members)
+    s0 = jax.vmap(net.encode, in_axes=(None, 0, 0, 0))(
+        params, *(jnp.asarray(x, jnp.float32) for x in (obs, prev, valid))
+    )
+    inputs, w = jnp.asarray(plan_inputs(plans, 3)), jnp.asarray(weights, jnp.float32)
+    scores = jax.vmap(plan_scores, in_axes=(None, 0, None, None))(params, s0, inputs, w)
+    # network units: the controller's scores are scale * score + offset * sum(weights)
+    want = numpy_mpc.scores(obs, prev, valid)
+    np.testing.assert_allclose(2.0 * np.asarray(scores) + 0.5 * weights.sum(), want, rtol=1e-4, atol=1e-4)
+    jax_plans = jnp.asarray(plans, jnp.int32)
+    chosen = jax.vmap(plan_action, in_axes=(None, 0, None, None, None))(params, s0, jax_plans, inputs, w)
+    np.testing.assert_array_equal(np.asarray(chosen), numpy_mpc.choose(obs, prev, valid))
+    top2 = np.sort(want, axis=1)[:, -2:]
+    assert np.all(top2[:, 1] - top2[:, 0] > 1e-3), "the best plan wins by more than float32's error"
+    spec = ag.AgentSpec("partial", model.config.past, True, controller="mpc")
+    agent = {"mpen": params, "plans": jax_plans, "plan_inputs": inputs, "plan_weights": w}
+    via_agent = jax.vmap(lambda x: ag.greedy(spec, agent, x))(s0)
+    np.testing.assert_array_equal(np.asarray(via_agent), np.asarray(chosen))
+
+
 def test_round_trip_batched_decisions_and_refusals(tmp_path, mpc_planned, csv_data):
     from safetensors.numpy import load_file, save_file
 

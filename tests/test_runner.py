@@ -91,6 +91,11 @@ def test_settings_digest_ignores_the_trial_selection_only():
     assert runner.settings_digest(base, 5) == runner.settings_digest(more, 5)
     assert runner.settings_digest(base, 5) != runner.settings_digest(base, 4)
     assert runner.settings_digest(base, 5) != runner.settings_digest(override(base, "table.gamma", "0.99"), 5)
+    # a setting added later is left out of the identity at its default, and only there
+    from mpen.experiments.runner.rundir import LATER_DEFAULTS, trial_settings
+
+    assert LATER_DEFAULTS["mpc"] == base.to_dict()["mpc"] and "mpc" not in trial_settings(base)
+    assert trial_settings(override(base, "mpc.rounds", "2"))["mpc"]["rounds"] == 2
 
 
 def test_run_dir_layout_and_trial_files(reference):
@@ -246,6 +251,7 @@ def test_settings_for_one_condition_change_that_condition_only(ref_copy, referen
     del run["config"]["condition_sets"]  # a run directory from before the setting existed is resumed
     for later in ("vote", "explore_cap", "q_snapshots"):  # likewise later settings at their defaults
         del run["config"]["protocol"][later]
+    del run["config"]["mpc"]  # a whole section added later
     (ref_copy / "run.json").write_text(json.dumps(run))
     again = ok(invoke(*REF, "--workers", "1", "--out", ref_copy))
     assert "4 of 4 tasks already finished" in " ".join(again.stderr.split())

@@ -41,6 +41,16 @@ LATER_DEFAULTS: dict[str, Any] = {
     "protocol.vote": 1,
     "protocol.explore_cap": 0,
     "protocol.q_snapshots": 1,
+    # the settings of mpen-mpc, a whole section (MPCSettings at its defaults)
+    "mpc": {
+        "candidates": "nudge",
+        "horizon": 0,
+        "gamma": 1.0,
+        "rest_action": 1,
+        "rounds": 0,
+        "round_transitions": 2500,
+        "epsilon": 0.1,
+    },
 }
 OUTPUTS = ("results.json", "curves.csv", "summary.json", "figure.png", "state_r2.png")
 
