@@ -97,9 +97,17 @@ class MPCSettings:
         return candidate_plans(self.candidates, n_actions, horizon, rest)
 
 
-# builds round ``rnd``'s controller arrays for the stacked agents: (params per trial, their training windows,
-# the stacked MPEN params, rnd) -> the controller's entries of the agent dict
-ControllerFn = Callable[[list, list, dict, int], dict]
+@dataclass(frozen=True)
+class Control:
+    """A controller of the rounds loop (:func:`run_rounds`): its :class:`AgentSpec` controller name, the key
+    of its record in a trial's results (with ``info`` added), and ``build(params, windows, stacked, rnd)``:
+    round ``rnd``'s entries of the agent dict from the trials' MPEN params, their training windows and the
+    params stacked over trials."""
+
+    controller: str
+    key: str
+    build: Callable[[list, list, dict, int], dict]
+    info: dict = field(default_factory=dict)
 
 
 def _start_states(params_list, windows, n: int, seeds: list[int]) -> np.ndarray:
@@ -124,81 +132,29 @@ def _as_transitions(rec: dict, i: int, fresh: bool) -> Transitions:
     )
 
 
-def run_rcnn(
-    seeds: list[int],
-    protocol: ProtocolConfig,
-    mpen,
-    rcnn: RCNNSettings,
-    trained_setup: TrainedNetworks,
-    epoch_cb: Callable | None = None,
-    point_cb: Callable[[int], None] | None = None,
-    workers: int = 1,
-    log: StateLog | None = None,
-) -> list[TrialResult]:
-    """All trials of ``mpen-rcnn`` in lockstep. ``trained_setup``: the networks of
-    :func:`mpen.experiments.conditions.mpen_state.train_condition_mpens`. Every round's retraining is the
-    closed loop's (:class:`mpen.experiments.closed_loop.Retrainer`); ``log`` records the state diagnostics
-    after it, on the data collected so far."""
-    n_actions, future = N_ACTIONS, mpen.network.future
+def rcnn_control(seeds: list[int], mpen, rcnn: RCNNSettings) -> Control:
+    """``mpen-rcnn``'s controller: per round a policy network per trial, trained through its MPEN."""
 
     def policies(params: list, windows: list, stacked: dict, rnd: int) -> dict:
-        starts = _start_states(params, windows, rcnn.start_states, [s + 1_000 * rnd for s in seeds])
-        pis = train_policies(
-            stacked, starts, rcnn.control, [s + 1_000 * rnd for s in seeds], n_actions, future
-        )
-        return {"pi": pis}
+        keyed = [s + 1_000 * rnd for s in seeds]
+        starts = _start_states(params, windows, rcnn.start_states, keyed)
+        return {"pi": train_policies(stacked, starts, rcnn.control, keyed, N_ACTIONS, mpen.network.future)}
 
-    return run_rounds(
-        seeds,
-        protocol,
-        mpen,
-        rcnn,
-        "network",
-        "rcnn",
-        policies,
-        trained_setup,
-        epoch_cb,
-        point_cb,
-        workers,
-        log,
-    )
+    return Control("network", "rcnn", policies)
 
 
-def run_mpc(
-    seeds: list[int],
-    protocol: ProtocolConfig,
-    mpen,
-    mpc: MPCSettings,
-    trained_setup: TrainedNetworks,
-    epoch_cb: Callable | None = None,
-    point_cb: Callable[[int], None] | None = None,
-    workers: int = 1,
-    log: StateLog | None = None,
-) -> list[TrialResult]:
-    """All trials of ``mpen-mpc`` in lockstep: as :func:`run_rcnn`, with the plans of ``mpc`` scored through
-    each trial's (re)trained MPEN in place of a trained policy network."""
-    n_actions = N_ACTIONS
-    plans = mpc.plans(n_actions, mpen.network.future)
+def mpc_control(seeds: list[int], mpen, mpc: MPCSettings) -> Control:
+    """``mpen-mpc``'s controller: the plans of ``mpc`` scored through each trial's (re)trained MPEN (nothing
+    else is trained)."""
+    plans = mpc.plans(N_ACTIONS, mpen.network.future)
     arrays = {
         "plans": plans.astype(np.int32),
-        "plan_inputs": plan_inputs(plans, n_actions),
+        "plan_inputs": plan_inputs(plans, N_ACTIONS),
         "plan_weights": (mpc.gamma ** np.arange(plans.shape[1])).astype(np.float32),
     }
     shared = stack_agents([arrays] * len(seeds))
-
-    def controller(params: list, windows: list, stacked: dict, rnd: int) -> dict:
-        return dict(shared)
-
-    results = run_rounds(
-        seeds, protocol, mpen, mpc, "mpc", "mpc", controller, trained_setup, epoch_cb, point_cb, workers, log
-    )
-    for res in results:
-        res.extra["mpc"] |= {
-            "plans": len(plans),
-            "horizon": int(plans.shape[1]),
-            "candidates": mpc.candidates,
-        }
-    return results
+    info = {"plans": len(plans), "horizon": int(plans.shape[1]), "candidates": mpc.candidates}
+    return Control("mpc", "mpc", lambda *_: dict(shared), info)
 
 
 def run_rounds(
@@ -206,19 +162,20 @@ def run_rounds(
     protocol: ProtocolConfig,
     mpen,
     rounds: RCNNSettings | MPCSettings,
-    controller: str,
-    key: str,
-    make_controller: ControllerFn,
+    control: Control,
     trained_setup: TrainedNetworks,
     epoch_cb: Callable | None = None,
     point_cb: Callable[[int], None] | None = None,
     workers: int = 1,
     log: StateLog | None = None,
 ) -> list[TrialResult]:
-    """The loop of the control conditions: build the ``controller`` (an :class:`AgentSpec` controller) with
-    ``make_controller``, evaluate it, and for ``rounds.rounds`` rounds collect ``rounds.round_transitions``
-    epsilon-greedy transitions with it, retrain the MPEN on everything so far, rebuild and evaluate. Each
-    trial's results carry ``extra[key]`` (the rounds, all transitions and the retrainings)."""
+    """All trials of a control condition in lockstep. ``trained_setup``: the networks of
+    :func:`mpen.experiments.conditions.mpen_state.train_condition_mpens`. Build the ``control``, evaluate it,
+    and for ``rounds.rounds`` rounds collect ``rounds.round_transitions`` epsilon-greedy transitions with it,
+    retrain the MPEN on everything so far (the closed loop's
+    :class:`mpen.experiments.closed_loop.Retrainer`), rebuild and evaluate; ``log`` records the state
+    diagnostics after each retraining, on the data collected so far. Each trial's results carry
+    ``extra[control.key]`` (the rounds, all transitions, the retrainings and ``control.info``)."""
     data, norms, windows, trained = trained_setup[:4]
     cfg = mpen.network
     t = len(seeds)
@@ -227,7 +184,7 @@ def run_rounds(
         "partial",
         cfg.past,
         True,
-        controller=controller,
+        controller=control.controller,
         distractors=getattr(protocol, "distractors", 0),
         input_clip=cfg.input_clip,
         start_spread=getattr(protocol, "start_spread", 0.0),
@@ -257,7 +214,7 @@ def run_rounds(
         stacked_mpen = stack_agents(params)
         agents = stack_agents([{"mean": n.mean, "std": n.std} for n in norms])
         agents["mpen"] = stacked_mpen
-        agents |= make_controller(params, windows, stacked_mpen, rnd)
+        agents |= control.build(params, windows, stacked_mpen, rnd)
         eval_keys = jnp.stack(
             [jax.random.split(jax.random.fold_in(k["eval"], rnd), protocol.eval_runs) for k in keys]
         )
@@ -291,28 +248,31 @@ def run_rounds(
                 x = encode_windows(p, mine.obs, mine.prev_action, mine.valid)
                 log.record(i, own[i].n, x, np.concatenate(truth[i]), own[i].position == 0, p, mine)
     for i, res in enumerate(results):
-        res.extra[key] = {"rounds": rounds.rounds, "transitions_total": used}
+        res.extra[control.key] = {"rounds": rounds.rounds, "transitions_total": used} | control.info
         if rounds.rounds:
-            res.extra[key]["retraining"] = retrainer.log[i]
+            res.extra[control.key]["retraining"] = retrainer.log[i]
     return results
 
 
 def run_mpen_rcnn(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
-    """``mpen-rcnn``: the MPEN condition's networks (same data, same cache), then :func:`run_rcnn`."""
-    return _run_control(seeds, cfg, ctx, run_rcnn, cfg.rcnn or RCNNSettings())
+    """``mpen-rcnn``: the MPEN condition's networks (same data, same cache), then :func:`run_rounds` with
+    the policy networks of :func:`rcnn_control`."""
+    return _run_control(seeds, cfg, ctx, cfg.rcnn or RCNNSettings(), rcnn_control)
 
 
 def run_mpen_mpc(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
-    """``mpen-mpc``: the MPEN condition's networks (same data, same cache), then :func:`run_mpc`."""
-    return _run_control(seeds, cfg, ctx, run_mpc, cfg.mpc)
+    """``mpen-mpc``: the MPEN condition's networks (same data, same cache), then :func:`run_rounds` with
+    the candidate plans of :func:`mpc_control`."""
+    return _run_control(seeds, cfg, ctx, cfg.mpc, mpc_control)
 
 
 def _run_control(
-    seeds: list[int], cfg: ExperimentConfig, ctx: RunContext, run: Callable, settings
+    seeds: list[int], cfg: ExperimentConfig, ctx: RunContext, settings, make: Callable[..., Control]
 ) -> list[TrialResult]:
-    """Train (or load) the MPEN condition's networks, record their first state diagnostics, then ``run``
-    (:func:`run_rcnn` or :func:`run_mpc`) with ``settings``."""
+    """Train (or load) the MPEN condition's networks, record their first state diagnostics, then
+    :func:`run_rounds` with ``settings`` and the controller ``make(seeds, mpen, settings)``."""
     mpen = with_plant_inputs(cfg.mpen, cfg.protocol)
+    control = make(seeds, mpen, settings)  # bad settings refused before any training
     setup = train_condition_mpens(
         seeds,
         mpen,
@@ -324,5 +284,7 @@ def _run_control(
     )
     log = StateLog(len(seeds), mpen.diagnose_rows, mpen.transitions, mpen.network.target == "reward")
     first_states(setup, log)
-    results = run(seeds, cfg.protocol, mpen, settings, setup, ctx.epoch_cb, ctx.point_cb, ctx.workers, log)
+    results = run_rounds(
+        seeds, cfg.protocol, mpen, settings, control, setup, ctx.epoch_cb, ctx.point_cb, ctx.workers, log
+    )
     return with_training_info(results, setup.trained, log)
