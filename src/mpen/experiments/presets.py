@@ -49,6 +49,11 @@ PRESETS: dict[str, dict[str, str]] = {
         # not for mpen-nfq, where it cost on 5 dev seeds (1 of 5 solved against 3 of 5)
         "mpen:mpen.retrain_every": "-2",
         "mpen:mpen.retrain_start": "2000",
+        # model-predictive control on the MPEN state (mpen-mpc only), dev seeds 1000-1004 (docs/rl-stages.md):
+        # eight closed-loop rounds of 2,500 transitions, the network retrained on the controller's own data
+        # (median over trials of the runs' median 1,015 steps after the eighth round against 744 on the random
+        # data alone, the first round of the same trials; the runs' shortest 323-777 against 342-455)
+        "mpc.rounds": "8",
     },
 }
 
