@@ -17,18 +17,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mpen.connectors import connector as _connector
 from mpen.limits import MAX_LAGS, MAX_MEMBERS
 
 MAX_MPC_WORK = 2_000_000  # members x plans x horizon: the network steps of one decision
 # the parts of a network an mpc controller keeps (bridge and expand exist when the width differs from S)
 PARTS = ("past", "present", "future", "reward", "bridge", "expand")
-
-
-def _connector(p: dict, x: np.ndarray) -> np.ndarray:
-    """A connector of M networks at once: x (M, B, in) -> (M, B, out)."""
-    y = np.tanh(x @ p["hid"]["w"] + p["hid"]["b"][:, None]) if "hid" in p else x
-    y = np.tanh(y @ p["out"]["w"] + p["out"]["b"][:, None])
-    return y + x @ p["lin"]["w"] if "lin" in p else y
 
 
 def _reward(p: dict, s: np.ndarray, a: np.ndarray) -> np.ndarray:

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from mpen.connectors import connector as _connector
 from mpen.files import (
     ModelFileError,
     dir_problem,
@@ -73,12 +74,6 @@ class PolicyInputError(ValueError):
 
 # --------------------------------------------------------------------------------------------------------
 # recall in NumPy
-
-
-def _connector(p: dict, x: np.ndarray) -> np.ndarray:
-    y = np.tanh(x @ p["hid"]["w"] + p["hid"]["b"]) if "hid" in p else x
-    y = np.tanh(y @ p["out"]["w"] + p["out"]["b"])
-    return y + x @ p["lin"]["w"] if "lin" in p else y  # the linear path (MPENConfig.linear_skip)
 
 
 @dataclass(frozen=True)
