@@ -1,9 +1,9 @@
-"""How do the runs of ``mpen-mpc`` fail? Greedy model-predictive control (the condition's own controller,
-nudge plans, rest action 1) through every network of a run's ``--cache`` (the networks of the random data),
-10 runs of N steps each (a failed run restarts); per failure, which bound was nearer: the cart's
-|x| / 2.4 or the pole's |theta| / 12 degrees.
+"""How do the runs of ``mpen-mpc`` fail? Greedy model-predictive control (the condition's own controller;
+default: nudge plans, rest action 1, F + 1 steps, gamma 1) through every network of a run's ``--cache``
+(the networks of the random data), 10 runs of N steps each (a failed run restarts); per failure, which
+bound was nearer: the cart's |x| / 2.4 or the pole's |theta| / 12 degrees.
 
-    python benchmarks/mpc_failures.py CACHE_DIR [--steps 3000]
+    python benchmarks/mpc_failures.py CACHE_DIR [--steps 3000] [--candidates both] [--gamma 0.9]
 """
 
 from __future__ import annotations
@@ -17,24 +17,24 @@ import numpy as np
 
 from mpen.envs import cartpole
 from mpen.experiments import agent as ag
+from mpen.experiments.conditions.control import MPCSettings
 from mpen.experiments.protocol import stack_agents
 from mpen.models.checkpoint import load_model
 from mpen.models.planning import plan_inputs
-from mpen.planners.mpc import candidate_plans
 
 RUNS = 10
 
 
-def failures(model_dir: Path, steps: int) -> dict:
+def failures(model_dir: Path, steps: int, mpc: MPCSettings) -> dict:
     """Failures of RUNS side-by-side greedy runs of ``steps`` steps: by the cart, by the pole, and lengths."""
     m = load_model(model_dir)
-    plans = candidate_plans("nudge", cartpole.N_ACTIONS, m.config.future + 1, 1)
+    plans = mpc.plans(cartpole.N_ACTIONS, m.config.future)
     one = {
         "mean": np.asarray(m.obs_normalizer.mean, np.float32),
         "std": np.asarray(m.obs_normalizer.std, np.float32),
         "plans": plans.astype(np.int32),
         "plan_inputs": plan_inputs(plans, cartpole.N_ACTIONS),
-        "plan_weights": np.ones(plans.shape[1], np.float32),
+        "plan_weights": (mpc.gamma ** np.arange(plans.shape[1])).astype(np.float32),
     }
     agents = stack_agents([one] * RUNS)
     agents["mpen"] = stack_agents([m.params] * RUNS)
@@ -58,9 +58,13 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("cache", type=Path, help="a run's --cache directory of trained networks")
     p.add_argument("--steps", type=int, default=3000, help="steps per run (a failed run restarts)")
+    p.add_argument("--candidates", default="nudge", help="nudge, held or both (mpc.candidates)")
+    p.add_argument("--horizon", type=int, default=0, help="steps of a plan (0: F + 1)")
+    p.add_argument("--gamma", type=float, default=1.0, help="weight gamma^h of step h")
     args = p.parse_args()
+    mpc = MPCSettings(candidates=args.candidates, horizon=args.horizon, gamma=args.gamma)
     for d in sorted(args.cache.glob("*-seed*")):
-        f = failures(d, args.steps)
+        f = failures(d, args.steps, mpc)
         print(
             f"{d.name}: {f['cart'] + f['pole']} failures, {f['cart']} by the cart, {f['pole']} by the pole; "
             f"median run {f['median_length']}"
