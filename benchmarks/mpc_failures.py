@@ -15,12 +15,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpen.envs import cartpole
 from mpen.experiments import agent as ag
 from mpen.experiments.conditions.control import MPCSettings
 from mpen.experiments.protocol import stack_agents
 from mpen.models.checkpoint import load_model
-from mpen.models.planning import plan_inputs
 
 RUNS = 10
 
@@ -28,13 +26,10 @@ RUNS = 10
 def failures(model_dir: Path, steps: int, mpc: MPCSettings) -> dict:
     """Failures of RUNS side-by-side greedy runs of ``steps`` steps: by the cart, by the pole, and lengths."""
     m = load_model(model_dir)
-    plans = mpc.plans(cartpole.N_ACTIONS, m.config.future)
     one = {
         "mean": np.asarray(m.obs_normalizer.mean, np.float32),
         "std": np.asarray(m.obs_normalizer.std, np.float32),
-        "plans": plans.astype(np.int32),
-        "plan_inputs": plan_inputs(plans, cartpole.N_ACTIONS),
-        "plan_weights": (mpc.gamma ** np.arange(plans.shape[1])).astype(np.float32),
+        **mpc.agent_arrays(m.config.future),
     }
     agents = stack_agents([one] * RUNS)
     agents["mpen"] = stack_agents([m.params] * RUNS)

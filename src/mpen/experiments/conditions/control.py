@@ -96,6 +96,16 @@ class MPCSettings:
         rest = None if self.candidates == "held" else self.rest_action
         return candidate_plans(self.candidates, n_actions, horizon, rest)
 
+    def agent_arrays(self, future: int) -> dict:
+        """One trial's entries of the agent dict for the "mpc" controller (:mod:`mpen.experiments.agent`): the
+        cart-pole's plans, their one-hot action inputs and the weight gamma^h of each step."""
+        plans = self.plans(N_ACTIONS, future)
+        return {
+            "plans": plans.astype(np.int32),
+            "plan_inputs": plan_inputs(plans, N_ACTIONS),
+            "plan_weights": (self.gamma ** np.arange(plans.shape[1])).astype(np.float32),
+        }
+
 
 @dataclass(frozen=True)
 class Control:
@@ -146,12 +156,8 @@ def rcnn_control(seeds: list[int], mpen, rcnn: RCNNSettings) -> Control:
 def mpc_control(seeds: list[int], mpen, mpc: MPCSettings) -> Control:
     """``mpen-mpc``'s controller: the plans of ``mpc`` scored through each trial's (re)trained MPEN (nothing
     else is trained)."""
-    plans = mpc.plans(N_ACTIONS, mpen.network.future)
-    arrays = {
-        "plans": plans.astype(np.int32),
-        "plan_inputs": plan_inputs(plans, N_ACTIONS),
-        "plan_weights": (mpc.gamma ** np.arange(plans.shape[1])).astype(np.float32),
-    }
+    arrays = mpc.agent_arrays(mpen.network.future)
+    plans = arrays["plans"]
     shared = stack_agents([arrays] * len(seeds))
     info = {"plans": len(plans), "horizon": int(plans.shape[1]), "candidates": mpc.candidates}
     return Control("mpc", "mpc", lambda *_: dict(shared), info)
