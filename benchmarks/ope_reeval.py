@@ -26,9 +26,10 @@ from ope_truth import columns, markdown
 from scipy.stats import spearmanr
 
 from mpen.data.io import read_dataset
-from mpen.offpolicy import evaluate_policies, policy_log
+from mpen.offpolicy import evaluate_policies, evaluate_with_model, policy_log
 from mpen.policy import load_policy
 from mpen.rl.fqe import FQEConfig, episode_counts
+from mpen.rl.model_ope import ModelEvalConfig
 
 
 def averaged(policies: list, log, cfg: FQEConfig, seed: int, features: str, k: int) -> list[dict]:
@@ -47,7 +48,15 @@ def averaged(policies: list, log, cfg: FQEConfig, seed: int, features: str, k: i
     return out
 
 
-def reeval(run: Path, cfg: FQEConfig, seed: int, features: str, say=print, averager: int = 0) -> dict:
+def reeval(
+    run: Path,
+    cfg: FQEConfig,
+    seed: int,
+    features: str,
+    say=print,
+    averager: int = 0,
+    model: ModelEvalConfig | None = None,
+) -> dict:
     old = json.loads((run / "truth.json").read_text())
     by_view: dict[str, list[dict]] = {}
     for r in old["rows"]:
@@ -57,7 +66,9 @@ def reeval(run: Path, cfg: FQEConfig, seed: int, features: str, say=print, avera
     for view, olds in by_view.items():
         log = read_dataset(str(run / f"eval-{view}.csv"), columns(view), name=f"eval-{view}.csv")
         policies = [load_policy(run / "policies" / r["policy"].replace("/", "-")) for r in olds]
-        if averager:
+        if model is not None:
+            results = evaluate_with_model(policies, log, model, seed=seed)
+        elif averager:
             results = averaged(policies, log, cfg, seed, features, averager)
         else:
             results = evaluate_policies(policies, log, cfg, seed=seed, features=features)
@@ -85,7 +96,7 @@ def reeval(run: Path, cfg: FQEConfig, seed: int, features: str, say=print, avera
         ),
         "rows": rows,
         "settings": {"fqe": cfg.to_dict(), "features": features, "reevaluated": str(run), "seed": seed}
-        | {"averager": averager},
+        | {"averager": averager, "model": model.to_dict() if model is not None else None},
         "seconds": round(time.monotonic() - start, 1),
     }
 
@@ -101,13 +112,27 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--target-margin", type=float, default=1.0)
     ap.add_argument("--averager", type=int, default=0, help="k of a nearest-neighbour averager (0: network)")
+    ap.add_argument("--method", default="fqe", help="fqe, or model (mpen.rl.model_ope)")
+    ap.add_argument("--model-lags", type=int, default=1)
+    ap.add_argument("--model-steps", type=int, default=60000)
+    ap.add_argument("--model-hidden", default="64,64")
     args = ap.parse_args()
     old = json.loads((args.run / "truth.json").read_text())
     features = args.features or old.get("settings", {}).get("features", "state")
     cfg = FQEConfig(
         gamma=args.gamma, bootstrap=args.bootstrap, steps=args.steps, target_margin=args.target_margin
     )
-    res = reeval(args.run, cfg, args.seed, features, lambda s: print(s, flush=True), args.averager)
+    model = None
+    if args.method == "model":
+        hidden = tuple(int(h) for h in args.model_hidden.split(","))
+        model = ModelEvalConfig(
+            gamma=args.gamma,
+            bootstrap=args.bootstrap,
+            lags=args.model_lags,
+            steps=args.model_steps,
+            hidden=hidden,
+        )
+    res = reeval(args.run, cfg, args.seed, features, lambda s: print(s, flush=True), args.averager, model)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "truth.json").write_text(json.dumps(res, indent=2))
     (args.out / "truth.md").write_text(markdown(res))

@@ -105,3 +105,12 @@ def fitted(tmp_path_factory) -> dict:
         "df": pd.read_csv(base / "log.csv"),
         "model": base / "model",
     }
+
+
+@pytest.fixture(scope="session")
+def table_policy(fitted, tmp_path_factory) -> Path:
+    """A table policy planned with `mpen plan`'s defaults from the ``fitted`` log and model."""
+    out = tmp_path_factory.mktemp("ope") / "policy"
+    res = invoke("plan", "--data", fitted["csv"], "--model", fitted["model"], "--out", out)
+    assert res.exit_code == 0, res.stderr
+    return out

@@ -116,14 +116,6 @@ def test_the_incumbent_is_kept_unless_the_candidate_is_better_beyond_doubt():
     assert record["kept"] == "incumbent" and kept.head is good.head
 
 
-@pytest.fixture(scope="module")
-def table_policy(fitted, tmp_path_factory):
-    out = tmp_path_factory.mktemp("ope") / "policy"
-    res = invoke("plan", "--data", fitted["csv"], "--model", fitted["model"], "--out", out)
-    assert res.exit_code == 0, res.stderr
-    return out
-
-
 def test_evaluate_policy_writes_the_estimate(fitted, table_policy, tmp_path):
     args = ["evaluate-policy", "--data", fitted["csv"], "--policy", table_policy, "--gamma", "0.9"]
     res = invoke(*args)

@@ -863,16 +863,22 @@ def plan(
     incumbent: Annotated[
         Path | None,
         Opt(
-            help="the policy deployed now: keep it unless fitted Q evaluation on --data rates the new one "
-            "better beyond doubt (its ci_low above the incumbent's value); --out gets the one kept"
+            help="the policy deployed now: keep it unless the off-policy estimate on --data (--eval-method) "
+            "rates the new one better beyond doubt (its ci_low above the incumbent's value); --out gets the "
+            "one kept"
         ),
     ] = None,
     eval_gamma: Annotated[
         float, Opt(help="--incumbent: discount of the off-policy estimates, in (0, 1)")
     ] = 0.99,
     bootstrap: Annotated[int, Opt(help="--incumbent: bootstrap replicates of the estimates")] = 20,
+    eval_method: Annotated[
+        str, Opt(help="--incumbent: the off-policy method, fqe or model (as `mpen evaluate-policy --method`)")
+    ] = "fqe",
     fqe_iterations: FQEIterationsOpt = 0,
     fqe_steps: FQEStepsOpt = 20,
+    model_lags: ModelLagsOpt = 1,
+    model_steps: ModelStepsOpt = 60000,
     action_levels: Annotated[
         str | None,
         Opt(
@@ -941,7 +947,9 @@ def plan(
             from mpen.offpolicy import check_comparable
             from mpen.policy import load_policy
 
-            fqe_cfg = _fqe_settings(eval_gamma, bootstrap, fqe_iterations, fqe_steps, 0.9)
+            fqe_cfg = _estimate_settings(
+                eval_method, eval_gamma, bootstrap, fqe_iterations, fqe_steps, 0.9, model_lags, model_steps
+            )
             old = load_policy(incumbent)
         m = _load_model(model)
         action_set = None
@@ -974,7 +982,7 @@ def plan(
         if old is not None:
             from mpen.offpolicy import choose
 
-            with _Progress("fitted Q evaluation", fqe_cfg.n_iterations, "iteration") as bar:
+            with _estimate_bar(fqe_cfg) as bar:
                 kept, record = choose(old, policy, dataset, fqe_cfg, seed, lambda k, n: bar.update(k))
             inc, cand = record["incumbent"], record["candidate"]
             _info(
@@ -1015,6 +1023,11 @@ FQEIterationsOpt = Annotated[
     int, Opt("--fqe-iterations", help="FQE iterations (0 = 5 / (1 - gamma), enough to reach the horizon)")
 ]
 FQEStepsOpt = Annotated[int, Opt("--fqe-steps", help="FQE optimizer steps per iteration")]
+ModelLagsOpt = Annotated[
+    int,
+    Opt("--model-lags", help="--method model: earlier rows the one-step model sees beside the current one"),
+]
+ModelStepsOpt = Annotated[int, Opt("--model-steps", help="--method model: Adam steps of each one-step model")]
 LevelOpt = Annotated[float, Opt(help="central mass of the bootstrap interval")]
 
 
@@ -1032,11 +1045,44 @@ def _fqe_settings(gamma: float, bootstrap: int, iterations: int, steps: int, lev
     return FQEConfig(gamma=gamma, bootstrap=bootstrap, iterations=iterations, steps=steps, level=level)
 
 
-def _evaluate_with_progress(policies: list, dataset, cfg, seed: int, features: str) -> list[dict]:
-    from mpen.offpolicy import evaluate_policies
+def _estimate_settings(
+    method: str,
+    gamma: float,
+    bootstrap: int,
+    iterations: int,
+    steps: int,
+    level: float,
+    lags: int,
+    model_steps: int,
+):
+    """The settings of the off-policy method named by --method / --eval-method: FQEConfig (fqe) or
+    ModelEvalConfig (model); ValueError with the option's name."""
+    from mpen.offpolicy import METHODS
 
-    with _Progress("fitted Q evaluation", cfg.n_iterations, "iteration") as bar:
-        return evaluate_policies(policies, dataset, cfg, seed, features, lambda k, n: bar.update(k))
+    if method not in METHODS:
+        raise ValueError(f"the off-policy method must be one of {', '.join(METHODS)}, got {method!r}")
+    fqe_cfg = _fqe_settings(gamma, bootstrap, iterations, steps, level)
+    if method == "fqe":
+        return fqe_cfg
+    from mpen.rl.model_ope import ModelEvalConfig
+
+    _at_least("--model-lags", lags, 0)
+    _at_least("--model-steps", model_steps, 1)
+    return ModelEvalConfig(gamma=gamma, bootstrap=bootstrap, level=level, lags=lags, steps=model_steps)
+
+
+def _estimate_bar(cfg) -> _Progress:
+    """The progress bar of an off-policy estimate: FQE's iterations or the one-step models' steps."""
+    if hasattr(cfg, "n_iterations"):
+        return _Progress("fitted Q evaluation", cfg.n_iterations, "iteration")
+    return _Progress("one-step models of the log", cfg.steps, "step")
+
+
+def _estimate_with_progress(policies: list, dataset, cfg, seed: int, features: str = "state") -> list[dict]:
+    from mpen.offpolicy import estimate
+
+    with _estimate_bar(cfg) as bar:
+        return estimate(policies, dataset, cfg, seed, features, lambda k, n: bar.update(k))
 
 
 @app.command("evaluate-policy")
@@ -1050,10 +1096,19 @@ def evaluate_policy(
     fqe_iterations: FQEIterationsOpt = 0,
     fqe_steps: FQEStepsOpt = 20,
     level: LevelOpt = 0.9,
+    method: Annotated[
+        str,
+        Opt(
+            help="fqe (fitted Q evaluation of the policy's value) or model (the policy rolled out through "
+            "one-step models of the log, one per bootstrap resample)"
+        ),
+    ] = "fqe",
+    model_lags: ModelLagsOpt = 1,
+    model_steps: ModelStepsOpt = 60000,
     features: Annotated[
         str,
         Opt(
-            help="inputs of the evaluation's Q function: state (the policy's recalled state), state+obs "
+            help="fqe: inputs of the evaluation's Q function: state (the policy's recalled state), state+obs "
             "(and the observation), state+stack (and the previous observation and action)"
         ),
     ] = "state",
@@ -1074,7 +1129,9 @@ def evaluate_policy(
         from mpen.offpolicy import FEATURES, policy_columns, read_for_policy
         from mpen.policy import load_policy
 
-        cfg = _fqe_settings(gamma, bootstrap, fqe_iterations, fqe_steps, level)
+        cfg = _estimate_settings(
+            method, gamma, bootstrap, fqe_iterations, fqe_steps, level, model_lags, model_steps
+        )
         if features not in FEATURES:
             raise ValueError(f"--features must be one of {', '.join(FEATURES)}, got {features!r}")
         if out.suffix.lower() != ".json":
@@ -1085,15 +1142,19 @@ def evaluate_policy(
         given |= dict(terminal=terminal, terminal_on_last=terminal_on_last)
         dataset = read_for_policy(data, p, **given)
         _info(f"mpen: columns: {policy_columns(p, **given).describe()}")
-        (result,) = _evaluate_with_progress([p], dataset, cfg, seed, features)
+        (result,) = _estimate_with_progress([p], dataset, cfg, seed, features)
         doc = result | {"data": str(data), "policy": str(policy)}
         write_atomically(out, json.dumps(doc, indent=1, allow_nan=False) + "\n", inputs=[data])
-        _info(
+        said = (
             f"value {result['value']:.4g} ({100 * cfg.level:.0f} % interval [{result['ci_low']:.4g}, "
-            f"{result['ci_high']:.4g}]) from {result['episodes']:,} episodes in {out}; the Q fits lie "
-            f"outside the feasible values on {100 * result['outside']:.0f} % of the rows (high: a diverged "
-            "fit, see docs/off-policy-evaluation.md)"
+            f"{result['ci_high']:.4g}]) from {result['episodes']:,} episodes in {out}"
         )
+        if result["outside"] is not None:
+            said += (
+                f"; the Q fits lie outside the feasible values on {100 * result['outside']:.0f} % of the "
+                "rows (high: a diverged fit, see docs/off-policy-evaluation.md)"
+            )
+        _info(said)
 
     _run(body)
 

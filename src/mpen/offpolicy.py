@@ -5,6 +5,8 @@ applied), its controller gives its actions there (:meth:`mpen.policy.Policy.logg
 evaluation (:mod:`mpen.rl.fqe`) estimates its expected discounted return from the log's episode starts, with
 a bootstrap interval over episodes. Nothing here depends on how the policy was planned (a table, a Q
 network, a recurrent-control network, model-predictive control): every policy is evaluated the same way.
+The second method (:func:`evaluate_with_model`, :mod:`mpen.rl.model_ope`) learns one-step models of the
+log instead and rolls every policy out through them.
 
     policy = load_policy("policy/")
     data = read_dataset("log.csv", columns, policy.action_labels)
@@ -26,6 +28,7 @@ from mpen.data.io import Columns, DataError, Dataset, read_dataset
 from mpen.files import label_key
 from mpen.policy import Policy
 from mpen.rl import fqe as fqe_
+from mpen.rl import model_ope
 
 FEATURES = ("state", "state+obs", "state+stack")
 
@@ -194,6 +197,105 @@ def evaluate_policies(
     return out
 
 
+def policy_to_log_actions(policy: Policy, data: Dataset) -> np.ndarray:
+    """(A,) the log's action index of each of the policy's actions; refuses a policy action that the log
+    never takes (a model of the log cannot tell what it does)."""
+    if data.action_labels is None:
+        raise DataError("the log has continuous actions; this policy takes discrete action labels")
+    index = {label_key(v): i for i, v in enumerate(data.action_labels)}
+    index |= {str(v): i for i, v in enumerate(data.action_labels) if str(v) not in index}
+    out = []
+    for label in policy.action_labels:
+        j = index.get(label_key(label), index.get(str(label)))
+        if j is None:
+            raise DataError(
+                f"the log never takes the action {label!r}; a model of it cannot evaluate a policy that does"
+            )
+        out.append(j)
+    return np.asarray(out, np.int64)
+
+
+def model_log(data: Dataset, n_actions: int) -> model_ope.Log:
+    """The log as :func:`mpen.rl.model_ope.fit` takes it (actions as the log's own indices)."""
+    t = data.transitions
+    first = np.zeros(t.n, bool)
+    first[t.episode_starts] = True
+    return model_ope.Log(t.obs, t.action, t.reward, t.terminal, first, n_actions)
+
+
+def evaluate_with_model(
+    policies: Sequence[Policy],
+    data: Dataset,
+    settings: model_ope.ModelEvalConfig | None = None,
+    seed: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Model-based evaluation (:mod:`mpen.rl.model_ope`) of every policy on the same log: one set of
+    one-step models fitted on the log (member 0 on all episodes, then one per episode resample), every
+    policy rolled out through each from the log's episode starts. The same keys as
+    :func:`evaluate_policies` (``method`` "model"; ``outside`` is FQE's and None here). Same seed, same
+    result."""
+    cfg = settings or model_ope.ModelEvalConfig()
+    start = time.monotonic()
+    for p in policies:
+        check_evaluable(p)
+        if p.net.obs_dim != data.transitions.obs.shape[1]:
+            raise DataError(
+                f"the policy takes {p.net.obs_dim} observation columns, got {data.transitions.obs.shape[1]}"
+            )
+    if data.action_labels is None:
+        raise DataError("the log has continuous actions; these policies take discrete action labels")
+    to_log = [policy_to_log_actions(p, data) for p in policies]
+    log = model_log(data, len(data.action_labels))
+    if not log.scored.any():
+        raise DataError("no transitions to evaluate with (every episode has a single row)")
+    fitted = model_ope.fit(cfg, log, seed, progress)
+    bounds = fqe_.value_range(log.reward[log.scored], log.terminal[log.scored], cfg.gamma)
+    starts = data.transitions.obs[data.transitions.episode_starts]
+    out = []
+    for p, actions in zip(policies, to_log, strict=True):
+        values = model_ope.rollout_values(fitted, starts, p, actions)
+        r = model_ope.summarize(cfg, values, fitted.counts, bounds)
+        out.append(
+            r
+            | {
+                "gamma": cfg.gamma,
+                "episodes": len(starts),
+                "method": "model",
+                "level": cfg.level,
+                "outside": None,
+                "transitions": int(log.scored.sum()),
+                "failures": int(np.sum(log.terminal)),
+                "value_range": list(bounds),
+                "features": None,
+                "seed": seed,
+                "settings": cfg.to_dict(),
+                "seconds": round(time.monotonic() - start, 1),
+            }
+        )
+    return out
+
+
+Settings = fqe_.FQEConfig | model_ope.ModelEvalConfig
+METHODS = ("fqe", "model")
+
+
+def estimate(
+    policies: Sequence[Policy],
+    data: Dataset,
+    settings: Settings | None = None,
+    seed: int = 0,
+    features: str = "state",
+    progress: Callable[[int, int], None] | None = None,
+) -> list[dict[str, Any]]:
+    """The off-policy estimates of every policy on one log by the method ``settings`` name: fitted Q
+    evaluation (an :class:`~mpen.rl.fqe.FQEConfig`, the default; ``features`` its inputs) or rollouts
+    through one-step models of the log (a :class:`~mpen.rl.model_ope.ModelEvalConfig`)."""
+    if isinstance(settings, model_ope.ModelEvalConfig):
+        return evaluate_with_model(policies, data, settings, seed, progress)
+    return evaluate_policies(policies, data, settings, seed, features, progress)
+
+
 RULE = "replace the incumbent only if the candidate's ci_low is above the incumbent's value"
 SUMMARY = ("gamma", "value", "ci_low", "ci_high", "episodes", "method", "level", "replicates")
 
@@ -214,16 +316,17 @@ def choose(
     incumbent: Policy,
     candidate: Policy,
     data: Dataset,
-    settings: fqe_.FQEConfig | None = None,
+    settings: Settings | None = None,
     seed: int = 0,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[Policy, dict[str, Any]]:
-    """The policy to deploy of an incumbent and a new candidate, both evaluated by FQE on the same log
+    """The policy to deploy of an incumbent and a new candidate, both estimated on the same log by the
+    method of ``settings`` (:func:`estimate`: FQE by default)
     (:data:`RULE`: a candidate must be better beyond its own uncertainty), and the record of the choice
     ({"kept": "incumbent" | "candidate", "rule", "incumbent": estimate, "candidate": estimate}), which is
     also stored in the kept policy's ``meta["deployment"]``."""
     check_comparable(incumbent, candidate.obs_names, candidate.action_labels)
-    inc, cand = evaluate_policies([incumbent, candidate], data, settings, seed, progress=progress)
+    inc, cand = estimate([incumbent, candidate], data, settings, seed, progress=progress)
     replace = cand["ci_low"] > inc["value"]
     record = {
         "kept": "candidate" if replace else "incumbent",

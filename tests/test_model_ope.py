@@ -1,0 +1,164 @@
+"""Model-based off-policy evaluation (`mpen.rl.model_ope`, `mpen evaluate-policy --method model`): the
+model's input windows against a loop, rollouts through an exact model against the policy stepped by hand
+in float64, the estimate against the simulator's truth on a small case, and the command line."""
+
+from __future__ import annotations
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import assert_refused, invoke
+from scipy.stats import spearmanr
+from test_offpolicy import FULL, QUALITIES, full_log
+
+from mpen.data.io import Columns, DataError, read_dataset
+from mpen.data.simulate import discounted_return, run_lengths, simulate_cartpole
+from mpen.offpolicy import choose, evaluate_with_model, model_log
+from mpen.rl import model_ope as mo
+
+TINY = ["--bootstrap", "2", "--model-steps", "300", "--method", "model"]
+
+
+def test_windows_hold_the_earlier_rows_and_nothing_before_an_episode():
+    rng = np.random.default_rng(0)
+    first = np.array([1, 0, 0, 0, 1, 0, 1, 0, 0], bool)
+    log = mo.Log(rng.normal(size=(9, 2)), rng.integers(0, 3, 9), np.zeros(9), np.zeros(9, bool), first, 3)
+    cfg = mo.ModelEvalConfig(lags=2)
+    z, a, valid = mo.log_windows(log, log.obs, cfg.lags)
+    ep = np.cumsum(first) - 1
+    for i in range(9):
+        for j, k in enumerate((2, 1, 0)):  # oldest first
+            ok = i - k >= 0 and ep[i - k] == ep[i]
+            assert valid[i, j] == ok
+            np.testing.assert_array_equal(z[i, j], log.obs[i - k] if ok else 0.0)
+            np.testing.assert_array_equal(a[i, j], np.eye(3)[log.action[i - k]] if ok else 0.0)
+    x = mo.features(z, a, valid)
+    assert x.shape == (9, 3 * 2 + 3 * 3 + 2)
+    assert log.has_next.tolist() == [1, 1, 1, 0, 1, 0, 1, 1, 0]
+
+
+def exact_model(cfg: mo.ModelEvalConfig, a_now: np.ndarray, a_prev: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """A fitted model whose network is the linear system z' = z + A z + A1 z_prev + B a (one lag), reward
+    c . z and a failure probability of 1 / (1 + e^3) per step, in unit scalings."""
+    zdim, n_act = a_now.shape[0], b.shape[1]
+    n_in = 2 * zdim + 2 * n_act + 1
+    w = np.zeros((n_in, zdim + 2))
+    w[zdim : 2 * zdim, :zdim] = a_now.T  # the current row (the window is oldest first)
+    w[:zdim, :zdim] = a_prev.T
+    w[2 * zdim + n_act : 2 * zdim + 2 * n_act, :zdim] = b.T  # the action applied now
+    w[zdim : 2 * zdim, zdim] = c
+    net = mo._init(mo.jax.random.PRNGKey(0), n_in, zdim + 2, cfg.hidden)
+    net["out"] = {"w": jnp.zeros_like(net["out"]["w"]), "b": jnp.zeros(zdim + 2).at[-1].set(-3.0)}
+    net["skip"] = {"w": jnp.asarray(w, jnp.float32)}
+    nets = mo.jax.tree.map(lambda v: v[None], net)
+    ones, zeros = np.ones(zdim), np.zeros(zdim)
+    return mo.Fitted(cfg, nets, np.ones((1, 3), np.int64), zeros, ones, ones, 0.0, 1.0, n_act, zdim)
+
+
+def test_rollouts_through_an_exact_model_are_the_policy_stepped_by_hand():
+    """The batched closed loop (the policy's own windows, the model's lagged inputs, the action mapping,
+    discount and survival) against the deployable policy's act() on the same linear system in float64."""
+    rng = np.random.default_rng(1)
+    zdim = 4
+    a_now = 0.05 * rng.normal(size=(zdim, zdim))
+    a_prev = 0.02 * rng.normal(size=(zdim, zdim))
+    b = 0.05 * rng.normal(size=(zdim, 3))
+    c = rng.normal(size=zdim)
+    cfg = mo.ModelEvalConfig(gamma=0.9, lags=1, horizon=60)
+    fitted = exact_model(cfg, a_now, a_prev, b, c)
+    policy = QUALITIES["weak angular velocity gain"]
+    to_model = np.array([2, 0, 1])  # the log's action order differs from the policy's
+    starts = rng.normal(scale=0.5, size=(3, zdim))
+    got = mo.rollout_values(fitted, starts, policy, to_model)
+    survive = 1.0 - 1.0 / (1.0 + np.exp(3.0))
+    for e, s0 in enumerate(starts):
+        policy.reset()
+        z, z_prev, last, value = s0.astype(np.float64), None, None, 0.0
+        for t in range(cfg.horizon):
+            action = policy.act(z, last)
+            i = policy.action_index(action)
+            value += cfg.gamma**t * survive**t * float(c @ z)
+            step = a_now @ z + (a_prev @ z_prev if z_prev is not None else 0.0) + b[:, to_model[i]]
+            z_prev, z, last = z, z + step, action
+        assert got[0, e] == pytest.approx(value, rel=1e-4, abs=1e-4)
+
+
+def test_model_estimates_cover_the_truth_and_rank_the_policies():
+    """The small truth check of test_offpolicy, by rollouts through models of the log instead of FQE."""
+    gamma, cap = 0.95, 300
+    log = full_log(40, 20, seed=5)
+    cfg = mo.ModelEvalConfig(gamma=gamma, bootstrap=3, steps=10000)
+    res = evaluate_with_model(list(QUALITIES.values()), log, cfg, seed=0)
+    truth = [
+        discounted_return(run_lengths(p, 100, cap, 7, "full"), gamma, cap).mean() for p in QUALITIES.values()
+    ]
+    inside = [r["ci_low"] - 0.02 <= t <= r["ci_high"] + 0.02 for r, t in zip(res, truth, strict=True)]
+    assert sum(inside) >= 3, (res, truth)
+    rho = spearmanr([r["value"] for r in res], truth).statistic
+    assert rho >= 0.8 - 1e-9, (res, truth)
+    assert all(r["episodes"] == 60 and r["method"] == "model" and r["replicates"] == 3 for r in res)
+    assert all(-1.0 <= r["ci_low"] <= r["ci_high"] <= 0.0 for r in res)
+    quick = mo.ModelEvalConfig(gamma=gamma, bootstrap=2, steps=2000)
+    _, record = choose(QUALITIES["always left"], QUALITIES["controller"], log, quick)
+    assert record["kept"] == "candidate" and record["candidate"]["method"] == "model"
+
+
+def test_a_model_of_the_log_refuses_what_it_cannot_know():
+    df = simulate_cartpole(5, 0, 0.3, 50, 0, "full")
+    df = df[df["action"] != 2]  # the log never pushes right
+    log = read_dataset(df, Columns(FULL, ("action",), "reward", "episode", "t", "terminal"))
+    with pytest.raises(DataError, match="never takes the action 2"):
+        evaluate_with_model([QUALITIES["controller"]], log, mo.ModelEvalConfig(steps=5, bootstrap=0))
+    with pytest.raises(ValueError, match=r"model\.lags must be at least 0"):
+        mo.ModelEvalConfig(lags=-1)
+    one_row = mo.Log(np.zeros((1, 4)), np.zeros(1, int), np.zeros(1), np.zeros(1, bool), np.ones(1, bool), 3)
+    with pytest.raises(ValueError, match="at least two rows"):
+        mo.fit(mo.ModelEvalConfig(steps=5), one_row)
+    assert model_log(full_log(3, 0, seed=1), 3).n_actions == 3
+
+
+def test_evaluate_policy_by_a_model_of_the_log(fitted, table_policy, tmp_path):
+    args = ["evaluate-policy", "--data", fitted["csv"], "--policy", table_policy, "--gamma", "0.9", *TINY]
+    out = tmp_path / "j.json"
+    res = invoke(*args, "--out", out)
+    assert res.exit_code == 0, res.stderr
+    doc = json.loads(out.read_text())
+    assert doc["method"] == "model" and doc["replicates"] == 2 and doc["outside"] is None
+    assert doc["settings"]["steps"] == 300 and doc["settings"]["lags"] == 1
+    assert -1.0 <= doc["ci_low"] <= doc["ci_high"] <= 0.0 and -1.0 <= doc["value"] <= 0.0
+    assert "feasible values" not in res.stderr
+    again = tmp_path / "k.json"
+    invoke(*args, "--out", again)
+    assert json.loads(again.read_text())["value"] == doc["value"]  # same seed, same estimate
+    for change, match in (
+        (["--method", "mc"], r"must be one of fqe, model"),
+        (["--model-steps", "0"], r"--model-steps must be at least 1"),
+        (["--model-lags", "-1"], r"--model-lags must be at least 0"),
+    ):
+        res = invoke(*args, *change, "--out", tmp_path / "x.json")
+        assert_refused(res, match, tmp_path / "x.json")
+
+
+def test_plan_with_an_incumbent_by_a_model_of_the_log(fitted, table_policy, tmp_path):
+    res = invoke(
+        "plan",
+        "--data",
+        fitted["csv"],
+        "--model",
+        fitted["model"],
+        "--out",
+        tmp_path / "same",
+        "--incumbent",
+        table_policy,
+        "--eval-method",
+        "model",
+        "--bootstrap",
+        "2",
+        "--model-steps",
+        "300",
+    )
+    assert res.exit_code == 0, res.stderr
+    record = json.loads((tmp_path / "same" / "policy.json").read_text())["meta"]["deployment"]
+    assert record["kept"] == "incumbent" and record["candidate"]["method"] == "model"
