@@ -100,9 +100,10 @@ def pool(paths: list[Path], tie: float) -> dict:
         )
     rhos = [s["spearman"] for s in sets.values()]
     # the share of a policy's log rows whose fitted Q left the feasible range (fqe.evaluate's "outside"; runs
-    # from before it was reported have none)
+    # from before it was reported, and the model method's, have none)
     out = {
-        m: [r["outside"] for r in rows if "outside" in r and r["miss"] == m] for m in ("", "below", "above")
+        m: [r["outside"] for r in rows if r.get("outside") is not None and r["miss"] == m]
+        for m in ("", "below", "above")
     }
     pooled = summary(rows) | {
         "sets": len(sets),

@@ -142,23 +142,9 @@ def test_evaluate_policy_by_a_model_of_the_log(fitted, table_policy, tmp_path):
 
 
 def test_plan_with_an_incumbent_by_a_model_of_the_log(fitted, table_policy, tmp_path):
-    res = invoke(
-        "plan",
-        "--data",
-        fitted["csv"],
-        "--model",
-        fitted["model"],
-        "--out",
-        tmp_path / "same",
-        "--incumbent",
-        table_policy,
-        "--eval-method",
-        "model",
-        "--bootstrap",
-        "2",
-        "--model-steps",
-        "300",
-    )
+    base = ["plan", "--data", fitted["csv"], "--model", fitted["model"], "--out", tmp_path / "same"]
+    quick = ["--eval-method", "model", "--bootstrap", "2", "--model-steps", "300"]
+    res = invoke(*base, "--incumbent", table_policy, *quick)
     assert res.exit_code == 0, res.stderr
     record = json.loads((tmp_path / "same" / "policy.json").read_text())["meta"]["deployment"]
     assert record["kept"] == "incumbent" and record["candidate"]["method"] == "model"

@@ -153,18 +153,16 @@ def _apply(net: dict, x: jax.Array) -> jax.Array:
     return h @ net["out"]["w"] + net["out"]["b"] + x @ net["skip"]["w"]
 
 
-def _loss(net: dict, x, target_delta, target_reward, terminal, has_next, weight):
-    """Squared error of the standardized change of the observation (rows with a successor) and reward
-    (rows with an outcome), and the cross-entropy of failing, each weighted by the draw's row counts."""
+def _loss(net: dict, x, target_delta, target_reward, terminal, has_next):
+    """Squared error of the standardized change of the observation (on rows with a successor) and of the
+    reward, and the cross-entropy of failing (on every row): the mean over a minibatch, whose rows are drawn
+    in proportion to their episode's count in the model's resample."""
     out = _apply(net, x)
     delta, reward, logit = out[:, :-2], out[:, -2], out[:, -1]
-    w_next = weight * has_next
-    l_delta = jnp.sum(w_next * jnp.mean((delta - target_delta) ** 2, axis=1)) / jnp.maximum(
-        jnp.sum(w_next), 1
-    )
-    l_reward = jnp.sum(weight * (reward - target_reward) ** 2) / jnp.maximum(jnp.sum(weight), 1)
-    bce = optax.sigmoid_binary_cross_entropy(logit, terminal)
-    l_term = jnp.sum(weight * bce) / jnp.maximum(jnp.sum(weight), 1)
+    per_row = jnp.mean((delta - target_delta) ** 2, axis=1)
+    l_delta = jnp.sum(has_next * per_row) / jnp.maximum(jnp.sum(has_next), 1)
+    l_reward = jnp.sum((reward - target_reward) ** 2) / reward.shape[0]
+    l_term = jnp.sum(optax.sigmoid_binary_cross_entropy(logit, terminal)) / reward.shape[0]
     return l_delta + l_reward + l_term
 
 
@@ -187,7 +185,7 @@ def _train(cfg: ModelEvalConfig, steps: int, nets: dict, opt_state, data: dict, 
             rows = jnp.searchsorted(cum, jax.random.uniform(k, (cfg.batch_size,)) * cum[-1], side="right")
             rows = jnp.minimum(rows, w.shape[0] - 1)
             args = [data[f][rows] for f in ("x", "delta", "reward", "terminal", "has_next")]
-            g = jax.grad(_loss)(net, *args, jnp.ones(cfg.batch_size))
+            g = jax.grad(_loss)(net, *args)
             upd, st = opt.update(g, st, net)
             return (optax.apply_updates(net, upd), st, key), None
 
