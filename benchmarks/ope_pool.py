@@ -77,6 +77,37 @@ def discordant(rows: list[dict], tie: float) -> dict:
     return {"pairs": n * (n - 1) // 2, "discordant": pairs, "near_tied": int(near), "by_policy": who}
 
 
+def decisions(rows: list[dict], tie: float) -> dict:
+    """`mpen plan --incumbent`'s rule on every ordered pair of policies of one set and view (estimated on
+    one log in one call, as the rule estimates them): the candidate replaces the incumbent when its ci_low
+    is above the incumbent's value. Counts the replacements, those by a policy truly worse by more than
+    ``tie`` (harmful), and of the pairs where the candidate is truly better by more than ``tie``, how many
+    were taken."""
+    pairs = replaced = harmful = better = taken = 0
+    gain = []
+    for a in rows:
+        for b in rows:
+            if a is b or (a["set"], a["view"]) != (b["set"], b["view"]):
+                continue
+            pairs += 1
+            swap = b["ci_low"] > a["value"]
+            replaced += swap
+            harmful += swap and b["truth"] < a["truth"] - tie
+            if b["truth"] > a["truth"] + tie:
+                better += 1
+                taken += swap
+            if swap:
+                gain.append(b["truth"] - a["truth"])
+    return {
+        "pairs": pairs,
+        "replaced": int(replaced),
+        "harmful": int(harmful),
+        "better": better,
+        "better_taken": int(taken),
+        "mean_truth_gain_of_replacements": float(np.mean(gain)) if gain else 0.0,
+    }
+
+
 def groups(rows: list[dict], key: str) -> dict:
     out = {}
     for g in sorted({r[key] for r in rows}):
@@ -113,6 +144,7 @@ def pool(paths: list[Path], tie: float) -> dict:
         "discordant": int(sum(s["discordant"]["discordant"] for s in sets.values())),
         "near_tied": int(sum(s["discordant"]["near_tied"] for s in sets.values())),
         "pairs": int(sum(s["discordant"]["pairs"] for s in sets.values())),
+        "decisions": decisions(rows, tie),
         "outside_median": {
             {"": "inside", "below": "truth below", "above": "truth above"}[m]: float(np.median(v))
             for m, v in out.items()
@@ -156,6 +188,13 @@ def markdown(res: dict) -> str:
         f"{p['spearman_per_set_min']:.2f} to {p['spearman_per_set_max']:.2f} over {p['sets']} sets; "
         f"discordant: pairs ranked the other way (in brackets: of them near-tied, truths within "
         f"{res['tie']} of each other)\n"
+    )
+    d = p["decisions"]
+    lines.append(
+        f"the incumbent rule on the {d['pairs']} ordered pairs of one set and view: {d['replaced']} "
+        f"replacements, {d['harmful']} of them by a policy worse by more than {res['tie']} (mean true "
+        f"gain of a replacement {d['mean_truth_gain_of_replacements']:+.3f}); of the {d['better']} pairs "
+        f"whose candidate is better by more than {res['tie']}, {d['better_taken']} taken\n"
     )
     if p["outside_median"]:
         shares = ", ".join(f"{k} {v:.2f}" for k, v in p["outside_median"].items())
