@@ -15,7 +15,7 @@ from test_offpolicy import FULL, QUALITIES, full_log
 
 from mpen.data.io import Columns, DataError, read_dataset
 from mpen.data.simulate import discounted_return, run_lengths, simulate_cartpole
-from mpen.offpolicy import choose, evaluate_with_model, model_log
+from mpen.offpolicy import choose, evaluate_with_model, model_log, policy_to_log_actions
 from mpen.rl import model_ope as mo
 
 TINY = ["--bootstrap", "2", "--model-steps", "300", "--method", "model"]
@@ -116,7 +116,11 @@ def test_a_model_of_the_log_refuses_what_it_cannot_know():
     one_row = mo.Log(np.zeros((1, 4)), np.zeros(1, int), np.zeros(1), np.zeros(1, bool), np.ones(1, bool), 3)
     with pytest.raises(ValueError, match="at least two rows"):
         mo.fit(mo.ModelEvalConfig(steps=5), one_row)
-    assert model_log(full_log(3, 0, seed=1), 3).n_actions == 3
+    whole = full_log(3, 0, seed=1)
+    assert model_log(whole, 3).n_actions == 3
+    policy = QUALITIES["controller"]
+    to_log = policy_to_log_actions(policy, whole)  # the policy's action i is the log's to_log[i]
+    assert [whole.action_labels[j] for j in to_log] == policy.action_labels
 
 
 def test_evaluate_policy_by_a_model_of_the_log(fitted, table_policy, tmp_path):

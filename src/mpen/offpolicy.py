@@ -74,8 +74,9 @@ def check_evaluable(policy: Policy) -> None:
         )
 
 
-def logged_actions(policy: Policy, data: Dataset) -> np.ndarray:
-    """The log's actions as positions in the policy's ``action_labels`` (DataError for an unknown label)."""
+def log_to_policy_actions(policy: Policy, data: Dataset) -> np.ndarray:
+    """(L,) the position in the policy's ``action_labels`` of each of the log's action labels (DataError for
+    a label the policy does not know, or a log of continuous actions)."""
     if data.action_labels is None:
         raise DataError("the log has continuous actions; this policy takes discrete action labels")
     index = {label_key(v): i for i, v in enumerate(policy.action_labels)}
@@ -86,7 +87,12 @@ def logged_actions(policy: Policy, data: Dataset) -> np.ndarray:
             known = ", ".join(repr(v) for v in policy.action_labels)
             raise DataError(f"the log has the action {label!r}, which this policy does not know ({known})")
         mapping.append(i)
-    return np.asarray(mapping, np.int64)[data.transitions.action]
+    return np.asarray(mapping, np.int64)
+
+
+def logged_actions(policy: Policy, data: Dataset) -> np.ndarray:
+    """The log's actions as positions in the policy's ``action_labels`` (DataError for an unknown label)."""
+    return log_to_policy_actions(policy, data)[data.transitions.action]
 
 
 def fqe_features(
@@ -200,19 +206,15 @@ def evaluate_policies(
 def policy_to_log_actions(policy: Policy, data: Dataset) -> np.ndarray:
     """(A,) the log's action index of each of the policy's actions; refuses a policy action that the log
     never takes (a model of the log cannot tell what it does)."""
-    if data.action_labels is None:
-        raise DataError("the log has continuous actions; this policy takes discrete action labels")
-    index = {label_key(v): i for i, v in enumerate(data.action_labels)}
-    index |= {str(v): i for i, v in enumerate(data.action_labels) if str(v) not in index}
-    out = []
-    for label in policy.action_labels:
-        j = index.get(label_key(label), index.get(str(label)))
-        if j is None:
+    mapping = log_to_policy_actions(policy, data)
+    out = np.full(len(policy.action_labels), -1, np.int64)
+    out[mapping] = np.arange(len(mapping))
+    for label, j in zip(policy.action_labels, out, strict=True):
+        if j < 0:
             raise DataError(
                 f"the log never takes the action {label!r}; a model of it cannot evaluate a policy that does"
             )
-        out.append(j)
-    return np.asarray(out, np.int64)
+    return out
 
 
 def model_log(data: Dataset, n_actions: int) -> model_ope.Log:
@@ -243,8 +245,6 @@ def evaluate_with_model(
             raise DataError(
                 f"the policy takes {p.net.obs_dim} observation columns, got {data.transitions.obs.shape[1]}"
             )
-    if data.action_labels is None:
-        raise DataError("the log has continuous actions; these policies take discrete action labels")
     to_log = [policy_to_log_actions(p, data) for p in policies]
     log = model_log(data, len(data.action_labels))
     if not log.scored.any():
@@ -270,10 +270,10 @@ def evaluate_with_model(
                 "features": None,
                 "seed": seed,
                 "settings": cfg.to_dict(),
-                "seconds": round(time.monotonic() - start, 1),
             }
         )
-    return out
+    seconds = round(time.monotonic() - start, 1)
+    return [r | {"seconds": seconds} for r in out]
 
 
 Settings = fqe_.FQEConfig | model_ope.ModelEvalConfig
