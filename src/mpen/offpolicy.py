@@ -74,6 +74,15 @@ def check_evaluable(policy: Policy) -> None:
         )
 
 
+def check_reads(policy: Policy, data: Dataset) -> None:
+    """Refuse a policy that an off-policy method cannot evaluate on ``data``: continuous actions
+    (:func:`check_evaluable`), or another number of observation columns than the log's."""
+    check_evaluable(policy)
+    width = data.transitions.obs.shape[1]
+    if width != policy.net.obs_dim:
+        raise DataError(f"the policy takes {policy.net.obs_dim} observation columns, got {width}")
+
+
 def log_to_policy_actions(policy: Policy, data: Dataset) -> np.ndarray:
     """(L,) the position in the policy's ``action_labels`` of each of the log's action labels (DataError for
     a label the policy does not know, or a log of continuous actions)."""
@@ -125,10 +134,8 @@ def policy_log(policy: Policy, data: Dataset, features: str = "state") -> dict[s
     actions at the next states and at every episode's first state."""
     if features not in FEATURES:
         raise ValueError(f"features must be one of {', '.join(FEATURES)}, got {features!r}")
-    check_evaluable(policy)
+    check_reads(policy, data)
     t = data.transitions
-    if t.obs.shape[1] != policy.net.obs_dim:
-        raise DataError(f"the policy takes {policy.net.obs_dim} observation columns, got {t.obs.shape[1]}")
     actions = logged_actions(policy, data)
     starts = np.zeros(t.n, bool)
     starts[t.episode_starts] = True
@@ -240,11 +247,7 @@ def evaluate_with_model(
     cfg = settings or model_ope.ModelEvalConfig()
     start = time.monotonic()
     for p in policies:
-        check_evaluable(p)
-        if p.net.obs_dim != data.transitions.obs.shape[1]:
-            raise DataError(
-                f"the policy takes {p.net.obs_dim} observation columns, got {data.transitions.obs.shape[1]}"
-            )
+        check_reads(p, data)
     to_log = [policy_to_log_actions(p, data) for p in policies]
     log = model_log(data, len(data.action_labels))
     if not log.scored.any():

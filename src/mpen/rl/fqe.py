@@ -394,21 +394,23 @@ def evaluate(
     if not np.all(np.isfinite(values)):
         raise ValueError("fitted Q evaluation diverged (non-finite values); use a smaller learning rate")
     out = []
-    alpha = (1.0 - cfg.level) / 2
     for v, o, (lo, hi) in zip(values, outside, ranges, strict=True):
-        v = np.clip(v, lo, hi)
-        boot = v[1:]
-        low, high = np.quantile(boot, [alpha, 1 - alpha]) if len(boot) else (v[0], v[0])
-        out.append(
-            {
-                "value": float(v.mean()),
-                "fit_value": float(v[0]),
-                "ci_low": float(low),
-                "ci_high": float(high),
-                "replicates": len(boot),
-                "outside": float(o.mean()),
-                "low": lo,
-                "high": hi,
-            }
-        )
+        bagged = bagged_estimate(np.clip(v, lo, hi), cfg.level)
+        out.append(bagged | {"outside": float(o.mean()), "low": lo, "high": hi})
     return out
+
+
+def bagged_estimate(values: np.ndarray, level: float) -> dict:
+    """{"value", "fit_value", "ci_low", "ci_high", "replicates"} of one policy's fits (R,): fit 0 on all
+    episodes, then one per episode resample. ``value`` is the mean of all (bagging), the interval the
+    percentile interval of central mass ``level`` of the resampled fits (fit 0 alone without any)."""
+    boot = values[1:]
+    alpha = (1.0 - level) / 2
+    low, high = np.quantile(boot, [alpha, 1 - alpha]) if len(boot) else (values[0], values[0])
+    return {
+        "value": float(values.mean()),
+        "fit_value": float(values[0]),
+        "ci_low": float(low),
+        "ci_high": float(high),
+        "replicates": len(boot),
+    }

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mpen.rl.fqe import episode_counts
+from mpen.rl.fqe import bagged_estimate, episode_counts
 
 
 @dataclass(frozen=True)
@@ -274,6 +274,11 @@ def fit(
     return Fitted(cfg, nets, counts, mean, std, delta_std, r_mean, r_std, log.n_actions, z.shape[1])
 
 
+def _push(window: np.ndarray, row: np.ndarray) -> np.ndarray:
+    """Windows (B, W, ...) shifted by one row: the oldest out, ``row`` (B, ...) in as the newest."""
+    return np.concatenate([window[:, 1:], row[:, None]], axis=1)
+
+
 def rollout_values(
     fitted: Fitted, start_obs: np.ndarray, policy: Any, to_model_action: np.ndarray
 ) -> np.ndarray:
@@ -299,16 +304,14 @@ def rollout_values(
     last = np.zeros((b, net.action_dim))
     eye_pi, eye_model = np.eye(net.action_dim), np.eye(fitted.n_actions)
     alive, value = np.ones(b), np.zeros(b)
+    ones = np.ones(b)
     for t in range(cfg.n_steps):
-        p_obs = np.concatenate([p_obs[:, 1:], net.normalize(raw)[:, None]], axis=1)
-        p_prev = np.concatenate([p_prev[:, 1:], last[:, None]], axis=1)
-        p_valid = np.concatenate([p_valid[:, 1:], np.ones((b, 1))], axis=1)
+        p_obs, p_prev, p_valid = _push(p_obs, net.normalize(raw)), _push(p_prev, last), _push(p_valid, ones)
         a_pi = np.asarray(policy.choose(p_obs, p_prev, p_valid, raw), np.int64)
         last = eye_pi[a_pi]
         z = (raw - fitted.obs_mean) / fitted.obs_std
-        m_z = np.concatenate([m_z[:, 1:], z[:, None]], axis=1)
-        m_act = np.concatenate([m_act[:, 1:], eye_model[to_model_action[a_pi]][:, None]], axis=1)
-        m_valid = np.concatenate([m_valid[:, 1:], np.ones((b, 1))], axis=1)
+        m_z, m_valid = _push(m_z, z), _push(m_valid, ones)
+        m_act = _push(m_act, eye_model[to_model_action[a_pi]])
         x = features(m_z, m_act, m_valid).reshape(m, e, -1)
         out = np.asarray(_predict(fitted.nets, jnp.asarray(x)), np.float64).reshape(b, -1)
         reward = out[:, -2] * fitted.reward_std + fitted.reward_mean
@@ -325,16 +328,7 @@ def summarize(
 ) -> dict:
     """{"value", "fit_value", "ci_low", "ci_high", "replicates"} of per-model, per-start values (M, E):
     each model's value is the mean over the starts of its own resample (model 0: all), clipped to
-    ``bounds``; ``value`` the mean over the models, the interval the percentile interval of models 1..M-1."""
+    ``bounds``, then bagged as FQE's fits are (:func:`mpen.rl.fqe.bagged_estimate`)."""
     lo, hi = bounds
     v = np.clip(np.sum(values * counts, axis=1) / np.maximum(counts.sum(axis=1), 1), lo, hi)
-    boot = v[1:]
-    alpha = (1.0 - cfg.level) / 2
-    low, high = np.quantile(boot, [alpha, 1 - alpha]) if len(boot) else (v[0], v[0])
-    return {
-        "value": float(v.mean()),
-        "fit_value": float(v[0]),
-        "ci_low": float(low),
-        "ci_high": float(high),
-        "replicates": len(boot),
-    }
+    return bagged_estimate(v, cfg.level)
