@@ -67,6 +67,11 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "plant, observation weight 1": before("--observation-weight", "1"),
     # both: the head for the far horizons, the longer memory for the near ones (the preset since 2026-12)
     "plant, observation weight 1, past 30": before("--observation-weight", "1", "--past", "30"),
+    # the restarts hold out different blocks of episodes: together they train on every one (a fit of 16 of
+    # the 21 training episodes each, instead of the same 16)
+    "plant, folds": ["--preset", "plant", "--val-split", "folds"],
+    # regularizers against the noise the network learns by heart (its training error is below the floor)
+    "plant, input noise 0.1": ["--preset", "plant", "--input-noise", "0.1"],
     "plant, no linear skip": before("--restarts", "1", "--no-linear-skip"),
     "plant, all horizons alike": before("--restarts", "1", "--horizon-decay", "1"),
     "plant, constant step size (patience 50)": before(
@@ -97,15 +102,21 @@ def mpen(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "mpen", *args], check=True, capture_output=True, text=True)
 
 
-def make_log(work: Path, log_seed: int, episodes: int, train: int, steps: int) -> tuple[Path, Path, str]:
+def make_log(
+    work: Path, log_seed: int, episodes: int, train: int, steps: int, extra: int = 0
+) -> tuple[Path, Path, str]:
+    """train.csv: episodes 0..train-1 and, with ``extra``, the further episodes episodes..episodes+extra-1
+    (a prefix of a log does not depend on its length, so the test episodes stay the same); test.csv: the
+    episodes train..episodes-1."""
     log = work / "ib.csv"
-    cmd = ["simulate", "--plant", "ib", "--setpoint", "10,50,90", "--episodes", str(episodes)]
+    cmd = ["simulate", "--plant", "ib", "--setpoint", "10,50,90", "--episodes", str(episodes + extra)]
     cmd += ["--max-steps", str(steps), "--seed", str(log_seed), "--out", str(log)]
     mpen(*cmd)
     df = pd.read_csv(log)
     paths = work / "train.csv", work / "test.csv"
-    df[df.episode < train].to_csv(paths[0], index=False)
-    df[df.episode >= train].to_csv(paths[1], index=False)
+    is_test = (df.episode >= train) & (df.episode < episodes)
+    df[~is_test].to_csv(paths[0], index=False)
+    df[is_test].to_csv(paths[1], index=False)
     return *paths, "mpen " + " ".join(cmd[:-2])
 
 
@@ -185,6 +196,12 @@ def main() -> None:
     parser.add_argument("--train", type=int, default=21, help="episodes 0..train-1 train, the rest test")
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument(
+        "--extra-train",
+        type=int,
+        default=0,
+        help="also train on this many further episodes of the log (the test episodes stay the same)",
+    )
+    parser.add_argument(
         "--variants",
         default=",".join(v for v in VARIANTS if v != "plant, 4 restarts"),
         help=f"comma-separated of: {', '.join(VARIANTS)}",
@@ -201,7 +218,9 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        train, test, simulate = make_log(work, args.log_seed, args.episodes, args.train, args.steps)
+        train, test, simulate = make_log(
+            work, args.log_seed, args.episodes, args.train, args.steps, args.extra_train
+        )
         results = []
         for name in names:
             for seed in seeds:
@@ -218,7 +237,8 @@ def main() -> None:
     doc = {
         "protocol": {
             "simulate": simulate,
-            "train_episodes": f"0-{args.train - 1}",
+            "train_episodes": f"0-{args.train - 1}"
+            + (f", {args.episodes}-{args.episodes + args.extra_train - 1}" if args.extra_train else ""),
             "test_episodes": f"{args.train}-{args.episodes - 1}",
             "fit": "mpen fit --data train.csv " + " ".join(COLUMNS) + " OPTIONS --seed SEED --out MODEL",
             "evaluate": "mpen evaluate --data test.csv --model MODEL --ridge-train train.csv",

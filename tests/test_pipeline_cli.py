@@ -148,6 +148,66 @@ def test_restarts_keep_the_best_of_independent_trainings_on_one_split(work, tmp_
     assert "restarts" not in load_model(work["model"]).meta  # one restart records nothing extra
 
 
+def test_restarts_on_folds_hold_out_different_episodes_and_record_what_is_unseen(work, tmp_path):
+    """--val-split folds: restart k is the single training on fold k of the fit's split; the first restart is
+    kept (losses on different episodes do not compare); validation_episodes lists the episodes that no
+    network of the forecast trained on (the kept one's with the kept forecast, none left for a mean)."""
+    from mpen.models.training import split_by_episode, train_mpens
+    from mpen.pipeline import prepare_fit, windows_for
+
+    common = ["--data", work["csv"], *MAPPING, *SMALL_NET, "--seed", "5", "--restarts", "3"]
+    res = invoke("fit", *common, "--val-split", "folds", "--out", tmp_path / "kept")
+    assert res.exit_code == 0, res.stderr
+    kept = load_model(tmp_path / "kept")
+    r = kept.meta["restarts"]
+    assert r["chosen"] == 0 and kept.meta["training"]["val_split"] == "folds"
+    data = read_dataset(work["csv"], Columns.from_dict(kept.meta["columns"]), kept.action_labels)
+    setup = prepare_fit(
+        data, {"past": PAST, "future": FUTURE, "state_dim": STATE}, TrainConfig(max_epochs=3, batch_size=64)
+    )
+    windows = windows_for(
+        setup.config,
+        setup.data.transitions,
+        kept.obs_normalizer,
+        len(kept.action_labels),
+        reward_scale=kept.reward_scale,
+    )
+    ids = setup.data.episode_ids
+    for k, s in enumerate(r["seeds"]):
+        (one,) = train_mpens([windows], setup.config, setup.training, [s], split_seeds=[5], split_folds=[k])
+        np.testing.assert_allclose(one.val_loss[one.best_epoch], r["best_val_loss"][k], rtol=1e-4)
+        held = np.unique(windows.episode[split_by_episode(windows.episode, 0.2, 5, fold=k)])
+        assert r["validation_episodes"][k] == [ids[i] for i in held]
+    assert len({tuple(v) for v in r["validation_episodes"]}) == 3  # three different held-out sets
+    assert kept.meta["validation_episodes"] == r["validation_episodes"][0]
+    res = invoke("fit", *common, "--val-split", "folds", "--forecast", "mean", "--out", tmp_path / "mean")
+    assert res.exit_code == 0, res.stderr
+    mean = load_model(tmp_path / "mean").meta
+    unseen = set.intersection(*[set(v) for v in mean["restarts"]["validation_episodes"]])
+    assert mean["validation_episodes"] == sorted(unseen)
+    bad = invoke("fit", *common, "--val-split", "rotate", "--out", tmp_path / "bad")
+    assert bad.exit_code == 2 and not (tmp_path / "bad").exists()
+
+
+def test_input_noise_is_a_training_setting_of_fit(work, tmp_path):
+    """--input-noise: recorded in the model's training settings and changes the network (against the same
+    fit without it); a negative sd is refused with exit 2 and nothing written."""
+    common = ["--data", work["csv"], *MAPPING, *SMALL_NET]
+    res = invoke("fit", *common, "--input-noise", "0.3", "--out", tmp_path / "noisy")
+    assert res.exit_code == 0, res.stderr
+    noisy, plain = load_model(tmp_path / "noisy"), load_model(work["model"])
+    assert noisy.meta["training"]["input_noise"] == 0.3 and "input_noise" not in plain.meta["training"]
+    assert any(
+        not np.array_equal(a, b)
+        for a, b in zip(jax.tree.leaves(noisy.params), jax.tree.leaves(plain.params), strict=True)
+    )
+    assert_refused(
+        invoke("fit", *common, "--input-noise", "-1", "--out", tmp_path / "bad"),
+        "input_noise",
+        tmp_path / "bad",
+    )
+
+
 def test_a_mean_forecast_averages_the_restarts_and_keeps_the_kept_ones_state(work, tmp_path):
     """--forecast mean: every restart's network is stored; the forecast is their mean (checked against each
     network's own forecast), the state (encode) and the model's own network are the kept restart's."""

@@ -119,6 +119,20 @@ def test_split_deterministic_by_seed():
     assert a.sum() == 60  # 6 of the 30 equal episodes
 
 
+def test_split_folds_hold_out_disjoint_blocks_of_the_same_order():
+    """Fold 0 is the plain split; folds 0..K-1 hold out disjoint blocks of equally many whole episodes while
+    K blocks fit, and wrap around beyond (every episode held out once before any twice)."""
+    episode = np.repeat(np.arange(21), 7)
+    plain = split_by_episode(episode, 0.2, seed=4)
+    np.testing.assert_array_equal(split_by_episode(episode, 0.2, 4, fold=0), plain)
+    held = [set(np.unique(episode[split_by_episode(episode, 0.2, 4, fold=k)])) for k in range(6)]
+    assert all(len(h) == 5 for h in held)
+    assert all(not (held[i] & held[j]) for i in range(4) for j in range(i + 1, 4))  # 4 blocks of 5 in 21
+    assert len(set().union(*held[:4])) == 20
+    assert len(held[4] - set().union(*held[:4])) == 1 and len(held[4]) == 5  # the 21st, then from the start
+    assert set().union(*held) == set(range(21))
+
+
 def test_split_edge_cases():
     # a single episode or a zero fraction: no validation rows
     assert not split_by_episode(np.zeros(10, int), 0.2, 0).any()

@@ -103,6 +103,11 @@ class LRSchedule(StrEnum):
     cosine = "cosine"
 
 
+class ValSplit(StrEnum):
+    shared = "shared"
+    folds = "folds"
+
+
 class Split(StrEnum):
     auto = "auto"
     validation = "validation"
@@ -519,6 +524,21 @@ def fit(
     weight_decay: Annotated[
         float | None, Opt(help="decoupled weight decay per step (AdamW), >= 0 (default 0)")
     ] = None,
+    input_noise: Annotated[
+        float | None,
+        Opt(
+            help="sd of Gaussian noise added to the standardized past observations in training, >= 0 "
+            "(a regularizer; default 0)"
+        ),
+    ] = None,
+    val_split: Annotated[
+        ValSplit | None,
+        Opt(
+            help="validation episodes of the restarts: shared (the same for all, the lowest validation loss "
+            "kept) or folds (restart k holds out the k-th block of episodes, so together they train on all; "
+            "the first restart is kept for the state) (default: the preset's; shared)"
+        ),
+    ] = None,
     min_episode_length: Annotated[
         int | None, Opt(help="skip shorter episodes (default: the past window, P+1 rows)")
     ] = None,
@@ -586,6 +606,8 @@ def fit(
             lr_schedule=None if lr_schedule is None else lr_schedule.value,
             horizon_decay=horizon_decay,
             weight_decay=weight_decay,
+            val_split=None if val_split is None else val_split.value,
+            input_noise=input_noise,
         )
         from mpen.files import check_not_input
         from mpen.models.checkpoint import replace_problem

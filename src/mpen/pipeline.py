@@ -31,7 +31,7 @@ from mpen.data.windows import Normalizer, Windows, make_windows
 from mpen.limits import MAX_LAGS, MAX_MEMBERS, MAX_RIDGE_FEATURES, memory_limit_bytes
 from mpen.models.checkpoint import MPENModel
 from mpen.models.mpen import MPENConfig, predict, windows_for
-from mpen.models.training import LR_SCHEDULES, TrainConfig, split_by_episode, train_mpens
+from mpen.models.training import LR_SCHEDULES, VAL_SPLITS, TrainConfig, split_by_episode, train_mpens
 from mpen.planners.common import Steps, recalled_states
 from mpen.policy import Policy
 from mpen.presets import FORECASTS, get_preset
@@ -117,6 +117,10 @@ def _check_training(tcfg: TrainConfig) -> None:
         (0.0 <= tcfg.final_lr <= 1.0, f"final_lr must be in [0, 1], got {tcfg.final_lr}"),
         (0.0 < tcfg.horizon_decay <= 1.0, f"horizon_decay must be in (0, 1], got {tcfg.horizon_decay}"),
         (0.0 <= tcfg.weight_decay < np.inf, f"weight_decay must be >= 0 and finite, got {tcfg.weight_decay}"),
+        (
+            tcfg.val_split in VAL_SPLITS,
+            f"val_split must be one of {', '.join(VAL_SPLITS)}, got {tcfg.val_split!r}",
+        ),
     ]
     for ok, msg in checks:
         if not ok:
@@ -246,8 +250,16 @@ def train_prepared(
     windows = windows_for(cfg, t, norm, n_actions, reward_scale=scale)
     seeds = restart_seeds(seed, setup.restarts)
     same_split = [seed] * len(seeds)
+    folds = list(range(len(seeds))) if training.val_split == "folds" else [0] * len(seeds)
     results = train_mpens(
-        [windows] * len(seeds), cfg, training, seeds, progress, history=history, split_seeds=same_split
+        [windows] * len(seeds),
+        cfg,
+        training,
+        seeds,
+        progress,
+        history=history,
+        split_seeds=same_split,
+        split_folds=folds,
     )
     finite = [_finite(r) for r in results]
     if not any(finite):
@@ -255,10 +267,22 @@ def train_prepared(
         at = f" (first non-finite loss at epoch {bad[0] + 1})" if bad else ""
         raise ValueError(f"training diverged{at}; use a smaller --learning-rate")
     scores = [r.val_loss[r.best_epoch] if ok else np.inf for r, ok in zip(results, finite, strict=True)]
-    chosen = int(np.argmin(scores))
+    # shared validation episodes: the lowest validation loss; folds (losses on different episodes do not
+    # compare): the first restart that trained, the plain fit's initialization and split
+    chosen = int(np.argmin(scores)) if training.val_split == "shared" else finite.index(True)
     result = results[chosen]
-    val_mask = split_by_episode(windows.episode, training.val_fraction, seed)
-    val_ids = [used.episode_ids[i] for i in np.unique(windows.episode[val_mask])]
+    trained = [i for i, ok in enumerate(finite) if ok]
+    in_forecast = trained if setup.forecast == "mean" and len(trained) > 1 else [chosen]
+    held = [
+        set(
+            np.unique(
+                windows.episode[split_by_episode(windows.episode, training.val_fraction, seed, folds[i])]
+            )
+        )
+        for i in range(len(seeds))
+    ]
+    unseen = set.intersection(*[held[i] for i in in_forecast])  # held out by every network of the forecast
+    val_ids = [used.episode_ids[i] for i in sorted(unseen)]
     meta = {
         "columns": used.columns.to_dict(),
         "data": {
@@ -269,7 +293,9 @@ def train_prepared(
             "terminal_rows": int(t.terminal.sum()),
             "fingerprint": used.fingerprint,
         },
-        "validation_episodes": val_ids,  # held out for early stopping (none: early stop on the training loss)
+        # held out for early stopping by every network of the forecast (none: early stop on the training loss,
+        # or restarts on folds whose mean forecast has seen every episode)
+        "validation_episodes": val_ids,
         "training": training.to_dict(),
         **({"preset": setup.preset} if setup.preset is not None else {}),
         "seed": seed,
@@ -284,10 +310,14 @@ def train_prepared(
             "best_val_loss": [float(v) if np.isfinite(v) else None for v in scores],
             "best_epoch": [r.best_epoch for r in results],
             "chosen": chosen,
+            **(
+                {"validation_episodes": [[used.episode_ids[e] for e in sorted(h)] for h in held]}
+                if training.val_split == "folds"
+                else {}
+            ),
         }
     params = jax.tree.map(np.asarray, result.params)
     members = None
-    trained = [i for i, ok in enumerate(finite) if ok]
     if setup.forecast == "mean" and len(trained) > 1:  # every restart that trained, in the forecast's mean
         members = jax.tree.map(
             lambda *ps: np.stack([np.asarray(p) for p in ps]), *[results[i].params for i in trained]

@@ -46,6 +46,10 @@ class TrainConfig:
     horizon_decay: float = 1.0
     weight_decay: float = 0.0  # decoupled weight decay per step (AdamW; with sgd added to the gradient)
     input_noise: float = 0.0  # sd of Gaussian noise added to the normalized past observations (training only)
+    # the validation episodes of a fit with restarts: "shared" (every restart holds out the same ones, so
+    # their validation losses compare) or "folds" (restart k holds out the k-th block of episodes, so the
+    # restarts together train on every episode; see mpen.pipeline.fit)
+    val_split: str = "shared"
 
     def __post_init__(self) -> None:
         noise = self.input_noise
@@ -71,8 +75,10 @@ LATER_FIELDS = {
     "horizon_decay": 1.0,
     "weight_decay": 0.0,
     "input_noise": 0.0,
+    "val_split": "shared",
 }
 LR_SCHEDULES = ("constant", "cosine")
+VAL_SPLITS = ("shared", "folds")
 
 
 @dataclass
@@ -85,8 +91,11 @@ class TrainResult:
     best_epoch: int
 
 
-def split_by_episode(episode: np.ndarray, val_fraction: float, seed: int) -> np.ndarray:
-    """Boolean mask of validation rows: whole episodes, drawn at random until ``val_fraction`` of the rows."""
+def split_by_episode(episode: np.ndarray, val_fraction: float, seed: int, fold: int = 0) -> np.ndarray:
+    """Boolean mask of validation rows: whole episodes, drawn at random until ``val_fraction`` of the rows.
+
+    ``fold`` k holds out the k-th block of as many episodes in the same random order (wrapping around), so
+    folds 0, 1, .. of one seed hold out different episodes; fold 0 is the plain split."""
     ids, counts = np.unique(episode, return_counts=True)
     if len(ids) < 2 or val_fraction <= 0:
         return np.zeros(len(episode), dtype=bool)
@@ -94,7 +103,8 @@ def split_by_episode(episode: np.ndarray, val_fraction: float, seed: int) -> np.
     cum = np.cumsum(counts[order])
     n_val = max(1, int(np.searchsorted(cum, val_fraction * len(episode))) + 1)
     n_val = min(n_val, len(ids) - 1)
-    return np.isin(episode, ids[order[:n_val]])
+    held = order[(int(fold) * n_val + np.arange(n_val)) % len(ids)]
+    return np.isin(episode, ids[held])
 
 
 def steps_per_epoch(tcfg: TrainConfig, n_train_max: int) -> int:
@@ -244,6 +254,7 @@ def train_mpens(
     history: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
     capacity: int = 0,
     split_seeds: list[int] | None = None,
+    split_folds: list[int] | None = None,
 ) -> list[TrainResult]:
     """Train one MPEN per (dataset, seed) pair as a single vmapped program; returns best-validation weights.
 
@@ -258,23 +269,30 @@ def train_mpens(
     steps past a network's own minibatches change nothing (only the epoch losses' rounding may differ).
     ``split_seeds``: per network the seed of its validation split (default its own seed), so that networks
     of different seeds can hold out the same episodes (restarts, compared by their validation losses).
+    ``split_folds``: per network which fold of its split it holds out (default 0; see ``split_by_episode``).
     """
     split_seeds = list(seeds) if split_seeds is None else list(split_seeds)
+    split_folds = [0] * len(seeds) if split_folds is None else list(split_folds)
     if len(datasets) != len(seeds):
         raise ValueError("one seed per dataset")
-    if len(split_seeds) != len(seeds):
-        raise ValueError("one split seed per seed")
+    if len(split_seeds) != len(seeds) or len(split_folds) != len(seeds):
+        raise ValueError("one split seed and fold per seed")
     if workers > 1 and len(seeds) > 1:
         if history is not None:
             raise ValueError("history is given for one batch of networks (workers=1) only")
-        return _train_in_threads(datasets, cfg, tcfg, seeds, progress, init, workers, capacity, split_seeds)
-    return _train_batch(datasets, cfg, tcfg, seeds, progress, init, history, capacity, split_seeds)
+        return _train_in_threads(
+            datasets, cfg, tcfg, seeds, progress, init, workers, capacity, split_seeds, split_folds
+        )
+    return _train_batch(
+        datasets, cfg, tcfg, seeds, progress, init, history, capacity, split_seeds, split_folds
+    )
 
 
 def _train_in_threads(
-    datasets, cfg, tcfg, seeds, progress, init, workers, capacity=0, split_seeds=None
+    datasets, cfg, tcfg, seeds, progress, init, workers, capacity=0, split_seeds=None, split_folds=None
 ) -> list[TrainResult]:
     split_seeds = list(seeds) if split_seeds is None else split_seeds
+    split_folds = [0] * len(seeds) if split_folds is None else split_folds
     chunks = [c for c in np.array_split(np.arange(len(seeds)), min(workers, len(seeds))) if len(c)]
     best_val = np.full(len(seeds), np.inf)
     active = np.ones(len(seeds), dtype=bool)
@@ -296,6 +314,7 @@ def _train_in_threads(
             None if init is None else [init[i] for i in chunk],
             capacity=capacity,
             split_seeds=[split_seeds[i] for i in chunk],
+            split_folds=[split_folds[i] for i in chunk],
         )
 
     with ThreadPoolExecutor(len(chunks)) as pool:
@@ -308,13 +327,15 @@ def _train_in_threads(
 
 
 def _train_batch(
-    datasets, cfg, tcfg, seeds, progress, init, history=None, capacity=0, split_seeds=None
+    datasets, cfg, tcfg, seeds, progress, init, history=None, capacity=0, split_seeds=None, split_folds=None
 ) -> list[TrainResult]:
     """One vmapped batch of networks (see :func:`train_mpens`)."""
     data, m = _stack(datasets, capacity)
     split_seeds = list(seeds) if split_seeds is None else split_seeds
+    split_folds = [0] * len(seeds) if split_folds is None else split_folds
     val_masks = [
-        split_by_episode(w.episode, tcfg.val_fraction, s) for w, s in zip(datasets, split_seeds, strict=True)
+        split_by_episode(w.episode, tcfg.val_fraction, s, k)
+        for w, s, k in zip(datasets, split_seeds, split_folds, strict=True)
     ]
     train_w = np.zeros((len(seeds), m), np.float32)
     val_w = np.zeros((len(seeds), m), np.float32)

@@ -1,0 +1,24 @@
+"""benchmarks/bench_ib_fit.py: the IB log split, with and without further training episodes."""
+
+from __future__ import annotations
+
+import pandas as pd
+from conftest import load_benchmark
+
+bench = load_benchmark("bench_ib_fit")
+
+
+def test_further_training_episodes_leave_the_test_episodes_as_they_were(tmp_path):
+    (tmp_path / "plain").mkdir()
+    (tmp_path / "more").mkdir()
+    train, test, _ = bench.make_log(tmp_path / "plain", 3, 4, 3, 20)
+    train_more, test_more, cmd = bench.make_log(tmp_path / "more", 3, 4, 3, 20, extra=2)
+    pd.testing.assert_frame_equal(pd.read_csv(test), pd.read_csv(test_more))  # the same rows, bit for bit
+    assert sorted(pd.read_csv(test_more).episode.unique()) == [3]
+    more = pd.read_csv(train_more)
+    assert sorted(more.episode.unique()) == [0, 1, 2, 4, 5] and "--episodes 6" in cmd
+    pd.testing.assert_frame_equal(more[more.episode < 3], pd.read_csv(train))
+    assert bench.variant_names("plant, folds,plant, input noise 0.1") == [
+        "plant, folds",
+        "plant, input noise 0.1",
+    ]
