@@ -72,6 +72,7 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "plant, folds": ["--preset", "plant", "--val-split", "folds"],
     # regularizers against the noise the network learns by heart (its training error is below the floor)
     "plant, input noise 0.1": ["--preset", "plant", "--input-noise", "0.1"],
+    "plant, weight average 0.999": ["--preset", "plant", "--weight-average", "0.999"],
     "plant, no linear skip": before("--restarts", "1", "--no-linear-skip"),
     "plant, all horizons alike": before("--restarts", "1", "--horizon-decay", "1"),
     "plant, constant step size (patience 50)": before(

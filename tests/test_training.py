@@ -386,3 +386,48 @@ def test_weight_decay_shrinks_weights_by_step_size_times_decay(optimizer):
         upd, _ = opt.update(zero, opt.init(params), params)
         for k in params:
             np.testing.assert_allclose(upd[k], -0.01 * wd * params[k], rtol=1e-6, atol=1e-12)
+
+
+def test_weight_average_is_the_moving_average_of_the_raw_weights_and_what_is_kept(win_a):
+    """weight_average d: training goes on from the raw weights (the same as without averaging), the state
+    carries a_k = d_k a_{k-1} + (1 - d_k) p_k with d_k = min(d, (1 + k) / (10 + k)) (checked in float64
+    against the raw trajectory, one update per epoch), and train_mpens keeps the average of its best epoch."""
+    from mpen.models.training import _val_rows, init_train_state, make_epoch_fn
+
+    n = len(win_a)  # one minibatch of every row: the update does not depend on the order
+    raw_cfg = dataclasses.replace(TCFG, batch_size=n, max_epochs=6, patience=6)
+    avg_cfg = dataclasses.replace(raw_cfg, weight_average=0.9)
+    data = {f: jnp.asarray(getattr(win_a, f))[None] for f in ("obs", "prev_action", "valid")}
+    data |= {f: jnp.asarray(getattr(win_a, f))[None] for f in ("future_action", "reward", "mask")}
+    train_w = jnp.asarray(~split_by_episode(win_a.episode, 0.2, 0), jnp.float32)[None]
+    val = _val_rows(np.asarray(1.0 - train_w))
+    init_key = jax.random.split(jax.random.PRNGKey(0))[0]  # train_mpens's initialization of seed 0
+    p0 = jax.vmap(net.init_params, in_axes=(0, None))(init_key[None], CFG)
+    runs = {}
+    for name, cfg in (("raw", raw_cfg), ("avg", avg_cfg)):
+        fn = make_epoch_fn(cfg, n, int(train_w.sum()))
+        params, state, traj, states = p0, jax.vmap(lambda p, c=cfg: init_train_state(c, p))(p0), [], []
+        for e in range(6):
+            params, state, _, _ = fn(params, state, data, train_w, *val, jax.random.PRNGKey(e)[None])
+            traj.append(params)
+            states.append(state)
+        runs[name] = (traj, states)
+    expect = jax.tree.map(lambda x: np.asarray(x, np.float64), p0)
+    averages = []
+    for k, (raw, avg_params, state) in enumerate(
+        zip(runs["raw"][0], runs["avg"][0], runs["avg"][1], strict=True)
+    ):
+        for x, y in zip(jax.tree.leaves(raw), jax.tree.leaves(avg_params), strict=True):
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)  # the raw weights go on unaveraged
+        d = min(0.9, (1 + k) / (10 + k))
+        expect = jax.tree.map(lambda a, p, d=d: d * a + (1 - d) * np.asarray(p, np.float64), expect, raw)
+        averages.append(expect)
+        for x, y in zip(jax.tree.leaves(state[1]), jax.tree.leaves(expect), strict=True):
+            np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
+        assert float(state[2][0]) == k + 1
+    (kept,) = train_mpens([win_a], CFG, avg_cfg, [0])
+    best = averages[kept.best_epoch]
+    for x, y in zip(jax.tree.leaves(kept.params), jax.tree.leaves(best), strict=True):
+        np.testing.assert_allclose(x, np.asarray(y)[0], rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="weight_average"):
+        TrainConfig(weight_average=1.0)

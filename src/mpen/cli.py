@@ -531,6 +531,13 @@ def fit(
             "(a regularizer; default 0)"
         ),
     ] = None,
+    weight_average: Annotated[
+        float | None,
+        Opt(
+            help="in [0, 1): > 0 validates and keeps a moving average of the weights over the updates, "
+            "this decay per update (e.g. 0.999; default 0 = the weights themselves)"
+        ),
+    ] = None,
     val_split: Annotated[
         ValSplit | None,
         Opt(
@@ -608,6 +615,7 @@ def fit(
             weight_decay=weight_decay,
             val_split=None if val_split is None else val_split.value,
             input_noise=input_noise,
+            weight_average=weight_average,
         )
         from mpen.files import check_not_input
         from mpen.models.checkpoint import replace_problem

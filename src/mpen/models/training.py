@@ -12,6 +12,7 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -50,11 +51,17 @@ class TrainConfig:
     # their validation losses compare) or "folds" (restart k holds out the k-th block of episodes, so the
     # restarts together train on every episode; see mpen.pipeline.fit)
     val_split: str = "shared"
+    # > 0: validate (and keep) an exponential moving average of the weights over the minibatch updates,
+    # this decay per update (0.999: about the last 1,000 updates); training goes on from the raw weights
+    weight_average: float = 0.0
 
     def __post_init__(self) -> None:
         noise = self.input_noise
         if isinstance(noise, bool) or not isinstance(noise, int | float) or not 0 <= noise < float("inf"):
             raise ValueError(f"training setting input_noise must be a finite number >= 0, got {noise!r}")
+        avg = self.weight_average
+        if isinstance(avg, bool) or not isinstance(avg, int | float) or not 0 <= avg < 1:
+            raise ValueError(f"training setting weight_average must be in [0, 1), got {avg!r}")
 
     def to_dict(self) -> dict:
         """Every field; those added later (``LATER_FIELDS``) only when not at their default."""
@@ -76,6 +83,7 @@ LATER_FIELDS = {
     "weight_decay": 0.0,
     "input_noise": 0.0,
     "val_split": "shared",
+    "weight_average": 0.0,
 }
 LR_SCHEDULES = ("constant", "cosine")
 VAL_SPLITS = ("shared", "folds")
@@ -142,6 +150,18 @@ def _optimizer(tcfg: TrainConfig, steps: int = 1) -> optax.GradientTransformatio
     return optax.chain(optax.clip_by_global_norm(tcfg.grad_clip), opt)
 
 
+def init_train_state(tcfg: TrainConfig, params: dict, steps: int = 1) -> Any:
+    """The optimizer state of one network; with ``weight_average`` also the average of the weights and the
+    number of updates it has seen: ``(optimizer state, average, count)``."""
+    state = _optimizer(tcfg, steps).init(params)
+    return (state, params, jnp.zeros((), jnp.float32)) if tcfg.weight_average else state
+
+
+def evaluated_weights(tcfg: TrainConfig, params: dict, state: Any) -> dict:
+    """The weights that are validated and kept: the average with ``weight_average``, else ``params``."""
+    return state[1] if tcfg.weight_average else params
+
+
 def _stack(datasets: list[Windows], capacity: int = 0) -> tuple[dict, int]:
     """Stack equal-shaped window sets along a leading trial axis, padding shorter ones (and all of them to
     ``capacity`` rows) with zero weight."""
@@ -175,7 +195,9 @@ def make_epoch_fn(
     Cached, so trainings of equal shape (repeated fits, retraining rounds, tests) compile once. With
     ``tcfg.input_noise`` every minibatch's valid past observations get fresh Gaussian noise (then the
     network's ``input_clip``, as at recall). With ``observation_weight`` the loss (training and
-    validation) includes the auxiliary head's observation error (:func:`mpen.models.mpen.masked_sq_error`)."""
+    validation) includes the auxiliary head's observation error (:func:`mpen.models.mpen.masked_sq_error`).
+    With ``tcfg.weight_average`` the optimizer state is that of :func:`init_train_state` and the validation
+    loss is the weight average's."""
     n_steps = steps_per_epoch(tcfg, n_train_max)
     opt = _optimizer(tcfg, n_steps)
     bs = tcfg.batch_size
@@ -186,8 +208,11 @@ def make_epoch_fn(
         se, w = net.masked_sq_error(params, batch, weight, hw, observation_weight)
         return se / jnp.maximum(w, 1.0), (se, w)
 
+    decay = float(tcfg.weight_average)
+
     def one_trial(params, opt_state, data, train_w, val_idx, val_wt, key):
         hw = horizon_weights(tcfg, data["mask"].shape[-1])
+        opt_state, avg, count = opt_state if decay else (opt_state, None, None)
         # Train rows first in random order, then the others (weight 0 in the train loss). Each row's sort key
         # depends only on its own index, and steps past this trial's own number of minibatches leave the
         # weights and the optimizer untouched, so a network's result does not depend on its batch partners.
@@ -202,7 +227,7 @@ def make_epoch_fn(
         noise_key = jax.random.fold_in(key, NOISE_STREAM)  # apart from the row keys (index < n_rows)
 
         def step(carry, inputs):
-            p, s = carry
+            p, s, a, c = carry
             i, rows = inputs
             batch = {f: data[f][rows] for f in fields}
             if noise:
@@ -212,14 +237,24 @@ def make_epoch_fn(
             (_, sums), grads = jax.value_and_grad(loss_fn, has_aux=True)(p, batch, train_w[rows], hw)
             updates, s_new = opt.update(grads, s, p)
             p_new = optax.apply_updates(p, updates)
+            if decay:  # the average's decay grows from 0.1 towards ``decay`` over the first updates
+                d = jnp.minimum(decay, (1.0 + c) / (10.0 + c))
+                a_new, c_new = jax.tree.map(lambda x, y: d * x + (1.0 - d) * y, a, p_new), c + 1.0
+            else:
+                a_new, c_new = a, c
             keep = i < own_steps
-            p, s = jax.tree.map(lambda a, b: jnp.where(keep, a, b), (p_new, s_new), (p, s))
-            return (p, s), jnp.where(keep, jnp.stack(sums), 0.0)
+            p, s, a, c = jax.tree.map(
+                lambda x, y: jnp.where(keep, x, y), (p_new, s_new, a_new, c_new), (p, s, a, c)
+            )
+            return (p, s, a, c), jnp.where(keep, jnp.stack(sums), 0.0)
 
-        (params, opt_state), sums = jax.lax.scan(step, (params, opt_state), (jnp.arange(n_steps), idx))
+        carry = (params, opt_state, avg, count)
+        (params, opt_state, avg, count), sums = jax.lax.scan(step, carry, (jnp.arange(n_steps), idx))
         se, w = sums.sum(0)  # over the network's own minibatches: each training row once
         val = {f: data[f][val_idx] for f in fields}
-        return params, opt_state, se / jnp.maximum(w, 1.0), loss_fn(params, val, val_wt, hw)[0]
+        evaluated = avg if decay else params
+        state = (opt_state, avg, count) if decay else opt_state
+        return params, state, se / jnp.maximum(w, 1.0), loss_fn(evaluated, val, val_wt, hw)[0]
 
     return jax.jit(jax.vmap(one_trial))
 
@@ -353,7 +388,7 @@ def _train_batch(
         params = jax.vmap(net.init_params, in_axes=(0, None))(init_keys, cfg)
     else:
         params = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *init)
-    opt_state = jax.vmap(_optimizer(tcfg, steps_per_epoch(tcfg, n_train_max)).init)(params)
+    opt_state = jax.vmap(lambda p: init_train_state(tcfg, p, steps_per_epoch(tcfg, n_train_max)))(params)
     if cfg.observation_weight and "observation" not in data:
         raise ValueError("observation_weight > 0 needs windows with observation targets (windows_for)")
     epoch_fn = make_epoch_fn(tcfg, m, n_train_max, float(cfg.input_clip), float(cfg.observation_weight))
@@ -385,7 +420,7 @@ def _train_batch(
         improved = active[rows] & (lv < best_val[rows])
         best_val[rows] = np.where(improved, lv, best_val[rows])
         best_epoch[rows] = np.where(improved, epoch, best_epoch[rows])
-        best = keep(best, params, jnp.asarray(improved))
+        best = keep(best, evaluated_weights(tcfg, params, opt_state), jnp.asarray(improved))
         active[rows] &= epoch - best_epoch[rows] < tcfg.patience
         if progress is not None:
             progress(epoch, best_val.copy(), active.copy())
