@@ -75,6 +75,9 @@ def main() -> None:
     out["pooled"] = summary(r["per_episode"])
     out["pooled"]["consumption_part_h0"] = float(r["consumption_part"])
     out["rows_per_horizon"] = r["rows"].tolist()
+    if args.log_seed is not None:  # per episode of the log (its number in the log), e.g. to split train rows
+        h0 = r["per_episode"][:, 0]
+        out["per_episode_h0"] = {int(e): float(v) for e, v in zip(chosen, h0, strict=True)}
     rows = [(name, d) for name, d in out["setpoints"].items()] + [("pooled", out["pooled"])]
     if args.observed:
         o = observation_floor(
