@@ -392,13 +392,12 @@ def test_weight_average_is_the_moving_average_of_the_raw_weights_and_what_is_kep
     """weight_average d: training goes on from the raw weights (the same as without averaging), the state
     carries a_k = d_k a_{k-1} + (1 - d_k) p_k with d_k = min(d, (1 + k) / (10 + k)) (checked in float64
     against the raw trajectory, one update per epoch), and train_mpens keeps the average of its best epoch."""
-    from mpen.models.training import _val_rows, init_train_state, make_epoch_fn
+    from mpen.models.training import BATCH_FIELDS, _val_rows, init_train_state, make_epoch_fn
 
     n = len(win_a)  # one minibatch of every row: the update does not depend on the order
     raw_cfg = dataclasses.replace(TCFG, batch_size=n, max_epochs=6, patience=6)
     avg_cfg = dataclasses.replace(raw_cfg, weight_average=0.9)
-    data = {f: jnp.asarray(getattr(win_a, f))[None] for f in ("obs", "prev_action", "valid")}
-    data |= {f: jnp.asarray(getattr(win_a, f))[None] for f in ("future_action", "reward", "mask")}
+    data = {f: jnp.asarray(getattr(win_a, f))[None] for f in BATCH_FIELDS}
     train_w = jnp.asarray(~split_by_episode(win_a.episode, 0.2, 0), jnp.float32)[None]
     val = _val_rows(np.asarray(1.0 - train_w))
     init_key = jax.random.split(jax.random.PRNGKey(0))[0]  # train_mpens's initialization of seed 0

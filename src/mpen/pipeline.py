@@ -269,9 +269,9 @@ def train_prepared(
     scores = [r.val_loss[r.best_epoch] if ok else np.inf for r, ok in zip(results, finite, strict=True)]
     # shared validation episodes: the lowest validation loss; folds (losses on different episodes do not
     # compare): the first restart that trained, the plain fit's initialization and split
-    chosen = int(np.argmin(scores)) if training.val_split == "shared" else finite.index(True)
-    result = results[chosen]
     trained = [i for i, ok in enumerate(finite) if ok]
+    chosen = int(np.argmin(scores)) if training.val_split == "shared" else trained[0]
+    result = results[chosen]
     in_forecast = trained if setup.forecast == "mean" and len(trained) > 1 else [chosen]
     held = [
         set(

@@ -252,8 +252,8 @@ def make_epoch_fn(
         (params, opt_state, avg, count), sums = jax.lax.scan(step, carry, (jnp.arange(n_steps), idx))
         se, w = sums.sum(0)  # over the network's own minibatches: each training row once
         val = {f: data[f][val_idx] for f in fields}
-        evaluated = avg if decay else params
         state = (opt_state, avg, count) if decay else opt_state
+        evaluated = evaluated_weights(tcfg, params, state)
         return params, state, se / jnp.maximum(w, 1.0), loss_fn(evaluated, val, val_wt, hw)[0]
 
     return jax.jit(jax.vmap(one_trial))
@@ -324,10 +324,8 @@ def train_mpens(
 
 
 def _train_in_threads(
-    datasets, cfg, tcfg, seeds, progress, init, workers, capacity=0, split_seeds=None, split_folds=None
+    datasets, cfg, tcfg, seeds, progress, init, workers, capacity, split_seeds, split_folds
 ) -> list[TrainResult]:
-    split_seeds = list(seeds) if split_seeds is None else split_seeds
-    split_folds = [0] * len(seeds) if split_folds is None else split_folds
     chunks = [c for c in np.array_split(np.arange(len(seeds)), min(workers, len(seeds))) if len(c)]
     best_val = np.full(len(seeds), np.inf)
     active = np.ones(len(seeds), dtype=bool)
@@ -347,9 +345,10 @@ def _train_in_threads(
             [seeds[i] for i in chunk],
             report,
             None if init is None else [init[i] for i in chunk],
-            capacity=capacity,
-            split_seeds=[split_seeds[i] for i in chunk],
-            split_folds=[split_folds[i] for i in chunk],
+            None,
+            capacity,
+            [split_seeds[i] for i in chunk],
+            [split_folds[i] for i in chunk],
         )
 
     with ThreadPoolExecutor(len(chunks)) as pool:
@@ -362,12 +361,10 @@ def _train_in_threads(
 
 
 def _train_batch(
-    datasets, cfg, tcfg, seeds, progress, init, history=None, capacity=0, split_seeds=None, split_folds=None
+    datasets, cfg, tcfg, seeds, progress, init, history, capacity, split_seeds, split_folds
 ) -> list[TrainResult]:
-    """One vmapped batch of networks (see :func:`train_mpens`)."""
+    """One vmapped batch of networks (see :func:`train_mpens`, which fills in every argument)."""
     data, m = _stack(datasets, capacity)
-    split_seeds = list(seeds) if split_seeds is None else split_seeds
-    split_folds = [0] * len(seeds) if split_folds is None else split_folds
     val_masks = [
         split_by_episode(w.episode, tcfg.val_fraction, s, k)
         for w, s, k in zip(datasets, split_seeds, split_folds, strict=True)
