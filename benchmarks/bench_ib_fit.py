@@ -73,6 +73,9 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     # regularizers against the noise the network learns by heart (its training error is below the floor)
     "plant, input noise 0.1": ["--preset", "plant", "--input-noise", "0.1"],
     "plant, weight average 0.999": ["--preset", "plant", "--weight-average", "0.999"],
+    # every training episode trained on, none held out: the epoch of lowest training loss is kept (under the
+    # cosine schedule, one of the last); a third more data than the 16 of the split
+    "plant, all episodes": ["--preset", "plant", "--val-fraction", "0"],
     "plant, no linear skip": before("--restarts", "1", "--no-linear-skip"),
     "plant, all horizons alike": before("--restarts", "1", "--horizon-decay", "1"),
     "plant, constant step size (patience 50)": before(

@@ -189,6 +189,24 @@ def test_restarts_on_folds_hold_out_different_episodes_and_record_what_is_unseen
     assert bad.exit_code == 2 and not (tmp_path / "bad").exists()
 
 
+def test_fit_on_every_episode_records_none_held_out(work, tmp_path):
+    """--val-fraction 0: no episode is held out (the training loss picks the epoch); the model says so, and
+    evaluating it on its validation episodes is refused with exit 2 while --split auto falls back to all."""
+    res = invoke(
+        "fit", "--data", work["csv"], *MAPPING, *SMALL_NET, "--val-fraction", "0", "--out", tmp_path / "m"
+    )
+    assert res.exit_code == 0, res.stderr
+    meta = load_model(tmp_path / "m").meta
+    assert meta["validation_episodes"] == [] and meta["training"]["val_fraction"] == 0.0
+    assert meta["best_epoch"] == int(np.argmin(meta["val_loss"]))
+    base = ["evaluate", "--data", work["csv"], "--model", tmp_path / "m"]
+    bad = invoke(*base, "--split", "validation")
+    assert bad.exit_code == 2 and "no validation episodes" in bad.stderr
+    auto = invoke(*base)
+    assert auto.exit_code == 0, auto.stderr
+    assert "the model has no validation episodes" in auto.stderr + auto.stdout
+
+
 def test_input_noise_is_a_training_setting_of_fit(work, tmp_path):
     """--input-noise: recorded in the model's training settings and changes the network (against the same
     fit without it); a negative sd is refused with exit 2 and nothing written."""

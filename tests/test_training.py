@@ -172,6 +172,19 @@ def test_best_epoch_and_returned_weights(run_a, win_a):
     # the returned weights are the ones that scored val_loss[best_epoch] on the held-out episodes
     got = val_loss_of(res.params, win_a, 0, TCFG.val_fraction)
     assert got == pytest.approx(res.val_loss[res.best_epoch], rel=1e-4)
+    # and the result names the episodes it held out
+    held = np.unique(win_a.episode[split_by_episode(win_a.episode, TCFG.val_fraction, 0)])
+    assert res.held_out == tuple(held) and 0 < len(held) < len(np.unique(win_a.episode))
+
+
+def test_without_held_out_episodes_the_training_rows_decide_the_epoch(win_a):
+    """val_fraction 0 (`mpen fit --val-fraction 0`): every episode is trained on, and the epoch kept is the
+    one of lowest loss on all of them, with exactly the weights that scored it."""
+    res = train_mpens([win_a], CFG, dataclasses.replace(TCFG, val_fraction=0.0), [0])[0]
+    assert res.held_out == ()
+    assert res.best_epoch == int(np.argmin(res.val_loss))
+    got = train_loss_of(res.params, win_a, 0, 0.0)  # every row is a training row
+    assert got == pytest.approx(res.val_loss[res.best_epoch], rel=1e-4)
 
 
 def test_same_seed_same_result(run_a, win_a):

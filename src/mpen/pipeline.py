@@ -31,7 +31,7 @@ from mpen.data.windows import Normalizer, Windows, make_windows
 from mpen.limits import MAX_LAGS, MAX_MEMBERS, MAX_RIDGE_FEATURES, memory_limit_bytes
 from mpen.models.checkpoint import MPENModel
 from mpen.models.mpen import MPENConfig, predict, windows_for
-from mpen.models.training import LR_SCHEDULES, VAL_SPLITS, TrainConfig, split_by_episode, train_mpens
+from mpen.models.training import LR_SCHEDULES, VAL_SPLITS, TrainConfig, train_mpens
 from mpen.planners.common import Steps, recalled_states
 from mpen.policy import Policy
 from mpen.presets import FORECASTS, get_preset
@@ -273,14 +273,7 @@ def train_prepared(
     chosen = int(np.argmin(scores)) if training.val_split == "shared" else trained[0]
     result = results[chosen]
     in_forecast = trained if setup.forecast == "mean" and len(trained) > 1 else [chosen]
-    held = [
-        set(
-            np.unique(
-                windows.episode[split_by_episode(windows.episode, training.val_fraction, seed, folds[i])]
-            )
-        )
-        for i in range(len(seeds))
-    ]
+    held = [set(r.held_out) for r in results]
     unseen = set.intersection(*[held[i] for i in in_forecast])  # held out by every network of the forecast
     val_ids = [used.episode_ids[i] for i in sorted(unseen)]
     meta = {

@@ -97,6 +97,8 @@ class TrainResult:
     train_loss: list[float]
     val_loss: list[float]
     best_epoch: int
+    # the windows' episode values held out for early stopping (empty: early-stopped on the training loss)
+    held_out: tuple[int, ...] = ()
 
 
 def split_by_episode(episode: np.ndarray, val_fraction: float, seed: int, fold: int = 0) -> np.ndarray:
@@ -436,6 +438,12 @@ def _train_batch(
     for j, i in enumerate(rows):
         final[i] = jax.tree.map(lambda x, j=j: np.asarray(x[j]), best)
     return [
-        TrainResult(params=final[i], train_loss=hist_t[i], val_loss=hist_v[i], best_epoch=int(best_epoch[i]))
+        TrainResult(
+            params=final[i],
+            train_loss=hist_t[i],
+            val_loss=hist_v[i],
+            best_epoch=int(best_epoch[i]),
+            held_out=tuple(int(e) for e in np.unique(datasets[i].episode[val_masks[i]])),
+        )
         for i in range(t)
     ]
