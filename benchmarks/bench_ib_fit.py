@@ -76,6 +76,8 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     # every training episode trained on, none held out: the epoch of lowest training loss is kept (under the
     # cosine schedule, one of the last); a third more data than the 16 of the split
     "plant, all episodes": ["--preset", "plant", "--val-fraction", "0"],
+    # twice the networks in the mean forecast of the preset as it is now
+    "plant, 8 members": ["--preset", "plant", "--restarts", "8"],
     "plant, no linear skip": before("--restarts", "1", "--no-linear-skip"),
     "plant, all horizons alike": before("--restarts", "1", "--horizon-decay", "1"),
     "plant, constant step size (patience 50)": before(
