@@ -76,6 +76,12 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     # every training episode trained on, none held out: the epoch of lowest training loss is kept (under the
     # cosine schedule, one of the last); a third more data than the 16 of the split
     "plant, all episodes": ["--preset", "plant", "--val-fraction", "0"],
+    # all episodes trained on, over 200 epochs: the median of the epochs the validated preset kept (its 16
+    # restarts on logs 0-3), so that the training stops about where early stopping would
+    "plant, all episodes, 200 epochs": [
+        *("--preset", "plant", "--val-fraction", "0"),
+        *("--max-epochs", "200", "--patience", "200"),
+    ],
     # twice the networks in the mean forecast of the preset as it is now
     "plant, 8 members": ["--preset", "plant", "--restarts", "8"],
     "plant, no linear skip": before("--restarts", "1", "--no-linear-skip"),
