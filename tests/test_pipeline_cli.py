@@ -187,6 +187,9 @@ def test_restarts_on_folds_hold_out_different_episodes_and_record_what_is_unseen
     assert mean["validation_episodes"] == sorted(unseen)
     bad = invoke("fit", *common, "--val-split", "rotate", "--out", tmp_path / "bad")
     assert bad.exit_code == 2 and not (tmp_path / "bad").exists()
+    none = invoke("fit", *common, "--val-split", "folds", "--val-fraction", "0", "--out", tmp_path / "bad")
+    assert none.exit_code == 2 and "folds needs val_fraction > 0" in none.stderr
+    assert not (tmp_path / "bad").exists()
 
 
 def test_fit_on_every_episode_records_none_held_out(work, tmp_path):

@@ -121,6 +121,10 @@ def _check_training(tcfg: TrainConfig) -> None:
             tcfg.val_split in VAL_SPLITS,
             f"val_split must be one of {', '.join(VAL_SPLITS)}, got {tcfg.val_split!r}",
         ),
+        (
+            tcfg.val_split != "folds" or tcfg.val_fraction > 0,
+            "val_split folds needs val_fraction > 0 (with 0 no episode is held out, so there are no folds)",
+        ),
     ]
     for ok, msg in checks:
         if not ok:
