@@ -202,6 +202,7 @@ def test_fit_on_every_episode_records_none_held_out(work, tmp_path):
     meta = load_model(tmp_path / "m").meta
     assert meta["validation_episodes"] == [] and meta["training"]["val_fraction"] == 0.0
     assert meta["best_epoch"] == int(np.argmin(meta["val_loss"]))
+    assert "training loss" in res.stderr and "validation loss" not in res.stderr
     base = ["evaluate", "--data", work["csv"], "--model", tmp_path / "m"]
     bad = invoke(*base, "--split", "validation")
     assert bad.exit_code == 2 and "no validation episodes" in bad.stderr

@@ -667,16 +667,18 @@ def fit(
                 writer.close()
         save_model(out, model, training_files(model))
         m = model.meta
+        # with nothing held out the epoch (and the restart) of lowest loss on the training episodes is kept
+        which = "validation" if setup.training.val_fraction > 0 else "training"
         _info(
             f"model in {out} (best epoch {m['best_epoch'] + 1} of {len(m['val_loss'])}, "
-            f"validation loss {m['val_loss'][m['best_epoch']]:.4g} in standardized reward units; "
+            f"{which} loss {m['val_loss'][m['best_epoch']]:.4g} in standardized reward units; "
             f"{len(m['validation_episodes']):,} validation episodes)"
         )
         if "restarts" in m:
             vals = m["restarts"]["best_val_loss"]
             losses = ", ".join("diverged" if v is None else f"{v:.4g}" for v in vals)
             kept = m["restarts"]["chosen"] + 1
-            _info(f"kept restart {kept} of {setup.restarts}; validation losses {losses}")
+            _info(f"kept restart {kept} of {setup.restarts}; {which} losses {losses}")
         if model.forecast_members is not None:
             n = model.n_forecast_members
             _info(f"reward forecast: the mean of {n} networks (the state: restart {kept}'s)")
