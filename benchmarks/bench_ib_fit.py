@@ -37,10 +37,10 @@ COLUMNS = ["--obs", "p,v,g,h,f,c", "--action", "delta_v,delta_g,delta_h", "--rew
 COLUMNS += ["--episode", "episode", "--time", "t"]
 
 
-def before(*extra: str) -> list[str]:
-    """The options of ``--preset plant`` as it was before it took the observation head and 30 lags (10 lags,
-    no head), then ``extra`` (its --past or --observation-weight replaces the value here)."""
-    base, rest = {"--past": "10", "--observation-weight": "0"}, list(extra)
+def pinned(base: dict[str, str], extra: tuple[str, ...]) -> list[str]:
+    """``--preset plant`` with the options ``base`` and then ``extra`` (a flag of ``base`` given in ``extra``
+    replaces its value there)."""
+    base, rest = dict(base), list(extra)
     for flag in base:
         if flag in rest:
             i = rest.index(flag)
@@ -49,10 +49,28 @@ def before(*extra: str) -> list[str]:
     return ["--preset", "plant", *[x for kv in base.items() for x in kv], *rest]
 
 
+# the preset until 2026-12-21: 5 of the 21 episodes held out, the cosine over 300 epochs, the best validation
+# epoch kept (the tables measured before it trained on every episode over 200 epochs)
+VALIDATED = {"--val-fraction": "0.2", "--max-epochs": "300", "--patience": "300"}
+
+
+def validated(*extra: str) -> list[str]:
+    """The options of ``--preset plant`` as it was from 2026-12 (the head and 30 lags) until 2026-12-21."""
+    return pinned(VALIDATED, extra)
+
+
+def before(*extra: str) -> list[str]:
+    """The options of ``--preset plant`` as it was before it took the observation head and 30 lags (10 lags,
+    no head), then ``extra`` (its --past or --observation-weight replaces the value here)."""
+    return pinned({"--past": "10", "--observation-weight": "0", **VALIDATED}, extra)
+
+
 VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "defaults": [],
     "state 8, hidden 32": ["--state-dim", "8", "--hidden-dim", "32"],
-    "plant": ["--preset", "plant"],  # the preset as it is now: the observation head and 30 lags since 2026-12
+    "plant": ["--preset", "plant"],  # the preset as it is now: all episodes over 200 epochs since 2026-12-21
+    # the preset from 2026-12 (the observation head and 30 lags) until then, and the variants built on it
+    "plant, validated": validated(),
     # the variants of the tables measured before that: the preset with 10 lags and no observation head
     "plant, 10 lags, no observation head": before(),  # the preset's rows of those tables
     "plant, kept forecast": before("--forecast", "kept"),  # the preset before the mean
@@ -69,21 +87,20 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "plant, observation weight 1, past 30": before("--observation-weight", "1", "--past", "30"),
     # the restarts hold out different blocks of episodes: together they train on every one (a fit of 16 of
     # the 21 training episodes each, instead of the same 16)
-    "plant, folds": ["--preset", "plant", "--val-split", "folds"],
+    "plant, folds": validated("--val-split", "folds"),
     # regularizers against the noise the network learns by heart (its training error is below the floor)
-    "plant, input noise 0.1": ["--preset", "plant", "--input-noise", "0.1"],
-    "plant, weight average 0.999": ["--preset", "plant", "--weight-average", "0.999"],
+    "plant, input noise 0.1": validated("--input-noise", "0.1"),
+    "plant, weight average 0.999": validated("--weight-average", "0.999"),
     # every training episode trained on, none held out: the epoch of lowest training loss is kept (under the
     # cosine schedule, one of the last); a third more data than the 16 of the split
-    "plant, all episodes": ["--preset", "plant", "--val-fraction", "0"],
+    "plant, all episodes": validated("--val-fraction", "0"),
     # all episodes trained on, over 200 epochs: the median of the epochs the validated preset kept (its 16
     # restarts on logs 0-3), so that the training stops about where early stopping would
-    "plant, all episodes, 200 epochs": [
-        *("--preset", "plant", "--val-fraction", "0"),
-        *("--max-epochs", "200", "--patience", "200"),
-    ],
-    # twice the networks in the mean forecast of the preset as it is now
-    "plant, 8 members": ["--preset", "plant", "--restarts", "8"],
+    "plant, all episodes, 200 epochs": validated(
+        "--val-fraction", "0", "--max-epochs", "200", "--patience", "200"
+    ),  # the preset since 2026-12-21
+    # twice the networks in the mean forecast of the validated preset
+    "plant, 8 members": validated("--restarts", "8"),
     "plant, no linear skip": before("--restarts", "1", "--no-linear-skip"),
     "plant, all horizons alike": before("--restarts", "1", "--horizon-decay", "1"),
     "plant, constant step size (patience 50)": before(

@@ -8,8 +8,9 @@ on the discrete set {-1, 0, 1}^3) against the random behaviour and the best cons
 
 Protocol (docs/industrial-benchmark.md): ``mpen simulate --plant ib --setpoint 10,50,90 --episodes E
 --max-steps 1000 --seed S`` (uniformly random actions), ``mpen fit --preset plant --past 10
---observation-weight 0`` on the whole log (the preset as the doc's nfq tables had it; ``--fit-options``),
-``mpen plan --method nfq --gamma 0.97 --ensemble 5 --pessimism 3 --with-observation`` (the defaults here;
+--observation-weight 0 --val-fraction 0.2 --max-epochs 300 --patience 300`` on the whole log (the preset as
+the doc's nfq tables had it; ``--fit-options``), ``mpen plan --method nfq --gamma 0.97 --ensemble 5
+--pessimism 3 --with-observation`` (the defaults here;
 every command a subprocess, as a user runs it). The policy directory is loaded with ``mpen.load_policy``
 and deployed in ``gymnasium.make("mpen/IndustrialBenchmark-v0", setpoint=p)``, 1,000-step episodes,
 ``--episodes-per-setpoint`` per setpoint 10, 50, 90, each started by ``reset(seed=100_000 + i)`` (seeds the
@@ -85,7 +86,8 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=None, help="an MPEN fitted on the log (skips the fit)")
     parser.add_argument(
         "--fit-options",
-        default="--preset plant --past 10 --observation-weight 0",
+        default="--preset plant --past 10 --observation-weight 0 --val-fraction 0.2 --max-epochs 300 "
+        "--patience 300",
         help="options of `mpen fit` (default: the plant preset before 2026-12, that of the docs' nfq tables)",
     )
     parser.add_argument(

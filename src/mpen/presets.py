@@ -11,9 +11,14 @@ the Industrial Benchmark and is reported on held-out episodes in docs/industrial
   without saturating;
 - ``horizon_decay`` 0.7: the near horizons count most in the loss (otherwise the large errors of the far
   horizons decide the fit and the present reward is forecast worse than by a linear regression);
-- a cosine learning-rate schedule over all 300 epochs (``patience`` 300: the best validation epoch of the
-  whole schedule is kept);
-- four restarts (``restarts`` 4): four initializations as one program, the lowest validation loss kept
+- a cosine learning-rate schedule over 200 epochs on every episode (``val_fraction`` 0, ``max_epochs`` and
+  ``patience`` 200): nothing is held out, and the training ends about where early stopping ended the
+  validated fit it replaced (5 of 21 episodes held out, 300 epochs, the best validation epoch kept: 200 is
+  the median of its kept epochs): a third more data, horizon 0 lower on all four logs measured (by 2-6 %),
+  the sum over horizons 0-25 by 5-18 %. The model then has no validation episodes: score it on episodes
+  it did not train on (``mpen evaluate --data test.csv``), or give ``--val-fraction 0.2 --max-epochs 300
+  --patience 300`` for the validated fit;
+- four restarts (``restarts`` 4): four initializations as one program, the lowest loss kept for the state
   (on every log the far horizons 11-14 % better; the fit costs nearly four times one);
 - the mean of the four restarts' forecasts (``forecast`` "mean"; the state stays the kept restart's): below
   the in-sample ridge at every horizon on every log, where the kept restart alone was not at horizon 0.
@@ -119,7 +124,13 @@ PRESETS: Mapping[str, Preset] = MappingProxyType(
                 "past": 30,
                 "observation_weight": 1.0,
             },
-            training={"horizon_decay": 0.7, "lr_schedule": "cosine", "patience": 300},
+            training={
+                "horizon_decay": 0.7,
+                "lr_schedule": "cosine",
+                "max_epochs": 200,
+                "patience": 200,
+                "val_fraction": 0.0,
+            },
             restarts=4,
             forecast="mean",
         ),
