@@ -126,7 +126,7 @@ def test_restarts_keep_the_best_of_independent_trainings_on_one_split(work, tmp_
     assert r["seeds"] == restart_seeds(5, 3) and r["seeds"][0] == 5 and len(set(r["seeds"])) == 3
     assert (
         r["chosen"] == int(np.argmin(r["best_val_loss"]))
-        and f"kept restart {r['chosen'] + 1} of 3" in res.stderr
+        and f"kept restart {r['chosen'] + 1} of 3; validation losses" in res.stderr
     )
     assert meta["val_loss"][meta["best_epoch"]] == min(r["best_val_loss"])
     data = read_dataset(work["csv"], Columns.from_dict(meta["columns"]), model.action_labels)

@@ -667,8 +667,10 @@ def fit(
                 writer.close()
         save_model(out, model, training_files(model))
         m = model.meta
-        # with nothing held out the epoch (and the restart) of lowest loss on the training episodes is kept
-        which = "validation" if setup.training.val_fraction > 0 else "training"
+        # with nothing held out (val_fraction 0, or a single episode) the epoch and the restart of lowest loss
+        # on the training episodes are kept: read from what the fit recorded, not from the settings
+        held = m["validation_episodes"] or any(m.get("restarts", {}).get("validation_episodes", []))
+        which = "validation" if held else "training"
         _info(
             f"model in {out} (best epoch {m['best_epoch'] + 1} of {len(m['val_loss'])}, "
             f"{which} loss {m['val_loss'][m['best_epoch']]:.4g} in standardized reward units; "
