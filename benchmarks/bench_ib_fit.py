@@ -101,6 +101,8 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     ),  # the preset since 2026-12-21
     # twice the networks in the mean forecast of the validated preset
     "plant, 8 members": validated("--restarts", "8"),
+    # twice the networks in the mean of the preset as it is now (every episode, 200 epochs)
+    "plant, every episode, 8 members": ["--preset", "plant", "--restarts", "8"],
     "plant, no linear skip": before("--restarts", "1", "--no-linear-skip"),
     "plant, all horizons alike": before("--restarts", "1", "--horizon-decay", "1"),
     "plant, constant step size (patience 50)": before(
