@@ -103,6 +103,8 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "plant, 8 members": validated("--restarts", "8"),
     # twice the networks in the mean of the preset as it is now (every episode, 200 epochs)
     "plant, every episode, 8 members": ["--preset", "plant", "--restarts", "8"],
+    # the preset over 150 epochs (the cosine ends sooner): 300 -> 200 lowered horizon 0 by 11 % on log 3
+    "plant, every episode, 150 epochs": ["--preset", "plant", "--max-epochs", "150", "--patience", "150"],
     "plant, no linear skip": before("--restarts", "1", "--no-linear-skip"),
     "plant, all horizons alike": before("--restarts", "1", "--horizon-decay", "1"),
     "plant, constant step size (patience 50)": before(

@@ -22,3 +22,15 @@ def test_further_training_episodes_leave_the_test_episodes_as_they_were(tmp_path
         "plant, folds",
         "plant, input noise 0.1",
     ]
+
+
+def test_variants_of_the_preset_as_it_is_now_override_its_options():
+    """The variants measured against today's preset add to it; the pinned ones replace its fit options."""
+    names = bench.variant_names("plant, every episode, 8 members,plant, every episode, 150 epochs")
+    assert names == ["plant, every episode, 8 members", "plant, every episode, 150 epochs"]
+    assert bench.VARIANTS[names[0]] == ["--preset", "plant", "--restarts", "8"]
+    opts = bench.VARIANTS[names[1]]
+    assert opts[:2] == ["--preset", "plant"] and opts[opts.index("--max-epochs") + 1] == "150"
+    validated = bench.validated("--max-epochs", "150")
+    assert validated.count("--max-epochs") == 1 and validated[validated.index("--max-epochs") + 1] == "150"
+    assert validated[validated.index("--val-fraction") + 1] == "0.2"
