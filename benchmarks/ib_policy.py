@@ -37,12 +37,11 @@ from pathlib import Path
 
 import gymnasium
 import numpy as np
+from bench_ib_fit import COLUMNS, before  # the log's columns; the preset as the nfq tables had it
 
 import mpen
 
 SETPOINTS = (10.0, 50.0, 90.0)
-COLUMNS = ["--obs", "p,v,g,h,f,c", "--action", "delta_v,delta_g,delta_h", "--reward", "reward"]
-COLUMNS += ["--episode", "episode", "--time", "t"]
 SEED_BASE = 100_000
 
 Controller = Callable[[np.ndarray], np.ndarray]  # observation -> action, reset per episode by a factory
@@ -86,8 +85,7 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=None, help="an MPEN fitted on the log (skips the fit)")
     parser.add_argument(
         "--fit-options",
-        default="--preset plant --past 10 --observation-weight 0 --val-fraction 0.2 --max-epochs 300 "
-        "--patience 300",
+        default=" ".join(before()),
         help="options of `mpen fit` (default: the plant preset before 2026-12, that of the docs' nfq tables)",
     )
     parser.add_argument(
