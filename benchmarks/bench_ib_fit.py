@@ -105,6 +105,10 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "plant, every episode, 8 members": ["--preset", "plant", "--restarts", "8"],
     # the preset over 150 epochs (the cosine ends sooner): 300 -> 200 lowered horizon 0 by 11 % on log 3
     "plant, every episode, 150 epochs": ["--preset", "plant", "--max-epochs", "150", "--patience", "150"],
+    # every reward target weighed by 1 / its noise variance, estimated over the 25 rows around it from a
+    # ridge regression's residuals (on log 2 the horizon-0 noise variance is 40 on the median training row
+    # and 1,400 on the 95th percentile; an unweighted loss spends the network on the noisy rows)
+    "plant, noise weights 25": ["--preset", "plant", "--noise-window", "25"],
     "plant, no linear skip": before("--restarts", "1", "--no-linear-skip"),
     "plant, all horizons alike": before("--restarts", "1", "--horizon-decay", "1"),
     "plant, constant step size (patience 50)": before(

@@ -230,6 +230,29 @@ def test_input_noise_is_a_training_setting_of_fit(work, tmp_path):
     )
 
 
+def test_noise_window_weighs_the_targets_of_fit(work, tmp_path):
+    """--noise-window: recorded with the weights' spread in the model, changes the network (against the
+    same fit without it), and the model loads and evaluates; a window of 1 is refused with exit 2."""
+    common = ["--data", work["csv"], *MAPPING, *SMALL_NET]
+    res = invoke("fit", *common, "--noise-window", "9", "--out", tmp_path / "weighted")
+    assert res.exit_code == 0, res.stderr
+    weighted, plain = load_model(tmp_path / "weighted"), load_model(work["model"])
+    assert weighted.meta["training"]["noise_window"] == 9 and "noise_window" not in plain.meta["training"]
+    spread = weighted.meta["noise_weights"]
+    assert spread["ridge_lags"] == PAST + 1 and spread["min"] < spread["median"] < spread["max"]
+    assert "noise_weights" not in plain.meta
+    assert any(
+        not np.array_equal(a, b)
+        for a, b in zip(jax.tree.leaves(weighted.params), jax.tree.leaves(plain.params), strict=True)
+    )
+    assert invoke("evaluate", "--data", work["csv"], "--model", tmp_path / "weighted").exit_code == 0
+    assert_refused(
+        invoke("fit", *common, "--noise-window", "1", "--out", tmp_path / "bad"),
+        "noise_window",
+        tmp_path / "bad",
+    )
+
+
 def test_a_mean_forecast_averages_the_restarts_and_keeps_the_kept_ones_state(work, tmp_path):
     """--forecast mean: every restart's network is stored; the forecast is their mean (checked against each
     network's own forecast), the state (encode) and the model's own network are the kept restart's."""

@@ -538,6 +538,14 @@ def fit(
             "this decay per update (e.g. 0.999; default 0 = the weights themselves)"
         ),
     ] = None,
+    noise_window: Annotated[
+        int | None,
+        Opt(
+            help="> 0: weigh each reward target by 1 / its noise variance, estimated from a linear "
+            "regression's squared errors over this many rows around it (noisy rows count less; default 0 "
+            "= all alike)"
+        ),
+    ] = None,
     val_split: Annotated[
         ValSplit | None,
         Opt(
@@ -616,6 +624,7 @@ def fit(
             val_split=None if val_split is None else val_split.value,
             input_noise=input_noise,
             weight_average=weight_average,
+            noise_window=noise_window,
         )
         from mpen.files import check_not_input
         from mpen.models.checkpoint import replace_problem

@@ -31,6 +31,7 @@ from mpen.data.windows import Normalizer, Windows, make_windows
 from mpen.limits import MAX_LAGS, MAX_MEMBERS, MAX_RIDGE_FEATURES, memory_limit_bytes
 from mpen.models.checkpoint import MPENModel
 from mpen.models.mpen import MPENConfig, predict, windows_for
+from mpen.models.noise_weights import inverse_variance_weights, local_noise_variance, weigh_targets
 from mpen.models.training import LR_SCHEDULES, VAL_SPLITS, TrainConfig, train_mpens
 from mpen.planners.common import Steps, recalled_states
 from mpen.policy import Policy
@@ -252,6 +253,9 @@ def train_prepared(
     scale = reward_scale(t.reward)
     n_actions = None if used.continuous else len(used.action_labels)
     windows = windows_for(cfg, t, norm, n_actions, reward_scale=scale)
+    noise = None
+    if training.noise_window:
+        windows, noise = noise_weighted(windows, t.episode_starts, cfg, training.noise_window)
     seeds = restart_seeds(seed, setup.restarts)
     same_split = [seed] * len(seeds)
     folds = list(range(len(seeds))) if training.val_split == "folds" else [0] * len(seeds)
@@ -300,6 +304,7 @@ def train_prepared(
         "train_loss": result.train_loss,
         "val_loss": result.val_loss,
         "best_epoch": result.best_epoch,
+        **({"noise_weights": noise} if noise is not None else {}),
     }
     if setup.restarts > 1:  # which initialization was kept, and how the others did on the same episodes
         meta["restarts"] = {
@@ -426,6 +431,22 @@ def _ridge_sq_errors(x: np.ndarray, y: np.ndarray, alpha: float, fit_on: tuple |
     ``fit_on`` = (x, y)."""
     xm, ym, coef = _ridge_fit(*(fit_on or (x, y)), alpha)
     return (y - ym - (x.astype(np.float64) - xm) @ coef) ** 2
+
+
+def noise_weighted(
+    windows: Windows, episode_starts: np.ndarray, cfg: MPENConfig, window: int
+) -> tuple[Windows, dict]:
+    """The training windows with every reward target weighed by its estimated noise
+    (:mod:`mpen.models.noise_weights`; the residuals are those of a horizon-0 ridge regression on the same
+    inputs as evaluate's reference, P+1 lags, fitted on these rows), and the weights' percentiles."""
+    if cfg.target != "reward":
+        raise ValueError("noise_window weighs reward targets: it needs a network with target 'reward'")
+    lags = min(cfg.past + 1, (MAX_RIDGE_FEATURES - cfg.action_dim) // (cfg.obs_dim + cfg.action_dim + 1))
+    sq = _ridge_sq_errors(_ridge_features(windows, lags, 0), windows.reward[:, 0], 1.0)
+    w = inverse_variance_weights(local_noise_variance(sq, episode_starts, window))
+    pct = np.percentile(w, [0, 5, 50, 95, 100])
+    names = ("min", "p05", "median", "p95", "max")
+    return weigh_targets(windows, w), {"ridge_lags": int(lags), **dict(zip(names, pct.tolist(), strict=True))}
 
 
 def _ridge_mse(x: np.ndarray, y: np.ndarray, alpha: float, fit_on: tuple | None = None) -> float:

@@ -21,6 +21,7 @@ import optax
 
 from mpen.data.windows import Windows
 from mpen.models import mpen as net
+from mpen.models.noise_weights import check_noise_window
 
 BATCH_FIELDS = ("obs", "prev_action", "valid", "future_action", "reward", "mask")
 NOISE_STREAM = 0x7FFFFFFF  # fold_in data of the input noise's key (row keys use the row index)
@@ -54,8 +55,12 @@ class TrainConfig:
     # > 0: validate (and keep) an exponential moving average of the weights over the minibatch updates,
     # this decay per update (0.999: about the last 1,000 updates); training goes on from the raw weights
     weight_average: float = 0.0
+    # > 0: weigh each reward target by the inverse of its noise variance, estimated from a horizon-0 ridge
+    # regression's squared residuals over this many rows around it (mpen.models.noise_weights); 0: alike
+    noise_window: int = 0
 
     def __post_init__(self) -> None:
+        check_noise_window(self.noise_window)
         noise = self.input_noise
         if isinstance(noise, bool) or not isinstance(noise, int | float) or not 0 <= noise < float("inf"):
             raise ValueError(f"training setting input_noise must be a finite number >= 0, got {noise!r}")
@@ -84,6 +89,7 @@ LATER_FIELDS = {
     "input_noise": 0.0,
     "val_split": "shared",
     "weight_average": 0.0,
+    "noise_window": 0,
 }
 LR_SCHEDULES = ("constant", "cosine")
 VAL_SPLITS = ("shared", "folds")
