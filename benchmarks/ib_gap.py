@@ -3,6 +3,7 @@ hidden fatigue regime of each test row.
 
     python benchmarks/bench_ib_fit.py --log-seed 1 --variants plant --no-floor --keep kept1
     python benchmarks/ib_gap.py --kept kept1 --log-seed 1 --model model-plant-seed0 [--observed]
+    python benchmarks/ib_gap.py --kept kept1 --log-seed 1 --model model-plant-seed0 --rows train
 
 The test rows of ``bench_ib_fit.py``'s protocol (episodes 21-29 of ``mpen simulate --plant ib --setpoint
 10,50,90 --episodes 30 --seed S``) are rebuilt with their hidden states (``ib_episodes``); each row's floor
@@ -28,18 +29,19 @@ import numpy as np
 REGIMES = {"calm": (0.0, 1.2), "rising": (1.2, 5.0 - 1e-9), "amplified": (5.0 - 1e-9, np.inf)}
 
 
-def test_windows(kept: Path, model_name: str):
-    """A model of a ``bench_ib_fit.py --keep`` directory, its test set, the test set's reward windows, and
-    ``position(rows)``: the (episode, t) of window rows in test.csv."""
+def test_windows(kept: Path, model_name: str, file: str = "test.csv"):
+    """A model of a ``bench_ib_fit.py --keep`` directory, its test set (or another ``file`` of the
+    directory), that set's reward windows, and ``position(rows)``: the (episode, t) of window rows in the
+    file."""
     import pandas as pd
 
     from mpen.models.checkpoint import load_model
     from mpen.pipeline import _n_actions, as_dataset, windows_for
 
     model = load_model(kept / model_name)
-    test = as_dataset(kept / "test.csv", model)
+    test = as_dataset(kept / file, model)
     w = windows_for(model.config, test.transitions, model.obs_normalizer, _n_actions(model), target="reward")
-    df = pd.read_csv(kept / "test.csv")
+    df = pd.read_csv(kept / file)
 
     def position(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         file_rows = np.asarray(test.rows)[rows]
@@ -48,9 +50,9 @@ def test_windows(kept: Path, model_name: str):
     return model, test, w, position
 
 
-def row_errors(kept: Path, model_name: str) -> tuple[np.ndarray, ...]:
-    """Per scored test row at horizon 0: its (episode, t), the model's and the ridge's squared errors, and
-    the model's forecast."""
+def row_errors(kept: Path, model_name: str, file: str = "test.csv") -> tuple[np.ndarray, ...]:
+    """Per scored row of ``file`` (the test rows) at horizon 0: its (episode, t), the model's and the
+    ridge's squared errors, and the model's forecast."""
     from mpen.pipeline import (
         _n_actions,
         _ridge_features,
@@ -60,7 +62,7 @@ def row_errors(kept: Path, model_name: str) -> tuple[np.ndarray, ...]:
         predict_rewards,
     )
 
-    model, test, w, position = test_windows(kept, model_name)
+    model, test, w, position = test_windows(kept, model_name, file)
     train = as_dataset(kept / "train.csv", model)
     t = test.transitions
     rows = np.flatnonzero(w.mask[:, 0] > 0)
@@ -119,6 +121,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--continuations", type=int, default=64)
     parser.add_argument(
+        "--rows", choices=("test", "train"), default="test", help="score test.csv's or train.csv's rows"
+    )
+    parser.add_argument(
         "--observed",
         action="store_true",
         help="also the floor from the observations and the excess over the best forecast",
@@ -129,7 +134,9 @@ def main() -> None:
     from mpen.envs import industrial_benchmark as ib
     from mpen.envs.ib_floor import conditional_reward_variance
 
-    episode, t, model_err, ridge_err, forecast = row_errors(args.kept, args.model)
+    if args.observed and args.rows == "train":
+        parser.error("--observed scores the test rows only")
+    episode, t, model_err, ridge_err, forecast = row_errors(args.kept, args.model, f"{args.rows}.csv")
     states, actions, rewards = ib_episodes(args.episodes, args.steps, [10.0, 50.0, 90.0], args.log_seed)
     s, a = states[episode, t], actions[episode, t][:, None, :]
     with jax.enable_x64(True):
@@ -149,7 +156,8 @@ def main() -> None:
     names = list(ib.STATE_NAMES)
     latent = np.maximum(s[:, names.index("hidden_v")], s[:, names.index("hidden_g")])
     excess = model_err.sum() - var.sum()
-    out = {"log_seed": args.log_seed, "model": args.model, "rows": len(var), "regimes": {}}
+    out = {"log_seed": args.log_seed, "model": args.model, "scored": args.rows, "rows": len(var)}
+    out["regimes"] = {}
     for name, (lo, hi) in REGIMES.items():
         m = (latent >= lo) & (latent < hi)
         if not m.any():
