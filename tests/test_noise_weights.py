@@ -114,3 +114,14 @@ def test_noise_weights_need_reward_targets():
     w = make_windows(data, 1, 2, Normalizer.fit(data.obs), None, target="observation")
     with pytest.raises(ValueError, match="target 'reward'"):
         noise_weighted(w, data.episode_starts, cfg, 11)
+
+
+def test_training_memory_counts_the_noise_weights_ridge():
+    """With noise weights the estimate adds the ridge's inputs: (P+1) lags of observations, actions and
+    valid flags, as float32 and two float64 copies (20 bytes each)."""
+    from mpen.pipeline import training_memory
+
+    cfg = MPENConfig(obs_dim=6, action_dim=3, past=30, future=25)
+    plain, weighted = TrainConfig(), TrainConfig(noise_window=25)
+    extra = training_memory(cfg, weighted, 1_000) - training_memory(cfg, plain, 1_000)
+    assert extra == 20 * 1_000 * 31 * (6 + 3 + 1)

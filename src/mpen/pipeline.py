@@ -143,12 +143,14 @@ def _window_bytes(cfg: MPENConfig, n_rows: int, future: bool = True) -> int:
 
 def training_memory(cfg: MPENConfig, training: TrainConfig, n_rows: int) -> int:
     """Estimated peak bytes of training an MPEN on ``n_rows`` rows: the windows, one minibatch's activations
-    and gradients, the loss over all windows after each epoch, and the weights with Adam's state."""
+    and gradients, the loss over all windows after each epoch, the weights with Adam's state, and with
+    ``noise_window`` the ridge's inputs (float32, and two float64 copies while it is fitted)."""
     steps = cfg.past + cfg.future + 2
     width = cfg.width + cfg.reward_hidden + (cfg.mlp_hidden if cfg.connector == "mlp" else 0)
     batch = 4 * 4 * training.batch_size * steps * (width + cfg.obs_dim + cfg.action_dim)
     full = 2 * 4 * n_rows * steps * width
-    return _window_bytes(cfg, n_rows) + batch + full + 6 * 4 * cfg.n_params
+    ridge = 20 * n_rows * (cfg.past + 1) * (cfg.obs_dim + cfg.action_dim + 1) if training.noise_window else 0
+    return _window_bytes(cfg, n_rows) + batch + full + 6 * 4 * cfg.n_params + ridge
 
 
 def _check_memory(need: int, what: str, hint: str) -> None:

@@ -6,7 +6,8 @@ fatigue: on a random-action log the horizon-0 noise variance is about 40 on the 
 Weighted least squares with weights 1 / (the target's noise variance) is the efficient estimate of the mean;
 here the noise variance of each row is estimated from the data alone:
 
-1. the squared residuals of a horizon-0 ridge regression on the training rows (``residuals``, given);
+1. the squared residuals of a horizon-0 ridge regression on the training rows (computed by the caller,
+   :func:`mpen.pipeline.noise_weighted`);
 2. their mean over the rows around each row in its episode, the row itself left out
    (:func:`local_noise_variance`; so a row's weight does not depend on its own noise);
 3. weights 1 / max(variance, ``FLOOR_SHARE`` x the median variance), scaled to mean 1
