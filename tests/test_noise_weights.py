@@ -125,3 +125,6 @@ def test_training_memory_counts_the_noise_weights_ridge():
     plain, weighted = TrainConfig(), TrainConfig(noise_window=25)
     extra = training_memory(cfg, weighted, 1_000) - training_memory(cfg, plain, 1_000)
     assert extra == 20 * 1_000 * 31 * (6 + 3 + 1)
+    long = MPENConfig(obs_dim=6, action_dim=3, past=1_000, future=25)  # the ridge's lags are capped
+    extra = training_memory(long, weighted, 1_000) - training_memory(long, plain, 1_000)
+    assert extra == 20 * 1_000 * ((4_096 - 3) // 10) * 10

@@ -149,7 +149,8 @@ def training_memory(cfg: MPENConfig, training: TrainConfig, n_rows: int) -> int:
     width = cfg.width + cfg.reward_hidden + (cfg.mlp_hidden if cfg.connector == "mlp" else 0)
     batch = 4 * 4 * training.batch_size * steps * (width + cfg.obs_dim + cfg.action_dim)
     full = 2 * 4 * n_rows * steps * width
-    ridge = 20 * n_rows * (cfg.past + 1) * (cfg.obs_dim + cfg.action_dim + 1) if training.noise_window else 0
+    per_lag = cfg.obs_dim + cfg.action_dim + 1
+    ridge = 20 * n_rows * noise_ridge_lags(cfg) * per_lag if training.noise_window else 0
     return _window_bytes(cfg, n_rows) + batch + full + 6 * 4 * cfg.n_params + ridge
 
 
@@ -435,6 +436,11 @@ def _ridge_sq_errors(x: np.ndarray, y: np.ndarray, alpha: float, fit_on: tuple |
     return (y - ym - (x.astype(np.float64) - xm) @ coef) ** 2
 
 
+def noise_ridge_lags(cfg: MPENConfig) -> int:
+    """Lags of the noise weights' ridge: P+1, fewer where its inputs would pass MAX_RIDGE_FEATURES."""
+    return min(cfg.past + 1, (MAX_RIDGE_FEATURES - cfg.action_dim) // (cfg.obs_dim + cfg.action_dim + 1))
+
+
 def noise_weighted(
     windows: Windows, episode_starts: np.ndarray, cfg: MPENConfig, window: int
 ) -> tuple[Windows, dict]:
@@ -443,7 +449,7 @@ def noise_weighted(
     inputs as evaluate's reference, P+1 lags, fitted on these rows), and the weights' percentiles."""
     if cfg.target != "reward":
         raise ValueError("noise_window weighs reward targets: it needs a network with target 'reward'")
-    lags = min(cfg.past + 1, (MAX_RIDGE_FEATURES - cfg.action_dim) // (cfg.obs_dim + cfg.action_dim + 1))
+    lags = noise_ridge_lags(cfg)
     sq = _ridge_sq_errors(_ridge_features(windows, lags, 0), windows.reward[:, 0], 1.0)
     w = inverse_variance_weights(local_noise_variance(sq, episode_starts, window))
     pct = np.percentile(w, [0, 5, 50, 95, 100])
