@@ -65,6 +65,8 @@ def before(*extra: str) -> list[str]:
     return pinned({"--past": "10", "--observation-weight": "0", **VALIDATED}, extra)
 
 
+EPOCHS_300 = ["--max-epochs", "300", "--patience", "300"]
+
 VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "defaults": [],
     "state 8, hidden 32": ["--state-dim", "8", "--hidden-dim", "32"],
@@ -109,6 +111,9 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     # ridge regression's residuals (on log 2 the horizon-0 noise variance is 40 on the median training row
     # and 1,400 on the 95th percentile; an unweighted loss spends the network on the noisy rows)
     "plant, noise weights 25": ["--preset", "plant", "--noise-window", "25"],
+    # the same over 300 epochs: the weighted network underfits its training rows (log 2: 2.02x the floor on
+    # the amplified ones), and the weights stop the noise learning that made 300 epochs hurt the preset
+    "plant, noise weights 25, 300 epochs": ["--preset", "plant", "--noise-window", "25", *EPOCHS_300],
     "plant, no linear skip": before("--restarts", "1", "--no-linear-skip"),
     "plant, all horizons alike": before("--restarts", "1", "--horizon-decay", "1"),
     "plant, constant step size (patience 50)": before(
