@@ -34,3 +34,17 @@ def test_variants_of_the_preset_as_it_is_now_override_its_options():
     validated = bench.validated("--max-epochs", "150")
     assert validated.count("--max-epochs") == 1 and validated[validated.index("--max-epochs") + 1] == "150"
     assert validated[validated.index("--val-fraction") + 1] == "0.2"
+
+
+def test_the_recorded_runs_name_the_log_they_ran_on():
+    """docs/results/ib-variance.json: every run's simulate command makes the log its log_seed names, its
+    variant is one the benchmark still runs (its options then were the preset's of then, so they may read
+    otherwise today), and it scores 26 horizons."""
+    import json
+    from pathlib import Path
+
+    doc = json.loads((Path(__file__).parents[1] / "docs" / "results" / "ib-variance.json").read_text())
+    for run in doc["runs"]:
+        assert run["protocol"]["simulate"].endswith(f"--seed {run['log_seed']}"), run["run"]
+        assert run["variant"] in bench.VARIANTS and run["options"][:2] == ["--preset", "plant"], run["run"]
+        assert len(run["mse"]) == len(run["mse_ridge"]) == 26, run["run"]
