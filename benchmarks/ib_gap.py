@@ -78,6 +78,17 @@ def row_errors(kept: Path, model_name: str, file: str = "test.csv") -> tuple[np.
     return (*position(rows), model_err, ridge_err, forecast)
 
 
+def estimated_weights(kept: Path, model_name: str, file: str, window: int) -> np.ndarray:
+    """Per scored row of ``file`` (as :func:`row_errors` orders them) the weight that ``mpen fit
+    --noise-window window`` gives its horizon-0 target when it trains on ``file``."""
+    from mpen.pipeline import noise_weighted
+
+    model, data, w, _ = test_windows(kept, model_name, file)
+    weighted, _ = noise_weighted(w, data.transitions.episode_starts, model.config, window)
+    rows = np.flatnonzero(w.mask[:, 0] > 0)
+    return weighted.mask[rows, 0] / w.mask[rows, 0]
+
+
 def observed_parts(
     states: np.ndarray,
     actions: np.ndarray,
@@ -122,6 +133,13 @@ def main() -> None:
     parser.add_argument("--continuations", type=int, default=64)
     parser.add_argument(
         "--rows", choices=("test", "train"), default="test", help="score test.csv's or train.csv's rows"
+    )
+    parser.add_argument(
+        "--noise-window",
+        type=int,
+        default=0,
+        help="also the mean weight per regime that `mpen fit --noise-window W` gives the rows, beside the "
+        "weight 1 / the row's true noise variance (both scaled to mean 1 over the scored rows)",
     )
     parser.add_argument(
         "--observed",
@@ -174,6 +192,15 @@ def main() -> None:
         "mse_ridge_train": float(ridge_err.mean()),
         "floor": float(var.mean()),
     }
+    if args.noise_window:
+        weights = estimated_weights(args.kept, args.model, f"{args.rows}.csv", args.noise_window)
+        true = 1.0 / np.maximum(var, 1e-9)
+        est, true = weights / weights.mean(), true / true.mean()
+        for name, (lo, hi) in REGIMES.items():
+            m = (latent >= lo) & (latent < hi)
+            if name in out["regimes"]:
+                regime = out["regimes"][name]
+                regime |= {"noise_weight": float(est[m].mean()), "true_weight": float(true[m].mean())}
     if args.observed:
         out["observed"] = observed_parts(
             states[args.train :],
@@ -185,6 +212,12 @@ def main() -> None:
             latent,
         )
     print(json.dumps(out, indent=1))
+    if args.noise_window:
+        window = args.noise_window
+        print(f"| regime | mean weight of --noise-window {window} | mean of 1 / true noise variance |")
+        print("|---|---|---|")
+        for name, r in out["regimes"].items():
+            print(f"| {name} | {r['noise_weight']:.2f} | {r['true_weight']:.2f} |")
     print("| regime | rows | MPEN | ridge (train.csv) | floor | MPEN / floor | share of MPEN's excess |")
     print("|---|---|---|---|---|---|---|")
     for name, r in [*out["regimes"].items(), ("all", out["all"] | {"share": 1.0, "share_of_excess": 1.0})]:
