@@ -3,7 +3,7 @@ hidden fatigue regime of each test row.
 
     python benchmarks/bench_ib_fit.py --log-seed 1 --variants plant --no-floor --keep kept1
     python benchmarks/ib_gap.py --kept kept1 --log-seed 1 --model model-plant-seed0 [--observed]
-    python benchmarks/ib_gap.py --kept kept1 --log-seed 1 --model model-plant-seed0 --rows train
+    python benchmarks/ib_gap.py --kept kept1 --log-seed 1 --model M --rows train [--noise-window W]
 
 The test rows of ``bench_ib_fit.py``'s protocol (episodes 21-29 of ``mpen simulate --plant ib --setpoint
 10,50,90 --episodes 30 --seed S``) are rebuilt with their hidden states (``ib_episodes``); each row's floor
@@ -14,7 +14,8 @@ amplified). Per regime: its share of the rows, the MSE of the model, of the ridg
 (``mse_ridge_train`` of ``mpen evaluate``) and the floor, and the regime's share of the model's excess over
 the floor. Prints JSON and a markdown table. ``--observed`` adds the floor from the observations
 (:mod:`mpen.envs.ib_filter`) and the model's mean squared distance to the best forecast E[r | history]
-(what it could still gain), in all and per regime.
+(what it could still gain), in all and per regime. ``--noise-window W`` adds per regime the mean weight that
+``mpen fit --noise-window W`` gives its rows, beside the weight 1 / the row's true noise variance.
 """
 
 from __future__ import annotations
