@@ -176,6 +176,10 @@ def main() -> None:
     latent = np.maximum(s[:, names.index("hidden_v")], s[:, names.index("hidden_g")])
     excess = model_err.sum() - var.sum()
     out = {"log_seed": args.log_seed, "model": args.model, "scored": args.rows, "rows": len(var)}
+    if args.noise_window:  # both weights scaled to mean 1 over the scored rows
+        est = estimated_weights(args.kept, args.model, f"{args.rows}.csv", args.noise_window)
+        true = 1.0 / np.maximum(var, 1e-9)
+        est, true = est / est.mean(), true / true.mean()
     out["regimes"] = {}
     for name, (lo, hi) in REGIMES.items():
         m = (latent >= lo) & (latent < hi)
@@ -188,20 +192,14 @@ def main() -> None:
             "floor": float(var[m].mean()),
             "share_of_excess": float((model_err[m].sum() - var[m].sum()) / excess),
         }
+        if args.noise_window:
+            weights = {"noise_weight": float(est[m].mean()), "true_weight": float(true[m].mean())}
+            out["regimes"][name] |= weights
     out["all"] = {
         "mse_model": float(model_err.mean()),
         "mse_ridge_train": float(ridge_err.mean()),
         "floor": float(var.mean()),
     }
-    if args.noise_window:
-        weights = estimated_weights(args.kept, args.model, f"{args.rows}.csv", args.noise_window)
-        true = 1.0 / np.maximum(var, 1e-9)
-        est, true = weights / weights.mean(), true / true.mean()
-        for name, (lo, hi) in REGIMES.items():
-            m = (latent >= lo) & (latent < hi)
-            if name in out["regimes"]:
-                regime = out["regimes"][name]
-                regime |= {"noise_weight": float(est[m].mean()), "true_weight": float(true[m].mean())}
     if args.observed:
         out["observed"] = observed_parts(
             states[args.train :],
