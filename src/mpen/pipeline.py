@@ -149,8 +149,7 @@ def training_memory(cfg: MPENConfig, training: TrainConfig, n_rows: int) -> int:
     width = cfg.width + cfg.reward_hidden + (cfg.mlp_hidden if cfg.connector == "mlp" else 0)
     batch = 4 * 4 * training.batch_size * steps * (width + cfg.obs_dim + cfg.action_dim)
     full = 2 * 4 * n_rows * steps * width
-    per_lag = cfg.obs_dim + cfg.action_dim + 1
-    ridge = 20 * n_rows * noise_ridge_lags(cfg) * per_lag if training.noise_window else 0
+    ridge = 20 * n_rows * noise_ridge_lags(cfg) * _ridge_lag_width(cfg) if training.noise_window else 0
     return _window_bytes(cfg, n_rows) + batch + full + 6 * 4 * cfg.n_params + ridge
 
 
@@ -436,9 +435,14 @@ def _ridge_sq_errors(x: np.ndarray, y: np.ndarray, alpha: float, fit_on: tuple |
     return (y - ym - (x.astype(np.float64) - xm) @ coef) ** 2
 
 
+def _ridge_lag_width(cfg: MPENConfig) -> int:
+    """Inputs of :func:`_ridge_features` per lag: the observation, the action before it and a valid flag."""
+    return cfg.obs_dim + cfg.action_dim + 1
+
+
 def noise_ridge_lags(cfg: MPENConfig) -> int:
     """Lags of the noise weights' ridge: P+1, fewer where its inputs would pass MAX_RIDGE_FEATURES."""
-    return min(cfg.past + 1, (MAX_RIDGE_FEATURES - cfg.action_dim) // (cfg.obs_dim + cfg.action_dim + 1))
+    return min(cfg.past + 1, (MAX_RIDGE_FEATURES - cfg.action_dim) // _ridge_lag_width(cfg))
 
 
 def noise_weighted(
