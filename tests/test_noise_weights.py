@@ -117,14 +117,18 @@ def test_noise_weights_need_reward_targets():
 
 
 def test_training_memory_counts_the_noise_weights_ridge():
-    """With noise weights the estimate adds the ridge's inputs: (P+1) lags of observations, actions and
-    valid flags, as float32 and two float64 copies (20 bytes each)."""
-    from mpen.pipeline import training_memory
+    """With noise weights the estimate adds the ridge's inputs, as float32 and two float64 copies (20 bytes
+    each): as many per row as the features the noise weights' ridge is fitted on."""
+    from mpen.pipeline import _ridge_features, noise_ridge_lags, training_memory
 
-    cfg = MPENConfig(obs_dim=6, action_dim=3, past=30, future=25)
+    rng = np.random.default_rng(0)
+    data = Transitions(rng.normal(size=(80, 4)), rng.uniform(-1, 1, (80, 1)), rng.normal(size=80),
+                       np.zeros(80, bool), np.repeat([0, 1], 40))  # fmt: skip
     plain, weighted = TrainConfig(), TrainConfig(noise_window=25)
-    extra = training_memory(cfg, weighted, 1_000) - training_memory(cfg, plain, 1_000)
-    assert extra == 20 * 1_000 * 31 * (6 + 3 + 1)
-    long = MPENConfig(obs_dim=6, action_dim=3, past=1_000, future=25)  # the ridge's lags are capped
-    extra = training_memory(long, weighted, 1_000) - training_memory(long, plain, 1_000)
-    assert extra == 20 * 1_000 * ((4_096 - 3) // 10) * 10
+    for past in (3, 1_000):  # at 1,000 the ridge's lags are capped
+        cfg = MPENConfig(obs_dim=4, action_dim=1, past=past, future=2)
+        w = make_windows(data, past, 2, Normalizer.fit(data.obs), None)
+        inputs = _ridge_features(w, noise_ridge_lags(cfg), 0).shape[1]
+        extra = training_memory(cfg, weighted, 1_000) - training_memory(cfg, plain, 1_000)
+        assert extra == 20 * 1_000 * inputs
+    assert noise_ridge_lags(cfg) < 1_000

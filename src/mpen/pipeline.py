@@ -149,7 +149,8 @@ def training_memory(cfg: MPENConfig, training: TrainConfig, n_rows: int) -> int:
     width = cfg.width + cfg.reward_hidden + (cfg.mlp_hidden if cfg.connector == "mlp" else 0)
     batch = 4 * 4 * training.batch_size * steps * (width + cfg.obs_dim + cfg.action_dim)
     full = 2 * 4 * n_rows * steps * width
-    ridge = 20 * n_rows * noise_ridge_lags(cfg) * _ridge_lag_width(cfg) if training.noise_window else 0
+    ridge_inputs = noise_ridge_lags(cfg) * _ridge_lag_width(cfg) + cfg.action_dim  # + horizon 0's action
+    ridge = 20 * n_rows * ridge_inputs if training.noise_window else 0
     return _window_bytes(cfg, n_rows) + batch + full + 6 * 4 * cfg.n_params + ridge
 
 
