@@ -51,12 +51,22 @@ def pinned(base: dict[str, str], extra: tuple[str, ...]) -> list[str]:
 
 # the preset until 2026-12-21: 5 of the 21 episodes held out, the cosine over 300 epochs, the best validation
 # epoch kept (the tables measured before it trained on every episode over 200 epochs)
-VALIDATED = {"--val-fraction": "0.2", "--max-epochs": "300", "--patience": "300"}
+VALIDATED = {"--val-fraction": "0.2", "--max-epochs": "300", "--patience": "300", "--noise-window": "0"}
 
 
 def validated(*extra: str) -> list[str]:
     """The options of ``--preset plant`` as it was from 2026-12 (the head and 30 lags) until 2026-12-21."""
     return pinned(VALIDATED, extra)
+
+
+# the preset from 2026-12-21 until it weighed its targets by their noise: every episode, 200 epochs
+EVERY_EPISODE = {"--val-fraction": "0", "--max-epochs": "200", "--patience": "200", "--noise-window": "0"}
+
+
+def every_episode(*extra: str) -> list[str]:
+    """The options of ``--preset plant`` as it was from 2026-12-21 until it weighed its targets by their noise
+    over 300 epochs (later that day), then ``extra``."""
+    return pinned(EVERY_EPISODE, extra)
 
 
 def before(*extra: str) -> list[str]:
@@ -70,7 +80,7 @@ EPOCHS_300 = ["--max-epochs", "300", "--patience", "300"]
 VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "defaults": [],
     "state 8, hidden 32": ["--state-dim", "8", "--hidden-dim", "32"],
-    "plant": ["--preset", "plant"],  # the preset as it is now: all episodes over 200 epochs since 2026-12-21
+    "plant": ["--preset", "plant"],  # the preset as it is now: noise weights 25, 300 epochs (2026-12-21)
     # the preset from 2026-12 (the observation head and 30 lags) until then, and the variants built on it
     "plant, validated": validated(),
     # the variants of the tables measured before that: the preset with 10 lags and no observation head
@@ -100,20 +110,20 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     # restarts on logs 0-3), so that the training stops about where early stopping would
     "plant, all episodes, 200 epochs": validated(
         "--val-fraction", "0", "--max-epochs", "200", "--patience", "200"
-    ),  # the preset since 2026-12-21
+    ),  # the preset from 2026-12-21 until the noise weights (the options of every_episode())
     # twice the networks in the mean forecast of the validated preset
     "plant, 8 members": validated("--restarts", "8"),
-    # twice the networks in the mean of the preset as it is now (every episode, 200 epochs)
-    "plant, every episode, 8 members": ["--preset", "plant", "--restarts", "8"],
+    # twice the networks in the mean of the preset as it was then (every episode, 200 epochs)
+    "plant, every episode, 8 members": every_episode("--restarts", "8"),
     # the preset over 150 epochs (the cosine ends sooner): 300 -> 200 lowered horizon 0 by 11 % on log 3
-    "plant, every episode, 150 epochs": ["--preset", "plant", "--max-epochs", "150", "--patience", "150"],
+    "plant, every episode, 150 epochs": every_episode("--max-epochs", "150", "--patience", "150"),
     # every reward target weighed by 1 / its noise variance, estimated over the 25 rows around it from a
     # ridge regression's residuals (on log 2 the horizon-0 noise variance is 40 on the median training row
     # and 1,400 on the 95th percentile; an unweighted loss spends the network on the noisy rows)
-    "plant, noise weights 25": ["--preset", "plant", "--noise-window", "25"],
+    "plant, noise weights 25": every_episode("--noise-window", "25"),
     # the same over 300 epochs: the weighted network underfits its training rows (log 2: 2.02x the floor on
     # the amplified ones), and the weights stop the noise learning that made 300 epochs hurt the preset
-    "plant, noise weights 25, 300 epochs": ["--preset", "plant", "--noise-window", "25", *EPOCHS_300],
+    "plant, noise weights 25, 300 epochs": every_episode("--noise-window", "25", *EPOCHS_300),  # the preset
     "plant, no linear skip": before("--restarts", "1", "--no-linear-skip"),
     "plant, all horizons alike": before("--restarts", "1", "--horizon-decay", "1"),
     "plant, constant step size (patience 50)": before(

@@ -24,13 +24,29 @@ def test_further_training_episodes_leave_the_test_episodes_as_they_were(tmp_path
     ]
 
 
-def test_variants_of_the_preset_as_it_is_now_override_its_options():
-    """The variants measured against today's preset add to it; the pinned ones replace its fit options."""
+def pinned_values(opts: list[str]) -> dict[str, str]:
+    """The values that a variant's options give the preset's pinned training flags."""
+    assert opts[:2] == ["--preset", "plant"]
+    return {f: opts[opts.index(f) + 1] for f in bench.EVERY_EPISODE if f in opts}
+
+
+def test_variants_pin_the_preset_they_were_measured_against():
+    """The variants of the preset from 2026-12-21 (every episode, 200 epochs, unweighted) pin its options, so
+    they rerun as measured now that the preset weighs its targets over 300 epochs; the variant that became
+    the preset pins exactly the preset's values; the pinned ones replace the base's flags."""
+    from mpen.presets import PRESETS
+
     names = bench.variant_names("plant, every episode, 8 members,plant, every episode, 150 epochs")
     assert names == ["plant, every episode, 8 members", "plant, every episode, 150 epochs"]
-    assert bench.VARIANTS[names[0]] == ["--preset", "plant", "--restarts", "8"]
+    then = {"--val-fraction": "0", "--max-epochs": "200", "--patience": "200", "--noise-window": "0"}
+    eight = bench.VARIANTS[names[0]]
+    assert pinned_values(eight) == then and eight[-2:] == ["--restarts", "8"]
     opts = bench.VARIANTS[names[1]]
-    assert opts[:2] == ["--preset", "plant"] and opts[opts.index("--max-epochs") + 1] == "150"
+    assert pinned_values(opts) == {**then, "--max-epochs": "150", "--patience": "150"}
+    now = PRESETS["plant"].training
+    preset = {f: str(now[f[2:].replace("-", "_")]).removesuffix(".0") for f in bench.EVERY_EPISODE}
+    assert pinned_values(bench.VARIANTS["plant, noise weights 25, 300 epochs"]) == preset
+    assert preset == {**then, "--max-epochs": "300", "--patience": "300", "--noise-window": "25"}
     validated = bench.validated("--max-epochs", "150")
     assert validated.count("--max-epochs") == 1 and validated[validated.index("--max-epochs") + 1] == "150"
     assert validated[validated.index("--val-fraction") + 1] == "0.2"

@@ -11,13 +11,16 @@ the Industrial Benchmark and is reported on held-out episodes in docs/industrial
   without saturating;
 - ``horizon_decay`` 0.7: the near horizons count most in the loss (otherwise the large errors of the far
   horizons decide the fit and the present reward is forecast worse than by a linear regression);
-- a cosine learning-rate schedule over 200 epochs on every episode (``val_fraction`` 0, ``max_epochs`` and
-  ``patience`` 200): nothing is held out, and the training ends about where early stopping ended the
-  validated fit it replaced (5 of 21 episodes held out, 300 epochs, the best validation epoch kept: 200 is
-  the median of its kept epochs): a third more data, horizon 0 lower on all four logs measured (by 2-6 %),
-  the sum over horizons 0-25 by 5-18 %. The model then has no validation episodes: score it on episodes
-  it did not train on (``mpen evaluate --data test.csv``), or give ``--val-fraction 0.2 --max-epochs 300
-  --patience 300`` for the validated fit;
+- a cosine learning-rate schedule on every episode (``val_fraction`` 0): nothing is held out (against the
+  validated fit it replaced, 5 of 21 episodes held out: a third more data, horizon 0 lower on all four logs
+  measured by 2-6 %). The model then has no validation episodes: score it on episodes it did not train on
+  (``mpen evaluate --data test.csv``), or give ``--val-fraction 0.2 --noise-window 0`` for the validated fit;
+- every reward target weighed by 1 / its noise variance (``noise_window`` 25: estimated over the 25 rows
+  around it from a ridge regression's residuals), over 300 epochs (``max_epochs`` and ``patience`` 300):
+  unweighted, the network learns the noise of its noisy training rows, and 300 epochs made that worse (200
+  was the preset's before); weighted, it stops learning that noise, and 300 epochs lower horizon 0 in the
+  median of three fit seeds on logs 2 and 0 (234 against 242, 512 against 523), at 1.5-1.8x the fit time.
+  ``--noise-window 0 --max-epochs 200 --patience 200`` gives the unweighted fit of before;
 - four restarts (``restarts`` 4): four initializations as one program, the lowest loss kept for the state
   (on every log the far horizons 11-14 % better; the fit costs nearly four times one);
 - the mean of the four restarts' forecasts (``forecast`` "mean"; the state stays the kept restart's): below
@@ -127,9 +130,10 @@ PRESETS: Mapping[str, Preset] = MappingProxyType(
             training={
                 "horizon_decay": 0.7,
                 "lr_schedule": "cosine",
-                "max_epochs": 200,
-                "patience": 200,
+                "max_epochs": 300,
+                "patience": 300,
                 "val_fraction": 0.0,
+                "noise_window": 25,
             },
             restarts=4,
             forecast="mean",
