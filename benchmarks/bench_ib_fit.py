@@ -60,7 +60,7 @@ def validated(*extra: str) -> list[str]:
 
 
 # the preset from 2026-12-21 until it weighed its targets by their noise: every episode, 200 epochs
-EVERY_EPISODE = {"--val-fraction": "0", "--max-epochs": "200", "--patience": "200", "--noise-window": "0"}
+EVERY_EPISODE = {**VALIDATED, "--val-fraction": "0", "--max-epochs": "200", "--patience": "200"}
 
 
 def every_episode(*extra: str) -> list[str]:
@@ -108,9 +108,7 @@ VARIANTS = {  # name: the options of `mpen fit` beyond the data and columns
     "plant, all episodes": validated("--val-fraction", "0"),
     # all episodes trained on, over 200 epochs: the median of the epochs the validated preset kept (its 16
     # restarts on logs 0-3), so that the training stops about where early stopping would
-    "plant, all episodes, 200 epochs": validated(
-        "--val-fraction", "0", "--max-epochs", "200", "--patience", "200"
-    ),  # the preset from 2026-12-21 until the noise weights (the options of every_episode())
+    "plant, all episodes, 200 epochs": every_episode(),  # the preset from 2026-12-21 until the noise weights
     # twice the networks in the mean forecast of the validated preset
     "plant, 8 members": validated("--restarts", "8"),
     # twice the networks in the mean of the preset as it was then (every episode, 200 epochs)

@@ -43,10 +43,10 @@ def test_variants_pin_the_preset_they_were_measured_against():
     assert pinned_values(eight) == then and eight[-2:] == ["--restarts", "8"]
     opts = bench.VARIANTS[names[1]]
     assert pinned_values(opts) == {**then, "--max-epochs": "150", "--patience": "150"}
-    now = PRESETS["plant"].training
-    preset = {f: str(now[f[2:].replace("-", "_")]).removesuffix(".0") for f in bench.EVERY_EPISODE}
-    assert pinned_values(bench.VARIANTS["plant, noise weights 25, 300 epochs"]) == preset
-    assert preset == {**then, "--max-epochs": "300", "--patience": "300", "--noise-window": "25"}
+    now = PRESETS["plant"].options().split()  # the preset's own flags, as `mpen fit --help` lists them
+    measured = pinned_values(bench.VARIANTS["plant, noise weights 25, 300 epochs"])
+    assert {f: float(v) for f, v in measured.items()} == {f: float(now[now.index(f) + 1]) for f in then}
+    assert measured == {**then, "--max-epochs": "300", "--patience": "300", "--noise-window": "25"}
     validated = bench.validated("--max-epochs", "150")
     assert validated.count("--max-epochs") == 1 and validated[validated.index("--max-epochs") + 1] == "150"
     assert validated[validated.index("--val-fraction") + 1] == "0.2"
