@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import re
 from pathlib import Path
 
@@ -12,6 +13,7 @@ PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 LINK = re.compile(r"\]\(([^)\s]+)\)")
 
 
+@functools.cache  # a page is linked to many times
 def slugs(page: Path) -> set[str]:
     """GitHub's anchors of a page's headings: lower case, punctuation but '-' and '_' dropped, spaces to '-',
     repeated headings numbered."""
