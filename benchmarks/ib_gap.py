@@ -51,9 +51,10 @@ def test_windows(kept: Path, model_name: str, file: str = "test.csv"):
     return model, test, w, position
 
 
-def row_errors(kept: Path, model_name: str, file: str = "test.csv") -> tuple[np.ndarray, ...]:
-    """Per scored row of ``file`` (the test rows) at horizon 0: its (episode, t), the model's and the
-    ridge's squared errors, and the model's forecast."""
+def row_errors(kept: Path, loaded: tuple) -> tuple[np.ndarray, ...]:
+    """Per scored row of the file that ``loaded`` = what :func:`test_windows` returns, at horizon 0:
+    its (episode, t), the model's and the ridge's squared errors (the ridge fitted on ``kept``'s
+    train.csv), and the model's forecast."""
     from mpen.pipeline import (
         _n_actions,
         _ridge_features,
@@ -63,7 +64,7 @@ def row_errors(kept: Path, model_name: str, file: str = "test.csv") -> tuple[np.
         predict_rewards,
     )
 
-    model, test, w, position = test_windows(kept, model_name, file)
+    model, test, w, position = loaded
     train = as_dataset(kept / "train.csv", model)
     t = test.transitions
     rows = np.flatnonzero(w.mask[:, 0] > 0)
@@ -79,12 +80,13 @@ def row_errors(kept: Path, model_name: str, file: str = "test.csv") -> tuple[np.
     return (*position(rows), model_err, ridge_err, forecast)
 
 
-def estimated_weights(kept: Path, model_name: str, file: str, window: int) -> np.ndarray:
-    """Per scored row of ``file`` (as :func:`row_errors` orders them) the weight that ``mpen fit
-    --noise-window window`` gives its horizon-0 target when it trains on ``file``."""
+def estimated_weights(loaded: tuple, window: int) -> np.ndarray:
+    """Per scored row of the file that ``loaded`` = what :func:`test_windows` returns (as
+    :func:`row_errors` orders them) the weight that ``mpen fit --noise-window window`` gives its horizon-0
+    target when it trains on that file."""
     from mpen.pipeline import noise_weighted
 
-    model, data, w, _ = test_windows(kept, model_name, file)
+    model, data, w, _ = loaded
     weighted, _ = noise_weighted(w, data.transitions.episode_starts, model.config, window)
     rows = np.flatnonzero(w.mask[:, 0] > 0)
     return weighted.mask[rows, 0] / w.mask[rows, 0]
@@ -155,7 +157,8 @@ def main() -> None:
 
     if args.observed and args.rows == "train":
         parser.error("--observed scores the test rows only")
-    episode, t, model_err, ridge_err, forecast = row_errors(args.kept, args.model, f"{args.rows}.csv")
+    loaded = test_windows(args.kept, args.model, f"{args.rows}.csv")  # read once, for errors and weights
+    episode, t, model_err, ridge_err, forecast = row_errors(args.kept, loaded)
     states, actions, rewards = ib_episodes(args.episodes, args.steps, [10.0, 50.0, 90.0], args.log_seed)
     s, a = states[episode, t], actions[episode, t][:, None, :]
     with jax.enable_x64(True):
@@ -177,7 +180,7 @@ def main() -> None:
     excess = model_err.sum() - var.sum()
     out = {"log_seed": args.log_seed, "model": args.model, "scored": args.rows, "rows": len(var)}
     if args.noise_window:  # both weights scaled to mean 1 over the scored rows
-        est = estimated_weights(args.kept, args.model, f"{args.rows}.csv", args.noise_window)
+        est = estimated_weights(loaded, args.noise_window)
         true = 1.0 / np.maximum(var, 1e-9)
         est, true = est / est.mean(), true / true.mean()
     out["regimes"] = {}
