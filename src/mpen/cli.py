@@ -171,6 +171,14 @@ def reproduce(
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="discard a previous run in --out with other settings")
     ] = False,
+    quiet: Annotated[
+        bool,
+        typer.Option(
+            "--quiet",
+            help="no progress while the tasks run (else a bar on a terminal, or a line at least once a "
+            "minute when stderr is a file or a pipe)",
+        ),
+    ] = False,
     grid: Annotated[
         list[str] | None,
         typer.Option(help="sweep: KEY=V1,V2 (repeatable; the grid's product, one run per point under --out)"),
@@ -244,6 +252,7 @@ def reproduce(
         ray_address=ray_address,
         chunk=chunk,
         overwrite=overwrite,
+        quiet=quiet,
     )
     try:
         if points is not None:

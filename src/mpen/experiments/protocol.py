@@ -179,6 +179,16 @@ def summarize(steps: np.ndarray, cap: int, transitions: int) -> dict:
     }
 
 
+def point_summary(steps: np.ndarray, cap: int) -> dict:
+    """What a progress report says of one curve point of all trials: steps (trials, runs) -> the median over
+    trials of the runs' median balanced steps, and how many trials have every run at ``cap``."""
+    steps = np.asarray(steps)
+    return {
+        "balanced_median": float(np.median(np.median(steps, axis=1))),
+        "solved": int(np.sum(steps.min(axis=1) >= cap)),
+    }
+
+
 def trial_keys(seed: int) -> dict:
     base = jax.random.PRNGKey(seed)
     names = ["explore", "eval", "mpen_data", "nfq"]
@@ -193,7 +203,7 @@ def run_online(
     table: TableConfig,
     fixed_grids: list[Discretizer] | None = None,
     prior_data: list[dict] | None = None,
-    progress: Callable[[int], None] | None = None,
+    progress: Callable[..., None] | None = None,
     refresh: Callable[[int, list[dict]], tuple[list[dict], list[Discretizer], list[dict]]] | None = None,
     refresh_at: tuple[int, ...] = (),
     nfq: nfq_.NFQConfig | None = None,
@@ -354,7 +364,7 @@ def run_online(
             if results[i].solved_at is None and steps[i].min() >= protocol.eval_cap:
                 results[i].solved_at = done
         if progress is not None:
-            progress(done)
+            progress(done, point_summary(steps, protocol.eval_cap))
         point += 1
         if done >= protocol.budget:
             break

@@ -26,10 +26,13 @@ class RunContext:
     workers: int = 1  # MPEN training in that many parallel batches (same results)
 
     @property
-    def point_cb(self) -> Callable[[int], None] | None:
-        """``point_cb(transitions)`` after every curve point (the protocol's ``progress``)."""
+    def point_cb(self) -> Callable[..., None] | None:
+        """``point_cb(transitions, summary=None)`` after every curve point (the protocol's ``progress``;
+        ``summary``: what :func:`mpen.experiments.protocol.point_summary` says of the point)."""
         progress = self.progress
-        return (lambda done: progress("point", {"transitions": done})) if progress else None
+        if progress is None:
+            return None
+        return lambda done, summary=None: progress("point", {"transitions": done, **(summary or {})})
 
     @property
     def epoch_cb(self) -> Callable | None:

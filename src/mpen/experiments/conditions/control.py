@@ -32,7 +32,14 @@ from mpen.experiments.conditions.mpen_state import (
     with_plant_inputs,
     with_training_info,
 )
-from mpen.experiments.protocol import ProtocolConfig, TrialResult, stack_agents, summarize, trial_keys
+from mpen.experiments.protocol import (
+    ProtocolConfig,
+    TrialResult,
+    point_summary,
+    stack_agents,
+    summarize,
+    trial_keys,
+)
 from mpen.models.planning import plan_inputs
 from mpen.models.rcnn import ControlConfig, train_policies
 from mpen.models.recall import encode_windows
@@ -231,7 +238,7 @@ def run_rounds(
             if results[i].solved_at is None and steps[i].min() >= protocol.eval_cap:
                 results[i].solved_at = used
         if point_cb is not None:
-            point_cb(used)
+            point_cb(used, point_summary(steps, protocol.eval_cap))
         if rnd == rounds.rounds:
             break
         # closed loop: fresh episodes with the current policy, then retrain the MPEN on everything so far

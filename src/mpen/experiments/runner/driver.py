@@ -4,11 +4,13 @@ results files (:func:`run_many`; :func:`run` for a single run). `mpen reproduce`
 from __future__ import annotations
 
 import os
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 from mpen.experiments.runner.executors import EXECUTORS, execute
+from mpen.experiments.runner.progress import Reporter
 from mpen.experiments.runner.rundir import DEFAULT_CHUNK, RunDir, RunDirError, Task
 
 
@@ -30,11 +32,13 @@ def run_many(
     overwrite: bool = False,
     console=None,
     summary: bool = True,
+    quiet: bool = False,
 ) -> list[tuple[dict, list[dict]]]:
     """Run every unfinished task of every (configuration, output directory) pair on one executor.
 
     ``workers``: processes (local) or CPUs of a local Ray; 0 = one per CPU core. Returns per run the results
-    document and its summary rows. Directories are all checked before any work starts."""
+    document and its summary rows. Directories are all checked before any work starts. While tasks run,
+    their progress goes to ``console`` (stderr by default; :mod:`.progress`) unless ``quiet``."""
     from rich.console import Console
 
     if executor not in EXECUTORS:
@@ -57,21 +61,26 @@ def run_many(
     total = sum(len(d.tasks) for d in dirs)
     n_trials = sum(len(t.seeds) for _, _, t in jobs)
     where = f"Ray at {ray_address}" if executor == "ray" and ray_address else f"{executor}, {workers} workers"
-    console.print(
-        f"{total - len(jobs)} of {total} tasks already finished; running {len(jobs)} "
-        f"({n_trials} trials, chunks of {chunk}) on {where}"
-    )
+    if not quiet:
+        console.print(
+            f"{total - len(jobs)} of {total} tasks already finished; running {len(jobs)} "
+            f"({n_trials} trials, chunks of {chunk}) on {where}"
+        )
     cache = None if cache_dir is None else str(Path(cache_dir).resolve())
     t0 = time.perf_counter()
     if jobs:
-        keyed = [(n, cfg, task) for n, (_, cfg, task) in enumerate(jobs)]
-        for n, (key, result) in enumerate(execute(keyed, executor, workers, cache, ray_address), 1):
-            i, _, task = jobs[key]
-            dirs[i].save(task, result)
-            console.print(
-                f"[{n}/{len(jobs)}] {dirs[i].out.name}: {task.condition} {task.name} done "
-                f"in {result['seconds']:.0f} s ({time.perf_counter() - t0:.0f} s elapsed)"
-            )
+        with tempfile.TemporaryDirectory(prefix="mpen-progress-") as folder:
+            reporter = Reporter(Path(folder), len(jobs), console, quiet)
+            keyed = [(n, cfg, task, str(reporter.path(str(n)))) for n, (_, cfg, task) in enumerate(jobs)]
+            with reporter:
+                for n, (key, result) in enumerate(execute(keyed, executor, workers, cache, ray_address), 1):
+                    i, _, task = jobs[key]
+                    dirs[i].save(task, result)
+                    reporter.task_done(
+                        str(key),
+                        f"[{n}/{len(jobs)}] {dirs[i].out.name}: {task.condition} {task.name} done "
+                        f"in {result['seconds']:.0f} s ({time.perf_counter() - t0:.0f} s elapsed)",
+                    )
     out = [d.write_results() for d in dirs]
     if summary:
         from mpen.experiments.results import print_summary

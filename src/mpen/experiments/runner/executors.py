@@ -11,21 +11,31 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from mpen.experiments.runner.progress import TaskProgress
 from mpen.experiments.runner.rundir import RunDirError, Task, plain
 from mpen.provenance import jax_devices
 
 EXECUTORS = ("local", "ray")
-Job = tuple[Any, Any, Task]  # (key, configuration, task)
+Job = tuple[Any, Any, Task, str | None]  # (key, configuration, task, progress file or None)
 
 
-def run_task(cfg, condition: str, seeds: tuple[int, ...], cache_dir: str | None) -> dict:
+def run_task(
+    cfg, condition: str, seeds: tuple[int, ...], cache_dir: str | None, progress_file: str | None = None
+) -> dict:
     """One task: all its trials through :func:`conditions.run_condition` in this process (MPEN training as
-    one batch: threads would split the chunk and change rounding)."""
+    one batch: threads would split the chunk and change rounding). ``progress_file``: where the task keeps
+    its progress for the driver (:class:`mpen.experiments.runner.progress.TaskProgress`); None: nowhere."""
     from mpen.experiments.conditions import run_condition
 
     t0 = time.perf_counter()
     cache = None if cache_dir is None else Path(cache_dir)
-    results = run_condition(condition, list(seeds), cfg, progress=None, cache_dir=cache, workers=1)
+    progress = None
+    if progress_file is not None:
+        own = cfg.for_condition(condition)
+        progress = TaskProgress(
+            Path(progress_file), condition, seeds, own.protocol.budget, own.mpen.training.max_epochs
+        )
+    results = run_condition(condition, list(seeds), cfg, progress=progress, cache_dir=cache, workers=1)
     seconds = time.perf_counter() - t0
     return {
         "trials": plain([r.to_dict() for r in results]),
@@ -47,8 +57,8 @@ def _exit_with_parent(parent: int) -> None:
 
 def run_local(jobs: list[Job], workers: int, cache: str | None) -> Iterator[tuple[Any, dict]]:
     if workers <= 1 or len(jobs) <= 1:
-        for key, cfg, task in jobs:
-            yield key, run_task(cfg, task.condition, task.seeds, cache)
+        for key, cfg, task, report in jobs:
+            yield key, run_task(cfg, task.condition, task.seeds, cache, report)
         return
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -59,7 +69,8 @@ def run_local(jobs: list[Job], workers: int, cache: str | None) -> Iterator[tupl
     )
     try:
         futures = {
-            pool.submit(run_task, cfg, task.condition, task.seeds, cache): key for key, cfg, task in jobs
+            pool.submit(run_task, cfg, task.condition, task.seeds, cache, report): key
+            for key, cfg, task, report in jobs
         }
         while futures:
             done, _ = wait(futures, return_when=FIRST_COMPLETED)
@@ -88,7 +99,11 @@ def run_ray(
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
     try:
         remote = ray.remote(num_cpus=1)(run_task)
-        refs = {remote.remote(cfg, task.condition, task.seeds, cache): key for key, cfg, task in jobs}
+        # a cluster's workers cannot write where the driver reads: their progress shows when they finish
+        refs = {
+            remote.remote(cfg, task.condition, task.seeds, cache, None if address else report): key
+            for key, cfg, task, report in jobs
+        }
         while refs:
             done, _ = ray.wait(list(refs), num_returns=1)
             for ref in done:
