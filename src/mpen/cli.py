@@ -73,6 +73,9 @@ def main(
     ] = False,
 ) -> None:
     """Markov Decision Process Extraction Networks: data-efficient RL on partially observable plants."""
+    from mpen import compile_cache
+
+    compile_cache.enable()  # compiled programs are kept for the next task and run (MPEN_JAX_CACHE=off: not)
 
 
 class Executor(StrEnum):
