@@ -6,7 +6,9 @@ Runs the existing benchmark scripts one after another, each in its own process (
 compiled programs or threads), and collects their headline numbers: batched JAX cart-pole steps/s against
 gymnasium's own CartPole-v1 stepped in the same run (bench_env), tabular model + policy iteration on
 4,096 states (bench_pi --cartpole), MPEN training epoch time at 1 and N vmapped networks and online recall
-steps/s (bench_mpen), one 10 x 100,000-step greedy evaluation (bench_protocol). ``--reproduce ARGS`` also
+steps/s (bench_mpen), one 10 x 100,000-step greedy evaluation (bench_protocol), and the stages of one task of
+the recommended run (profile_run: network training, retraining, exploration, fitted Q, evaluation, ...; on a
+reduced budget unless ``--stages-args`` says otherwise). ``--reproduce ARGS`` also
 times ``mpen reproduce ARGS`` end to end in a fresh output directory (no ``--cache`` unless ARGS has one).
 The load average before and after each part is recorded: on a shared machine the numbers are upper bounds.
 """
@@ -57,14 +59,25 @@ def headline(name: str, r: dict) -> dict:
         return {k: v for k, v in r.items() if k != "machine"}
     if name == "protocol":
         return {"seconds": r["seconds"], "env_steps_per_s": r["env_steps_per_s"]}
+    if name == "stages":
+        return {"wall_seconds": r["wall_seconds"]} | {s["stage"]: s["seconds"] for s in r["stages"]}
     return r
+
+
+# one task of the recommended run, small enough to time on demand (a few minutes on 2 cores); the issue's
+# own runs are `profile_run.py --trials 5 --set protocol.budget=20000` (mpen-nfq) and `--condition mpen`
+STAGES_ARGS = (
+    "--condition mpen-nfq --preset recommended --trials 2 --set protocol.budget=5000 "
+    "--set mpen.training.max_epochs=30"
+)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--fast", action="store_true", help="fewer repeats and 5 instead of 25 vmapped networks")
     p.add_argument("--reproduce", metavar="ARGS", help='also time `mpen reproduce ARGS`, e.g. "--quick"')
-    p.add_argument("--skip", default="", help="comma-separated parts to leave out: env,pi,mpen,protocol")
+    p.add_argument("--skip", default="", help="parts to leave out: env,pi,mpen,protocol,stages")
+    p.add_argument("--stages-args", default=STAGES_ARGS, help="profile_run.py's arguments (the stages part)")
     p.add_argument("--out", help="write the JSON here too")
     args = p.parse_args()
     rep = ["--repeats", "2"] if args.fast else []
@@ -73,6 +86,7 @@ def main() -> None:
         "pi": ("bench_pi.py", ["--cartpole", *(["--repeats", "5"] if args.fast else [])]),
         "mpen": ("bench_mpen.py", ["--trials", "5", "--repeats", "1"] if args.fast else []),
         "protocol": ("bench_protocol.py", rep),
+        "stages": ("profile_run.py", shlex.split(args.stages_args)),
     }
     skip = {s for s in args.skip.split(",") if s}
     report: dict = {
