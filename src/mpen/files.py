@@ -57,15 +57,40 @@ def _kind(mode: int) -> str:
     return "not a regular file"
 
 
-def read_bounded(
-    path: Path, what: str, error: type[Exception], max_bytes: int, inside: Path | None = None
-) -> bytes:
-    """The bytes of a regular file of at most ``max_bytes``; anything else raises ``error`` (one line).
+MAGIC = (  # the first bytes of formats a data, sweep, model or policy file may turn out to be
+    (b"\x1f\x8b", "gzip-compressed"),
+    (b"\x28\xb5\x2f\xfd", "zstd-compressed"),
+    (b"BZh", "bzip2-compressed"),
+    (b"\xfd7zXZ\x00", "xz-compressed"),
+    (b"PK\x03\x04", "a zip archive"),
+    (b"PAR1", "a Parquet file"),
+    (b"\x93NUMPY", "a NumPy .npy file"),
+    (b"\x00\x00\x00", "binary (it starts with NUL bytes)"),
+)
 
-    A symbolic link is followed only when it resolves to a file inside ``inside`` (default: the file's own
-    directory). FIFOs, devices, sockets and directories are refused without being opened for reading, so a
-    tampered directory can neither hang the reader nor make it read without end.
-    """
+
+def sniff(head: bytes) -> str | None:
+    """What the first bytes of a file say it is (compressed, an archive, binary), or None for other bytes."""
+    for magic, name in MAGIC:
+        if head.startswith(magic):
+            return name
+    return None
+
+
+def check_input_file(
+    path: Path,
+    what: str,
+    error: type[Exception],
+    max_bytes: int | None = None,
+    inside: Path | None = None,
+    limit_name: str = "the limit",
+) -> tuple[Path, os.stat_result]:
+    """The file to open for an input ``path`` and its status, checked before anything is read; anything
+    else raises ``error`` with one line: a missing file, a FIFO, device, socket or directory (said as what
+    it is, also behind a symbolic link), a file larger than ``max_bytes`` (``limit_name`` says where that
+    limit comes from). With ``inside``, a symbolic link is followed only to a file inside that directory
+    (model and policy directories: a planted link must not read files the user never gave); without it, a
+    link the user gave is followed anywhere. Nothing is opened, so a FIFO cannot hang the caller."""
     path = Path(path)
     try:
         st = os.lstat(path)
@@ -73,30 +98,64 @@ def read_bounded(
         raise error(f"{what} {path} not found") from None
     except OSError as e:
         raise error(f"{what} {path} cannot be read ({e.strerror})") from None
-    target = path
+    target, via = path, ""
     if stat.S_ISLNK(st.st_mode):
         real = Path(os.path.realpath(path))
-        base = Path(os.path.realpath(inside if inside is not None else path.parent))
-        if not real.is_relative_to(base):
-            raise error(f"{what} {path} is a symbolic link to {real}, outside {base}; not following it")
-        target = real
+        if inside is not None:
+            base = Path(os.path.realpath(inside))
+            if not real.is_relative_to(base):
+                raise error(f"{what} {path} is a symbolic link to {real}, outside {base}; not following it")
+        target, via = real, f" (a symbolic link to {real})"
         try:
-            st = os.lstat(target)
+            st = os.stat(target)
         except OSError:
             raise error(f"{what} {path} is a dangling symbolic link") from None
     if not stat.S_ISREG(st.st_mode):
-        raise error(f"{what} {path} is {_kind(st.st_mode)}, not a regular file")
-    if st.st_size > max_bytes:
-        raise error(f"{what} {path} has {st.st_size:,} bytes; the limit is {max_bytes:,}")
+        raise error(f"{what} {path}{via} is {_kind(st.st_mode)}, not a regular file")
+    if max_bytes is not None and st.st_size > max_bytes:
+        raise error(f"{what} {path} has {st.st_size:,} bytes; {limit_name} is {max_bytes:,}")
+    return target, st
+
+
+def _open_checked(target: Path, path: Path, what: str, error: type[Exception]) -> int:
+    """A read-only descriptor of a checked regular file that never blocks on open; ``error`` if it was
+    swapped for something else between the check and the open."""
     flags = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
     try:
         fd = os.open(target, flags)
     except OSError as e:
         raise error(f"{what} {path} cannot be opened ({e.strerror})") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise error(f"{what} {path} is {_kind(st.st_mode)}, not a regular file")
+    return fd
+
+
+def read_head(path: Path, what: str, error: type[Exception], n: int = 4096) -> bytes:
+    """The first ``n`` bytes of a file :func:`check_input_file` passed (for :func:`sniff`)."""
+    fd = _open_checked(Path(path), Path(path), what, error)
     try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):  # swapped between the check and the open
-            raise error(f"{what} {path} is {_kind(st.st_mode)}, not a regular file")
+        return os.read(fd, n)
+    except OSError as e:
+        raise error(f"{what} {path} cannot be read ({e.strerror})") from None
+    finally:
+        os.close(fd)
+
+
+def read_bounded(
+    path: Path, what: str, error: type[Exception], max_bytes: int, inside: Path | None = None
+) -> bytes:
+    """The bytes of a regular file of at most ``max_bytes``; anything else raises ``error`` (one line).
+
+    A symbolic link is followed only when it resolves to a file inside ``inside`` (default: the file's own
+    directory). FIFOs, devices, sockets and directories are refused without being opened for reading, so a
+    tampered directory can neither hang the reader nor make it read without end (:func:`check_input_file`).
+    """
+    path = Path(path)
+    target, _ = check_input_file(path, what, error, max_bytes, inside if inside is not None else path.parent)
+    fd = _open_checked(target, path, what, error)
+    try:
         parts, total = [], 0
         while True:
             chunk = os.read(fd, min(1 << 20, max_bytes + 1 - total))
@@ -190,22 +249,88 @@ def check_not_input(
             raise OutputError(f"{flag} {out} is inside the input directory {d}; write somewhere else")
 
 
-def write_atomically(path: Path, data: bytes | str, inputs: Sequence[Path] = ()) -> None:
+def check_writable(path: Path, flag: str = "--out") -> None:
+    """OutputError (one line naming ``path``) unless ``path`` can be created: its nearest existing ancestor
+    is a directory in which a file can be made (tried with a temporary file, removed at once). Asked before
+    the work starts, so an unwritable output is found in a second, not after an hour of training."""
+    path = Path(path)
+    parent = path.absolute().parent
+    while not os.path.lexists(parent) and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise OutputError(f"{flag} {path} cannot be created: {parent} is not a directory")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".mpen-probe.", dir=parent)
+    except OSError as e:
+        why = f"{parent} is not writable ({e.strerror})"
+        raise OutputError(f"{flag} {path} cannot be written: {why}") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def check_output(path: Path, flag: str = "--out", overwrite: bool = False) -> None:
+    """The rule for every output file of a command: never a directory, an existing file only with
+    ``overwrite`` (a file carries no sign of having been written by mpen), and writable
+    (:func:`check_writable`); OutputError with one line otherwise. Inputs are checked by
+    :func:`check_not_input`, which ``overwrite`` does not lift."""
+    path = Path(path)
+    if path.is_dir() and not path.is_symlink():
+        raise OutputError(f"{flag} {path} is a directory; give a file name")
+    if os.path.lexists(path) and not overwrite:
+        raise OutputError(f"{flag} {path} exists; not replacing it (add --overwrite to replace it)")
+    check_writable(path, flag)
+
+
+def write_atomically(
+    path: Path, data: bytes | str, inputs: Sequence[Path] = (), overwrite: bool = True
+) -> None:
     """Write a file through a temporary sibling and a rename, so a reader never sees half of it.
 
-    ``inputs``: files that must not be replaced; checked again right before the rename."""
+    ``inputs``: files that must not be replaced; checked again right before the rename. Without
+    ``overwrite`` an existing ``path`` is never replaced, not even one that appeared while writing (the
+    temporary file is linked into place, which fails when the name exists). Any OSError is an OutputError
+    naming ``path`` (not the temporary file)."""
     path = Path(path)
     check_not_input(path, inputs, flag="output")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    except OSError as e:
+        raise OutputError(f"{path} cannot be written ({e.strerror})") from None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data.encode() if isinstance(data, str) else data)
         check_not_input(path, inputs, flag="output")
-        os.replace(tmp, path)
+        if overwrite:
+            os.replace(tmp, path)
+        else:
+            _link_into_place(Path(tmp), path)
+    except FileExistsError:
+        Path(tmp).unlink(missing_ok=True)
+        raise OutputError(f"{path} appeared while writing; not replacing it (nothing written)") from None
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        raise OutputError(f"{path} cannot be written ({e.strerror})") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _link_into_place(tmp: Path, path: Path) -> None:
+    """Move ``tmp`` to ``path`` unless ``path`` exists (FileExistsError): a hard link never replaces; where
+    the file system has none, a check right before the rename."""
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        raise
+    except OSError as e:
+        if e.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV):
+            raise
+        if os.path.lexists(path):
+            raise FileExistsError(errno.EEXIST, "exists", str(path)) from None
+        os.replace(tmp, path)
+        return
+    os.unlink(tmp)
 
 
 def dir_problem(path: Path, marker: str, fmt: str, own: Collection[str]) -> str | None:

@@ -23,11 +23,11 @@ MAX_MAGNITUDE = (
     1e15  # |value| of an observation, reward or continuous action (float32 training, squared errors)
 )
 MAX_RIDGE_FEATURES = 4_096  # inputs of evaluate's ridge reference
-DEFAULT_MEMORY_GB = 8.0  # estimated training memory; MPEN_MEMORY_LIMIT_GB overrides it
+DEFAULT_MEMORY_GB = 8.0  # estimated memory of any command; MPEN_MEMORY_LIMIT_GB overrides it
 
 
 def memory_limit_bytes() -> int:
-    """The training memory limit: ``MPEN_MEMORY_LIMIT_GB`` (GiB) from the environment, else 8 GiB."""
+    """The memory limit of every command: ``MPEN_MEMORY_LIMIT_GB`` (GiB) from the environment, else 8 GiB."""
     value = os.environ.get("MPEN_MEMORY_LIMIT_GB", "")
     try:
         gb = float(value) if value.strip() else DEFAULT_MEMORY_GB
@@ -36,3 +36,24 @@ def memory_limit_bytes() -> int:
     if not gb > 0 or gb == float("inf"):
         raise ValueError(f"MPEN_MEMORY_LIMIT_GB must be a positive number of GiB, got {value!r}")
     return int(gb * 2**30)
+
+
+MAX_SWEEP_POINTS = 10_000  # runs of one `mpen reproduce --grid/--sweep` (the grid's product)
+MAX_TRIALS = 100_000  # trials per condition of `mpen reproduce`
+MAX_INTEGER_OPTION = 2**31 - 1  # every integer option of the CLI (JAX counts in int32)
+MAX_SEED = 2**31 - 1  # --seed (and seed + trial) must be a non-negative int32
+MAX_SWEEP_BYTES = 1 * 2**20  # a sweep file (.toml / .json)
+# bytes of memory per byte of a data file while it is parsed and checked (pandas' columns, the checks'
+# float64 copies, the windows' sources): a file may be at most the memory limit / this factor
+READ_FACTOR = {"csv": 4, "parquet": 16, "npz": 4}
+
+
+def check_memory(need: int, what: str, hint: str) -> None:
+    """ValueError when ``need`` bytes (an estimate of what ``what`` allocates) pass the memory limit; the
+    message says how much, the limit and ``hint`` (which option to lower)."""
+    limit = memory_limit_bytes()
+    if need > limit:
+        raise ValueError(
+            f"{what} would need about {need / 2**30:,.3g} GiB, more than the limit of "
+            f"{limit / 2**30:.3g} GiB (MPEN_MEMORY_LIMIT_GB); {hint}"
+        )

@@ -28,7 +28,7 @@ import pandas as pd
 from mpen import planners
 from mpen.data.io import Columns, DataError, Dataset, read_dataset
 from mpen.data.windows import Normalizer, Windows, make_windows
-from mpen.limits import MAX_LAGS, MAX_MEMBERS, MAX_RIDGE_FEATURES, memory_limit_bytes
+from mpen.limits import MAX_LAGS, MAX_MEMBERS, MAX_RIDGE_FEATURES, check_memory
 from mpen.models.checkpoint import MPENModel
 from mpen.models.mpen import MPENConfig, predict, windows_for
 from mpen.models.noise_weights import inverse_variance_weights, local_noise_variance, weigh_targets
@@ -154,13 +154,7 @@ def training_memory(cfg: MPENConfig, training: TrainConfig, n_rows: int) -> int:
     return _window_bytes(cfg, n_rows) + batch + full + 6 * 4 * cfg.n_params + ridge
 
 
-def _check_memory(need: int, what: str, hint: str) -> None:
-    limit = memory_limit_bytes()
-    if need > limit:
-        raise ValueError(
-            f"{what} would need about {need / 2**30:,.3g} GiB, more than the limit of "
-            f"{limit / 2**30:.3g} GiB (MPEN_MEMORY_LIMIT_GB); {hint}"
-        )
+_check_memory = check_memory  # one memory check for every command (mpen.limits)
 
 
 def _warn_constant(data: Dataset, warn: Callable[[str], None] | None) -> None:

@@ -37,8 +37,8 @@ import numpy as np
 import pandas as pd
 
 from mpen.data.transitions import Transitions
-from mpen.files import label_key
-from mpen.limits import MAX_ACTIONS, MAX_MAGNITUDE
+from mpen.files import check_input_file, label_key, read_head, sniff
+from mpen.limits import MAX_ACTIONS, MAX_MAGNITUDE, READ_FACTOR, check_memory, memory_limit_bytes
 
 FORMATS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet", ".npz": "npz"}
 TRUE_STRINGS = {"1", "true", "t", "yes", "y"}
@@ -46,6 +46,7 @@ FALSE_STRINGS = {"0", "false", "f", "no", "n", ""}
 NEAR_DISCRETE_LABELS = 32  # auto: at most this many distinct values, nearly all integers, is a label column
 NEAR_DISCRETE_SHARE = 0.9  # ... when at least this share of the rows holds an integer
 Source = str | Path | pd.DataFrame
+MAX_HEADER_BYTES = 16 * 2**20  # the first line of a CSV file (its column names)
 
 
 class DataError(ValueError):
@@ -92,12 +93,29 @@ class Columns:
             dup = sorted({c for c in names if list(names).count(c) > 1})
             if dup:
                 raise DataError(f"{what} column {dup[0]!r} is named twice")
+        self._check_roles()
         if self.action_type not in ("auto", "discrete", "continuous"):
             raise DataError(f"action type must be auto, discrete or continuous, got {self.action_type!r}")
         if self.action_type == "discrete" and len(self.action) > 1:
             raise DataError("discrete actions are one column of labels; several columns are continuous")
         if self.terminal is not None and self.terminal_on_last:
             raise DataError("give either a terminal column or terminal-on-last, not both")
+
+    def _check_roles(self) -> None:
+        """Every column has one role: an observation that is also the action, the reward (a target leak),
+        the episode, time or terminal column is refused with its name."""
+        seen: dict[str, str] = {}
+        roles = [("an observation", c) for c in self.obs] + [("an action", c) for c in self.action]
+        roles += [(f"the {k} column", getattr(self, k)) for k in ("reward", "episode", "time", "terminal")]
+        for role, name in roles:
+            if name is None:
+                continue
+            if name in seen:
+                leak = (
+                    " (a target leak: the model would read what it must predict)" if "reward" in role else ""
+                )
+                raise DataError(f"column {name!r} is both {seen[name]} and {role}{leak}; give it one role")
+            seen[name] = role
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -217,12 +235,13 @@ def read_table(path: Source) -> pd.DataFrame:
         return df.reset_index(drop=True)
     path = Path(path)
     fmt = file_format(path)
-    if not path.is_file():
-        raise DataError(f"data file {path} not found")
+    check_data_file(path, fmt)
     try:
         if fmt == "csv":
+            _unique(_csv_header(path), path)
             df = pd.read_csv(path, skipinitialspace=True, low_memory=False)
         elif fmt == "parquet":
+            _check_parquet_size(path)
             df = pd.read_parquet(path)
         else:
             df = _read_npz(path)
@@ -230,15 +249,108 @@ def read_table(path: Source) -> pd.DataFrame:
         raise
     except pd.errors.EmptyDataError:
         raise DataError(f"{path} is empty") from None
+    except MemoryError:
+        raise DataError(f"{path}: out of memory while reading it; use a smaller file") from None
     except Exception as e:  # pandas/pyarrow/zipfile raise many types for corrupt files
         raise DataError(f"{path} cannot be read as {fmt} ({_one_line(e)})") from None
     df.columns = [str(c).strip() for c in df.columns]
+    _unique(list(df.columns), path)
     if len(df) == 0:
         raise DataError(f"{path} has no data rows")
     return df
 
 
+EXPECTED_MAGIC = {"parquet": (b"PAR1", "a Parquet file"), "npz": (b"PK\x03\x04", "an NPZ (zip) archive")}
+
+
+def check_data_file(path: Path, fmt: str) -> None:
+    """Before a data file is parsed: a regular file (the shared check of every input file), small enough
+    to parse within the memory limit (:data:`mpen.limits.READ_FACTOR` bytes per byte), and of the format
+    its extension names by its first bytes (a gzip file named .csv, a CSV named .parquet); DataError with
+    one line otherwise."""
+    target, st = check_input_file(path, "data file", DataError)
+    if st.st_size == 0:
+        raise DataError(f"{path} is empty")
+    factor = READ_FACTOR[fmt]
+    limit = memory_limit_bytes()
+    if st.st_size * factor > limit:
+        raise DataError(
+            f"{path} has {st.st_size:,} bytes; reading a {fmt} file that large would need about "
+            f"{st.st_size * factor / 2**30:,.3g} GiB, more than the limit of {limit / 2**30:.3g} GiB "
+            "(MPEN_MEMORY_LIMIT_GB); use a smaller file"
+        )
+    head = read_head(target, "data file", DataError)
+    found = sniff(head)
+    if fmt == "csv":
+        if found is not None or b"\x00" in head:
+            kind = found or "binary (it holds NUL bytes)"
+            hint = "; decompress it first" if found and found.endswith("compressed") else ""
+            raise DataError(f"{path} is {kind}, not a CSV text file{hint}")
+        return
+    magic, name = EXPECTED_MAGIC[fmt]
+    if not head.startswith(magic):
+        what = f"it is {found}" if found else f"its first bytes are {head[:8]!r}"
+        raise DataError(f"{path} cannot be read as {fmt}: it is not {name} ({what})")
+
+
+def _unique(names: Sequence[str], path: Path) -> None:
+    """DataError naming a column that appears more than once (a second column of the same name would be
+    read silently in place of the first, or renamed)."""
+    seen: set[str] = set()
+    for name in names:
+        if name in seen:
+            raise DataError(f"{path}: column {name!r} appears more than once; give every column its own name")
+        seen.add(name)
+
+
+def _csv_header(path: Path) -> list[str]:
+    """The column names of a CSV file's first line (stripped), as written: pandas would rename duplicates."""
+    import csv
+
+    with open(path, "rb") as f:
+        line = f.readline(MAX_HEADER_BYTES + 1)
+    if len(line) > MAX_HEADER_BYTES:
+        raise DataError(f"{path}: the header line is longer than {MAX_HEADER_BYTES:,} bytes")
+    try:
+        text = line.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: the header line is not UTF-8 text") from None
+    rows = list(csv.reader([text]))
+    return [c.strip() for c in rows[0]] if rows else []
+
+
+def _check_parquet_size(path: Path) -> None:
+    """The rows x columns a Parquet file's metadata announces, against the memory limit (its pages are
+    compressed, so the file's size says little)."""
+    import pyarrow.parquet as pq
+
+    meta = pq.read_metadata(path)
+    need = 8 * 4 * meta.num_rows * max(1, meta.num_columns)
+    try:
+        check_memory(
+            need,
+            f"reading {path} ({meta.num_rows:,} rows x {meta.num_columns:,} columns)",
+            "use a smaller file",
+        )
+    except ValueError as e:
+        raise DataError(str(e)) from None
+
+
+def _check_npz_size(path: Path) -> None:
+    """The uncompressed sizes an NPZ archive's directory announces, against the memory limit (a compressed
+    archive of zeros is small on disk)."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        need = 2 * sum(i.file_size for i in z.infolist())
+    try:
+        check_memory(need, f"reading {path} (its arrays uncompressed)", "use a smaller file")
+    except ValueError as e:
+        raise DataError(str(e)) from None
+
+
 def _read_npz(path: Path) -> pd.DataFrame:
+    _check_npz_size(path)
     cols: dict[str, np.ndarray] = {}
     with np.load(path, allow_pickle=False) as z:
         for name in z.files:
@@ -247,11 +359,13 @@ def _read_npz(path: Path) -> pd.DataFrame:
                 kind = "complex numbers" if a.dtype.kind == "c" else "not numbers, strings or datetimes"
                 raise DataError(f"{path}: array {name!r} has dtype {a.dtype} ({kind}); use real numbers")
             if a.ndim == 1:
-                cols[name] = a
+                parts = {name: a}
             elif a.ndim == 2:
-                cols.update({f"{name}_{j}": a[:, j] for j in range(a.shape[1])})
+                parts = {f"{name}_{j}": a[:, j] for j in range(a.shape[1])}
             else:
                 raise DataError(f"{path}: array {name!r} has shape {a.shape}; use 1-D or 2-D arrays")
+            _unique([*cols, *parts], path)
+            cols.update(parts)
     lengths = {len(v) for v in cols.values()}
     if len(lengths) > 1:
         raise DataError(f"{path}: arrays have different lengths {sorted(lengths)}")
