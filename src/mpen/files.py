@@ -18,7 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from mpen.limits import MAX_JSON_BYTES, MAX_JSON_DEPTH
+from mpen.limits import MAX_JSON_BYTES, MAX_JSON_DEPTH, MAX_MAGNITUDE
+
+MIN_STD = 1e-8  # the smallest standard deviation a normalization is fitted with (smaller ones become 1)
 
 
 class ModelFileError(ValueError):
@@ -425,6 +427,22 @@ def _move_into_place(tmp: Path, path: Path, problem: Callable[[Path], str | None
             shutil.rmtree(old, ignore_errors=True)
         raise
     shutil.rmtree(old, ignore_errors=True)
+
+
+def check_normalization(mean: Any, std: Any, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """A stored observation normalization as float64 arrays: ``dim`` means of at most MAX_MAGNITUDE in size
+    and standard deviations in [MIN_STD, MAX_MAGNITUDE] (what a fit on data within the data limits gives);
+    ValueError otherwise (a mean of 1e308 would overflow every observation)."""
+    m, s = np.asarray(mean, np.float64), np.asarray(std, np.float64)
+    if m.shape != (dim,) or s.shape != (dim,):
+        raise ValueError(f"the normalization must hold {dim} means and {dim} stds")
+    ok = np.all(np.abs(m) <= MAX_MAGNITUDE) and np.all((s >= MIN_STD) & (s <= MAX_MAGNITUDE))
+    if not ok:  # NaN fails both comparisons
+        raise ValueError(
+            f"the normalization must be finite, its means at most {MAX_MAGNITUDE:g} in size and its stds in "
+            f"[{MIN_STD:g}, {MAX_MAGNITUDE:g}]"
+        )
+    return m, s
 
 
 def label_key(v: Any) -> Any:

@@ -31,6 +31,7 @@ episode's first observation) and a valid flag; it is computed in float64.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +42,7 @@ import numpy as np
 from mpen.connectors import connector as _connector
 from mpen.files import (
     ModelFileError,
+    check_normalization,
     dir_problem,
     flatten_tree,
     label_key,
@@ -48,7 +50,14 @@ from mpen.files import (
     read_json,
     write_dir_atomically,
 )
-from mpen.limits import MAX_ACTIONS, MAX_LAGS, MAX_MEMBERS, MAX_TABLE_STATES, MAX_WEIGHTS_BYTES
+from mpen.limits import (
+    MAX_ACTIONS,
+    MAX_LAGS,
+    MAX_MAGNITUDE,
+    MAX_MEMBERS,
+    MAX_TABLE_STATES,
+    MAX_WEIGHTS_BYTES,
+)
 from mpen.mpc import MPCController
 from mpen.provenance import provenance
 from mpen.rl.discretize import bin_index
@@ -192,16 +201,39 @@ class StateFilter:
         return self._obs.copy(), self._prev.copy(), self._valid.copy()
 
 
-def _float_vector(value: Any, dim: int, what: str, names: str = "") -> np.ndarray:
+def real_array(value: Any, what: str, expect: str = "real numbers") -> np.ndarray:
+    """``value`` as a float64 array when it holds real numbers only (float or int: no complex, datetime,
+    bool, object or masked arrays, nothing beyond float64 or MAX_MAGNITUDE in size, no NaN or inf);
+    PolicyInputError naming ``what`` otherwise."""
+    if isinstance(value, np.ma.MaskedArray):
+        raise PolicyInputError(f"{what} is a masked array; give plain numbers (fill or drop the masked ones)")
     try:
-        v = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise PolicyInputError(f"{what} must be {dim} numbers{names}, got {value!r}") from None
+        v = np.asarray(value)
+    except (TypeError, ValueError, OverflowError):
+        raise PolicyInputError(f"{what} must be {expect}, got {_short(value)}") from None
+    if v.dtype.kind not in "iuf":
+        raise PolicyInputError(
+            f"{what} must be {expect} (float or int), got {_short(value)} of dtype {v.dtype}"
+        )
+    with np.errstate(over="ignore"):
+        v = v.astype(np.float64)
+    if not np.all(np.isfinite(v)):
+        raise PolicyInputError(f"{what} contains NaN or inf")
+    if np.any(np.abs(v) > MAX_MAGNITUDE):
+        raise PolicyInputError(f"{what} holds a value beyond {MAX_MAGNITUDE:g} in size (the data limit)")
+    return v
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _float_vector(value: Any, dim: int, what: str, names: str = "") -> np.ndarray:
+    v = real_array(value, what, f"{dim} numbers{names}")
     if v.shape != (dim,):
         got = f"{v.size} values" if v.ndim == 1 else f"shape {v.shape}"
         raise PolicyInputError(f"{what} has {got}; this policy expects {dim}{names}")
-    if not np.all(np.isfinite(v)):
-        raise PolicyInputError(f"{what} contains NaN or inf: {v.tolist()}")
     return v
 
 
@@ -506,17 +538,20 @@ class Policy:
                 raise PolicyInputError(f"observations lack the column(s) {', '.join(missing)}")
             observations = observations[self.obs_names].to_numpy(dtype=np.float64)
         try:
-            obs = np.asarray(observations, dtype=np.float64)
-        except (TypeError, ValueError):
+            obs = np.asarray(observations)
+        except (TypeError, ValueError, OverflowError):
             raise PolicyInputError("observations must be a (T, Z) array of numbers") from None
         if obs.ndim != 2 or obs.shape[1] != self.net.obs_dim:
             raise PolicyInputError(
                 f"observations have shape {obs.shape}; this policy expects (T, {self.net.obs_dim})"
             )
-        if not np.all(np.isfinite(obs)):
-            bad = int(np.flatnonzero(~np.all(np.isfinite(obs), axis=1))[0])
-            raise PolicyInputError(f"observation row {bad} contains NaN or inf")
-        return obs
+        if obs.dtype.kind in "iuf" and not isinstance(observations, np.ma.MaskedArray):
+            finite = np.all(np.isfinite(obs.astype(np.float64)), axis=1)
+            if not np.all(finite):
+                raise PolicyInputError(
+                    f"observation row {int(np.flatnonzero(~finite)[0])} contains NaN or inf"
+                )
+        return real_array(observations, "observations")
 
     def action_indices(self, states: np.ndarray, observations: Any = None) -> np.ndarray:
         """The controller's action indices (N,) (positions in ``action_labels`` or rows of ``action_set``) for
@@ -636,6 +671,11 @@ def load_policy(path: str | Path) -> Policy:
     path = Path(path)
     if not path.is_dir():
         raise PolicyFileError(f"policy directory {path} not found")
+    if not os.path.lexists(path / CONFIG) and os.path.lexists(path / "config.json"):
+        raise PolicyFileError(
+            f"{path} is a model directory (written by mpen fit), not a policy directory; plan a policy "
+            "from it with mpen plan"
+        )
     doc = read_json(path / CONFIG, "policy config", PolicyFileError, inside=path)
     if doc.get("format") != FORMAT:
         raise PolicyFileError(f"{path / CONFIG} is not an {FORMAT} file (format {doc.get('format')!r})")
@@ -664,7 +704,7 @@ def _read_tensors(path: Path, inside: Path) -> dict[str, np.ndarray]:
     data = read_bounded(path, "policy weights", PolicyFileError, MAX_WEIGHTS_BYTES, inside)
     try:
         return load(data)
-    except (SafetensorError, OSError, ValueError, TypeError) as e:
+    except (SafetensorError, OSError, ValueError, TypeError, KeyError) as e:  # KeyError: an unknown dtype
         msg = " ".join(str(e).split())
         raise PolicyFileError(f"policy weights {path} are corrupt or not safetensors ({msg})") from None
 
@@ -740,11 +780,10 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
     if extra:
         raise ValueError(f"unexpected recall weights {sorted(extra)}")
     norm = doc["obs_normalizer"]
-    mean = np.asarray(norm["mean"], dtype=np.float64)
-    std = np.asarray(norm["std"], dtype=np.float64)
-    finite = np.all(np.isfinite(mean)) and np.all(np.isfinite(std))
-    if mean.shape != (z,) or std.shape != (z,) or not (finite and np.all(std > 0)):
-        raise ValueError(f"obs_normalizer must hold {z} finite means and positive stds")
+    try:
+        mean, std = check_normalization(norm["mean"], norm["std"], z)
+    except ValueError as e:
+        raise ValueError(f"obs_normalizer: {e}") from None
     labels = doc["action_labels"]
     action_set = None
     if labels is None:  # continuous actions: the controller chooses among the rows of "action_set"

@@ -12,6 +12,7 @@ only to a file inside the directory) below a size limit, every size in config.js
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +24,7 @@ from safetensors.numpy import load, save_file
 from mpen.data.windows import Normalizer
 from mpen.files import (
     ModelFileError,
+    check_normalization,
     dir_problem,
     flatten_tree,
     label_key,
@@ -142,7 +144,7 @@ def load_weights(path: Path, inside: Path | None = None) -> dict:
     data = read_bounded(path, "weights file", ModelFileError, MAX_WEIGHTS_BYTES, inside)
     try:
         return unflatten(load(data))
-    except (SafetensorError, OSError, ValueError, TypeError) as e:
+    except (SafetensorError, OSError, ValueError, TypeError, KeyError) as e:  # KeyError: an unknown dtype
         msg = " ".join(str(e).split())
         raise ModelFileError(f"weights file {path} is corrupt or not safetensors ({msg})") from None
 
@@ -152,6 +154,10 @@ def load_model(path: str | Path) -> MPENModel:
     path = Path(path)
     if not path.is_dir():
         raise ModelFileError(f"model directory {path} not found")
+    if not os.path.lexists(path / CONFIG) and os.path.lexists(path / "policy.json"):
+        raise ModelFileError(
+            f"{path} is a policy directory (written by mpen plan), not a model directory (mpen fit)"
+        )
     doc = read_json(path / CONFIG, "model config", inside=path)
     check_format(doc, FORMAT, FORMAT_VERSION, path / CONFIG)
     try:
@@ -162,8 +168,7 @@ def load_model(path: str | Path) -> MPENModel:
             raise ValueError("reward_scale must be [finite offset, finite positive scale]")
         if norm.mean.shape != (cfg.obs_dim,) or norm.std.shape != (cfg.obs_dim,):
             raise ValueError(f"normalization does not match obs_dim {cfg.obs_dim}")
-        if not (np.all(np.isfinite(norm.mean)) and np.all(np.isfinite(norm.std)) and np.all(norm.std > 0)):
-            raise ValueError("normalization must be finite with positive std")
+        check_normalization(norm.mean, norm.std, cfg.obs_dim)
         labels = _action_labels(doc.get("action_labels"), cfg)
         meta = doc.get("meta", {})
         if not isinstance(meta, dict):
