@@ -9,7 +9,9 @@ retraining (the closed loop), re-encoding the records, the state diagnostics, ex
 recall), fitted Q iteration, grids and policy iteration, the deployment rule, greedy evaluation, and
 writing the results. JAX dispatches asynchronously, so every timed call waits for its outputs. Times are
 exclusive (a stage called inside another counts for itself only; the first data's exploration counts as
-first data), and the compile time XLA reports while a stage runs is shown beside it. What no stage holds
+first data), and the compile time XLA reports while a stage runs is shown beside it. The evaluations run at
+their curve points (``--overlap``: in a thread beside the learning, as `mpen reproduce` runs them, and then
+shown apart). What no stage holds
 (the protocol's bookkeeping: records, concatenations, stacking the agents) is "other". The results are
 those of the untimed run: the timers only wait.
 """
@@ -21,6 +23,7 @@ import json
 import os
 import platform
 import sys
+import threading
 import time
 from collections import defaultdict
 from contextlib import contextmanager
@@ -48,14 +51,22 @@ OPAQUE = {"first data"}  # stages whose inner timed calls count for them
 
 
 class Profiler:
-    """Exclusive wall time and XLA compile time per stage."""
+    """Exclusive wall time and XLA compile time per stage. A stage timed in another thread than the main one
+    (the protocol's evaluations beside the learning, with ``--overlap``) is named "NAME (beside)": its time
+    overlaps the main thread's, which alone adds up to the wall time."""
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = defaultdict(float)
         self.compile: dict[str, float] = defaultdict(float)
         self.calls: dict[str, int] = defaultdict(int)
-        self.stack: list[list] = []  # [stage, start, time spent in children]
+        self.local = threading.local()
         jax.monitoring.register_event_duration_secs_listener(self._on_event)
+
+    @property
+    def stack(self) -> list[list]:  # per thread: [stage, start, time spent in children]
+        if not hasattr(self.local, "stack"):
+            self.local.stack = []
+        return self.local.stack
 
     def _on_event(self, event: str, seconds: float, **_) -> None:
         if event == "/jax/core/compile/backend_compile_duration":
@@ -66,6 +77,8 @@ class Profiler:
         if self.stack and self.stack[-1][0] in OPAQUE:
             yield
             return
+        if threading.current_thread() is not threading.main_thread():
+            name = f"{name} (beside)"
         entry = [name, time.perf_counter(), 0.0]
         self.stack.append(entry)
         try:
@@ -97,6 +110,7 @@ class Profiler:
 
 
 def table(prof: Profiler, total: float) -> list[dict]:
+    beside = [s for s in prof.seconds if s.endswith("(beside)")]
     rows = [
         {
             "stage": s,
@@ -107,7 +121,7 @@ def table(prof: Profiler, total: float) -> list[dict]:
         }
         for s in prof.seconds
     ]
-    rest = total - sum(prof.seconds.values())
+    rest = total - sum(v for s, v in prof.seconds.items() if s not in beside)
     other = prof.compile.get("other", 0.0)
     rows.append(
         {"stage": "other", "seconds": rest, "share": rest / total, "compile_seconds": other, "calls": 0}
@@ -123,8 +137,17 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=1000, help="first trial seed (development seeds)")
     p.add_argument("--quick", action="store_true", help="mpen reproduce --quick's reductions")
     p.add_argument("--set", dest="sets", action="append", default=[], help="KEY=VALUE, as reproduce --set")
+    p.add_argument(
+        "--overlap",
+        action="store_true",
+        help="evaluate beside the learning, as mpen reproduce does (default: at each point, so that the "
+        "shares add up to the wall time)",
+    )
     p.add_argument("--out", help="write the JSON here")
     args = p.parse_args()
+    from mpen.experiments import protocol
+
+    protocol.OVERLAP_EVALUATION = args.overlap
 
     from mpen.experiments.config import ExperimentConfig, override
     from mpen.experiments.config import quick as make_quick
@@ -161,6 +184,7 @@ def main() -> None:
         "seed": args.seed,
         "sets": args.sets,
         "quick": args.quick,
+        "overlap": args.overlap,
         "wall_seconds": total,
         "compile_seconds": sum(prof.compile.values()),
         "load_before": load,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 
 import jax
 import jax.numpy as jnp
@@ -93,6 +94,28 @@ def test_solved_at_with_a_reachable_cap(online):
 def test_same_seeds_identical_results(online):
     again = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TableConfig())
     assert curve_key(again) == curve_key(online)
+
+
+def test_evaluation_beside_learning_equals_evaluation_at_each_point(online, monkeypatch):
+    """The curve points' evaluations run in a thread of their own beside the learning that follows them;
+    run at their points instead (OVERLAP_EVALUATION off), every record is the same, keys in the same order,
+    and progress reports every point once, in order."""
+    from mpen.experiments import protocol
+
+    seen = []
+
+    def progress(done, summary):
+        seen.append(done)
+
+    monkeypatch.setattr(protocol, "OVERLAP_EVALUATION", False)
+    serial = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TableConfig(), progress=progress)
+    assert [json.dumps(r.to_dict()) for r in serial] == [json.dumps(r.to_dict()) for r in online]
+    assert seen == [200, 400, 500]
+    monkeypatch.setattr(protocol, "OVERLAP_EVALUATION", True)
+    seen.clear()
+    overlapped = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TableConfig(), progress=progress)
+    assert [json.dumps(r.to_dict()) for r in overlapped] == [json.dumps(r.to_dict()) for r in online]
+    assert seen == [200, 400, 500]
 
 
 def test_other_seeds_other_results(online):

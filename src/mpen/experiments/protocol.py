@@ -332,52 +332,115 @@ def run_online(
     if fqe is None:
         fqe = fqe_.FQEConfig(gamma=nfq.gamma if use_q else table.gamma)
     deployer = Deployment(protocol, spec, fqe, capacity)
-    collect(protocol.random_steps, 1.0)
-    done = protocol.random_steps
-    point = 0
-    while True:
-        if refresh is not None and done in refresh_at:
-            do_refresh(done)
-        if use_q:
-            joined = [planning_rows({k: np.concatenate(v) for k, v in d.items()}) for d in data]
-            fit_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(q_keys, point)
-            q_params = nfq_.fit_q(nfq, q_params, joined, fit_keys, capacity=capacity)
-            if protocol.q_snapshots > 1:
-                fits[:] = [*fits, q_params["layers"]][-protocol.q_snapshots :]
-        else:
-            for i in range(t):
-                d = planning_rows({k: np.concatenate(v) for k, v in data[i].items()})
-                if fixed_grids is None and (grids[i] is None or table.refit):
-                    ranges = None if spec.use_mpen else TASK_RANGES[spec.view]
-                    grids[i] = fit_grid(d["x"], bins, table, ranges)
-                planned = plan_table(d, grids[i], table, spec.n_actions)[1].policy
-                policies[i] = voter.add(i, planned, grids[i])
-        agents = agents_with(policies)
-        deployed, notes = deployer.choose(agents, data, point)
-        eval_keys = jnp.stack(
-            [jax.random.split(jax.random.fold_in(k["eval"], point), protocol.eval_runs) for k in keys]
-        )
-        steps = np.asarray(ag.evaluate(spec, deployed, eval_keys, protocol.eval_cap))
-        for i in range(t):
-            total = {"transitions_total": done + offline}
-            results[i].curve.append(summarize(steps[i], protocol.eval_cap, done) | total | notes[i])
-            if results[i].solved_at is None and steps[i].min() >= protocol.eval_cap:
-                results[i].solved_at = done
-        if progress is not None:
-            progress(done, point_summary(steps, protocol.eval_cap))
-        point += 1
-        if done >= protocol.budget:
-            break
-        n = min(protocol.replan_every, protocol.budget - done)
-        collect(n, protocol.epsilon)
-        failures = np.array([int(np.sum(data[i]["terminal"][-1])) for i in range(t)])
-        for i in range(t):  # how the newest policy did on the plant while it explored (epsilon-greedy)
-            results[i].curve[-1]["explore_failures"] = int(failures[i])
-        deployer.explored(agents, failures)
-        done += n
+    curve = Curve(spec, protocol, results, offline, progress)
+    try:
+        collect(protocol.random_steps, 1.0)
+        done = protocol.random_steps
+        point = 0
+        while True:
+            if refresh is not None and done in refresh_at:
+                do_refresh(done)
+            if use_q:
+                joined = [planning_rows({k: np.concatenate(v) for k, v in d.items()}) for d in data]
+                fit_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(q_keys, point)
+                q_params = nfq_.fit_q(nfq, q_params, joined, fit_keys, capacity=capacity)
+                if protocol.q_snapshots > 1:
+                    fits[:] = [*fits, q_params["layers"]][-protocol.q_snapshots :]
+            else:
+                for i in range(t):
+                    d = planning_rows({k: np.concatenate(v) for k, v in data[i].items()})
+                    if fixed_grids is None and (grids[i] is None or table.refit):
+                        ranges = None if spec.use_mpen else TASK_RANGES[spec.view]
+                        grids[i] = fit_grid(d["x"], bins, table, ranges)
+                    planned = plan_table(d, grids[i], table, spec.n_actions)[1].policy
+                    policies[i] = voter.add(i, planned, grids[i])
+            agents = agents_with(policies)
+            deployed, notes = deployer.choose(agents, data, point)
+            eval_keys = jnp.stack(
+                [jax.random.split(jax.random.fold_in(k["eval"], point), protocol.eval_runs) for k in keys]
+            )
+            curve.add(deployed, eval_keys, done, notes)
+            point += 1
+            if done >= protocol.budget:
+                break
+            n = min(protocol.replan_every, protocol.budget - done)
+            collect(n, protocol.epsilon)
+            failures = np.array([int(np.sum(data[i]["terminal"][-1])) for i in range(t)])
+            curve.explored(failures)  # how the newest policy did on the plant while it explored
+            deployer.explored(agents, failures)
+            done += n
+            curve.report()
+        curve.finish()
+    finally:
+        curve.close()
     if finish is not None:
         finish(done, [{k: np.concatenate(v) for k, v in d.items()} for d in data])
     return results
+
+
+OVERLAP_EVALUATION = True  # False: every evaluation runs at its point, in the calling thread (profiling)
+
+
+class Curve:
+    """The curve points of :func:`run_online`: each deployed policy's greedy evaluation, run in a thread of
+    its own beside the learning that follows it (nothing in learning reads an evaluation, so a free core
+    shortens the run and the results are those of evaluating at once), and the points' records in
+    ``results``, written in order once their evaluations are done.
+
+    ``add`` starts a point's evaluation; ``explored(failures)`` records how that point's policy did while it
+    explored; ``report`` records the points whose evaluations are done (and calls ``progress(done,
+    point_summary)`` for each); ``finish`` waits for the rest. A point's record is its summary, then
+    ``transitions_total`` and the deployment notes, then ``explore_failures`` (all points but the last)."""
+
+    def __init__(self, spec, protocol: ProtocolConfig, results: list[TrialResult], offline: int, progress):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.spec, self.protocol, self.results = spec, protocol, results
+        self.offline, self.progress = offline, progress
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="mpen-eval") if OVERLAP_EVALUATION else None
+        self.points: list[dict] = []  # in order: done, notes, the evaluation's future, failures
+        self.recorded = 0
+
+    def add(self, agents: dict, keys: jax.Array, done: int, notes: list[dict]) -> None:
+        from concurrent.futures import Future
+
+        if self.pool is not None:
+            future = self.pool.submit(ag.evaluate, self.spec, agents, keys, self.protocol.eval_cap)
+        else:
+            future = Future()
+            future.set_result(ag.evaluate(self.spec, agents, keys, self.protocol.eval_cap))
+        self.points.append({"done": done, "notes": notes, "future": future, "failures": None})
+
+    def explored(self, failures: np.ndarray) -> None:
+        self.points[-1]["failures"] = failures
+
+    def report(self, wait: bool = False) -> None:
+        cap = self.protocol.eval_cap
+        while self.recorded < len(self.points):
+            point = self.points[self.recorded]
+            if not (wait or point["future"].done()) or (point["failures"] is None and not wait):
+                return
+            steps = np.asarray(point["future"].result())
+            done, total = point["done"], {"transitions_total": point["done"] + self.offline}
+            for i, res in enumerate(self.results):
+                entry = summarize(steps[i], cap, done) | total | point["notes"][i]
+                if point["failures"] is not None:
+                    entry["explore_failures"] = int(point["failures"][i])
+                res.curve.append(entry)
+                if res.solved_at is None and steps[i].min() >= cap:
+                    res.solved_at = done
+            if self.progress is not None:
+                self.progress(done, point_summary(steps, cap))
+            point["future"] = None  # the agents it held are no longer needed
+            self.recorded += 1
+
+    def finish(self) -> None:
+        self.report(wait=True)
+
+    def close(self) -> None:
+        """Stop the evaluations (those not started are dropped; after ``finish`` there are none)."""
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 class Voter:
