@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,7 @@ import pandas as pd
 
 from mpen.data.io import Columns, DataError, Dataset, read_dataset
 from mpen.files import label_key
+from mpen.limits import check_memory
 from mpen.policy import Policy
 from mpen.rl import fqe as fqe_
 from mpen.rl import model_ope
@@ -294,9 +296,43 @@ def estimate(
     """The off-policy estimates of every policy on one log by the method ``settings`` name: fitted Q
     evaluation (an :class:`~mpen.rl.fqe.FQEConfig`, the default; ``features`` its inputs) or rollouts
     through one-step models of the log (a :class:`~mpen.rl.model_ope.ModelEvalConfig`)."""
+    check_memory(
+        estimate_memory(policies, data, settings),
+        f"estimating {len(policies)} {'policy' if len(policies) == 1 else 'policies'} on "
+        f"{data.transitions.n:,} rows",
+        "use a smaller --model-lags or --bootstrap, or fewer rows"
+        if isinstance(settings, model_ope.ModelEvalConfig)
+        else "use a smaller --bootstrap, or fewer rows",
+    )
     if isinstance(settings, model_ope.ModelEvalConfig):
         return evaluate_with_model(policies, data, settings, seed, progress)
     return evaluate_policies(policies, data, settings, seed, features, progress)
+
+
+def _mlp_params(sizes: Sequence[int]) -> int:
+    return sum((a + 1) * b for a, b in pairwise(sizes))
+
+
+def estimate_memory(policies: Sequence[Policy], data: Dataset, settings: Settings | None = None) -> int:
+    """Estimated peak bytes of :func:`estimate`: the policies' recall of the log, and per fit (one per
+    bootstrap replicate, all side by side) its inputs, weights with Adam's state and the activations of
+    every row; for the model method the windows of ``lags + 1`` rows of every row."""
+    n = data.transitions.n
+    z = data.transitions.obs_dim
+    acts = max(p.n_actions for p in policies)
+    recall = sum(8 * 3 * n * (p.net.state_dim + p.net.width + 2 * z + acts) for p in policies)
+    if isinstance(settings, model_ope.ModelEvalConfig):
+        fits = settings.bootstrap + 1
+        inputs = (settings.lags + 1) * (z + acts + 1)
+        params = _mlp_params([inputs, *settings.hidden, z + 2]) + inputs * (z + 2)
+        per_fit = 4 * n + 16 * params + 4 * 4 * settings.batch_size * (inputs + sum(settings.hidden))
+        return recall + 8 * 3 * n * inputs + fits * per_fit
+    cfg = settings or fqe_.FQEConfig()
+    fits = len(policies) * (cfg.bootstrap + 1)
+    width = max(p.net.state_dim for p in policies) + 2 * z + acts
+    params = _mlp_params([width, *cfg.hidden, acts])
+    per_fit = 4 * n + 16 * params + 4 * 2 * n * (sum(cfg.hidden) + acts)
+    return recall + 8 * 3 * n * width * len(policies) + fits * per_fit
 
 
 RULE = "replace the incumbent only if the candidate's ci_low is above the incumbent's value"

@@ -21,6 +21,8 @@ from importlib import import_module
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
+from mpen.limits import check_memory
+
 if TYPE_CHECKING:
     from mpen.data.io import Dataset
     from mpen.models.checkpoint import MPENModel
@@ -120,12 +122,27 @@ def plan(
         raise TypeError(f"method {method!r} takes {module.Settings.__name__}, got {type(settings).__name__}")
     elif any(getattr(settings, k) != v for k, v in fixed.items()):
         raise ValueError(f"method {method!r} contradicts the settings given ({settings})")
+    check_memory(
+        module.memory(model, data.transitions.n, settings, _count_actions(model, action_set), observation),
+        f"planning by {planner.name} on {data.transitions.n:,} rows",
+        module.MEMORY_HINT,
+    )
     extra: dict[str, Any] = {} if action_set is None else {"action_set": action_set}
     if observation:
         if planner.name != "nfq":
             raise ValueError(f"--method {method} cannot give its controller the observation (nfq can)")
         extra["observation"] = True
     return module.plan(model, data, settings, seed, progress, **extra)
+
+
+def _count_actions(model: MPENModel, action_set: Any) -> int:
+    """The controller's number of actions: the model's labels, the action set's size, or the default set's
+    (3 levels per action dimension)."""
+    if action_set is not None:
+        return len(action_set)
+    if model.discrete:
+        return len(model.action_labels)
+    return 3**model.config.action_dim
 
 
 __all__ = ["PLANNERS", "Planner", "cli_methods", "index", "methods", "plan", "resolve"]

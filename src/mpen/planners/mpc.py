@@ -29,6 +29,18 @@ from mpen.planners.common import (
 from mpen.policy import Policy
 
 CANDIDATES = ("nudge", "held", "both")
+MEMORY_HINT = "use a smaller --horizon"
+
+
+def memory(
+    model: MPENModel, n_rows: int, settings: Settings, n_actions: int, observation: bool = False
+) -> int:
+    """Estimated bytes of the controller: its plans and a copy of the networks it carries (the networks'
+    steps per decision are bounded by the policy's own limit)."""
+    horizon = settings.horizon or model.config.future + 1
+    plans = 2 * n_actions * horizon
+    nets = model.n_forecast_members if settings.members and model.forecast_members is not None else 1
+    return 8 * plans + 8 * 2 * nets * model.config.n_params
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from itertools import pairwise
 
 import jax
 import numpy as np
@@ -23,6 +24,18 @@ from mpen.rl import nfq as nfq_
 from mpen.rl.nfq import NFQConfig
 
 Settings = NFQConfig
+MEMORY_HINT = "use a smaller --ensemble or fewer rows"
+
+
+def memory(model: MPENModel, n_rows: int, nfq: NFQConfig, n_actions: int, observation: bool = False) -> int:
+    """Estimated peak bytes of fitting: per ensemble member the Q values and activations of every row and
+    its successor (forward and backward), one minibatch, the weights with Adam's state; and the records."""
+    width = model.config.state_dim + (model.config.obs_dim if observation else 0)
+    sizes = [width, *nfq.hidden, n_actions]
+    params = sum((a + 1) * b for a, b in pairwise(sizes))
+    units = sum(nfq.hidden) + n_actions
+    member = 4 * (4 * n_rows * units + 4 * nfq.batch_size * units + 4 * params)
+    return nfq.ensemble * member + 8 * 3 * n_rows * (2 * width + 3)
 
 
 def plan(

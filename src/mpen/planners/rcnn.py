@@ -23,6 +23,20 @@ from mpen.planners.common import (
 from mpen.policy import Policy
 
 Settings = ControlConfig
+MEMORY_HINT = "use a smaller --horizon or fewer rows"
+
+
+def memory(
+    model: MPENModel, n_rows: int, control: ControlConfig, n_actions: int, observation: bool = False
+) -> int:
+    """Estimated peak bytes of training: the start states of every network, and one batch unrolled over the
+    horizon through every network (forward and backward)."""
+    cfg = model.config
+    nets = model.n_forecast_members if control.members and model.forecast_members is not None else 1
+    horizon = control.horizon or cfg.future + 1
+    units = cfg.width + cfg.reward_hidden + control.hidden + n_actions + cfg.action_dim
+    unrolled = 4 * 4 * nets * control.batch_size * horizon * units
+    return unrolled + 8 * 2 * n_rows * nets * cfg.state_dim
 
 
 def _lead(params: dict, members: list[dict]) -> int:

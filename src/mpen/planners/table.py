@@ -23,6 +23,16 @@ from mpen.rl.table import TableConfig, fit_grid, grid_arrays, plan_table
 
 Settings = TableConfig
 DEFAULT_BINS = 8  # per state dimension when TableConfig.bins is 0 (8**4 = 4,096 cells for a 4-D state)
+MEMORY_HINT = "use fewer --bins"
+
+
+def memory(
+    model: MPENModel, n_rows: int, table: TableConfig, n_actions: int, observation: bool = False
+) -> int:
+    """Estimated bytes of the counted model and policy iteration: about ten float64 arrays per (cell,
+    action) pair, and the records of every row (cells beyond the table limit are refused anyway)."""
+    cells = min((table.bins or DEFAULT_BINS) ** model.config.state_dim, MAX_TABLE_STATES + 1)
+    return 8 * 10 * cells * n_actions + 8 * 8 * n_rows
 
 
 def plan(
