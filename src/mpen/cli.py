@@ -7,6 +7,7 @@ import math
 import os
 import sys
 import time as clock
+import typing
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
@@ -23,12 +24,48 @@ try:  # typer >= 0.2x carries its own copy of click
 except ImportError:  # pragma: no cover
     import click.exceptions as _usage  # type: ignore[no-redef]
 
+from mpen.limits import MAX_INTEGER_OPTION, MAX_SEED, check_memory
+
+
+def _is_integer(param) -> bool:
+    """Whether a command's parameter takes an integer (``int`` or ``int | None``)."""
+    annotation = getattr(getattr(param, "type_descriptor", None), "annotation", None)
+    return annotation is int or (
+        int in typing.get_args(annotation) and bool not in typing.get_args(annotation)
+    )
+
+
+def _in_range(callback, low: int | None, high: int):
+    """A parameter callback refusing an integer outside [low, high] (a usage error naming the option)."""
+
+    def check(ctx, param, value):
+        if value is not None and not ((low is None or value >= low) and value <= high):
+            shown = f"{low:,} to {high:,}" if low is not None else f"at most {high:,}"
+            raise _usage.BadParameter(f"{value:,} is out of range ({shown})", ctx=ctx, param=param)
+        return value if callback is None else callback(ctx, param, value)
+
+    check.bounded = True  # type: ignore[attr-defined]
+    return check
+
+
+def _bound_integers(group) -> None:
+    """Every integer option of every command gets an upper bound (JAX counts in int32), and ``--seed`` the
+    range [0, MAX_SEED]: a value outside is a usage error naming the option, before anything runs."""
+    for command in group.commands.values():
+        for param in command.params:
+            if _is_integer(param) and not getattr(param.callback, "bounded", False):
+                seed = param.name == "seed"
+                param.callback = _in_range(
+                    param.callback, 0 if seed else None, MAX_SEED if seed else MAX_INTEGER_OPTION
+                )
+
 
 class _OneLineErrors(TyperGroup):
     """Usage errors (unknown option, bad choice, not a number) as one line on stderr with exit code 2, like
     every other error of the command."""
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):  # type: ignore[override]
+        _bound_integers(self)
         try:
             rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except _usage.NoArgsIsHelpError:
@@ -75,7 +112,42 @@ def main(
     """Markov Decision Process Extraction Networks: data-efficient RL on partially observable plants."""
     from mpen import compile_cache
 
+    _check_platforms()
     compile_cache.enable()  # compiled programs are kept for the next task and run (MPEN_JAX_CACHE=off: not)
+
+
+def _check_platforms() -> None:
+    """With ``JAX_PLATFORMS`` naming anything but cpu, start JAX now: a platform this machine lacks is one
+    line saying which was asked for and which are there (JAX itself fails later with a bare AssertionError
+    or RuntimeError deep in a command)."""
+    value = os.environ.get("JAX_PLATFORMS", "")
+    asked = [p.strip() for p in value.split(",") if p.strip()]
+    if not asked or asked == ["cpu"]:
+        return
+    try:
+        import jax
+
+        jax.devices()
+    except Exception:  # JAX raises RuntimeError, AssertionError, ... for a missing backend
+        fail(
+            f"JAX_PLATFORMS={value} asks for {', '.join(asked)}, but this machine's JAX has "
+            f"{_available_platforms()}; unset JAX_PLATFORMS or name one of those"
+        )
+
+
+def _available_platforms() -> str:
+    """The platforms JAX finds without ``JAX_PLATFORMS`` (in a fresh process: JAX cannot start twice)."""
+    import subprocess
+
+    env = {k: v for k, v in os.environ.items() if k != "JAX_PLATFORMS"}
+    code = "import jax; print(','.join(sorted({d.platform for d in jax.devices()})))"
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120, check=True
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "no platform it can start"
+    return f"only {done.stdout.strip() or 'none'}"
 
 
 class Executor(StrEnum):
@@ -228,9 +300,14 @@ def reproduce(
         from mpen.experiments import runner
 
         points = None
+        check = _run_checker(workers, chunk)
         if grid or sweep:
             axes = runner.parse_grid(grid or [])
             if sweep is not None:
+                from mpen.files import check_input_file
+                from mpen.limits import MAX_SWEEP_BYTES
+
+                check_input_file(sweep, "sweep file", ValueError, MAX_SWEEP_BYTES)
                 file_grid, file_set = runner.load_sweep(sweep)
                 for key, value in file_set.items():
                     cfg = override(cfg, key, value)
@@ -238,14 +315,20 @@ def reproduce(
                 if both:
                     raise ValueError(f"{', '.join(sorted(both))} in both --grid and the sweep file")
                 axes = {**file_grid, **axes}
-            points = runner.sweep_configs(cfg, axes, _check_run_config)
-        _check_run_config(cfg)
+            _check_grid_size(axes)
+            points = runner.sweep_configs(cfg, axes, check)
+        check(cfg)
         if executor.value not in runner.EXECUTORS:
             raise ValueError(
                 f"--executor must be one of {', '.join(runner.EXECUTORS)}, got {executor.value!r}"
             )
         if chunk < 1 or workers < 0:
             raise ValueError("--chunk must be at least 1 and --workers at least 0")
+        from mpen.files import check_writable
+
+        check_writable(out)
+        if cache is not None:
+            check_writable(cache, "--cache")
     except ValueError as e:
         fail(str(e))
     options = dict(
@@ -257,9 +340,10 @@ def reproduce(
         overwrite=overwrite,
         quiet=quiet,
     )
+    resuming = (out / "trials").is_dir()
     try:
         if points is not None:
-            rows = runner.sweep(cfg, axes, out, check=_check_run_config, **options)
+            rows = runner.sweep(cfg, axes, out, check=check, **options)
             typer.echo(runner.sweep_table(rows, list(axes))[1], nl=False)
             typer.echo(
                 f"sweep of {len(points)} runs in {out}/ (sweep.csv, sweep.md, one folder per run)", err=True
@@ -268,6 +352,13 @@ def reproduce(
         runner.run(cfg, out, **options)
     except runner.RunDirError as e:
         fail(str(e))
+    except (KeyError, TypeError, IndexError, AttributeError, ValueError) as e:
+        if not resuming:
+            raise
+        fail(  # a trial file of the run directory was changed by hand or by another version
+            f"--out {out}: a file of the run being resumed is damaged or of another version "
+            f"({type(e).__name__}: {_one_line(e)}); use another directory or --overwrite"
+        )
     typer.echo(
         f"results in {out}/ (results.json, curves.csv, summary.json, figure.png; state_r2.png: what the "
         "networks' states know)",
@@ -291,6 +382,61 @@ def config_keys() -> None:
         shown = " ".join(f"{k}={v}" for k, v in sets.items()) or "(the defaults above)"
         typer.echo(f"--preset {name}: {shown}")
     typer.echo(f"conditions: {', '.join(CONDITIONS)} (default: {','.join(PAPER_CONDITIONS)})")
+
+
+def _check_grid_size(axes: dict) -> None:
+    """A sweep's grid (the product of its axes' lengths) of at most MAX_SWEEP_POINTS runs, checked before
+    any point's configuration is built."""
+    from mpen.limits import MAX_SWEEP_POINTS
+
+    points = math.prod(len(v) for v in axes.values())
+    if points > MAX_SWEEP_POINTS:
+        sizes = " x ".join(f"{len(v):,}" for v in axes.values())
+        raise ValueError(
+            f"the sweep's grid has {points:,} points ({sizes}); the limit is {MAX_SWEEP_POINTS:,} runs "
+            "(use fewer --grid values, or several sweeps)"
+        )
+
+
+def _run_checker(workers: int, chunk: int):
+    """The check of one run's configuration (also every sweep point's): :func:`_check_run_config`, then
+    the trial count and seed range, and one task's memory against the limit."""
+
+    def check(cfg) -> None:
+        from mpen.limits import MAX_TRIALS
+
+        _check_run_config(cfg)
+        if cfg.trials > MAX_TRIALS:
+            raise ValueError(f"--trials must be at most {MAX_TRIALS:,}, got {cfg.trials:,}")
+        if cfg.seed < 0 or cfg.seed + cfg.trials - 1 > MAX_SEED:
+            raise ValueError(f"--seed and --seed + --trials - 1 must be in [0, {MAX_SEED:,}]")
+        trials = min(chunk, cfg.trials)
+        check_memory(
+            trials * _trial_memory(cfg),
+            f"one task ({trials} trials stepped together, {cfg.protocol.budget:,} transitions each)",
+            "use a smaller --chunk, --budget, --eval-runs or mpen.transitions",
+        )
+
+    return check
+
+
+def _trial_memory(cfg) -> int:
+    """Estimated peak bytes of one trial of a run: the MPEN's training on the larger of its random
+    transitions and the online budget (conditions with an MPEN), the Q ensembles on the budget, the
+    transitions kept, and the evaluation runs' recall windows."""
+    import dataclasses
+
+    from mpen.pipeline import training_memory
+
+    p = cfg.protocol
+    obs = 4 + p.distractors
+    rows = max(p.budget, cfg.mpen.transitions)
+    need = 8 * 4 * rows * (obs + 8) + 8 * 4 * p.eval_runs * (cfg.mpen.network.past + 1) * (obs + 4)
+    if any(c.startswith("mpen") for c in cfg.conditions):
+        net = dataclasses.replace(cfg.mpen.network, obs_dim=max(cfg.mpen.network.obs_dim, obs))
+        need += training_memory(net, cfg.mpen.training, rows)
+    units = sum(cfg.nfq.hidden) + 3
+    return need + cfg.nfq.ensemble * 4 * 4 * p.budget * units
 
 
 def _check_run_config(cfg) -> None:
@@ -455,6 +601,9 @@ def _read_for_model(
 
 
 DataOpt = Annotated[Path, Opt("--data", help="CSV, Parquet or NPZ file (by extension)")]
+OverwriteOpt = Annotated[
+    bool, Opt("--overwrite", help="replace an existing output file (never an input; without it: refused)")
+]
 ModelOpt = Annotated[Path, Opt("--model", help="model directory written by `mpen fit`")]
 EpisodeOpt = Annotated[str | None, Opt(help="episode id column (default: the whole file is one episode)")]
 TimeOpt = Annotated[str | None, Opt(help="time column: must increase within each episode")]
@@ -638,11 +787,12 @@ def fit(
             weight_average=weight_average,
             noise_window=noise_window,
         )
-        from mpen.files import check_not_input
+        from mpen.files import check_not_input, check_writable
         from mpen.models.checkpoint import replace_problem
 
         _check_out_dir(out, replace_problem)
         check_not_input(out, [data])
+        check_writable(out)
         if data.resolve().is_relative_to(out.resolve()):
             raise ValueError(f"--data {data} is inside --out {out}; write the model somewhere else")
         writer_class = _tensorboard_writer() if tensorboard is not None else None
@@ -752,12 +902,13 @@ def evaluate(
     time: TimeOverride = None,
     terminal: TerminalOverride = None,
     terminal_on_last: TerminalOnLastOverride = None,
+    overwrite: OverwriteOpt = False,
 ) -> None:
     """Reward-prediction quality (MSE, R^2 per horizon) against the mean and a ridge regression: JSON on
     stdout, or --out as JSON or CSV; --figure draws it."""
 
     def body() -> None:
-        from mpen.files import check_not_input, write_atomically
+        from mpen.files import check_not_input, check_output, write_atomically
         from mpen.pipeline import check_ridge
         from mpen.pipeline import evaluate as evaluate_model
         from mpen.report import horizon_png, report_bytes, report_format
@@ -767,6 +918,7 @@ def evaluate(
         for path, flag in ((out, "--out"), (figure, "--figure")):
             if path is not None:
                 check_not_input(path, inputs, [model], flag=flag)
+                check_output(path, flag, overwrite)
         if figure is not None and figure.suffix.lower() != ".png":
             raise ValueError(f"--figure {figure}: use a .png file")
         if out is not None and figure is not None and same_path(out, figure):
@@ -786,9 +938,9 @@ def evaluate(
         if out is None:
             typer.echo(text.decode(), nl=False)
         else:
-            write_atomically(out, text, inputs=inputs)
+            write_atomically(out, text, inputs=inputs, overwrite=overwrite)
         if png is not None:
-            write_atomically(figure, png, inputs=inputs)
+            write_atomically(figure, png, inputs=inputs, overwrite=overwrite)
 
     _run(body)
 
@@ -815,6 +967,7 @@ def encode(
     time: TimeOverride = None,
     terminal: TerminalOverride = None,
     terminal_on_last: TerminalOnLastOverride = None,
+    overwrite: OverwriteOpt = False,
 ) -> None:
     """The recalled MPEN state for every row of a file (the state for acting at that row), in file order."""
 
@@ -823,11 +976,12 @@ def encode(
         import pandas as pd
 
         from mpen.data.io import file_format, write_table
-        from mpen.files import check_not_input
+        from mpen.files import check_not_input, check_output
         from mpen.pipeline import encode as encode_states
 
         file_format(out)
         check_not_input(out, [data], [model])
+        check_output(out, "--out", overwrite)
         m = _load_model(model)
         df, dataset, _ = _read_for_model(
             data, m, obs, action, reward, episode, time, terminal, terminal_on_last
@@ -849,7 +1003,7 @@ def encode(
             if c.time and dataset.times is not None:
                 cols[c.time] = dataset.times[order]
             table = pd.DataFrame(cols | state_cols)
-        write_table(out, table, inputs=[data])
+        write_table(out, table, inputs=[data], overwrite=overwrite)
 
     _run(body)
 
@@ -958,7 +1112,7 @@ def plan(
     weighted by the policy's probabilities)."""
 
     def body() -> None:
-        from mpen.files import check_not_input
+        from mpen.files import check_not_input, check_writable
         from mpen.limits import MAX_LAGS
         from mpen.pipeline import plan as plan_policy
         from mpen.planners.common import action_grid
@@ -997,6 +1151,7 @@ def plan(
             raise ValueError(f"--with-observation: not an option of --method {method.value} (nfq takes it)")
         _check_out_dir(out, replace_problem)
         check_not_input(out, [data], [model] + ([incumbent] if incumbent is not None else []))
+        check_writable(out)
         fqe_cfg = old = None
         if incumbent is not None:
             from mpen.offpolicy import check_comparable
@@ -1174,13 +1329,14 @@ def evaluate_policy(
     time: TimeOverride = None,
     terminal: TerminalOverride = None,
     terminal_on_last: TerminalOnLastOverride = None,
+    overwrite: OverwriteOpt = False,
 ) -> None:
     """Off-policy evaluation: the expected discounted return of a policy from the first rows of a log's
     episodes, estimated by fitted Q evaluation on the logged transitions (the policy's own recall encodes
     the log), with a bootstrap interval over episodes. No plant needed; see docs/off-policy-evaluation.md."""
 
     def body() -> None:
-        from mpen.files import check_not_input, write_atomically
+        from mpen.files import check_not_input, check_output, write_atomically
         from mpen.offpolicy import FEATURES, policy_columns, read_for_policy
         from mpen.policy import load_policy
 
@@ -1192,6 +1348,7 @@ def evaluate_policy(
         if out.suffix.lower() != ".json":
             raise ValueError(f"--out {out}: use a .json file")
         check_not_input(out, [data], [policy])
+        check_output(out, "--out", overwrite)
         p = load_policy(policy)
         given = dict(obs=_names(obs), action=_names(action), reward=reward, episode=episode, time=time)
         given |= dict(terminal=terminal, terminal_on_last=terminal_on_last)
@@ -1199,7 +1356,8 @@ def evaluate_policy(
         _info(f"mpen: columns: {policy_columns(p, **given).describe()}")
         (result,) = _estimate_with_progress([p], dataset, cfg, seed, features)
         doc = result | {"data": str(data), "policy": str(policy)}
-        write_atomically(out, json.dumps(doc, indent=1, allow_nan=False) + "\n", inputs=[data])
+        doc_text = json.dumps(doc, indent=1, allow_nan=False) + "\n"
+        write_atomically(out, doc_text, inputs=[data], overwrite=overwrite)
         said = (
             f"value {result['value']:.4g} ({100 * cfg.level:.0f} % interval [{result['ci_low']:.4g}, "
             f"{result['ci_high']:.4g}]) from {result['episodes']:,} episodes in {out}"
@@ -1240,6 +1398,7 @@ def simulate(
     action: Annotated[
         str | None, Opt(help="ib: a constant action dv,dg,dh in [-1, 1] instead of uniformly random ones")
     ] = None,
+    overwrite: OverwriteOpt = False,
 ) -> None:
     """Write a cart-pole log (episode, t, observations, action, reward, terminal) from mpen's simulator, or
     an Industrial Benchmark log (episode, t, p, v, g, h, f, c, delta_v, delta_g, delta_h, reward)."""
@@ -1247,14 +1406,16 @@ def simulate(
     def body() -> None:
         from mpen.data.io import file_format
         from mpen.data.simulate import distractor_columns, simulate_cartpole, write_dataset
+        from mpen.files import check_output
 
         file_format(out)
+        check_output(out, "--out", overwrite)
         if plant == "ib":
             given = {"--behaviour-episodes": behaviour_episodes, "--distractors": distractors}
             bad = [name for name, value in given.items() if value] + (["--view"] if view != "partial" else [])
             if bad:
                 raise ValueError(f"{', '.join(bad)} only for --plant cartpole")
-            _simulate_ib(out, episodes, max_steps, epsilon, seed, setpoint, action)
+            _simulate_ib(out, episodes, max_steps, epsilon, seed, setpoint, action, overwrite)
             return
         if plant != "cartpole":
             raise ValueError(f"--plant must be cartpole or ib, got {plant!r}")
@@ -1265,30 +1426,49 @@ def simulate(
         epsilon_ = 0.1 if epsilon is None else epsilon
         if distractors < 0:
             raise ValueError(f"--distractors must be at least 0, got {distractors}")
+        columns = 7 + (view.value == "full") + distractors
+        _check_log_memory(episodes_ + behaviour_episodes, max_steps_, columns, "--distractors")
         extra = distractor_columns(distractors, seed) if distractors else None
         df = simulate_cartpole(episodes_, behaviour_episodes, epsilon_, max_steps_, seed, view.value, extra)
-        write_dataset(out, df)
+        write_dataset(out, df, overwrite=overwrite)
         _info(f"{len(df):,} rows, {df['episode'].nunique():,} episodes in {out}")
 
     _run(body)
 
 
-def _simulate_ib(out: Path, episodes, max_steps, epsilon, seed: int, setpoint, action) -> None:
+LOG_ROW_BYTES = 256  # per simulated row: the plant's state and the per-step lists before the table
+LOG_VALUE_BYTES = 64  # per value of the table: its column, the CSV/Parquet text and the written bytes
+LOG_COLUMN_BYTES = 16 * 1024  # per column: the generator's state, pandas' column and writer overhead
+
+
+def _check_log_memory(episodes: int, max_steps: int, columns: int, wide: str) -> None:
+    """Refuse a log whose rows (at most ``episodes`` x ``max_steps``) and ``columns`` would pass the memory
+    limit, before anything is simulated; ``wide`` names the option that adds columns."""
+    _at_least("--episodes", episodes, 0)
+    _at_least("--max-steps", max_steps, 1)
+    rows = episodes * max_steps
+    need = rows * (LOG_ROW_BYTES + LOG_VALUE_BYTES * columns) + LOG_COLUMN_BYTES * columns
+    check_memory(
+        need,
+        f"a log of up to {rows:,} rows ({episodes:,} episodes x {max_steps:,} steps) and {columns:,} columns",
+        f"use fewer --episodes, a smaller --max-steps or fewer {wide}",
+    )
+
+
+def _simulate_ib(
+    out: Path, episodes, max_steps, epsilon, seed: int, setpoint, action, overwrite: bool = False
+) -> None:
     """`mpen simulate --plant ib`: check the options, then write the log."""
     from mpen.data.io import write_table
     from mpen.data.simulate_ib import simulate_ib
 
     points = _numbers(setpoint, "--setpoint") if setpoint is not None else [50.0]
     constant = _numbers(action, "--action") if action is not None else None
-    df = simulate_ib(
-        30 if episodes is None else episodes,
-        1000 if max_steps is None else max_steps,
-        points,
-        seed,
-        constant,
-        0.0 if epsilon is None else epsilon,
-    )
-    write_table(out, df)
+    episodes_ = 30 if episodes is None else episodes
+    max_steps_ = 1000 if max_steps is None else max_steps
+    _check_log_memory(episodes_, max_steps_, 12, "--setpoint values")
+    df = simulate_ib(episodes_, max_steps_, points, seed, constant, 0.0 if epsilon is None else epsilon)
+    write_table(out, df, overwrite=overwrite)
     _info(f"{len(df):,} rows, {df['episode'].nunique():,} episodes in {out}")
 
 

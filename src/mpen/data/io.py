@@ -693,9 +693,13 @@ def table_bytes(df: pd.DataFrame, fmt: str) -> bytes:
     return buf.getvalue()
 
 
-def write_table(path: str | Path, df: pd.DataFrame, inputs: Sequence[str | Path] = ()) -> None:
+def write_table(
+    path: str | Path, df: pd.DataFrame, inputs: Sequence[str | Path] = (), overwrite: bool = True
+) -> None:
     """Write a table by file extension through a temporary file and a rename (never half a file); never
-    over one of the ``inputs`` (checked again right before the rename)."""
+    over one of the ``inputs`` (checked again right before the rename), nor, without ``overwrite``, over
+    any existing file."""
     from mpen.files import write_atomically
 
-    write_atomically(Path(path), table_bytes(df, file_format(path)), [Path(p) for p in inputs])
+    data = table_bytes(df, file_format(path))
+    write_atomically(Path(path), data, [Path(p) for p in inputs], overwrite=overwrite)

@@ -135,15 +135,21 @@ def simulate_cartpole(
     return pd.DataFrame(cols)
 
 
-def write_dataset(path: str | Path, df: pd.DataFrame, extra_columns: Mapping[str, Any] | None = None) -> None:
-    """Write a dataset by extension (CSV, Parquet, NPZ), atomically; ``extra_columns`` are appended."""
+def write_dataset(
+    path: str | Path,
+    df: pd.DataFrame,
+    extra_columns: Mapping[str, Any] | None = None,
+    overwrite: bool = True,
+) -> None:
+    """Write a dataset by extension (CSV, Parquet, NPZ), atomically; ``extra_columns`` are appended;
+    without ``overwrite`` an existing file is never replaced."""
     if extra_columns:
         df = df.copy()
         for name, values in extra_columns.items():
             if name in df.columns:
                 raise ValueError(f"extra column {name!r} already exists")
             df[name] = np.asarray(values)
-    write_table(path, df)
+    write_table(path, df, overwrite=overwrite)
 
 
 def balanced_steps(
