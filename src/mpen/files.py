@@ -342,7 +342,7 @@ def dir_problem(path: Path, marker: str, fmt: str, own: Collection[str]) -> str 
     path = Path(path)
     try:
         st = os.lstat(path)
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # absent (a parent that is a file: check_writable)
         return None
     if stat.S_ISLNK(st.st_mode):
         return "is a symbolic link; give the directory itself"
