@@ -46,6 +46,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--before", required=True, type=Path, help="the earlier code's src folder")
     p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--no-warm", action="store_true", help="leave out the warm-cache run")
     p.add_argument("commands", nargs="+", help="mpen arguments, one string per command")
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -59,6 +60,8 @@ def main() -> None:
             "after, cold cache": base | {"MPEN_JAX_CACHE": str(cache)},
             "after, warm cache": base | {"MPEN_JAX_CACHE": str(cache)},
         }
+        if args.no_warm:
+            del variants["after, warm cache"]
         row: dict = {"command": f"mpen {command}"}
         outs = {}
         for name, env in variants.items():
@@ -67,7 +70,8 @@ def main() -> None:
             row[name] = run_once(words, out, env)
             outs[name] = out
         problems = compare_trees(outs["before"], outs["after, cold cache"])
-        problems += compare_trees(outs["after, cold cache"], outs["after, warm cache"])
+        if "after, warm cache" in outs:
+            problems += compare_trees(outs["after, cold cache"], outs["after, warm cache"])
         row["same_results"] = not problems
         row["differences"] = problems[:10]
         rows.append(row)
@@ -84,6 +88,8 @@ def write(out: Path, rows: list[dict]) -> None:
     for r in rows:
         cells = [
             f"{r[k]['seconds']:.0f} s (load {r[k]['load_before']:.1f}-{r[k]['load_after']:.1f})"
+            if k in r
+            else "-"
             for k in ("before", "after, cold cache", "after, warm cache")
         ]
         lines.append(f"| `{r['command']}` | {' | '.join(cells)} | {'yes' if r['same_results'] else 'NO'} |")
