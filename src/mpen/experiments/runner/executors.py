@@ -16,6 +16,7 @@ from mpen.experiments.runner.rundir import RunDirError, Task, plain
 from mpen.provenance import jax_devices
 
 EXECUTORS = ("local", "ray")
+TRAINING_SHARE = 0.4  # the share of a network condition's task its first training takes (for the time left)
 Job = tuple[Any, Any, Task, str | None]  # (key, configuration, task, progress file or None)
 
 
@@ -25,15 +26,16 @@ def run_task(
     """One task: all its trials through :func:`conditions.run_condition` in this process (MPEN training as
     one batch: threads would split the chunk and change rounding). ``progress_file``: where the task keeps
     its progress for the driver (:class:`mpen.experiments.runner.progress.TaskProgress`); None: nowhere."""
-    from mpen.experiments.conditions import run_condition
+    from mpen.experiments.conditions import get, run_condition
 
     t0 = time.perf_counter()
     cache = None if cache_dir is None else Path(cache_dir)
     progress = None
     if progress_file is not None:
         own = cfg.for_condition(condition)
+        share = TRAINING_SHARE if get(condition).trains_mpen else 0.0
         progress = TaskProgress(
-            Path(progress_file), condition, seeds, own.protocol.budget, own.mpen.training.max_epochs
+            Path(progress_file), condition, seeds, own.protocol.budget, own.mpen.training.max_epochs, share
         )
     results = run_condition(condition, list(seeds), cfg, progress=progress, cache_dir=cache, workers=1)
     seconds = time.perf_counter() - t0

@@ -44,7 +44,15 @@ class TaskProgress:
     epoch of its networks (and how many still train), or its transitions so far, the median over trials of
     the balanced steps' median and how many trials are solved at the newest curve point."""
 
-    def __init__(self, path: Path, condition: str, seeds: tuple[int, ...], budget: int, max_epochs: int):
+    def __init__(
+        self,
+        path: Path,
+        condition: str,
+        seeds: tuple[int, ...],
+        budget: int,
+        max_epochs: int,
+        training_share: float = 0.0,
+    ):
         self.path = Path(path)
         self.state: dict[str, Any] = {
             "condition": condition,
@@ -52,6 +60,7 @@ class TaskProgress:
             "trials": len(seeds),
             "budget": int(budget),
             "max_epochs": int(max_epochs),
+            "training_share": float(training_share),
             "stage": "starting",
         }
         self.written = 0.0
@@ -94,11 +103,13 @@ def describe(state: dict) -> str:
 
 
 def fraction(state: dict) -> float:
-    """How far a task is, 0..1, by its transitions (the networks' first training counts as a tenth)."""
+    """How far a task is, 0..1: its networks' first training counts as ``training_share`` of the task (by
+    epochs), the rest by transitions."""
+    share = state.get("training_share", 0.0)
     if state.get("stage") == "curve" and state.get("budget"):
-        return 0.1 + 0.9 * min(1.0, state["transitions"] / state["budget"])
+        return share + (1 - share) * min(1.0, state["transitions"] / state["budget"])
     if state.get("stage") == "training" and state.get("max_epochs"):
-        return 0.1 * min(1.0, state["epoch"] / state["max_epochs"])
+        return share * min(1.0, state["epoch"] / state["max_epochs"])
     return 0.0
 
 
