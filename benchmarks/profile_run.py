@@ -129,6 +129,25 @@ def table(prof: Profiler, total: float) -> list[dict]:
     return sorted(rows, key=lambda r: -r["seconds"])
 
 
+def markdown(paths: list[str]) -> str:
+    """One table of several profiles (their JSON files): a column per profile, a row per stage."""
+    docs = [json.loads(Path(p).read_text()) for p in paths]
+    order = sorted({r["stage"] for d in docs for r in d["stages"]}, key=lambda s: (s == "other", s))
+    head = [f"{d['condition']} ({d['preset']}), {d['trials']} trials" for d in docs]
+    lines = ["| stage | " + " | ".join(head) + " |", "|---" * (len(docs) + 1) + "|"]
+    for stage in order:
+        cells = []
+        for d in docs:
+            r = next((r for r in d["stages"] if r["stage"] == stage), None)
+            cells.append(f"{r['seconds']:,.0f} s ({100 * r['share']:.1f} %)" if r else "-")
+        lines.append(f"| {stage} | " + " | ".join(cells) + " |")
+    walls = [f"**{d['wall_seconds']:,.0f} s** ({d['load_before']:.1f}-{d['load_after']:.1f})" for d in docs]
+    lines.append("| **wall time** (load before-after) | " + " | ".join(walls) + " |")
+    lines.append("| of it compiling | " + " | ".join(f"{d['compile_seconds']:,.0f} s" for d in docs) + " |")
+    lines.append("| settings | " + " | ".join(", ".join(d["sets"]) or "-" for d in docs) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--condition", default="mpen-nfq")
@@ -144,7 +163,11 @@ def main() -> None:
         "shares add up to the wall time)",
     )
     p.add_argument("--out", help="write the JSON here")
+    p.add_argument("--markdown", nargs="+", metavar="JSON", help="print a table of these profiles (no run)")
     args = p.parse_args()
+    if args.markdown:
+        print(markdown(args.markdown), end="")
+        return
     from mpen.experiments import protocol
 
     protocol.OVERLAP_EVALUATION = args.overlap
