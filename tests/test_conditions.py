@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from mpen.cli import app
 from mpen.experiments import conditions as reg
-from mpen.experiments.conditions import control, mpen_state, observation, raw, stacking
+from mpen.experiments.conditions import control, floor, mpen_state, observation, raw, stacking
 from mpen.experiments.conditions.base import Condition, RunContext
 from mpen.experiments.config import ExperimentConfig, override
 from mpen.experiments.runner import Task, slow_first
@@ -25,9 +25,8 @@ def test_every_condition_has_a_run_function_and_a_known_category():
         assert callable(c.function())
         assert c.function().__module__ == f"mpen.experiments.conditions.{c.family}"
     assert reg.PAPER_CONDITIONS == ("full", "observed", "mpen") == ExperimentConfig().conditions
-    assert set(reg.names("paper") + reg.names("baseline") + reg.names("nfq") + reg.names("control")) == set(
-        reg.CONDITIONS
-    )
+    assert set(sum((reg.names(c) for c in reg.CATEGORIES), ())) == set(reg.CONDITIONS)
+    assert reg.names("model") == ("full-lqr", "observed-lqr")
 
 
 def test_table_conditions_are_the_papers_and_the_baselines():
@@ -127,7 +126,7 @@ def test_trains_mpen_says_whether_a_network_is_trained(name, monkeypatch):
 
     for module in (mpen_state, control):
         monkeypatch.setattr(module, "train_condition_mpens", trains)
-    for module in (raw, mpen_state, stacking, observation, control):
+    for module in (raw, mpen_state, stacking, observation, control, floor):
         if hasattr(module, "run_online"):
             monkeypatch.setattr(module, "run_online", online)
     cfg = override(ExperimentConfig(), "mpen.transitions", "50")

@@ -9,7 +9,8 @@ agent = {"mean", "std": observation normalization (Z,); "mpen": MPEN params or {
          "pi": policy-network params (only for the "network" controller);
          "q": Q-network params (only for the "q" controller);
          "plans" (C, H) int32, "plan_inputs" (C, H, A), "plan_weights" (H,): the candidate plans of the "mpc"
-         controller, their action inputs and the weight of each forecast step}
+         controller, their action inputs and the weight of each forecast step;
+         "gain" (D,), "forces" (A,), "deadband" (): the "linear" controller}
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ class AgentSpec:
     n_actions: int = cartpole.N_ACTIONS
     controller: str = "table"  # "table": policy table on the grid; "network": policy net on the MPEN state;
     # "q": argmax of a fitted Q network on the continuous features (neural fitted Q iteration); "mpc": the
-    # first action of the candidate plan whose rewards the MPEN forecasts best (model-predictive control)
+    # first action of the candidate plan whose rewards the MPEN forecasts best (model-predictive control);
+    # "linear": the sign of a linear controller's force on the features (mpen.rl.lqr)
 
     distractors: int = 0  # extra observables from mpen.envs.distractors appended to the view (0 = none)
     stack: int = 0  # features = the last ``stack`` observations and actions, projected (the stack baseline)
@@ -105,7 +107,17 @@ def greedy(spec: AgentSpec, agent: dict, x: jax.Array) -> jax.Array:
         return nfq.greedy_action(agent["q"], x)
     if spec.controller == "mpc":
         return plan_action(agent["mpen"], x, agent["plans"], agent["plan_inputs"], agent["plan_weights"])
+    if spec.controller == "linear":
+        return linear_action(agent["gain"], agent["forces"], agent["deadband"], x)
     return agent["policy"][state_index(agent, x)]
+
+
+def linear_action(gain: jax.Array, forces: jax.Array, deadband: jax.Array, x: jax.Array) -> jax.Array:
+    """The action of a linear controller (:mod:`mpen.rl.lqr`): force u = -gain @ x; the strongest push in
+    u's direction, or the action without force where |u| < deadband."""
+    u = -jnp.dot(gain, x)
+    push = jnp.where(u > 0, jnp.argmax(forces), jnp.argmin(forces))
+    return jnp.where(jnp.abs(u) < deadband, jnp.argmin(jnp.abs(forces)), push)
 
 
 def start(

@@ -13,6 +13,7 @@ from mpen.experiments.conditions.control import MPCSettings, RCNNSettings
 from mpen.experiments.conditions.mpen_state import MPENSettings
 from mpen.experiments.protocol import ProtocolConfig
 from mpen.rl.fqe import FQEConfig
+from mpen.rl.lqr import LQRConfig
 from mpen.rl.nfq import NFQConfig
 from mpen.rl.table import TableConfig
 
@@ -34,6 +35,7 @@ class ExperimentConfig:
     nfq: NFQConfig = field(default_factory=NFQConfig)  # the RL stage of the *-nfq conditions
     rcnn: RCNNSettings = field(default_factory=RCNNSettings)  # policy training and data rounds of mpen-rcnn
     mpc: MPCSettings = field(default_factory=MPCSettings)  # candidate plans and data rounds of mpen-mpc
+    lqr: LQRConfig = field(default_factory=LQRConfig)  # the regulator of full-lqr and observed-lqr
     fqe: FQEConfig = field(default_factory=FQEConfig)  # off-policy evaluation for protocol.deploy=fqe
     preset: str = "paper"  # the named settings this configuration started from (mpen reproduce --preset)
     axis: str = "transitions"  # the summary's and figure's count: "transitions" (online, the paper's) or

@@ -211,6 +211,7 @@ def run_online(
     offline: int = 0,
     reset_q: bool = True,
     finish: Callable[[int, list[dict]], None] | None = None,
+    planner: Callable[[int, list[dict]], list[dict]] | None = None,
 ) -> list[TrialResult]:
     """Run the online protocol for all trials of one condition in lockstep.
 
@@ -230,6 +231,9 @@ def run_online(
     reset_q: after a refresh (the features changed meaning) the Q networks start afresh, their input scaling
     refitted (else they are warm-started from the old ones).
     finish(done, data): called once at the end with every trial's records.
+    planner(done, data) -> per trial the controller's arrays: with a controller that is neither the table nor
+    Q networks (``spec.controller``, e.g. "linear"), every re-plan calls it with every trial's planning rows;
+    its arrays replace those of the same name in the trial's agent (``base_agents`` holds the first ones).
     The deployed policy keeps its own feature arrays across a refresh (a policy stays what it was);
     ``protocol.deploy=fqe`` rates it on its own features of the records.
     """
@@ -241,8 +245,9 @@ def run_online(
     grids = list(fixed_grids) if fixed_grids is not None else [None] * t
     dims = feature_dim(spec, base_agents[0])
     task_ranges = fixed_grids is None and not spec.use_mpen and table.method == "fixed"  # not fitted
-    grid_k = dims if task_ranges or spec.controller == "q" else grid_dims(table, dims)
-    n_states = 1 if spec.controller == "q" else bins**grid_k  # a Q network needs no policy table
+    tabular = spec.controller == "table" and planner is None
+    grid_k = dims if task_ranges or not tabular else grid_dims(table, dims)
+    n_states = bins**grid_k if tabular else 1  # a Q network or another controller needs no policy table
 
     use_q = spec.controller == "q"
     if use_q and nfq is None:
@@ -256,11 +261,14 @@ def run_online(
         rotation=np.eye(dims)[:, :grid_k],
     )
 
+    controls: list[dict] = [{} for _ in range(t)]  # per trial the planner's arrays (planner)
+
     def agents_with(policies: list[np.ndarray]) -> dict:
         out = []
         for i in range(t):
             grid = grids[i] if grids[i] is not None else placeholder
-            out.append({**base_agents[i], **grid_arrays(grid), "policy": policies[i].astype(np.int32)})
+            arrays = {**base_agents[i], **grid_arrays(grid), "policy": policies[i].astype(np.int32)}
+            out.append(arrays | controls[i])
         stacked = stack_agents(out)
         if use_q:
             stacked["q"] = acting_q()
@@ -340,7 +348,10 @@ def run_online(
         while True:
             if refresh is not None and done in refresh_at:
                 do_refresh(done)
-            if use_q:
+            if planner is not None:
+                rows = [planning_rows({k: np.concatenate(v) for k, v in d.items()}) for d in data]
+                controls = planner(done, rows)
+            elif use_q:
                 joined = [planning_rows({k: np.concatenate(v) for k, v in d.items()}) for d in data]
                 fit_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(q_keys, point)
                 q_params = nfq_.fit_q(nfq, q_params, joined, fit_keys, capacity=capacity)

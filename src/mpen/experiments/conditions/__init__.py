@@ -58,6 +58,10 @@ REGISTRY: dict[str, Condition] = index([
     Condition("mpen-mpc", "control", "control", "model-predictive control: the first action of the plan "
               "whose rewards the MPEN forecasts best (mpc.rounds: closed loop)", True,
               "control:run_mpen_mpc"),
+    Condition("full-lqr", "floor", "model", "the model-based floor: a linear model of the true state, "
+              "refitted at every re-plan, and its LQR", False, "floor:run_full_lqr"),
+    Condition("observed-lqr", "floor", "model", "the floor on the partial observation, the angle's velocity "
+              "from its last two values", False, "floor:run_observed_lqr"),
 ])
 # fmt: on
 

@@ -13,7 +13,7 @@ if TYPE_CHECKING:
     from mpen.experiments.config import ExperimentConfig
     from mpen.experiments.protocol import TrialResult
 
-CATEGORIES = ("paper", "baseline", "nfq", "control")  # in the order the CLI help lists them
+CATEGORIES = ("paper", "baseline", "nfq", "control", "model")  # in the order the CLI help lists them
 Progress = Callable[[str, dict], None]  # progress(stage, info): "epoch" of training, "point" of a curve
 
 
@@ -58,7 +58,8 @@ class Condition:
 
     name: str
     family: str  # the module that holds it: raw, mpen_state, stacking, observation, control
-    category: str  # paper (Fig. 2), baseline (what the paper argues against), nfq, control
+    category: str  # paper (Fig. 2), baseline (what the paper argues against), nfq, control, model (the
+    # model-based floor: a fitted model of the plant and a regulator through it)
     description: str  # one line for the CLI help and the docs
     trains_mpen: bool  # trains a network per trial (slow; shares the --cache of trained networks)
     run: str | RunFn

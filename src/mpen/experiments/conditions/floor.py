@@ -1,0 +1,77 @@
+"""The model-based floor: a linear model of the plant fitted to every transition so far and the LQR through
+it (:mod:`mpen.rl.lqr`), on the same online protocol and counting as every other condition.
+
+- ``full-lqr``: on the true 4-D state;
+- ``observed-lqr``: on the partial observation, the pole's angular velocity taken as the difference of the
+  last two observed angles over the time step (task knowledge: the plant's time step; at an episode's
+  first step as if the angle before had been 0), and the force of the action before, which that
+  difference lags behind (unpenalized by the regulator: weight 0 beside ``lqr.state_weights``).
+
+Both ignore ``protocol.distractors`` (the regulator acts on the four cart-pole features).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from mpen.envs import cartpole
+from mpen.experiments import agent as ag
+from mpen.experiments.conditions.base import RunContext
+from mpen.experiments.protocol import TrialResult, raw_agents, run_online
+from mpen.rl import lqr as lqr_
+
+if TYPE_CHECKING:
+    from mpen.experiments.config import ExperimentConfig
+
+FORCES = cartpole.DEFAULT_PARAMS.force_mag * (np.arange(cartpole.N_ACTIONS) - 1.0)  # left, none, right
+
+
+def velocity_projection() -> tuple[np.ndarray, np.ndarray]:
+    """The stacked features' mean and projection that turn the last two observations (x, x_dot, angle) and
+    the actions before them into (x, x_dot, angle, (angle - previous angle) / tau, previous force)."""
+    z, a = len(cartpole.PARTIAL_INDICES), cartpole.N_ACTIONS
+    tau = cartpole.DEFAULT_PARAMS.tau
+    proj = np.zeros((2 * z + 2 * a, 5))  # rows: old obs, new obs, old action (one-hot), new action
+    proj[z + 0, 0] = proj[z + 1, 1] = proj[z + 2, 2] = 1.0
+    proj[z + 2, 3], proj[2, 3] = 1.0 / tau, -1.0 / tau
+    proj[2 * z + a :, 4] = FORCES  # the one-hot of the action that led to the newest observation
+    return np.zeros(2 * z + 2 * a), proj
+
+
+def run_lqr(view: str, seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
+    """The linear model and the LQR, refitted at every re-plan; a trial keeps its last gain while no fit gives
+    a stabilizing one (none at first: the action without force)."""
+    regulator = cfg.lqr
+    stack = 2 if view == "partial" else 0
+    if stack:  # the previous force is a feature of its own, not a cost
+        regulator = dataclasses.replace(regulator, state_weights=(*regulator.state_weights, 0.0))
+    spec = ag.AgentSpec(view, stack - 1 if stack else 0, False, controller="linear", stack=stack)
+    control = {"forces": FORCES.astype(np.float32), "deadband": np.float32(regulator.deadband)}
+    gains = [np.zeros(len(regulator.state_weights)) for _ in seeds]
+    agents = raw_agents(spec.obs_dim, len(seeds))
+    for agent, gain in zip(agents, gains, strict=True):
+        agent |= control | {"gain": gain.astype(np.float32)}
+        if stack:
+            agent["stack_mean"], agent["stack_proj"] = velocity_projection()
+
+    def planner(done: int, rows: list[dict]) -> list[dict]:
+        for i, r in enumerate(rows):
+            gain = lqr_.plan(r, regulator, FORCES)
+            if gain is not None:
+                gains[i] = gain
+        return [control | {"gain": g.astype(np.float32)} for g in gains]
+
+    return run_online(
+        spec, agents, seeds, cfg.protocol, cfg.table, progress=ctx.point_cb, fqe=cfg.fqe, planner=planner
+    )
+
+
+def run_full_lqr(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
+    return run_lqr("full", seeds, cfg, ctx)
+
+
+def run_observed_lqr(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
+    return run_lqr("partial", seeds, cfg, ctx)
