@@ -37,7 +37,7 @@ def test_simulate_fit_plan_deploy_with_distractors(tmp_path):
     df, plain = pd.read_csv(data), pd.read_csv(tmp_path / "plain.csv")
     assert list(df.columns) == list(plain.columns) and len(df) == len(plain)  # no distractors by default
     invoke("simulate", "--out", data, "--episodes", 400, "--behaviour-episodes", 20, "--epsilon", 0.2,
-           "--distractors", D)  # fmt: skip
+           "--distractors", D, "--overwrite")  # fmt: skip
     df = pd.read_csv(data)
     assert [c for c in df.columns if c.startswith("d_")] == NAMES
     assert df[NAMES].std().between(0.05, 0.8).all()

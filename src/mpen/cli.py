@@ -1444,9 +1444,7 @@ LOG_COLUMN_BYTES = 16 * 1024  # per column: the generator's state, pandas' colum
 def _check_log_memory(episodes: int, max_steps: int, columns: int, wide: str) -> None:
     """Refuse a log whose rows (at most ``episodes`` x ``max_steps``) and ``columns`` would pass the memory
     limit, before anything is simulated; ``wide`` names the option that adds columns."""
-    _at_least("--episodes", episodes, 0)
-    _at_least("--max-steps", max_steps, 1)
-    rows = episodes * max_steps
+    rows = max(0, episodes) * max(0, max_steps)  # the simulators refuse counts below 1 with their names
     need = rows * (LOG_ROW_BYTES + LOG_VALUE_BYTES * columns) + LOG_COLUMN_BYTES * columns
     check_memory(
         need,
