@@ -161,7 +161,7 @@ def make_log(
     log = work / "ib.csv"
     cmd = ["simulate", "--plant", "ib", "--setpoint", "10,50,90", "--episodes", str(episodes + extra)]
     cmd += ["--max-steps", str(steps), "--seed", str(log_seed), "--out", str(log)]
-    mpen(*cmd)
+    mpen(*cmd, "--overwrite")  # the work folder's own log (a rerun into the same folder writes it again)
     df = pd.read_csv(log)
     paths = work / "train.csv", work / "test.csv"
     is_test = (df.episode >= train) & (df.episode < episodes)

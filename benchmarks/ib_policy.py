@@ -127,7 +127,7 @@ def main() -> None:
             str(args.log_episodes),
         ]
         simulate += ["--max-steps", str(args.steps), "--seed", str(args.log_seed)]
-        cli(*simulate, "--out", str(log))
+        cli(*simulate, "--out", str(log), "--overwrite")  # the work folder's own log (--keep: rerun)
         model = args.model
         fit_cmd = None
         if model is None:

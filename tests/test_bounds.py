@@ -478,20 +478,35 @@ def test_overwrite_replaces_an_output_file(tmp_path):
     assert out.read_text().startswith("episode,t,")
 
 
-def test_a_damaged_run_being_resumed_is_one_line(tmp_path, monkeypatch):
-    from mpen.experiments import runner
+TINY_RUN = ["--conditions", "full", "--trials", "1", "--eval-runs", "2", "--workers", "1"]
+TINY_RUN += ["--set", "protocol.random_steps=200", "--set", "protocol.replan_every=200"]
+TINY_RUN += ["--set", "protocol.budget=600"]
+TINY_RUN += ["--set", "protocol.eval_cap=300"]
 
+
+@pytest.mark.parametrize(
+    "damage",
+    [
+        lambda d: d | {"trials": 7},
+        lambda d: d | {"trials": [{"seed": 0, "curve": "x"}]},
+        lambda d: d | {"trials": [d["trials"][0] | {"seed": 5}]},
+        lambda d: d | {"trials": [d["trials"][0] | {"curve": [{"transitions": "200"}]}]},
+        lambda d: d | {"trials": [d["trials"][0] | {"solved_at": [1]}]},
+        lambda d: d | {"seconds": None},
+    ],
+)
+def test_a_damaged_run_being_resumed_is_one_line(tmp_path, damage):
     out = tmp_path / "r"
-    (out / "trials").mkdir(parents=True)
-
-    def damaged(*args, **kwargs):
-        raise KeyError("trials")
-
-    monkeypatch.setattr(runner, "run", damaged)
-    res = invoke("reproduce", "--quick", "--out", out)
+    first = invoke("reproduce", *TINY_RUN, "--out", out, "--quiet")
+    assert first.exit_code == 0, first.stderr
+    task = out / "trials" / "full" / "seeds-0-0.json"
+    task.write_text(json.dumps(damage(json.loads(task.read_text()))))
+    kept = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    res = invoke("reproduce", *TINY_RUN, "--out", out, "--quiet")
     assert res.exit_code == 2, res.stderr
     line = res.stderr.strip()
-    assert "\n" not in line and "a file of the run being resumed is damaged" in line, line
+    assert "\n" not in line and "seeds-0-0.json: this finished task's file is damaged" in line, line
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == kept  # nothing written
 
 
 def test_a_missing_jax_platform_is_one_line_naming_it(fitted, tmp_path):

@@ -340,7 +340,6 @@ def reproduce(
         overwrite=overwrite,
         quiet=quiet,
     )
-    resuming = (out / "trials").is_dir()
     try:
         if points is not None:
             rows = runner.sweep(cfg, axes, out, check=check, **options)
@@ -350,15 +349,8 @@ def reproduce(
             )
             return
         runner.run(cfg, out, **options)
-    except runner.RunDirError as e:
+    except runner.RunDirError as e:  # also a damaged file of a run being resumed (RunDir.load)
         fail(str(e))
-    except (KeyError, TypeError, IndexError, AttributeError, ValueError) as e:
-        if not resuming:
-            raise
-        fail(  # a trial file of the run directory was changed by hand or by another version
-            f"--out {out}: a file of the run being resumed is damaged or of another version "
-            f"({type(e).__name__}: {_one_line(e)}); use another directory or --overwrite"
-        )
     typer.echo(
         f"results in {out}/ (results.json, curves.csv, summary.json, figure.png; state_r2.png: what the "
         "networks' states know)",

@@ -71,6 +71,32 @@ class Task:
         return f"seeds-{self.seeds[0]}-{self.seeds[-1]}"
 
 
+def trials_problem(doc: dict, task: Task) -> str | None:
+    """Why a task file's trials cannot be the results of ``task``, or None: one record per seed, in order,
+    each with its seed, a curve of points (transitions and balanced steps as numbers) and a solved_at that
+    is a count or null, and the task's seconds a number."""
+    trials = doc.get("trials")
+    if not isinstance(trials, list) or len(trials) != len(task.seeds):
+        return f"not one trial record per seed of {task.name}"
+    if isinstance(doc.get("seconds"), bool) or not isinstance(doc.get("seconds"), int | float):
+        return "its seconds are not a number"
+    for trial, seed in zip(trials, task.seeds, strict=True):
+        if not isinstance(trial, dict) or trial.get("seed") != seed:
+            return f"the record of seed {seed} is not one"
+        curve = trial.get("curve")
+        points = curve if isinstance(curve, list) else [None]
+        for point in points:
+            if not isinstance(point, dict) or not all(
+                isinstance(point.get(k), int | float) and not isinstance(point.get(k), bool)
+                for k in ("transitions", "balanced_mean", "balanced_median", "balanced_min", "solved_runs")
+            ):
+                return f"the curve of seed {seed} is not a list of curve points"
+        solved = trial.get("solved_at")
+        if solved is not None and (isinstance(solved, bool) or not isinstance(solved, int)):
+            return f"solved_at of seed {seed} is not a transition count"
+    return None
+
+
 def chunk_seeds(seeds: list[int], chunk: int) -> list[tuple[int, ...]]:
     if chunk < 1:
         raise ValueError(f"--chunk must be at least 1, got {chunk}")
@@ -155,6 +181,7 @@ class RunDir:
                 f"--out {out} holds a run with other settings ({shown} changed); "
                 "use another directory or --overwrite to discard it"
             )
+        self.pending()  # a damaged file of a finished task is refused now, before anything is written
 
     def prepare(self, overwrite: bool = False) -> None:
         """Check, then (with ``overwrite``) discard the previous run's files, and write run.json."""
@@ -203,9 +230,14 @@ class RunDir:
             or doc.get("digest") != self.digest
             or doc.get("condition") != task.condition
             or doc.get("seeds") != list(task.seeds)
-            or len(doc.get("trials", [])) != len(task.seeds)
         ):
             return None
+        why = trials_problem(doc, task)
+        if why is not None:  # our own file, of these settings, changed since it was written
+            raise RunDirError(
+                f"{self.path(task)}: this finished task's file is damaged ({why}); delete it to run the task "
+                "again, or use --overwrite"
+            )
         return doc
 
     def pending(self) -> list[Task]:
