@@ -115,3 +115,14 @@ def test_run_quiet_shows_no_progress(tmp_path, monkeypatch):
         lines = out.getvalue().splitlines()
         assert bool([x for x in lines if x.startswith("[")]) is not quiet, lines
         assert (out_dir / "results.json").exists()
+
+
+def test_simulate_and_other_steps_show_progress_lines_when_stderr_is_not_a_terminal(tmp_path, monkeypatch):
+    from conftest import invoke
+
+    monkeypatch.setenv("MPEN_PROGRESS_SECONDS", "0.05")
+    res = invoke("simulate", "--episodes", "40", "--max-steps", "50", "--out", tmp_path / "log.csv")
+    assert res.exit_code == 0, res.stderr
+    lines = res.stderr.splitlines()
+    assert "mpen: simulating: episode 40 of 40 (100 %)" in lines[-2], lines
+    assert lines[-1].endswith(f"episodes in {tmp_path / 'log.csv'}")

@@ -505,12 +505,16 @@ def _at_least(name: str, value, low) -> None:
 
 
 class _Progress:
-    """Progress of a long step on stderr: a rich bar on a terminal, else one plain line per 10 % of the
-    total (and the last), so a log file shows it as it happens."""
+    """Progress of a long step on stderr: a rich bar on a terminal, else a plain line per 10 % of the total
+    but at most one every ``MPEN_PROGRESS_SECONDS`` (default 10; the last line always), so a log file shows
+    it as it happens."""
 
     def __init__(self, what: str, total: int, unit: str):
+        from mpen.experiments.runner.progress import report_seconds
+
         self.what, self.total, self.unit = what, max(1, int(total)), unit
-        self.start = clock.monotonic()
+        self.start = self.last = clock.monotonic()
+        self.every = report_seconds()
         self.tenth = 0
         self.bar = None
         if sys.stderr.isatty():
@@ -541,8 +545,9 @@ class _Progress:
             self.bar.update(self.task, completed=done, info=info)
             return
         tenth = min(10, 10 * int(done) // self.total)
-        if tenth > self.tenth or done >= self.total:
-            self.tenth = max(tenth, self.tenth)
+        now = clock.monotonic()
+        if (tenth > self.tenth and now - self.last >= self.every) or done >= self.total:
+            self.tenth, self.last = max(tenth, self.tenth), now
             extra = f", {info}" if info else ""
             _info(
                 f"mpen: {self.what}: {self.unit} {int(done):,} of {self.total:,} "
@@ -1421,7 +1426,9 @@ def simulate(
         columns = 7 + (view.value == "full") + distractors
         _check_log_memory(episodes_ + behaviour_episodes, max_steps_, columns, "--distractors")
         extra = distractor_columns(distractors, seed) if distractors else None
-        df = simulate_cartpole(episodes_, behaviour_episodes, epsilon_, max_steps_, seed, view.value, extra)
+        with _Progress("simulating", episodes_ + behaviour_episodes, "episode") as bar:
+            args = (episodes_, behaviour_episodes, epsilon_, max_steps_, seed, view.value, extra)
+            df = simulate_cartpole(*args, progress=bar.update)
         write_dataset(out, df, overwrite=overwrite)
         _info(f"{len(df):,} rows, {df['episode'].nunique():,} episodes in {out}")
 

@@ -85,13 +85,15 @@ def simulate_cartpole(
     view: str = "partial",
     extra: ExtraColumns | None = None,
     target_spread: float = 0.0,
+    progress: Callable[[int], None] | None = None,
 ) -> pd.DataFrame:
     """A cart-pole log: ``random_episodes`` of random actions, then ``behaviour_episodes`` of the
     epsilon-greedy controller (``target_spread`` > 0: each steering to its own cart position, uniform in
     [-target_spread, target_spread], so that the log also holds a balanced pole near the track's ends).
     Columns: episode, t, the observed state variables (x, x_dot, theta for ``view="partial"``; also
     theta_dot for ``"full"``), any ``extra`` columns, action (0 left, 1 none, 2 right), reward,
-    terminal, behaviour ("random" or "controller"). Same seed, same file.
+    terminal, behaviour ("random" or "controller"). Same seed, same file. ``progress(episodes done)`` is
+    called after every episode.
     """
     if random_episodes < 0 or behaviour_episodes < 0 or random_episodes + behaviour_episodes < 1:
         raise ValueError("ask for at least one episode (random and behaviour counts must be >= 0)")
@@ -112,6 +114,8 @@ def simulate_cartpole(
         target = float(rng.uniform(-target_spread, target_spread)) if steered else 0.0
         states, actions, terms = simulate_episode(rng, eps, max_steps, target)
         parts.append((i, states, actions, terms, "random" if eps is None else "controller"))
+        if progress is not None:
+            progress(i + 1)
     states = np.concatenate([p[1] for p in parts])
     idx = list(PARTIAL_INDICES) if view == "partial" else list(range(4))
     cols: dict[str, Any] = {
