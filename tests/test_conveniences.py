@@ -50,7 +50,8 @@ def covers_every_tenth(lines: list[tuple[int, int, int]], total: int) -> bool:
 # progress when stderr is not a terminal
 
 
-def test_fit_prints_a_progress_line_per_tenth_of_training(fitted, tmp_path):
+def test_fit_prints_a_progress_line_per_tenth_of_training(fitted, tmp_path, monkeypatch):
+    monkeypatch.setenv("MPEN_PROGRESS_SECONDS", "0")  # every tenth (by default at most one line in 10 s)
     args = dict(zip(SMALL_NET[::2], SMALL_NET[1::2], strict=True)) | {
         "--max-epochs": "20",
         "--patience": "20",
@@ -75,7 +76,8 @@ def test_fit_prints_a_progress_line_per_tenth_of_training(fitted, tmp_path):
     ("method", "extra", "total"),
     [("nfq", ["--iterations", "10", "--steps", "3"], 10), ("rcnn", ["--steps", "20", "--horizon", "3"], 20)],
 )
-def test_plan_with_a_network_prints_progress(fitted, tmp_path, method, extra, total):
+def test_plan_with_a_network_prints_progress(fitted, tmp_path, method, extra, total, monkeypatch):
+    monkeypatch.setenv("MPEN_PROGRESS_SECONDS", "0")  # every tenth (by default at most one line in 10 s)
     res = invoke(
         "plan",
         "--data",

@@ -18,7 +18,7 @@ from mpen.experiments.protocol import point_summary
 from mpen.experiments.runner import progress as pg
 
 TINY_RUN = [
-    "reproduce", "--conditions", "full", "--trials", "2", "--chunk", "1", "--budget", "1500",
+    "reproduce", "--conditions", "full", "--trials", "2", "--chunk", "1", "--budget", "3000",
     "--eval-runs", "2", "--workers", "1", "--set", "protocol.eval_cap=400",
 ]  # fmt: skip
 
@@ -94,7 +94,7 @@ def test_reproduce_writes_progress_lines_when_stderr_is_a_file(tmp_path):
     lines = _reproduce(tmp_path)
     shown = [x for x in lines if x.startswith("progress: ")]
     assert shown, lines
-    assert any("full 0-0" in x and "transitions" in x for x in shown), shown
+    assert any("full " in x and "/3,000 transitions" in x for x in shown), shown  # a curve point of a task
     assert any(x.startswith("[2/2] run: full seeds-1-1 done") for x in lines), lines
 
 

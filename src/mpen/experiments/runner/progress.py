@@ -30,12 +30,12 @@ WRITE_SECONDS = 1.0  # a task writes its state at most this often (curve points 
 
 
 def report_seconds() -> float:
-    """The least time between two progress lines (``MPEN_PROGRESS_SECONDS``, default 10)."""
+    """The least time between two progress lines (``MPEN_PROGRESS_SECONDS``, default 10; 0: every line)."""
     try:
         value = float(os.environ.get("MPEN_PROGRESS_SECONDS", "10"))
     except ValueError:
         return 10.0
-    return min(max(value, 0.05), HEARTBEAT_SECONDS)
+    return min(max(value, 0.0), HEARTBEAT_SECONDS) if value == value else 10.0
 
 
 class TaskProgress:
@@ -189,7 +189,7 @@ class Reporter:
             self._last_line, self._last_time = text, now
 
     def _loop(self) -> None:
-        while not self._stop.wait(min(report_seconds(), 1.0)):
+        while not self._stop.wait(min(max(report_seconds(), 0.05), 1.0)):
             self._tick()
 
     def __enter__(self) -> Reporter:
