@@ -7,8 +7,9 @@ and so do runs of the same settings. A loaded program is the machine code the co
 do not change; only the time to get there does.
 
 The folder is ``MPEN_JAX_CACHE`` if set (``off`` turns the cache off), else ``JAX_COMPILATION_CACHE_DIR``
-if set, else ``$XDG_CACHE_HOME/mpen/jax`` (``~/.cache/mpen/jax``). It holds at most ``MAX_BYTES``; JAX
-drops the least recently used programs beyond that.
+if set, else ``$XDG_CACHE_HOME/mpen/jax`` (``~/.cache/mpen/jax``). It is not trimmed (JAX's size cap keeps
+a file of access times per program, which processes sharing the folder race on): a few MB per set of
+settings; delete the folder to empty it.
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ from pathlib import Path
 
 ENV = "MPEN_JAX_CACHE"
 OFF = ("off", "0", "false", "no", "")
-MAX_BYTES = 2 * 1024**3
 MIN_COMPILE_SECONDS = 0.2  # programs that compile faster than this are not worth a file
 
 
@@ -50,7 +50,6 @@ def enable() -> Path | None:
     settings = {
         "JAX_COMPILATION_CACHE_DIR": str(folder),
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": str(MIN_COMPILE_SECONDS),
-        "JAX_COMPILATION_CACHE_MAX_SIZE": str(MAX_BYTES),
     }
     for key, value in settings.items():  # spawned workers read them when they import JAX
         if key == "JAX_COMPILATION_CACHE_DIR" or key not in os.environ:
@@ -63,5 +62,4 @@ def enable() -> Path | None:
             "jax_persistent_cache_min_compile_time_secs",
             float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
         )
-        jax.config.update("jax_compilation_cache_max_size", int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"]))
     return folder
