@@ -26,7 +26,7 @@ def test_every_condition_has_a_run_function_and_a_known_category():
         assert c.function().__module__ == f"mpen.experiments.conditions.{c.family}"
     assert reg.PAPER_CONDITIONS == ("full", "observed", "mpen") == ExperimentConfig().conditions
     assert set(sum((reg.names(c) for c in reg.CATEGORIES), ())) == set(reg.CONDITIONS)
-    assert reg.names("model") == ("full-lqr", "observed-lqr")
+    assert reg.names("model") == ("full-lqr", "observed-lqr", "mpen-lqr")
 
 
 def test_table_conditions_are_the_papers_and_the_baselines():

@@ -249,7 +249,7 @@ def test_help_texts_match_the_code():
     assert want + f"MPEN training capped at {epochs} epochs" in text
     from mpen.experiments.conditions import PAPER_CONDITIONS
 
-    assert "`mpen config` lists all" in text and f"[default: {','.join(PAPER_CONDITIONS)}]" in text
+    assert "`mpen config` lists all" in text and f"{','.join(PAPER_CONDITIONS)} for paper and" in text
     plan_help = _help("plan")
     assert "[default: fixed]" in plan_help and "fixed|uniform|sigma|quantile|nfq|rcnn" in plan_help
     assert "(pi)" not in plan_help  # no such method

@@ -378,7 +378,7 @@ def _raise_after(n):
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 @pytest.mark.parametrize(
     "bad",
-    [{"replan_every": 0}, {"eval_runs": 0}, {"random_steps": 0}, {"explore_cap": -1}, {"q_snapshots": 0}],
+    [{"replan_every": 0}, {"eval_runs": 0}, {"random_steps": -1}, {"explore_cap": -1}, {"q_snapshots": 0}],
     ids=lambda d: next(iter(d)),
 )
 def test_invalid_protocol_settings_rejected_upfront(bad):

@@ -199,16 +199,21 @@ class View(StrEnum):
 def reproduce(
     out: Annotated[Path, typer.Option(help="output directory")] = Path("runs/reproduce"),
     conditions: Annotated[
-        str,
-        typer.Option(help=registry.help_text() + " (default: the paper's; `mpen config` lists all settings)"),
-    ] = ",".join(registry.PAPER_CONDITIONS),
+        str | None,
+        typer.Option(
+            help=registry.help_text() + " (default: the preset's: "
+            f"{','.join(registry.PAPER_CONDITIONS)} for paper and recommended; `mpen config` lists all "
+            "settings)"
+        ),
+    ] = None,
     trials: Annotated[int | None, typer.Option(help="trials per condition (paper: 25)")] = None,
     seed: Annotated[int, typer.Option(help="trial i uses seed + i")] = 0,
     preset: Annotated[
         str,
         typer.Option(
-            help="named settings applied first: paper (the paper's, the default) or recommended (the best "
-            "measured; docs/closed-loop.md); --quick, the options and --set then change what they name"
+            help="named settings applied first: paper (the paper's, the default), recommended (the best "
+            "measured; docs/closed-loop.md) or efficient (the data-efficient pipeline mpen-lqr beside its "
+            "comparisons; docs/data-efficiency.md); --quick, the options and --set then change what they name"
         ),
     ] = "paper",
     quick: Annotated[
@@ -282,7 +287,8 @@ def reproduce(
     if quick:
         cfg = make_quick(cfg)
     try:
-        cfg = override(cfg, "conditions", conditions)
+        if conditions is not None:
+            cfg = override(cfg, "conditions", conditions)
         cfg = override(cfg, "seed", str(seed))
         if trials is not None:
             cfg = override(cfg, "trials", str(trials))

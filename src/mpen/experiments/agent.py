@@ -10,7 +10,7 @@ agent = {"mean", "std": observation normalization (Z,); "mpen": MPEN params or {
          "q": Q-network params (only for the "q" controller);
          "plans" (C, H) int32, "plan_inputs" (C, H, A), "plan_weights" (H,): the candidate plans of the "mpc"
          controller, their action inputs and the weight of each forecast step;
-         "gain" (D,), "forces" (A,), "deadband" (): the "linear" controller}
+         "gain" (D,), "forces" (A,), "deadband" (), optionally "bias" (): the "linear" controller}
 """
 
 from __future__ import annotations
@@ -108,14 +108,18 @@ def greedy(spec: AgentSpec, agent: dict, x: jax.Array) -> jax.Array:
     if spec.controller == "mpc":
         return plan_action(agent["mpen"], x, agent["plans"], agent["plan_inputs"], agent["plan_weights"])
     if spec.controller == "linear":
-        return linear_action(agent["gain"], agent["forces"], agent["deadband"], x)
+        return linear_action(agent["gain"], agent["forces"], agent["deadband"], x, agent.get("bias"))
     return agent["policy"][state_index(agent, x)]
 
 
-def linear_action(gain: jax.Array, forces: jax.Array, deadband: jax.Array, x: jax.Array) -> jax.Array:
-    """The action of a linear controller (:mod:`mpen.rl.lqr`): force u = -gain @ x; the strongest push in
-    u's direction, or the action without force where |u| < deadband."""
+def linear_action(
+    gain: jax.Array, forces: jax.Array, deadband: jax.Array, x: jax.Array, bias: jax.Array | None = None
+) -> jax.Array:
+    """The action of a linear controller (:mod:`mpen.rl.lqr`): force u = -gain @ x (+ bias); the strongest
+    push in u's direction, or the action without force where |u| < deadband."""
     u = -jnp.dot(gain, x)
+    if bias is not None:
+        u = u + bias
     push = jnp.where(u > 0, jnp.argmax(forces), jnp.argmin(forces))
     return jnp.where(jnp.abs(u) < deadband, jnp.argmin(jnp.abs(forces)), push)
 

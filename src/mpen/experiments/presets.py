@@ -1,7 +1,9 @@
 """Named settings for `mpen reproduce --preset NAME`: each preset is a table of ``--set`` overrides.
 
 "paper" (the default) changes nothing: the paper's settings. "recommended" collects the best settings
-measured on the development seeds (1000 on), and only measured ones. A preset is applied first;
+measured on the development seeds (1000 on), and only measured ones. "efficient" is the data-efficient
+pipeline (``mpen-lqr``) beside what it is compared with, on the axis of every plant transition; it names
+its conditions. A preset is applied first;
 ``--quick``, the options and ``--set`` then change what they name. The preset's name is written into
 results.json's config ("preset"). A key ``CONDITION:KEY`` applies to that condition only (as ``--set``
 takes it; it wins over ``KEY`` for that condition).
@@ -58,6 +60,22 @@ PRESETS: dict[str, dict[str, str]] = {
 }
 
 
+PRESETS["efficient"] = {
+    **PRESETS["recommended"],  # the comparison conditions (full-nfq, stack-nfq) at their best measured
+    "conditions": "mpen-lqr,full-lqr,observed-lqr,full-nfq,stack-nfq",
+    "axis": "transitions_total",
+    # the MPEN into the regulator, dev seeds 1000-1004 (docs/data-efficiency.md): 2,000 random transitions
+    # train the network (the observation head, weight 0.1, anchors the read-out of the observables), its
+    # first plan is on them (no online random steps), and the state's model is fitted to predict the
+    # observables 10 steps ahead
+    "mpen-lqr:mpen.transitions": "2000",
+    "mpen-lqr:mpen.network.observation_weight": "0.1",
+    "mpen-lqr:protocol.random_steps": "0",
+    "mpen-lqr:protocol.budget": "48000",  # 50,000 plant transitions in all, as every other condition
+    "lqr.fit_horizon": "10",  # acts on a learned state only (mpen-lqr)
+}
+
+
 def apply_preset(cfg: ExperimentConfig, name: str) -> ExperimentConfig:
     """``cfg`` with the preset's overrides applied and its name recorded (ValueError for an unknown one)."""
     if name not in PRESETS:
@@ -65,16 +83,3 @@ def apply_preset(cfg: ExperimentConfig, name: str) -> ExperimentConfig:
     for key, value in PRESETS[name].items():
         cfg = override(cfg, key, value)
     return dataclasses.replace(cfg, preset=name)
-
-
-def preset_table() -> list[tuple[str, str, str]]:
-    """(key, paper value, recommended value) of every key a preset sets, for the docs."""
-    from mpen.experiments.config import setting_keys
-
-    defaults = {k: v for k, _, v in setting_keys(ExperimentConfig())}
-    keys = sorted({k for p in PRESETS.values() for k in p})
-    rows = []
-    for k in keys:
-        paper = defaults.get(k.rpartition(":")[2], "")  # CONDITION:KEY: the paper's value of KEY
-        rows.append((k, paper, PRESETS["recommended"].get(k, paper)))
-    return rows

@@ -78,7 +78,6 @@ class ProtocolConfig:
     def __post_init__(self) -> None:
         for name in (
             "budget",
-            "random_steps",
             "replan_every",
             "eval_runs",
             "eval_cap",
@@ -89,6 +88,10 @@ class ProtocolConfig:
                 raise ValueError(f"protocol.{name} must be at least 1, got {getattr(self, name)}")
         if self.distractors < 0:
             raise ValueError(f"protocol.distractors must be at least 0, got {self.distractors}")
+        if (
+            self.random_steps < 0
+        ):  # 0: the first plan on a condition's own prior data (mpen-lqr's network data)
+            raise ValueError(f"protocol.random_steps must be at least 0, got {self.random_steps}")
         if self.explore_cap < 0:
             raise ValueError(f"protocol.explore_cap must be at least 0 (0 = off), got {self.explore_cap}")
         if self.budget < self.random_steps:
@@ -237,6 +240,10 @@ def run_online(
     The deployed policy keeps its own feature arrays across a refresh (a policy stays what it was);
     ``protocol.deploy=fqe`` rates it on its own features of the records.
     """
+    if not protocol.random_steps and prior_data is None:
+        raise ValueError(
+            "protocol.random_steps=0 needs a condition that plans on prior data first (mpen-lqr)"
+        )
     if protocol.start_spread != spec.start_spread:
         spec = dataclasses.replace(spec, start_spread=protocol.start_spread)
     t = len(seeds)
@@ -342,7 +349,8 @@ def run_online(
     deployer = Deployment(protocol, spec, fqe, capacity)
     curve = Curve(spec, protocol, results, offline, progress)
     try:
-        collect(protocol.random_steps, 1.0)
+        if protocol.random_steps:
+            collect(protocol.random_steps, 1.0)
         done = protocol.random_steps
         point = 0
         while True:

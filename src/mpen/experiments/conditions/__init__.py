@@ -62,6 +62,8 @@ REGISTRY: dict[str, Condition] = index([
               "refitted at every re-plan, and its LQR", False, "floor:run_full_lqr"),
     Condition("observed-lqr", "floor", "model", "the floor on the partial observation, the angle's velocity "
               "from its last two values", False, "floor:run_observed_lqr"),
+    Condition("mpen-lqr", "mpen_state", "model", "the MPEN state, an affine model of it refitted at every "
+              "re-plan, and its LQR on the observables it reads out", True, "mpen_state:run_mpen_lqr"),
 ])
 # fmt: on
 
@@ -98,13 +100,28 @@ PLANNER_SETTINGS = (
 )
 
 
+def plans_on_prior_data(name: str, cfg: ExperimentConfig) -> bool:
+    """Whether condition ``name`` begins its records with the network's training data (and so can make its
+    first plan before any online transition: ``protocol.random_steps=0``)."""
+    if name == "mpen-lqr":
+        return True
+    return (name == "mpen" and cfg.mpen.table_seed) or (name == "mpen-nfq" and cfg.mpen.q_seed)
+
+
 def check_settings(cfg: ExperimentConfig) -> None:
     """Refuse (ValueError, one line) a protocol setting given to a condition on which it has no effect
     (``protocol.vote`` > 1 without a table, ``protocol.q_snapshots`` > 1 without Q networks) instead of
-    running it silently without, and ``protocol.q_snapshots`` > 1 without an ensemble to join."""
+    running it silently without, ``protocol.q_snapshots`` > 1 without an ensemble to join, and
+    ``protocol.random_steps=0`` for a condition with no data to plan on before its first step."""
     for name in cfg.conditions:
         own = cfg.for_condition(name)
         protocol = own.protocol
+        if protocol.random_steps == 0 and not plans_on_prior_data(name, own):
+            raise ValueError(
+                f"protocol.random_steps=0: {name!r} has no data to plan on before its first step; give it to "
+                "the conditions that plan on their network's data first, e.g. --set "
+                "mpen-lqr:protocol.random_steps=0"
+            )
         for key, uses, what, lacks in PLANNER_SETTINGS:
             if getattr(protocol, key) > 1 and not getattr(get(name), uses):
                 fits = next((c for c in cfg.conditions if getattr(get(c), uses)), None)

@@ -7,7 +7,8 @@ it (:mod:`mpen.rl.lqr`), on the same online protocol and counting as every other
   first step as if the angle before had been 0), and the force of the action before, which that
   difference lags behind (unpenalized by the regulator: weight 0 beside ``lqr.state_weights``).
 
-Both ignore ``protocol.distractors`` (the regulator acts on the four cart-pole features).
+Both ignore ``protocol.distractors`` (the regulator acts on the four cart-pole features). The same regulator
+on the MPEN's state (``mpen-lqr``, :mod:`.mpen_state`) uses :class:`Regulators` with a latent state.
 """
 
 from __future__ import annotations
@@ -41,29 +42,51 @@ def velocity_projection() -> tuple[np.ndarray, np.ndarray]:
     return np.zeros(2 * z + 2 * a), proj
 
 
+class Regulators:
+    """Per trial the regulator's latest stabilizing gain, refitted on all of the trial's rows at every re-plan
+    (the ``planner`` of :func:`run_online`); a trial keeps its last gain while no fit gives a stabilizing one
+    (none at first: the action without force). ``latent``: the features are a learned state without a
+    set-point of their own (:func:`mpen.rl.lqr.plan_latent`: the cost on the observables, a force bias)."""
+
+    def __init__(self, trials: int, dims: int, regulator: lqr_.LQRConfig, latent: bool = False) -> None:
+        self.regulator, self.latent = regulator, latent
+        self.gains = [np.zeros(dims) for _ in range(trials)]
+        self.biases = [0.0] * trials
+
+    def controls(self) -> list[dict]:
+        """Per trial the controller's arrays of the agent."""
+        fixed = {"forces": FORCES.astype(np.float32), "deadband": np.float32(self.regulator.deadband)}
+        out = [fixed | {"gain": g.astype(np.float32)} for g in self.gains]
+        if self.latent:
+            out = [c | {"bias": np.float32(b)} for c, b in zip(out, self.biases, strict=True)]
+        return out
+
+    def __call__(self, done: int, rows: list[dict]) -> list[dict]:
+        for i, r in enumerate(rows):
+            if self.latent:
+                fit = lqr_.plan_latent(r, self.regulator, FORCES)
+                if fit is not None:
+                    self.gains[i], self.biases[i] = fit
+            else:
+                gain = lqr_.plan(r, self.regulator, FORCES)
+                if gain is not None:
+                    self.gains[i] = gain
+        return self.controls()
+
+
 def run_lqr(view: str, seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
-    """The linear model and the LQR, refitted at every re-plan; a trial keeps its last gain while no fit gives
-    a stabilizing one (none at first: the action without force)."""
+    """The linear model and the LQR of the true state or the partial view, refitted at every re-plan."""
     regulator = cfg.lqr
     stack = 2 if view == "partial" else 0
     if stack:  # the previous force is a feature of its own, not a cost
         regulator = dataclasses.replace(regulator, state_weights=(*regulator.state_weights, 0.0))
     spec = ag.AgentSpec(view, stack - 1 if stack else 0, False, controller="linear", stack=stack)
-    control = {"forces": FORCES.astype(np.float32), "deadband": np.float32(regulator.deadband)}
-    gains = [np.zeros(len(regulator.state_weights)) for _ in seeds]
+    planner = Regulators(len(seeds), len(regulator.state_weights), regulator)
     agents = raw_agents(spec.obs_dim, len(seeds))
-    for agent, gain in zip(agents, gains, strict=True):
-        agent |= control | {"gain": gain.astype(np.float32)}
+    for agent, control in zip(agents, planner.controls(), strict=True):
+        agent |= control
         if stack:
             agent["stack_mean"], agent["stack_proj"] = velocity_projection()
-
-    def planner(done: int, rows: list[dict]) -> list[dict]:
-        for i, r in enumerate(rows):
-            gain = lqr_.plan(r, regulator, FORCES)
-            if gain is not None:
-                gains[i] = gain
-        return [control | {"gain": g.astype(np.float32)} for g in gains]
-
     return run_online(
         spec, agents, seeds, cfg.protocol, cfg.table, progress=ctx.point_cb, fqe=cfg.fqe, planner=planner
     )

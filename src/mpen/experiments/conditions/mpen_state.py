@@ -28,6 +28,7 @@ from mpen.envs import cartpole
 from mpen.experiments import agent as ag
 from mpen.experiments.closed_loop import Retrainer, StateLog, online_transitions, retrain_schedule
 from mpen.experiments.conditions.base import RunContext
+from mpen.experiments.conditions.floor import Regulators
 from mpen.experiments.protocol import (
     InitialData,
     ProtocolConfig,
@@ -100,8 +101,11 @@ class MPENSettings:
         InitialData(self.initial, self.persistence, self.behaviour_epsilon)  # validates those three
 
     def seeds_records(self, controller: str) -> bool:
-        """Whether an agent with ``controller`` ("table" or "q") begins its records with the network's
-        training transitions (``table_seed`` for the table, ``q_seed`` for a Q network)."""
+        """Whether an agent with ``controller`` ("table", "q" or "linear") begins its records with the
+        network's training transitions (``table_seed`` for the table, ``q_seed`` for a Q network; always for
+        the regulator, whose model is refitted from all rows at every re-plan)."""
+        if controller == "linear":
+            return True
         return self.q_seed if controller == "q" else self.table_seed
 
     @property
@@ -232,8 +236,9 @@ def run_on_state(
     seeds: list[int], cfg: ExperimentConfig, ctx: RunContext, mpen: MPENSettings, controller: str
 ) -> list[TrialResult]:
     """A trained network's state into the online protocol: ``controller`` "table" (grid and policy
-    iteration; ``mpen.grid``) or "q" (fitted Q iteration on the continuous state; with
-    ``mpen.features=state+obs`` also the current observation), with the closed loop when a retraining
+    iteration; ``mpen.grid``), "q" (fitted Q iteration on the continuous state; with
+    ``mpen.features=state+obs`` also the current observation) or "linear" (an affine model of the state and
+    its LQR, :class:`.floor.Regulators`), with the closed loop when a retraining
     schedule is set (:meth:`MPENSettings.schedule`) and the state diagnostics of :class:`StateLog`. ``mpen``
     may differ from ``cfg.mpen`` (the observation-predicting conditions change the network's target)."""
     protocol, table = cfg.protocol, cfg.table
@@ -266,6 +271,10 @@ def run_on_state(
         input_clip=cfg_net.input_clip,
     )
     n_prior = mpen.transitions if seeded else 0  # seeded: the records begin with the network's data
+    planner = None
+    if controller == "linear":
+        planner = Regulators(len(seeds), cfg_net.state_dim, cfg.lqr, latent=True)
+        agents = [a | c for a, c in zip(agents, planner.controls(), strict=True)]
     retrainer = refresh = None
     if schedule:
         retrainer = Retrainer(
@@ -297,6 +306,7 @@ def run_on_state(
         offline=mpen.transitions,
         reset_q=mpen.retrain_q == "reset",
         finish=final_diagnostics(cfg_net, nets.norms, log, n_prior, retrainer or [r.params for r in trained]),
+        planner=planner,
     )
     return with_training_info(results, trained, log, retrainer)
 
@@ -391,3 +401,7 @@ def run_mpen(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[T
 
 def run_mpen_nfq(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
     return run_on_state(seeds, cfg, ctx, cfg.mpen, "q")
+
+
+def run_mpen_lqr(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
+    return run_on_state(seeds, cfg, ctx, cfg.mpen, "linear")

@@ -52,7 +52,14 @@ LATER_DEFAULTS: dict[str, Any] = {
         "epsilon": 0.1,
     },
     # the regulator of the model-based floor (full-lqr, observed-lqr), a whole section at its defaults
-    "lqr": {"state_weights": [1.0, 1.0, 10.0, 1.0], "action_weight": 0.01, "deadband": 0.5, "ridge": 1e-6},
+    "lqr": {
+        "state_weights": [1.0, 1.0, 10.0, 1.0],
+        "observation_weights": [1.0, 1.0, 10.0],
+        "action_weight": 0.01,
+        "deadband": 0.5,
+        "ridge": 1e-6,
+        "fit_horizon": 1,
+    },
 }
 OUTPUTS = ("results.json", "curves.csv", "summary.json", "figure.png", "state_r2.png")
 
