@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import TINY, TINY_PROTOCOL
 
 from mpen.envs import cartpole
 from mpen.experiments import agent as ag
@@ -243,22 +244,18 @@ def test_output_error_fit_balances_through_a_noisy_learned_state():
 def test_mpen_lqr_plans_first_on_the_networks_data_and_counts_it():
     """mpen-lqr's first plan comes before any online step (protocol.random_steps=0), on the network's own
     training transitions, which every curve point counts; a condition without such data is refused 0."""
-    cfg = apply_preset(ExperimentConfig(), "efficient")
-    for key, value in [
-        ("mpen.training.max_epochs", "2"),
-        ("mpen-lqr:mpen.transitions", "300"),
-        ("mpen.network.hidden_dim", "0"),
-        ("mpen-lqr:protocol.budget", "400"),
-        ("protocol.replan_every", "200"),
-        ("protocol.eval_runs", "2"),
-        ("protocol.eval_cap", "50"),
-    ]:
-        cfg = override(cfg, key, value)
+    protocol = dataclasses.replace(TINY_PROTOCOL, random_steps=0, budget=400)
+    cfg = dataclasses.replace(TINY, protocol=protocol, conditions=("mpen-lqr",), trials=2)
     check_settings(cfg)
-    (result,) = run_condition("mpen-lqr", [3], cfg)
-    assert [p["transitions"] for p in result.curve] == [0, 200, 400]
-    assert [p["transitions_total"] for p in result.curve] == [300, 500, 700]
+    results = run_condition("mpen-lqr", [0, 1], cfg)  # the network of the other tiny MPEN conditions
+    for r in results:
+        assert [p["transitions"] for p in r.curve] == [0, 200, 400]
+        assert [p["transitions_total"] for p in r.curve] == [600, 800, 1000]
+        assert all(0 <= p["balanced_min"] <= p["balanced_mean"] <= protocol.eval_cap for p in r.curve)
+    efficient = apply_preset(ExperimentConfig(), "efficient")
+    check_settings(efficient)
+    assert efficient.for_condition("mpen-lqr").protocol.random_steps == 0
     with pytest.raises(ValueError, match="random_steps=0"):
-        check_settings(override(cfg, "full-nfq:protocol.random_steps", "0"))
+        check_settings(override(efficient, "full-nfq:protocol.random_steps", "0"))
     with pytest.raises(ValueError, match="prior data"):
         run_condition("full-lqr", [3], override(cfg, "protocol.random_steps", "0"))

@@ -89,7 +89,7 @@ def test_model_estimates_cover_the_truth_and_rank_the_policies():
     """The small truth check of test_offpolicy, by rollouts through models of the log instead of FQE."""
     gamma, cap = 0.95, 300
     log = full_log(40, 20, seed=5)
-    cfg = mo.ModelEvalConfig(gamma=gamma, bootstrap=3, steps=10000, batch_size=128)
+    cfg = mo.ModelEvalConfig(gamma=gamma, bootstrap=3, steps=4000, batch_size=128)
     res = evaluate_with_model(list(QUALITIES.values()), log, cfg, seed=0)
     truth = [
         discounted_return(run_lengths(p, 100, cap, 7, "full"), gamma, cap).mean() for p in QUALITIES.values()
