@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 
 MAX_LAGS = 1_000  # past lags P and future lags F of an MPEN (the paper: P = 10, F = 26); also rcnn's horizon
+MAX_FIT_HORIZON = 100  # lqr.fit_horizon: the refinement's Jacobian grows with it (rows x steps x parameters)
 MAX_PARAMETERS = 10_000_000  # weights of one MPEN (the paper's: about 1,000)
 MAX_TABLE_STATES = 2_000_000  # grid cells of a policy table (bins ** state_dim)
 MAX_ACTIONS = 1_000  # discrete action labels

@@ -72,7 +72,7 @@ PRESETS["efficient"] = {
     "mpen-lqr:mpen.network.observation_weight": "0.1",
     "mpen-lqr:protocol.random_steps": "0",
     "mpen-lqr:protocol.budget": "48000",  # 50,000 plant transitions in all, as every other condition
-    "mpen-lqr:protocol.deploy": "latest",  # measured so; the recommended trial rule is not yet measured here
+    "mpen-lqr:protocol.deploy": "latest",  # the trial rule delays the first solves (same dev seeds)
     "lqr.fit_horizon": "10",  # acts on a learned state only (mpen-lqr)
 }
 

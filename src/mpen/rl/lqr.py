@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg, optimize
 
+from mpen.limits import MAX_FIT_HORIZON
+
 
 @dataclass(frozen=True)
 class LQRConfig:
@@ -44,8 +46,8 @@ class LQRConfig:
             value = getattr(self, name)
             if not 0 < value < float("inf"):
                 raise ValueError(f"lqr.{name} must be a positive number, got {value}")
-        if not 1 <= self.fit_horizon <= 1_000:
-            raise ValueError(f"lqr.fit_horizon must be in [1, 1000], got {self.fit_horizon}")
+        if not 1 <= self.fit_horizon <= MAX_FIT_HORIZON:
+            raise ValueError(f"lqr.fit_horizon must be in [1, {MAX_FIT_HORIZON}], got {self.fit_horizon}")
         if not 0 <= self.deadband < float("inf"):
             raise ValueError(f"lqr.deadband must be a number >= 0, got {self.deadband}")
 
