@@ -52,15 +52,21 @@ class LQRConfig:
             raise ValueError(f"lqr.deadband must be a number >= 0, got {self.deadband}")
 
 
+def ridge_solve(z: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
+    """Least squares ``y = z coef`` with a ridge term of ``ridge`` times the mean squared regressor (so it
+    does not depend on the units); returns coef (P, K) for rows z (N, P), y (N, K)."""
+    gram = z.T @ z
+    gram += ridge * max(np.trace(gram) / gram.shape[0], 1e-12) * np.eye(gram.shape[0])
+    return np.linalg.solve(gram, z.T @ y)
+
+
 def fit_linear_model(
     x: np.ndarray, force: np.ndarray, x_next: np.ndarray, ridge: float = 1e-6
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Least squares ``x_next = A x + B force`` over rows (N, D), (N,), (N, D); returns A (D, D) and B (D, 1).
-    The ridge term is ``ridge`` times the mean squared regressor, so it does not depend on the units."""
+    """Least squares ``x_next = A x + B force`` over rows (N, D), (N,), (N, D); returns A (D, D) and B (D, 1)
+    (:func:`ridge_solve`)."""
     z = np.column_stack([np.asarray(x, np.float64), np.asarray(force, np.float64)])
-    gram = z.T @ z
-    gram += ridge * max(np.trace(gram) / gram.shape[0], 1e-12) * np.eye(gram.shape[0])
-    coef = np.linalg.solve(gram, z.T @ np.asarray(x_next, np.float64))  # (D + 1, D)
+    coef = ridge_solve(z, np.asarray(x_next, np.float64), ridge)  # (D + 1, D)
     return coef[:-1].T, coef[-1:].T
 
 
@@ -139,9 +145,7 @@ def fit_readout(x: np.ndarray, y: np.ndarray, ridge: float = 1e-6) -> tuple[np.n
     returns C (K, D) and d (K,)."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     mx, my = x.mean(axis=0), y.mean(axis=0)
-    gram = (x - mx).T @ (x - mx)
-    gram += ridge * max(np.trace(gram) / gram.shape[0], 1e-12) * np.eye(gram.shape[0])
-    out = np.linalg.solve(gram, (x - mx).T @ (y - my)).T  # (K, D)
+    out = ridge_solve(x - mx, y - my, ridge).T  # (K, D)
     return out, my - out @ mx
 
 
