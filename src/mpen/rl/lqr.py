@@ -204,11 +204,38 @@ def plan(records: dict, cfg: LQRConfig, forces: np.ndarray) -> np.ndarray | None
     return lqr_gain(a, b, np.diag(weights), cfg.action_weight)
 
 
-def plan_latent(records: dict, cfg: LQRConfig, forces: np.ndarray) -> tuple[np.ndarray, float] | None:
-    """The regulator on a learned state (records "x": the state; "obs": the plant's observables): an affine
-    model of the state, a read-out of the weighted observables (``cfg.observation_weights``) from it, the LQR
-    gain K under the read-out's cost ``C' W C``, and the equilibrium (x*, f*) of :func:`equilibrium`.
-    Returns (K, bias) for the force ``f = -K x + bias`` (bias = f* + K x*), or None as :func:`plan`."""
+@dataclass(frozen=True)
+class LatentFit:
+    """What :func:`fit_latent` fitted: the affine model ``x' = A x + B f + c``, the read-out
+    ``y = C x + d`` of the weighted observables, the LQR gain K (None: no stabilizing one) and, with a gain,
+    the equilibrium (x*, f*) and the force bias f* + K x*."""
+
+    a: np.ndarray  # (D, D)
+    b: np.ndarray  # (D, 1)
+    c: np.ndarray  # (D,)
+    out: np.ndarray  # (K, D)
+    out_bias: np.ndarray  # (K,)
+    gain: np.ndarray | None  # (D,)
+    bias: float = 0.0
+    x_star: np.ndarray | None = None
+    f_star: float = 0.0
+
+    @property
+    def open_loop_radius(self) -> float:
+        """The largest eigenvalue magnitude of A (at least 1: the model drifts without control)."""
+        return float(np.max(np.abs(np.linalg.eigvals(self.a))))
+
+    @property
+    def closed_loop_radius(self) -> float | None:
+        """The largest eigenvalue magnitude of A - B K (below 1 for a stabilizing gain; None without one)."""
+        if self.gain is None:
+            return None
+        return float(np.max(np.abs(np.linalg.eigvals(self.a - self.b @ self.gain[None, :]))))
+
+
+def fit_latent(records: dict, cfg: LQRConfig, forces: np.ndarray) -> LatentFit | None:
+    """The fits behind :func:`plan_latent` (same records and settings), with the model and read-out kept;
+    None where there are too few rows to fit."""
     keep = ~np.asarray(records["terminal"], bool)
     if "first" in records:
         keep &= ~np.asarray(records["first"], bool)
@@ -236,9 +263,21 @@ def plan_latent(records: dict, cfg: LQRConfig, forces: np.ndarray) -> tuple[np.n
     q += 1e-6 * max(np.trace(q) / len(q), 1e-12) * np.eye(len(q))  # every state direction costs a little
     gain = lqr_gain(a, b, q, cfg.action_weight)
     if gain is None:
-        return None
+        return LatentFit(a, b, c, out, out_bias, None)
     x_star, f_star = equilibrium(a, b, c, out, out_bias, w, cfg.action_weight)
-    return gain, f_star + float(gain @ x_star)
+    return LatentFit(a, b, c, out, out_bias, gain, f_star + float(gain @ x_star), x_star, f_star)
+
+
+def plan_latent(records: dict, cfg: LQRConfig, forces: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """The regulator on a learned state (records "x": the state; "obs": the plant's observables): an affine
+    model of the state, a read-out of the weighted observables (``cfg.observation_weights``) from it, the LQR
+    gain K under the read-out's cost ``C' W C``, and the equilibrium (x*, f*) of :func:`equilibrium`.
+    Returns (K, bias) for the force ``f = -K x + bias`` (bias = f* + K x*), or None as :func:`plan`
+    (:func:`fit_latent` keeps the fits)."""
+    fit = fit_latent(records, cfg, forces)
+    if fit is None or fit.gain is None:
+        return None
+    return fit.gain, fit.bias
 
 
 def action(gain: np.ndarray, x: np.ndarray, forces: np.ndarray, deadband: float, bias: float = 0.0) -> int:
