@@ -4,7 +4,8 @@ The controller is a grid with a policy table (``mpen plan``, policy iteration) o
 recalled state: a Q network (``--method nfq``, the action with the largest Q value) or the recurrent-control
 policy network behind the MPEN's expand layer (``--method rcnn``, the action with the largest logit); or
 model-predictive control (``--method mpc``, :mod:`mpen.mpc`): the model's networks score candidate plans
-from the recall window at every step.
+from the recall window at every step; or a linear regulator on the recalled state (``--method lqr``,
+:class:`LinearController`).
 
     policy = load_policy("policy/")
     policy.reset()                          # at every episode start
@@ -14,7 +15,8 @@ from the recall window at every step.
 A policy directory holds ``policy.json`` (format "mpen-policy", version 2: the recall network's architecture,
 the observation normalization, column names, action labels, the controller kind, planning settings and the
 provenance of :mod:`mpen.provenance`, which loading ignores) and ``weights.safetensors`` (past-network
-weights; grid, policy and Q tables, the controller network, or the mpc controller's networks and plans).
+weights; grid, policy and Q tables, the controller network, the mpc controller's networks and plans, or the
+linear regulator's gain, bias, action values and dead band).
 Version 1 directories (always a table) still load. Loading reads JSON and safetensors only (no pickle, no
 code), and refuses a directory that is corrupt, incomplete or of another format version. A policy directory
 is untrusted input: its files are read only if they are regular files below a size limit, every size in
@@ -65,7 +67,7 @@ from mpen.rl.discretize import bin_index
 FORMAT = "mpen-policy"
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
-CONTROLLERS = ("table", "network", "mpc")
+CONTROLLERS = ("table", "network", "mpc", "lqr")
 CONTROLLER_INPUTS = ("state", "state+observation")
 MAX_ENSEMBLE = 64  # members of an ensemble controller network
 CONFIG = "policy.json"
@@ -270,12 +272,52 @@ def head_outputs(head: dict, states: np.ndarray) -> np.ndarray:
     return x
 
 
+@dataclass(frozen=True)
+class LinearController:
+    """A linear regulator on the recalled state (``mpen plan --method lqr``): the force
+    ``u = -gain @ s + bias``; the action of the largest of ``forces`` where u > 0, of the smallest where
+    u <= 0, and the action of the smallest |force| where ``|u| < deadband`` (the rule of the experiments'
+    agent, :func:`mpen.experiments.agent.linear_action`). ``forces`` (A,): each action's input value."""
+
+    gain: np.ndarray  # (S,)
+    bias: float
+    forces: np.ndarray  # (A,) distinct
+    deadband: float
+
+    def __post_init__(self) -> None:
+        gain, forces = np.asarray(self.gain, np.float64), np.asarray(self.forces, np.float64)
+        if gain.ndim != 1 or len(gain) < 1 or forces.ndim != 1 or not 2 <= len(forces) <= MAX_ACTIONS:
+            raise ValueError(f"an lqr controller needs a gain (S,) and 2 to {MAX_ACTIONS:,} action values")
+        numbers = np.r_[gain, forces, self.bias, self.deadband]
+        if not np.all(np.isfinite(numbers)):
+            raise ValueError("the lqr gain, bias, action values and dead band must be finite")
+        if len(np.unique(forces)) != len(forces):
+            raise ValueError("the lqr action values must be distinct")
+        if not self.deadband >= 0:
+            raise ValueError(f"the lqr dead band must be >= 0, got {self.deadband}")
+        object.__setattr__(self, "gain", gain)
+        object.__setattr__(self, "forces", forces)
+        object.__setattr__(self, "bias", float(self.bias))
+        object.__setattr__(self, "deadband", float(self.deadband))
+
+    def force(self, states: np.ndarray) -> np.ndarray:
+        """The regulator's force u (...,) for states (..., S)."""
+        return self.bias - np.asarray(states, np.float64) @ self.gain
+
+    def choose(self, states: np.ndarray) -> np.ndarray:
+        """The action indices (N,) for states (N, S)."""
+        u = self.force(states)
+        push = np.where(u > 0, np.argmax(self.forces), np.argmin(self.forces))
+        return np.where(np.abs(u) < self.deadband, np.argmin(np.abs(self.forces)), push).astype(np.int64)
+
+
 @dataclass
 class Policy:
     """Recall + controller: ``reset()``, then ``act(observation, last_action=None)`` per step.
 
     The controller is a grid and a policy table (``edges``, ``center``, ``rotation``, ``table``), or, when
-    ``head`` is given, a network whose largest output picks the action (see :func:`head_outputs`). The
+    ``head`` is given, a network whose largest output picks the action (see :func:`head_outputs`), or
+    ``mpc``, or ``lqr`` (a :class:`LinearController` on the state). The
     controller chooses an index: into ``action_labels`` (a model trained on discrete actions; ``act`` returns
     the label), or into ``action_set`` (K, A) (a model trained on continuous actions, planned on a discrete
     set of them; ``act`` returns the chosen action's vector, and the applied action is a vector too).
@@ -298,12 +340,15 @@ class Policy:
     # model-predictive control (mpen plan --method mpc): plans scored by the model's networks at every step,
     # instead of a table or a controller network
     mpc: MPCController | None = None
+    # a linear regulator on the recalled state (mpen plan --method lqr)
+    lqr: LinearController | None = None
 
     def __post_init__(self) -> None:
         kinds = (self.table is not None) + (self.head is not None) + (self.mpc is not None)
+        kinds += self.lqr is not None
         if kinds != 1:
             raise ValueError(
-                "a policy needs exactly one controller: a table (with its grid), a network or mpc"
+                "a policy needs exactly one controller: a table (with its grid), a network, mpc or lqr"
             )
         if self.controller_input not in CONTROLLER_INPUTS or (
             self.head is None and self.controller_input != "state"
@@ -327,6 +372,10 @@ class Policy:
             self._filter = StateFilter(self.net, self.action_labels, self.obs_names)
         if self.mpc is not None and self.mpc.action_inputs.shape != (self.n_actions, self.net.action_dim):
             raise ValueError("the mpc controller's action inputs must be one row per action of the policy")
+        if self.lqr is not None and (
+            self.lqr.gain.shape != (self.net.state_dim,) or self.lqr.forces.shape != (self.n_actions,)
+        ):
+            raise ValueError("the lqr controller needs one gain per state dimension and one value per action")
         self._last: Any = None
         self.state_index: int | None = None
 
@@ -359,7 +408,11 @@ class Policy:
 
     @property
     def controller(self) -> str:
-        return "mpc" if self.mpc is not None else "table" if self.head is None else "network"
+        if self.mpc is not None:
+            return "mpc"
+        if self.lqr is not None:
+            return "lqr"
+        return "table" if self.head is None else "network"
 
     @property
     def n_states(self) -> int | None:
@@ -410,6 +463,8 @@ class Policy:
         if self.head is not None:
             x = self.controller_inputs(state, observation)
             return self.action(int(np.argmax(head_outputs(self.head, x))))
+        if self.lqr is not None:
+            return self.action(int(self.lqr.choose(np.asarray(state, np.float64)[None])[0]))
         self.state_index = int(
             bin_index(np.asarray(state, np.float64), self.edges, self.center, self.rotation)
         )
@@ -563,12 +618,14 @@ class Policy:
         if self.head is not None:
             x = self.controller_inputs(states, observations)
             return np.argmax(head_outputs(self.head, x), axis=-1).astype(np.int64)
+        if self.lqr is not None:
+            return self.lqr.choose(states)
         return np.asarray(self.table[self.state_indices(states)], np.int64)
 
     def state_indices(self, states: np.ndarray) -> np.ndarray:
         """Grid cells of many states (N, S) (table policies only)."""
         if self.table is None:
-            raise ValueError("this policy has a controller network, not a grid")
+            raise ValueError(f"this policy's controller is {self.controller}, not a grid")
         return np.asarray(bin_index(np.asarray(states, np.float64), self.edges, self.center, self.rotation))
 
 
@@ -600,6 +657,12 @@ def save_policy(path: str | Path, policy: Policy) -> None:
         )
         tensors["mpc.plans"] = np.ascontiguousarray(mpc.plans, np.int64)
         tensors["mpc.weights"] = np.ascontiguousarray(mpc.weights, np.float64)
+    elif policy.lqr is not None:
+        reg = policy.lqr
+        tensors["lqr.gain"] = np.ascontiguousarray(reg.gain, np.float64)
+        tensors["lqr.forces"] = np.ascontiguousarray(reg.forces, np.float64)
+        tensors["lqr.bias"] = np.asarray([reg.bias], np.float64)
+        tensors["lqr.deadband"] = np.asarray([reg.deadband], np.float64)
     else:
         tensors.update(
             {
@@ -825,6 +888,18 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
             action_set=action_set,
             mpc=_mpc(doc.get("mpc"), t, sizes, connector, skip, bridge, inputs),
         )
+    if controller == "lqr":
+        if seen != "state" or labels is None:
+            raise ValueError(
+                "an lqr controller acts on the state (controller_input: state) among action labels"
+            )
+        return Policy(
+            net=net,
+            action_labels=labels,
+            obs_names=names,
+            meta=meta if isinstance(meta, dict) else {},
+            lqr=_lqr(t, s, n_out),
+        )
     if controller == "network":
         return Policy(
             net=net,
@@ -859,6 +934,21 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
         q=None if q is None else q.astype(np.float64),
         meta=meta if isinstance(meta, dict) else {},
         action_set=action_set,
+    )
+
+
+def _lqr(t: dict[str, np.ndarray], s: int, a: int) -> LinearController:
+    """The linear regulator from the tensors "lqr.*": gain (S,), action values (A,), bias and dead band
+    (1,) each, finite; no other "lqr." tensors."""
+    expected = {"lqr.gain", "lqr.forces", "lqr.bias", "lqr.deadband"}
+    extra = {k for k in t if k.startswith("lqr.")} - expected
+    if extra:
+        raise ValueError(f"unexpected lqr weights {sorted(extra)}")
+    return LinearController(
+        gain=checked_tensor(t, "lqr.gain", (s,)),
+        bias=float(checked_tensor(t, "lqr.bias", (1,))[0]),
+        forces=checked_tensor(t, "lqr.forces", (a,)),
+        deadband=float(checked_tensor(t, "lqr.deadband", (1,))[0]),
     )
 
 
