@@ -41,6 +41,7 @@ def memory_limit_bytes() -> int:
 
 MAX_SWEEP_POINTS = 10_000  # runs of one `mpen reproduce --grid/--sweep` (the grid's product)
 MAX_TRIALS = 100_000  # trials per condition of `mpen reproduce`
+MAX_LEARN_TRANSITIONS = 10_000_000  # plant transitions of one `mpen learn` (its log is held in memory)
 MAX_INTEGER_OPTION = 2**31 - 1  # every integer option of the CLI (JAX counts in int32)
 MAX_SEED = 2**31 - 1  # --seed (and seed + trial) must be a non-negative int32
 MAX_SWEEP_BYTES = 1 * 2**20  # a sweep file (.toml / .json)

@@ -8,7 +8,8 @@ import gymnasium
 import numpy as np
 from gymnasium import logger, spaces
 
-from mpen.envs.cartpole import DEFAULT_PARAMS, N_ACTIONS, PARTIAL_INDICES, STATE_DIM, VIEWS
+from mpen.envs.cartpole import DEFAULT_PARAMS, N_ACTIONS, PARTIAL_INDICES, STATE_DIM, STATE_NAMES, VIEWS
+from mpen.envs.distractors import column_names
 from mpen.envs.plant import CartPolePlant, NumpyPlant
 
 
@@ -49,6 +50,13 @@ class CartPoleEnv(gymnasium.Env[np.ndarray, np.int64]):
         self.action_space = spaces.Discrete(N_ACTIONS)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self._steps_beyond_terminated: int | None = None
+
+    @property
+    def observation_names(self) -> list[str]:
+        """The observation's entries by name, as `mpen simulate` names its columns: the state's (``x, x_dot,
+        theta[, theta_dot]``), then the distractors' (:func:`mpen.envs.distractors.column_names`)."""
+        names = [STATE_NAMES[i] for i in self._indices]
+        return names + (column_names(self.distractor_params) if self.distractors else [])
 
     @property
     def state(self) -> np.ndarray | None:

@@ -1,0 +1,122 @@
+"""The closed loop on a gymnasium plant (mpen.learn): its log against a plain rollout of the same env, the
+counting of transitions, the recall carried across a re-plan, and the settings' checks."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+
+from mpen.learn import LearnConfig, Plant, PlantLog, learn
+from mpen.registration import register_envs
+
+register_envs()
+ENV = "mpen/CartPolePO-v0"
+SMALL = {"past": 3, "future": 4, "state_dim": 3, "hidden_dim": 8, "observation_weight": 0.1}
+
+
+def test_plant_log_is_the_env_rollout():
+    """The log holds, per row, the observation before the action, the action, its reward and terminal, and
+    a new episode after a failure: the same as stepping a second env by hand with the same seed."""
+    env, ref = gymnasium.make(ENV), gymnasium.make(ENV)
+    log = PlantLog(["x", "x_dot", "theta"], ["action"], discrete=True)
+    plant = Plant(env, log, seed=3)
+    actions = np.random.default_rng(0).integers(0, 3, 400)
+    for a in actions:
+        plant.step(int(a))
+    df = log.frame()
+    obs, _ = ref.reset(seed=3)
+    episode = t = 0
+    for i, a in enumerate(actions):
+        row = df.iloc[i]
+        assert (row["episode"], row["t"], row["action"]) == (episode, t, a)
+        np.testing.assert_allclose(row[["x", "x_dot", "theta"]].to_numpy(float), obs, rtol=0, atol=0)
+        obs, reward, terminated, _, _ = ref.step(int(a))
+        assert row["reward"] == reward and row["terminal"] == int(terminated)
+        t += 1
+        if terminated:
+            obs, _ = ref.reset()
+            episode, t = episode + 1, 0
+    assert episode >= 3  # random actions fail often: the test crossed episode boundaries
+
+
+@pytest.fixture(scope="module")
+def short_run():
+    cfg = LearnConfig(
+        random=300, budget=500, replan_every=200, method="table", network=SMALL, max_epochs=2, seed=5
+    )
+    rows: list[dict] = []
+    res = learn(gymnasium.make(ENV), cfg, progress=rows.append)
+    return cfg, res, rows
+
+
+def test_learn_counts_every_transition(short_run):
+    """random + budget rows in the log; one history row per plan, its ``transitions`` the log's length at
+    that plan (the last block is shorter: 500 = 200 + 200 + 100)."""
+    cfg, res, rows = short_run
+    assert len(res.log) == cfg.random + cfg.budget
+    assert [r["transitions"] for r in res.history] == [300, 500, 700, 800]
+    assert [r["online"] for r in res.history] == [0, 200, 400, 500]
+    assert rows == res.history
+    assert res.log["terminal"].sum() == sum(r.get("block_episodes_ended", 0) for r in res.history) + (
+        res.log.iloc[: cfg.random]["terminal"].sum()
+    )
+    assert res.policy.controller == "table"
+
+
+def test_learn_same_seed_same_log(short_run):
+    cfg, res, _ = short_run
+    again = learn(gymnasium.make(ENV), cfg)
+    assert again.log.equals(res.log)
+
+
+def test_recall_carried_across_a_replan(short_run):
+    """After a re-plan mid-episode, the new policy's state equals the state of that policy recalling the
+    whole episode from its start (the replayed tail fills its window as the episode did)."""
+    _, res, _ = short_run
+    log, policy = res.log, res.policy
+    past = res.model.config.past
+    lengths = log.groupby("episode").size()
+    ep = int(lengths[lengths > past + 6].index[0])
+    rows = log[log["episode"] == ep]
+    obs = rows[["x", "x_dot", "theta"]].to_numpy()
+    acts = rows["action"].to_numpy()
+    whole = policy.recall(obs, acts)
+    cut = past + 5  # the re-plan happens before row `cut` is acted on
+    fresh = PlantLog(["x", "x_dot", "theta"], ["action"], discrete=True)
+    for o, a in zip(obs[:cut], acts[:cut], strict=True):
+        fresh.add(o, int(a), 0.0, False)
+    policy.reset()
+    last = None
+    for o, a in fresh.tail(past + 2):
+        policy.act(o, last)
+        last = a
+    policy.act(obs[cut], last)
+    np.testing.assert_allclose(policy.state, whole[cut], rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"random": 0},
+        {"budget": -1},
+        {"replan_every": 0},
+        {"epsilon": 1.5},
+        {"retrain": "sometimes"},
+        {"random": 10_000_000, "budget": 1},
+        {"eval_runs": 1001},
+    ],
+)
+def test_learn_config_refuses(bad):
+    with pytest.raises(ValueError):
+        LearnConfig(**bad)
+
+
+def test_retrain_points_are_geometric():
+    assert LearnConfig(random=2000, budget=8000).retrain_points() == [2000, 4000, 8000]
+    assert LearnConfig(random=2000, budget=8000, retrain="never").retrain_points() == []
+
+
+def test_eval_runs_need_a_second_plant():
+    with pytest.raises(ValueError, match="eval_env"):
+        learn(gymnasium.make(ENV), LearnConfig(eval_runs=1))
