@@ -10,14 +10,15 @@ import pytest
 
 from mpen import planners
 from mpen.models.rcnn import ControlConfig
+from mpen.planners.lqr import Settings as LQRSettings
 from mpen.planners.mpc import Settings as MPCSettings
 from mpen.rl.nfq import NFQConfig
 from mpen.rl.table import GRID_METHODS, TableConfig
 
 
 def test_the_table_lists_every_planner_and_its_settings():
-    assert list(planners.PLANNERS) == ["table", "nfq", "rcnn", "mpc"]
-    assert planners.methods() == ("table", *GRID_METHODS, "nfq", "rcnn", "mpc")
+    assert list(planners.PLANNERS) == ["table", "nfq", "rcnn", "mpc", "lqr"]
+    assert planners.methods() == ("table", *GRID_METHODS, "nfq", "rcnn", "mpc", "lqr")
     for p in planners.PLANNERS.values():
         module = p.load()
         assert callable(module.plan) and p.description
@@ -27,6 +28,7 @@ def test_the_table_lists_every_planner_and_its_settings():
     assert planners.PLANNERS["nfq"].settings() == NFQConfig(iterations=100)  # batch planning runs longer
     assert planners.PLANNERS["rcnn"].settings(steps=3) == ControlConfig(steps=3)
     assert planners.PLANNERS["mpc"].settings(horizon=3) == MPCSettings(horizon=3)
+    assert planners.PLANNERS["lqr"].settings(fit_horizon=3) == LQRSettings(fit_horizon=3)
 
 
 def test_resolve_maps_grid_methods_to_the_table_planner():

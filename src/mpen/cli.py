@@ -24,7 +24,7 @@ try:  # typer >= 0.2x carries its own copy of click
 except ImportError:  # pragma: no cover
     import click.exceptions as _usage  # type: ignore[no-redef]
 
-from mpen.limits import MAX_INTEGER_OPTION, MAX_SEED, check_memory
+from mpen.limits import MAX_FIT_HORIZON, MAX_INTEGER_OPTION, MAX_SEED, check_memory
 
 
 def _is_integer(param) -> bool:
@@ -1021,7 +1021,8 @@ def plan(
         Opt(
             help="policy iteration on a grid whose edges are fixed (= the robust uniform range of the "
             "states), uniform, sigma or quantile; or nfq (fitted Q iteration on the continuous state), "
-            "rcnn (a policy trained through the MPEN) or mpc (plans scored through the MPEN at every step)"
+            "rcnn (a policy trained through the MPEN), mpc (plans scored through the MPEN at every step) "
+            "or lqr (a linear regulator on the state that keeps chosen observables at a set-point)"
         ),
     ] = Method.fixed,
     gamma: Annotated[float | None, Opt(help="discount (default 0.9; rcnn, mpc: 1.0)")] = None,
@@ -1071,6 +1072,44 @@ def plan(
     with_observation: Annotated[
         bool, Opt(help="nfq: the Q network sees the current observation beside the recalled state")
     ] = False,
+    regulate: Annotated[
+        str | None,
+        Opt(
+            help="lqr: the observation columns to keep at their set-point and the cost weight of each, "
+            "COLUMN=WEIGHT,... (weights per squared unit of the column; default: every column, weight 1)"
+        ),
+    ] = None,
+    setpoint: Annotated[
+        str | None, Opt(help="lqr: target values of regulated columns, COLUMN=VALUE,... (default 0)")
+    ] = None,
+    action_values: Annotated[
+        str | None,
+        Opt(
+            help="lqr: each action label's input value, LABEL=VALUE,... with 0 the action without force, "
+            "e.g. left=-10,none=0,right=10 (default: numeric labels centred on their range, 0,1,2 -> -1,0,1)"
+        ),
+    ] = None,
+    action_weight: Annotated[
+        float | None,
+        Opt(help="lqr: cost of a force of one gap between action values, beside the weights (default 1)"),
+    ] = None,
+    deadband: Annotated[
+        float | None,
+        Opt(
+            help="lqr: the action of value 0 where the regulator's force is below this many gaps between "
+            "action values (default 0.05; 0 without an action of value 0)"
+        ),
+    ] = None,
+    ridge: Annotated[
+        float | None, Opt(help="lqr: ridge term of the least-squares fits, relative (default 1e-6)")
+    ] = None,
+    fit_horizon: Annotated[
+        int | None,
+        Opt(
+            help="lqr: steps ahead the state's model is refined to predict the regulated observables "
+            f"(default 10, at most {MAX_FIT_HORIZON}; 1: one-step fits)"
+        ),
+    ] = None,
     seed: Annotated[int, Opt(help="random seed of the nfq / rcnn network (same seed, same policy)")] = 0,
     incumbent: Annotated[
         Path | None,
@@ -1108,11 +1147,12 @@ def plan(
 ) -> None:
     """Plan on the recalled states and write a policy directory: a grid with policy iteration (--method
     fixed, uniform, sigma or quantile), neural fitted Q iteration (nfq), a policy trained through the
-    MPEN's future network (rcnn), or model-predictive control through the MPEN at every step (mpc); the
-    planners are the table of mpen.planners. Continuous actions (every
-    method): the policy chooses among a discrete set of actions (--action-levels) and emits the chosen
-    action's vector; every logged action counts as the set's nearest (rcnn feeds the MPEN the set's actions
-    weighted by the policy's probabilities)."""
+    MPEN's future network (rcnn), model-predictive control through the MPEN at every step (mpc), or a linear
+    regulator on the state that keeps the --regulate observables at their set-point (lqr; discrete actions,
+    each label's input value from --action-values or the label itself); the planners are the table of
+    mpen.planners. Continuous actions (every method but lqr): the policy chooses among a discrete set of
+    actions (--action-levels) and emits the chosen action's vector; every logged action counts as the set's
+    nearest (rcnn feeds the MPEN the set's actions weighted by the policy's probabilities)."""
 
     def body() -> None:
         from mpen.files import check_not_input, check_writable
@@ -1126,6 +1166,9 @@ def plan(
         given |= {"iterations": iterations, "horizon": horizon, "steps": steps}
         given |= {"ensemble": ensemble, "pessimism": pessimism, "members": True if members else None}
         given |= {"candidates": candidates, "rest_action": rest_action}
+        given |= {"regulate": regulate, "setpoint": setpoint, "action_values": action_values}
+        given |= {"action_weight": action_weight, "deadband": deadband, "ridge": ridge}
+        given |= {"fit_horizon": fit_horizon}
         given = {k: v for k, v in given.items() if v is not None}
         wrong = [k for k in given if k not in planner.options]
         if wrong:
@@ -1172,6 +1215,16 @@ def plan(
             action_set = action_grid(_levels(action_levels), m.config.action_dim)
         if not m.discrete and incumbent is not None:
             raise ValueError("--incumbent compares policies of discrete actions; this model's are continuous")
+        check = getattr(planner.load(), "check", None)  # a planner's settings against the model (lqr)
+        if check is not None:
+            from mpen.pipeline import columns_for_model
+
+            try:
+                names = list(columns_for_model(m, obs=_names(obs)).obs)
+            except ValueError:
+                names = None  # reading the data says why
+            if names is not None:
+                check(m, settings, names)
         _, dataset, _ = _read_for_model(
             data, m, obs, action, reward, episode, time, terminal, terminal_on_last
         )
@@ -1215,6 +1268,11 @@ def plan(
             _info(
                 f"policy in {out} ({meta['visited_cells']:,} of {meta['cells']:,} cells visited, "
                 f"{meta['transitions']:,} transitions, {meta['iterations']} policy iterations)"
+            )
+        elif policy.controller == "lqr":
+            _info(
+                f"lqr policy in {out} (regulating {', '.join(meta['lqr']['regulate'])}; closed-loop spectral "
+                f"radius of the model {meta['closed_loop_radius']:.4g}; fitted on {meta['rows']:,} rows)"
             )
         elif policy.controller == "mpc":
             c = policy.mpc

@@ -622,11 +622,11 @@ def plan(
     observation: bool = False,
 ) -> Policy:
     """A deployable policy by planner ``method`` of :data:`mpen.planners.PLANNERS` ("table" or one of its
-    grid rules "fixed", "uniform", "sigma", "quantile"; "nfq"; "rcnn") with its ``settings`` (default: the
-    planner's), from ``data`` (a Dataset, or a path or DataFrame read with the model's column mapping).
-    ``seed`` fixes the nfq / rcnn network; ``progress(done, total)`` follows their iterations or steps.
-    A model trained on continuous actions is planned on a discrete ``action_set`` (K, A) (default
-    {-1, 0, 1}^A; every method): the policy emits the chosen action's vector. ``observation`` (nfq):
+    grid rules "fixed", "uniform", "sigma", "quantile"; "nfq"; "rcnn"; "mpc"; "lqr") with its ``settings``
+    (default: the planner's), from ``data`` (a Dataset, or a path or DataFrame read with the model's column
+    mapping). ``seed`` fixes the nfq / rcnn network; ``progress(done, total)`` follows their iterations or
+    steps. A model trained on continuous actions is planned on a discrete ``action_set`` (K, A) (default
+    {-1, 0, 1}^A; every method but lqr): the policy emits the chosen action's vector. ``observation`` (nfq):
     the Q network sees the current observation beside the recalled state."""
     planners.resolve(method)  # an unknown method fails before the data is read
     data = as_dataset(data, model)

@@ -5,6 +5,7 @@
     policy = plan(model, data, "nfq", NFQConfig(gamma=0.99), seed=0)   # fitted Q iteration
     policy = plan(model, data, "rcnn")                   # a policy trained through the MPEN
     policy = plan(model, data, "mpc")                    # plans scored through the MPEN at every step
+    policy = plan(model, data, "lqr")                    # a linear regulator on the recalled state
 
 :data:`PLANNERS` is the table `mpen plan --method` reads: one :class:`Planner` line per planner, each
 pointing at its module, which defines ``Settings`` (a dataclass) and ``plan(model, data, settings, seed)``.
@@ -73,6 +74,8 @@ PLANNERS: dict[str, Planner] = index([
             ("gamma", "horizon", "steps", "pessimism", "members"), work=("steps", "step")),
     Planner("mpc", "mpc", "model-predictive control: candidate plans scored by the MPEN at every step",
             ("gamma", "horizon", "pessimism", "members", "candidates", "rest_action")),
+    Planner("lqr", "lqr", "a linear regulator: affine model of the recalled state, LQR on chosen observables",
+            ("regulate", "setpoint", "action_values", "action_weight", "deadband", "ridge", "fit_horizon")),
 ])
 # fmt: on
 

@@ -1,0 +1,269 @@
+"""The linear-regulator planner: an affine model of the recalled state and the LQR through it
+(:func:`mpen.rl.lqr.fit_latent`), the cost on observables of the log read out of the state.
+
+From the log's rows and their recalled states: a model ``s' = A s + B f + c`` of the state under the
+action's input value ``f`` (its "force"), a read-out ``y = C s + d`` of the regulated observation columns
+(raw values less their set-points), both refined to predict those observables ``fit_horizon`` steps ahead
+open loop, then the discrete-time LQR gain under ``y' W y + r f^2`` around the model's steady state nearest
+the set-points. The policy acts by the sign of ``f = -K s + bias``: the action of the largest value where f
+is positive, of the smallest where it is negative, and the action of value 0 where ``|f| < deadband``.
+
+Action values: numeric labels are their own values centred on the middle of their range (labels 0, 1, 2
+are -1, 0, 1), or ``action_values`` names each label's value (0: the action without force). The model is
+affine, so the scale of the values does not matter: the fit runs in units of the smallest gap between two
+values, and ``deadband`` and ``action_weight`` are in those units too (the same regulator for labels 0, 1, 2
+and values -10, 0, 10). Discrete actions only.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from mpen.data.io import Dataset
+from mpen.files import label_key
+from mpen.limits import MAX_FIT_HORIZON
+from mpen.models.checkpoint import MPENModel
+from mpen.planners.common import Steps, model_policy, model_summary, recalled_states
+from mpen.policy import LinearController, Policy
+from mpen.rl import lqr as lqr_
+
+MEMORY_HINT = "use a smaller --fit-horizon or fewer --regulate columns"
+REFINE_ROWS = 2_000  # start rows of the refinement (refine_output_error's default)
+DEFAULT_DEADBAND = 0.05  # gaps between action values: 0.5 N at the cart-pole's 10 N steps
+
+Pairs = str | Mapping[str, Any] | None  # "NAME=VALUE,..." or {name: value}
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What the regulator keeps at its set-point, how much force costs, and the model fit."""
+
+    regulate: Pairs = None  # observation column -> weight (default: every column, weight 1)
+    setpoint: Pairs = None  # observation column -> target value (default 0)
+    action_values: Pairs = None  # action label -> input value (default: numeric labels, centred)
+    action_weight: float = 1.0  # cost of a force of one gap between action values (r)
+    deadband: float | None = None  # gaps; default DEFAULT_DEADBAND where an action has value 0, else 0
+    ridge: float = 1e-6  # Tikhonov term of the least-squares fits (relative to the data's scale)
+    fit_horizon: int = 10  # steps ahead the model and read-out are refined to predict (1: one-step fits)
+
+    def __post_init__(self) -> None:
+        for name in ("action_weight", "ridge"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf:
+                raise ValueError(
+                    f"lqr {name} (--{name.replace('_', '-')}) must be a positive number, got {value}"
+                )
+        if self.deadband is not None and not 0 <= self.deadband < math.inf:
+            raise ValueError(f"lqr deadband (--deadband) must be a number >= 0, got {self.deadband}")
+        if isinstance(self.fit_horizon, bool) or not isinstance(self.fit_horizon, int):
+            raise ValueError(f"lqr fit_horizon (--fit-horizon) must be an integer, got {self.fit_horizon!r}")
+        if not 1 <= self.fit_horizon <= MAX_FIT_HORIZON:
+            raise ValueError(
+                f"lqr fit_horizon (--fit-horizon) must be in [1, {MAX_FIT_HORIZON}], got {self.fit_horizon:,}"
+            )
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        for k in ("regulate", "setpoint", "action_values"):
+            if isinstance(out[k], Mapping):
+                out[k] = {str(n): v for n, v in out[k].items()}
+        return out
+
+
+def pairs(value: Pairs, what: str) -> list[tuple[str, float]]:
+    """``value`` ("NAME=NUMBER,..." or a mapping) as (name, finite number) pairs of distinct names;
+    ValueError naming ``what`` (the option)."""
+    if value is None:
+        return []
+    if isinstance(value, Mapping):
+        items = [(str(k), v) for k, v in value.items()]
+    else:
+        items = []
+        for part in str(value).split(","):
+            name, eq, number = part.strip().rpartition("=")
+            if not eq or not name.strip():
+                raise ValueError(f"{what} takes NAME=NUMBER pairs separated by commas, got {part.strip()!r}")
+            items.append((name.strip(), number.strip()))
+    out = []
+    for name, v in items:
+        try:
+            number = float(v)
+        except (TypeError, ValueError):
+            raise ValueError(f"{what}: {name}={v} is not a number") from None
+        if isinstance(v, bool) or not math.isfinite(number):
+            raise ValueError(f"{what}: {name}={v} must be a finite number")
+        out.append((name, number))
+    names = [n for n, _ in out]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{what} names {sorted({n for n in names if names.count(n) > 1})[0]!r} twice")
+    if not out:
+        raise ValueError(f"{what} is empty")
+    return out
+
+
+def regulated(settings: Settings, columns: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The column indices, weights and set-points of the regulated observables (``columns``: the model's
+    observation columns)."""
+    weights = pairs(settings.regulate, "--regulate") or [(c, 1.0) for c in columns]
+    targets = dict(pairs(settings.setpoint, "--setpoint"))
+    for name in [n for n, _ in weights] + list(targets):
+        if name not in columns:
+            raise ValueError(f"{name!r} is not an observation column of the model ({', '.join(columns)})")
+    if any(w < 0 for _, w in weights) or not any(w > 0 for _, w in weights):
+        raise ValueError("--regulate weights must be >= 0 and not all 0")
+    loose = [n for n in targets if n not in dict(weights)]
+    if loose:
+        raise ValueError(f"--setpoint {loose[0]}: the column is not regulated (add it to --regulate)")
+    idx = np.asarray([columns.index(n) for n, _ in weights], np.int64)
+    return idx, np.asarray([w for _, w in weights]), np.asarray([targets.get(n, 0.0) for n, _ in weights])
+
+
+def action_values(model: MPENModel, settings: Settings) -> np.ndarray:
+    """Every action label's input value (A,), 0 for the action without force: ``settings.action_values``,
+    or numeric labels centred on the middle of their range."""
+    labels = [str(label_key(v)) for v in model.action_labels]
+    given = pairs(settings.action_values, "--action-values")
+    if given:
+        known = dict(given)
+        unknown = [n for n in known if n not in labels]
+        if unknown:
+            raise ValueError(f"--action-values: {unknown[0]!r} is not an action label ({', '.join(labels)})")
+        missing = [n for n in labels if n not in known]
+        if missing:
+            raise ValueError(f"--action-values needs a value for every action label; {missing[0]!r} has none")
+        values = np.asarray([known[n] for n in labels])
+    else:
+        try:
+            values = np.asarray([float(n) for n in labels])
+        except ValueError:
+            raise ValueError(
+                f"the action labels ({', '.join(labels)}) are not numbers: give each its input value with "
+                "--action-values, e.g. " + ",".join(f"{n}=..." for n in labels[:3])
+            ) from None
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"the action labels ({', '.join(labels)}) must be finite numbers")
+        values = values - (values.min() + values.max()) / 2
+    if len(np.unique(values)) != len(values):
+        raise ValueError(f"the action values must be distinct, got {values.tolist()}")
+    return values
+
+
+def check(
+    model: MPENModel, settings: Settings, columns: list[str]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """The settings against the model before any data is read (``columns``: its observation columns): the
+    regulated columns' indices, weights and set-points (:func:`regulated`), the action values
+    (:func:`action_values`) and the dead band in gaps. ValueError for a model of continuous actions or a
+    setting that does not fit it."""
+    if not model.discrete:
+        raise ValueError("--method lqr plans discrete actions only; this model's actions are continuous")
+    idx, weights, targets = regulated(settings, columns)
+    values = action_values(model, settings)
+    has_rest = bool(np.any(values == 0))
+    deadband = settings.deadband if settings.deadband is not None else DEFAULT_DEADBAND if has_rest else 0.0
+    if deadband > 0 and not has_rest:
+        raise ValueError(
+            "--deadband needs an action of value 0 (the action without force); with none, use --deadband 0"
+        )
+    return idx, weights, targets, values, float(deadband)
+
+
+def memory(
+    model: MPENModel, n_rows: int, settings: Settings, n_actions: int, observation: bool = False
+) -> int:
+    """Estimated peak bytes: the recalled states and records, and the refinement's residual Jacobian and its
+    finite-difference copy (start rows x steps x observables by the model's and read-out's parameters)."""
+    d = model.config.state_dim
+    k = len(pairs(settings.regulate, "--regulate")) or model.config.obs_dim
+    records = 8 * n_rows * (4 * d + 2 * k + 8)
+    if settings.fit_horizon <= 1:
+        return records
+    residuals = min(n_rows, REFINE_ROWS) * (settings.fit_horizon + 1) * k
+    params = d * d + 2 * d + k * d + k
+    return records + 8 * 3 * residuals * params
+
+
+def log_records(data: Dataset, states: np.ndarray, obs: np.ndarray) -> dict[str, np.ndarray]:
+    """The rows of :func:`mpen.rl.lqr.fit_latent` from every row of the log: the recalled state, the next
+    row's, the action index, the observables; "terminal" where no transition follows the row (a failure, or
+    the last row of a truncated episode) and "first" at every episode start."""
+    t = data.transitions
+    n = t.n
+    first = np.zeros(n, bool)
+    first[t.episode_starts] = True
+    last = np.zeros(n, bool)
+    last[np.r_[t.episode_starts[1:], n] - 1] = True
+    return {
+        "x": states,
+        "x_next": np.r_[states[1:], states[-1:]],
+        "action": np.asarray(t.action, np.int64),
+        "terminal": np.asarray(t.terminal, bool) | last,
+        "first": first,
+        "obs": obs,
+    }
+
+
+def plan(
+    model: MPENModel,
+    data: Dataset,
+    settings: Settings,
+    seed: int = 0,
+    progress: Steps | None = None,
+    action_set: np.ndarray | None = None,
+) -> Policy:
+    """A linear-regulator policy on the recalled state (see the module). ValueError where the model's
+    actions are continuous, a setting does not fit the model, or no stabilizing gain is found. ``seed`` and
+    ``progress`` are unused (the fits are deterministic)."""
+    if action_set is not None:
+        raise ValueError("--method lqr plans discrete actions only (no action set)")
+    columns = list(data.columns.obs)
+    idx, weights, targets, values, deadband = check(model, settings, columns)
+    gap = float(np.min(np.diff(np.sort(values))))
+    cfg = lqr_.LQRConfig(
+        observation_weights=tuple(weights),
+        action_weight=settings.action_weight,
+        deadband=deadband,
+        ridge=settings.ridge,
+        fit_horizon=settings.fit_horizon,
+    )
+    states = recalled_states(model, data)
+    obs = np.asarray(data.transitions.obs, np.float64)[:, idx] - targets
+    records = log_records(data, states, obs)
+    fit = lqr_.fit_latent(records, cfg, values / gap)
+    if fit is None:
+        need = 2 * (states.shape[1] + 2) + 1
+        raise ValueError(f"too few transitions for --method lqr ({need} rows with a successor needed)")
+    if fit.gain is None:
+        raise ValueError(
+            "no stabilizing regulator: the affine model of the recalled state (open-loop spectral radius "
+            f"{fit.open_loop_radius:.4g}) admits no stabilizing LQR gain; try another --fit-horizon, "
+            "--regulate or --action-weight, or more data"
+        )
+    controller = LinearController(
+        gain=gap * fit.gain, bias=gap * fit.bias, forces=values, deadband=gap * deadband
+    )
+    labels = [str(label_key(v)) for v in model.action_labels]
+    meta = {
+        "method": "lqr",
+        "lqr": settings.to_dict()
+        | {
+            "regulate": {columns[i]: float(w) for i, w in zip(idx, weights, strict=True)},
+            "setpoint": {columns[i]: float(v) for i, v in zip(idx, targets, strict=True)},
+            "action_values": dict(zip(labels, values.tolist(), strict=True)),
+            "deadband": deadband,
+            "value_gap": gap,
+        },
+        "rows": len(states),
+        "transitions": int(np.sum(~records["terminal"] & ~records["first"])),
+        "stabilizing": True,
+        "open_loop_radius": fit.open_loop_radius,
+        "closed_loop_radius": fit.closed_loop_radius,
+        "equilibrium_force": gap * fit.f_star,
+        "model": model_summary(model),
+    }
+    return model_policy(model, data, meta, lqr=controller)
