@@ -17,7 +17,7 @@ from conftest import MAPPING, assert_refused, invoke
 
 import mpen
 from mpen.data.io import Columns
-from mpen.data.simulate import simulate_cartpole, write_dataset
+from mpen.data.simulate import RandomPolicy, simulate_cartpole, write_dataset
 from mpen.data.windows import Normalizer
 from mpen.envs.gym_envs import CartPoleEnv
 from mpen.experiments import agent as ag
@@ -185,7 +185,8 @@ CAP, RUNS = 2_000, 10
 
 
 def balanced(policy, runs: int = RUNS, seed: int = 7) -> list[int]:
-    """Steps without failure per run of ``policy`` on the partially observed cart-pole (None: no force)."""
+    """Steps without failure per run of ``policy`` on the partially observed cart-pole (None: no force), from
+    the same fresh starts for every policy."""
     env, out = CartPoleEnv(observation="partial"), []
     for r in range(runs):
         obs, _ = env.reset(seed=seed + r)
@@ -234,10 +235,10 @@ def test_planned_regulator_balances_far_longer_than_no_force(cart_pole):
     assert meta["lqr"]["regulate"] == {"x": 1.0, "x_dot": 1.0, "theta": 10.0}
     assert meta["lqr"]["action_values"] == {"0": -1.0, "1": 0.0, "2": 1.0}
     assert meta["rows"] == cart_pole["rows"]
-    steps, idle = balanced(policy), balanced(None)
-    print(f"lqr policy: {sorted(steps)}; no force: {sorted(idle)}")
-    assert np.median(steps) > 5 * np.median(idle)
-    assert np.min(steps) > np.max(idle)
+    steps, idle, rand = balanced(policy), balanced(None), balanced(RandomPolicy(0))
+    print(f"lqr policy: {sorted(steps)}; no force: {sorted(idle)}; random: {sorted(rand)}")
+    assert np.median(steps) > 5 * max(np.median(idle), np.median(rand))
+    assert np.min(steps) > max(np.max(idle), np.max(rand))
 
 
 def test_the_scale_of_the_action_values_does_not_change_the_regulator(cart_pole):
