@@ -42,7 +42,9 @@ def test_simulate_fit_plan_deploy_with_distractors(tmp_path):
     assert [c for c in df.columns if c.startswith("d_")] == NAMES
     assert df[NAMES].std().between(0.05, 0.8).all()
 
-    invoke("fit", "--data", data, *COLUMNS, "--max-epochs", 20, "--out", tmp_path / "model")
+    # 10 epochs: near R^2 about 0.3 and a median of 100-140 steps (20 epochs: 0.5, about 100); after one epoch
+    # the network has learned nothing (R^2 about 0, median 15, below random), so both bars still separate
+    invoke("fit", "--data", data, *COLUMNS, "--max-epochs", 10, "--out", tmp_path / "model")
     report = json.loads(invoke("evaluate", "--data", data, "--model", tmp_path / "model").stdout)
     near = report["horizons"][:11]
     assert all(h["r2"] > 0.2 for h in near), [h["r2"] for h in near]
@@ -52,4 +54,4 @@ def test_simulate_fit_plan_deploy_with_distractors(tmp_path):
     steps = balanced_steps(policy, RUNS, CAP, seed=SEED, distractors=D)
     random_steps = balanced_steps(RandomPolicy(0), 3 * RUNS, CAP, seed=SEED, distractors=D)
     print(f"planned policy with distractors: median {np.median(steps)}, runs {sorted(steps.tolist())}")
-    assert np.median(steps) > 2 * np.median(random_steps)  # 47.5 vs 20 when written (plain file: 124)
+    assert np.median(steps) > 2 * np.median(random_steps)  # 47.5 vs 20 when written (20 epochs; plain: 124)
