@@ -1,6 +1,8 @@
 """`mpen plan --method lqr`: the linear-regulator controller of the deployable policy acts as the
-experiments' agent rule, saves and loads with the policy directory's checks, and a regulator planned on a
-log of random actions through a fitted MPEN balances the partially observed cart-pole; the CLI's refusals."""
+experiments' agent rule, saves and loads with the policy directory's checks; a regulator planned on a log of
+random actions through a fitted MPEN balances the partially observed cart-pole far longer than no force or
+random actions, and the same regulator comes out for the action labels and for forces in newtons; the
+regulated columns and set-points; the CLI's refusals (one line, nothing written)."""
 
 from __future__ import annotations
 
