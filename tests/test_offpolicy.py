@@ -106,7 +106,9 @@ def test_estimates_cover_the_truth_and_rank_the_policies():
 
 def test_the_incumbent_is_kept_unless_the_candidate_is_better_beyond_doubt():
     log = full_log(30, 10, seed=8)
-    cfg = FQEConfig(gamma=0.95, bootstrap=4, steps=10)
+    # 2 resamples and 5 Adam steps per iteration (a fifth of 4 and 10): the controller never fails (0.0 on
+    # [0, 0]) and always-left still comes out at about -0.23 on [-0.66, -0.03], so each choice has a margin
+    cfg = FQEConfig(gamma=0.95, bootstrap=2, steps=5)
     good, bad = QUALITIES["controller"], QUALITIES["always left"]
     kept, record = choose(bad, good, log, cfg)
     assert record["kept"] == "candidate" and kept.head is good.head
