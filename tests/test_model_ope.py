@@ -100,7 +100,9 @@ def test_model_estimates_cover_the_truth_and_rank_the_policies():
     assert rho >= 0.8 - 1e-9, (res, truth)
     assert all(r["episodes"] == 60 and r["method"] == "model" and r["replicates"] == 3 for r in res)
     assert all(-1.0 <= r["ci_low"] <= r["ci_high"] <= 0.0 for r in res)
-    quick = mo.ModelEvalConfig(gamma=gamma, bootstrap=2, steps=2000)
+    # the choice needs only the sign of a large difference: 500 steps (a quarter of 2,000) still put the
+    # controller at 0.0 on [0, 0] and always-left near -0.6, so keeping always-left still fails
+    quick = mo.ModelEvalConfig(gamma=gamma, bootstrap=2, steps=500, batch_size=128)
     _, record = choose(QUALITIES["always left"], QUALITIES["controller"], log, quick)
     assert record["kept"] == "candidate" and record["candidate"]["method"] == "model"
 
