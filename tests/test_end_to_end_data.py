@@ -30,8 +30,10 @@ def test_fit_plan_deploy_balances_longer_than_random(tmp_path):
     df = simulate_cartpole(400, 20, epsilon=0.2, max_steps=500, seed=0)
     assert 15_000 < len(df) < 25_000
     write_dataset(tmp_path / "cartpole.csv", df)
+    # 14 epochs (20 before): near R^2 at least 0.4, MSE at most 0.66 of the ridge's and a planned median of
+    # about 140 steps (20 epochs: 0.45, 0.6, 132); 10 epochs would leave the MSE bar a margin of only 0.77
     invoke(
-        "fit", "--data", tmp_path / "cartpole.csv", *COLUMNS, "--max-epochs", 20, "--out", tmp_path / "model"
+        "fit", "--data", tmp_path / "cartpole.csv", *COLUMNS, "--max-epochs", 14, "--out", tmp_path / "model"
     )
 
     # the network predicts the rewards clearly better than the mean and a linear model of the same inputs
