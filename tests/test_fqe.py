@@ -83,17 +83,20 @@ def test_values_match_exact_policy_evaluation():
 
 def test_bootstrap_interval_holds_the_point_estimate_and_is_reproducible():
     log = chain_log(200, seed=1)
-    cfg = fqe.FQEConfig(gamma=GAMMA, hidden=(16,), iterations=30, steps=30, learning_rate=3e-3, bootstrap=8)
+    # 4 resamples of 15 x 15 steps (8 of 30 x 30 before): what is checked holds for any fits (the same seed
+    # gives the same numbers, the bagged value lies in the interval, the networks give the reported values),
+    # and the fits still spread (about -0.23 to -0.14), so the interval is not one point
+    cfg = fqe.FQEConfig(gamma=GAMMA, hidden=(16,), iterations=15, steps=15, learning_rate=3e-3, bootstrap=4)
     items = [with_policy(log, POLICIES["fails only at 0"])]
     a, b = fqe.evaluate(cfg, items, 3, seed=3)[0], fqe.evaluate(cfg, items, 3, seed=3)[0]
     assert a == b
-    assert a["replicates"] == 8
+    assert a["replicates"] == 4
     assert a["ci_low"] <= a["ci_high"]
     assert a["ci_low"] - 0.05 <= a["value"] <= a["ci_high"] + 0.05
     # the same fits, with their networks, for diagnosis: the reported numbers are their clipped start values,
     # and fit 0's network gives its start value at the episodes' first rows
     values, outside, nets = fqe.fitted_networks(cfg, items[0], 3, seed=3)
-    assert len(values) == len(outside) == len(nets) == 9
+    assert len(values) == len(outside) == len(nets) == 5
     assert np.clip(values, a["low"], a["high"]).mean() == pytest.approx(a["value"], abs=1e-6)
     assert float(np.clip(values[0], a["low"], a["high"])) == pytest.approx(a["fit_value"], abs=1e-6)
     x0, a0 = items[0]["x_start"], items[0]["start_action"]
