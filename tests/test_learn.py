@@ -120,3 +120,73 @@ def test_retrain_points_are_geometric():
 def test_eval_runs_need_a_second_plant():
     with pytest.raises(ValueError, match="eval_env"):
         learn(gymnasium.make(ENV), LearnConfig(eval_runs=1))
+
+
+SMALL_CLI = ["--past", "3", "--future", "4", "--state-dim", "3", "--hidden-dim", "8", "--max-epochs", "2"]
+
+
+def test_cli_learn_writes_a_run_directory(tmp_path):
+    """`mpen learn`: the policy and model directories load, the log has every transition, the history one
+    row per plan, learn.json the settings; the policy acts on the env's observation."""
+    from typer.testing import CliRunner
+
+    from mpen.cli import app
+    from mpen.models.checkpoint import load_model
+    from mpen.policy import load_policy
+
+    out = tmp_path / "run"
+    args = ["learn", "--env", ENV, "--out", str(out), "--method", "fixed", "--random", "300"]
+    args += ["--budget", "300", "--replan-every", "150", "--eval-runs", "1", "--eval-cap", "50", *SMALL_CLI]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        ["history.csv", "history.png", "learn.json", "log.csv", "model", "policy"]
+    )
+    import json
+
+    import pandas as pd
+
+    doc = json.loads((out / "learn.json").read_text())
+    assert doc["env"] == ENV and doc["transitions"] == 600 and doc["settings"]["method"] == "fixed"
+    assert len(pd.read_csv(out / "log.csv")) == 600
+    hist = pd.read_csv(out / "history.csv")
+    assert hist["transitions"].tolist() == [300, 450, 600] and hist["eval_median"].notna().all()
+    policy, model = load_policy(out / "policy"), load_model(out / "model")
+    assert policy.obs_names == ["x", "x_dot", "theta"] and model.config.past == 3
+    obs, _ = gymnasium.make(ENV).reset(seed=0)
+    assert policy.act(obs) in (0, 1, 2)
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--env", "NoSuchEnv-v9"], "--env NoSuchEnv-v9"),
+        (["--env", ENV, "--method", "fixed", "--regulate", "x=1"], "lqr option"),
+        (["--env", ENV, "--env-kwargs", "[1, 2]"], "JSON object"),
+        (["--env", ENV, "--env-kwargs", '{"distractors": -1}'], "--env"),
+        (["--env", ENV, "--method", "nosuch"], "nosuch"),
+        (["--env", ENV, "--regulate", "x=-1"], "regulate"),
+        (["--env", ENV, "--epsilon", "2"], "epsilon"),
+    ],
+)
+def test_cli_learn_refuses_in_one_line(tmp_path, extra, message):
+    from typer.testing import CliRunner
+
+    from mpen.cli import app
+
+    out = tmp_path / "run"
+    res = CliRunner().invoke(app, ["learn", "--out", str(out), *extra, *SMALL_CLI])
+    assert res.exit_code == 2, res.output
+    assert message in res.output and len(res.output.strip().splitlines()) == 1, res.output
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_cli_learn_refuses_a_non_empty_out(tmp_path):
+    from typer.testing import CliRunner
+
+    from mpen.cli import app
+
+    (tmp_path / "keep.txt").write_text("mine")
+    res = CliRunner().invoke(app, ["learn", "--env", ENV, "--out", str(tmp_path), *SMALL_CLI])
+    assert res.exit_code == 2 and "not an empty directory" in res.output
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.txt"]

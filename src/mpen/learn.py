@@ -19,8 +19,11 @@ the plant (``eval_env``) from fresh starts, capped at ``eval_cap`` steps: a test
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -179,13 +182,30 @@ def run_greedy(policy: Any, env: Any, runs: int, cap: int, seed: int) -> list[in
     return out
 
 
+def planner_settings(cfg: LearnConfig, obs_names: list[str], n_actions: int | None) -> Any:
+    """The planner's settings (None: its defaults), checked against the plant's observations and actions
+    before the plant makes a step (lqr: the regulated columns and the action values)."""
+    from mpen.planners import resolve
+
+    planner, fixed = resolve(cfg.method)
+    settings = planner.settings(**{**fixed, **cfg.plan})
+    if planner.name == "lqr":
+        from mpen.planners.lqr import check
+
+        labels = list(range(n_actions or 0))
+        check(SimpleNamespace(discrete=n_actions is not None, action_labels=labels), settings, obs_names)
+    return settings if cfg.plan else None
+
+
 def learn(
     env: Any,
     cfg: LearnConfig | None = None,
     eval_env: Any = None,
     progress: Callable[[dict], None] | None = None,
+    say: Callable[[str], None] | None = None,
 ) -> LearnResult:
-    """The closed loop of this module's docstring on ``env``; ``progress(row)`` after every block."""
+    """The closed loop of this module's docstring on ``env``; ``progress(row)`` after every block, ``say``
+    before every fit of the network."""
     from mpen.data.io import Columns, read_dataset
     from mpen.models.training import TrainConfig
     from mpen.pipeline import fit, plan
@@ -213,8 +233,11 @@ def learn(
         return read_dataset(log.frame(), columns, name="the plant's log")
 
     def fit_model():
-        return fit(dataset(), dict(cfg.network), training, seed=cfg.seed)
+        if say:
+            say(f"fitting the network on {len(log.rows):,} transitions")
+        return fit(dataset(), dict(cfg.network), training, seed=cfg.seed, warn=say)
 
+    settings = planner_settings(cfg, obs_names, n_actions)
     for _ in range(cfg.random):
         plant.step(env.action_space.sample())
     model = fit_model()
@@ -222,12 +245,6 @@ def learn(
     refits = set(cfg.retrain_points())
     online = 0
     while True:
-        settings = None
-        if cfg.plan:
-            from mpen.planners import resolve
-
-            planner, fixed = resolve(cfg.method)
-            settings = planner.settings(**{**fixed, **cfg.plan})
         policy = plan(model, dataset(), cfg.method, settings, seed=cfg.seed)
         row = {"transitions": len(log.rows), "online": online, "episodes": log.episode}
         if cfg.eval_runs:
@@ -279,3 +296,59 @@ def _act(
         else:
             last = action
     return ended
+
+
+OWN_FILES = ("learn.json", "log.csv", "history.csv", "history.png", "model", "policy")
+
+
+def write_result(out: Path, result: LearnResult, info: Mapping[str, Any]) -> None:
+    """Write ``out`` (absent or empty) at once: policy/ and model/ (the last ones), log.csv (every
+    transition), history.csv and history.png (one row per block) and learn.json (``info``: the settings and
+    where they ran)."""
+    from mpen.files import write_dir_atomically
+    from mpen.models.checkpoint import save_model
+    from mpen.pipeline import training_files
+    from mpen.policy import save_policy
+
+    def write(tmp: Path) -> None:
+        save_policy(tmp / "policy", result.policy)
+        save_model(tmp / "model", result.model, training_files(result.model))
+        result.log.to_csv(tmp / "log.csv", index=False)
+        pd.DataFrame(result.history).to_csv(tmp / "history.csv", index=False)
+        (tmp / "history.png").write_bytes(history_png(result.history))
+        doc = {"format": "mpen-learn", **info, "history": result.history}
+        (tmp / "learn.json").write_text(json.dumps(doc, indent=1, default=_plain))
+
+    write_dir_atomically(Path(out), write)
+
+
+def _plain(v: Any) -> Any:
+    return v.item() if isinstance(v, np.generic) else str(v)
+
+
+def history_png(history: list[dict]) -> bytes:
+    """Per block against transitions in all: the longest episode while acting and, where measured, the
+    greedy test runs' median."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [r["transitions"] for r in history]
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    acting = [(t, r["block_longest"]) for t, r in zip(x, history, strict=True) if "block_longest" in r]
+    if acting:
+        ax.plot(*zip(*acting, strict=True), marker=".", label="longest episode while acting (after the plan)")
+    tested = [(t, r["eval_median"]) for t, r in zip(x, history, strict=True) if "eval_median" in r]
+    if tested:
+        ax.plot(*zip(*tested, strict=True), marker=".", label="greedy test runs, median")
+    ax.set(xlabel="plant transitions in all", ylabel="steps", yscale="log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
