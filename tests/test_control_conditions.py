@@ -78,13 +78,15 @@ def test_mpen_mpc_rounds_count_every_transition_and_retrain_the_network():
 
 @pytest.mark.slow
 def test_full_nfq_learns_to_balance_on_a_small_budget():
-    # fitted Q iteration on the true state: within 5,000 transitions the greedy policy of every trial
+    # fitted Q iteration on the true state: within 3,000 transitions the greedy policy of every trial
     # balances at least 5x as long as uniformly random actions (about 20 steps) at its best curve point, and
     # 7x on average over four trials (one trial's best point moves by 3x with the last bits of its floats:
     # 486 at XLA's default optimization, 158 at the tests' lowest, so four trials and no single-trial bar).
     # Ten fitted-Q iterations per re-fit instead of 20 halve the test's time (the fits are most of it), and
-    # a cap of 500 steps cannot change the verdict (every bar is below it)
-    protocol = ProtocolConfig(budget=5_000, replan_every=1_000, eval_runs=3, eval_cap=500)
+    # a cap of 500 steps cannot change the verdict (every bar is below it). 3,000 transitions instead of
+    # 5,000 take about 60 % of the time: the first three points are the same, and the best ones were
+    # [500, 296, 146, 152] (mean 274) at the tests' optimization, [500, 325, 138, 152] (279) at XLA's default
+    protocol = ProtocolConfig(budget=3_000, replan_every=1_000, eval_runs=3, eval_cap=500)
     cfg = dataclasses.replace(CFG, protocol=protocol, nfq=NFQConfig(gamma=0.99, iterations=10))
     res = run_condition("full-nfq", [5, 6, 7, 8], cfg)
     best = [max(c["balanced_median"] for c in r.curve) for r in res]
