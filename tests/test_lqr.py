@@ -218,8 +218,10 @@ def balanced_steps(gain, bias, runs=4, cap=3_000):
 
 def test_output_error_fit_balances_through_a_noisy_learned_state():
     """A learned state is the plant's state in unknown coordinates with an estimation error: here an affine
-    map of the true state plus 10 % noise. Fitted to predict the observables (x, x_dot, angle) 10 steps
-    ahead, the regulator built in those coordinates balances the plant from 2,000 random transitions."""
+    map of the true state plus 10 % noise. Fitted to predict the observables (x, x_dot, angle) 5 steps
+    ahead, the regulator built in those coordinates balances the plant from 2,000 random transitions (5
+    steps instead of 10: a quarter of the refinement's time; 2 and 3 steps balance every run as well, the
+    one-step fit none)."""
     rec = random_rollouts([6], 2_000, "full")
     truth = rec["x"][0].astype(np.float64)
     rng = np.random.default_rng(7)
@@ -234,7 +236,7 @@ def test_output_error_fit_balances_through_a_noisy_learned_state():
         "first": np.r_[True, rec["terminal"][0][:-1]],
         "obs": truth[:, :3],
     }
-    gain, bias = lqr.plan_latent(records, lqr.LQRConfig(fit_horizon=10), FORCES)
+    gain, bias = lqr.plan_latent(records, lqr.LQRConfig(fit_horizon=5), FORCES)
     steps = balanced_steps(gain @ m, bias - gain @ shift)  # the same force, on the noiseless true state
     assert steps.min() == 3_000, steps
     gain, bias = lqr.plan_latent(records, lqr.LQRConfig(fit_horizon=1), FORCES)  # the one-step fit is biased
