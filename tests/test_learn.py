@@ -58,9 +58,10 @@ def test_learn_counts_every_transition(short_run):
     assert [r["transitions"] for r in res.history] == [300, 500, 700, 800]
     assert [r["online"] for r in res.history] == [0, 200, 400, 500]
     assert rows == res.history
-    assert res.log["terminal"].sum() == sum(r.get("block_episodes_ended", 0) for r in res.history) + (
-        res.log.iloc[: cfg.random]["terminal"].sum()
-    )
+    blocks = [r for r in res.history if "block_failures" in r]
+    online_failures = res.log.iloc[cfg.random :]["terminal"].sum()
+    assert sum(r["block_failures"] for r in blocks) == online_failures > 0
+    assert all(r["block_failures"] == r["block_episodes_ended"] for r in blocks)  # no time limit here
     assert res.policy.controller == "table"
 
 

@@ -262,7 +262,11 @@ def learn(
         block = min(cfg.replan_every, cfg.budget - online)
         lengths = _act(plant, policy, block, cfg.epsilon, rng, model.config.past)
         online += block
-        row |= {"block_episodes_ended": len(lengths), "block_longest": max(lengths, default=0)}
+        row |= {
+            "block_failures": int(sum(r[-1] for r in log.rows[len(log.rows) - block :])),
+            "block_episodes_ended": len(lengths),
+            "block_longest": max([*lengths, log.t]),  # an ended episode, or the one still running
+        }
         history.append(row)
         if progress:
             progress(row)
@@ -275,7 +279,7 @@ def _act(
     plant: Plant, policy: Any, steps: int, epsilon: float, rng: np.random.Generator, past: int
 ) -> list[int]:
     """``steps`` epsilon-greedy steps of ``policy`` on the plant (the policy first reads the running
-    episode's last rows); the lengths of the episodes that ended."""
+    episode's last rows); the lengths of the episodes that ended (failed or truncated)."""
     policy.reset()
     last = None
     for obs, action in plant.log.tail(past + 2):
@@ -340,7 +344,7 @@ def history_png(history: list[dict]) -> bytes:
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
     acting = [(t, r["block_longest"]) for t, r in zip(x, history, strict=True) if "block_longest" in r]
     if acting:
-        ax.plot(*zip(*acting, strict=True), marker=".", label="longest episode while acting (after the plan)")
+        ax.plot(*zip(*acting, strict=True), marker=".", label="longest episode while acting on the plan")
     tested = [(t, r["eval_median"]) for t, r in zip(x, history, strict=True) if "eval_median" in r]
     if tested:
         ax.plot(*zip(*tested, strict=True), marker=".", label="greedy test runs, median")
