@@ -344,3 +344,42 @@ def test_network_keys_of_networks_trained_before_the_options_stay():
         mpen_state.network_key(dataclasses.replace(m, retrain_every=-2), 3),  # the loop leaves the first one
     }
     assert len(keys) == 5 and f"{digest}-seed3" in keys
+
+
+def test_mpen_lqr_refits_its_regulator_on_the_retrained_states():
+    """mpen-lqr with the closed loop: after each retraining the regulator is fitted on the records as the
+    new network re-encoded them, the network's 600 transitions first (its records are seeded)."""
+    from mpen.experiments.conditions import floor
+
+    mp = pytest.MonkeyPatch()
+    seen: dict = {"refresh": [], "plans": []}
+    make, call = mpen_state.make_retrainer, floor.Regulators.__call__
+
+    def spying_make(*args, **kwargs):
+        refresh = make(*args, **kwargs)
+
+        def spy(done, records):
+            result = refresh(done, records)
+            seen["refresh"].append((done, result[2]))
+            return result
+
+        return spy
+
+    def spying_call(self, done, rows):
+        seen["plans"].append((done, [np.array(r["x"]) for r in rows]))
+        return call(self, done, rows)
+
+    mp.setattr(mpen_state, "make_retrainer", spying_make)
+    mp.setattr(floor.Regulators, "__call__", spying_call)
+    try:
+        (res,) = run("mpen-lqr", protocol=dataclasses.replace(CFG.protocol, random_steps=0))
+    finally:
+        mp.undo()
+    assert [d for d, _ in seen["refresh"]] == [200, 400]
+    assert [e["transitions"] for e in res["mpen"]["retraining"]] == [200, 400]
+    plans = dict(seen["plans"])
+    for done, (rec,) in seen["refresh"]:
+        (x,) = plans[done]
+        assert len(x) == 600 + done
+        np.testing.assert_array_equal(x, np.asarray(rec["x"]))  # the re-encoded states, not the old ones
+    assert not np.allclose(plans[200][0][:600], plans[0][0][:600])  # the retraining changed the states
