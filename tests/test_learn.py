@@ -140,6 +140,7 @@ def test_cli_learn_writes_a_run_directory(tmp_path):
     args += ["--budget", "300", "--replan-every", "150", "--eval-runs", "1", "--eval-cap", "50", *SMALL_CLI]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
+    assert "fitting the network, epoch 1 of at most 2" in res.output  # progress during every fit
     assert sorted(p.name for p in out.iterdir()) == sorted(
         ["history.csv", "history.png", "learn.json", "log.csv", "model", "policy"]
     )

@@ -1622,7 +1622,14 @@ def learn(
                     shown += f", test median {row['eval_median']:,.0f}"
                 bar.update(row["online"], shown)
 
-            result = run_learn(plant, cfg, tester, progress=block, say=_info)
+            shown = {"at": -math.inf}
+
+            def epoch(n: int) -> None:  # a plain line at most every MPEN_PROGRESS_SECONDS, the first at once
+                if clock.monotonic() - shown["at"] >= bar.every:
+                    shown["at"] = clock.monotonic()
+                    _info(f"mpen: learning: fitting the network, epoch {n + 1:,} of at most {max_epochs:,}")
+
+            result = run_learn(plant, cfg, tester, progress=block, say=_info, epoch=epoch)
         info = {
             "env": env,
             "env_kwargs": kwargs,

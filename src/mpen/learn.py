@@ -203,9 +203,10 @@ def learn(
     eval_env: Any = None,
     progress: Callable[[dict], None] | None = None,
     say: Callable[[str], None] | None = None,
+    epoch: Callable[[int], None] | None = None,
 ) -> LearnResult:
     """The closed loop of this module's docstring on ``env``; ``progress(row)`` after every block, ``say``
-    before every fit of the network."""
+    before every fit of the network, ``epoch(n)`` after each of its epochs (n from 0)."""
     from mpen.data.io import Columns, read_dataset
     from mpen.models.training import TrainConfig
     from mpen.pipeline import fit, plan
@@ -235,7 +236,8 @@ def learn(
     def fit_model():
         if say:
             say(f"fitting the network on {len(log.rows):,} transitions")
-        return fit(dataset(), dict(cfg.network), training, seed=cfg.seed, warn=say)
+        each = None if epoch is None else lambda n, best, active: epoch(n)
+        return fit(dataset(), dict(cfg.network), training, seed=cfg.seed, warn=say, progress=each)
 
     settings = planner_settings(cfg, obs_names, n_actions)
     for _ in range(cfg.random):
