@@ -7,7 +7,7 @@ import gymnasium
 import numpy as np
 import pytest
 
-from mpen.learn import LearnConfig, Plant, PlantLog, learn
+from mpen.learn import LearnConfig, Plant, PlantLog, learn, run_greedy
 from mpen.registration import register_envs
 
 register_envs()
@@ -116,6 +116,38 @@ def test_learn_config_refuses(bad):
 def test_retrain_points_are_geometric():
     assert LearnConfig(random=2000, budget=8000).retrain_points() == [2000, 4000, 8000]
     assert LearnConfig(random=2000, budget=8000, retrain="never").retrain_points() == []
+
+
+class _EndsAt:
+    """A plant that ends its episode at step ``k``: terminated (a failure) or truncated (a time limit)."""
+
+    def __init__(self, k: int, truncate: bool):
+        self.k, self.truncate, self.t = k, truncate, 0
+
+    def reset(self, seed=None):
+        self.t = 0
+        return np.zeros(1), {}
+
+    def step(self, action):
+        self.t += 1
+        end = self.t >= self.k
+        return np.zeros(1), 0.0, end and not self.truncate, end and self.truncate, {}
+
+
+class _Still:
+    def reset(self):
+        pass
+
+    def act(self, obs, last=None):
+        return 0
+
+
+@pytest.mark.parametrize(
+    ("k", "truncate", "cap", "balanced"), [(5, False, 10, 4), (5, True, 10, 5), (5, False, 3, 3)]
+)
+def test_run_greedy_counts_balanced_steps(k, truncate, cap, balanced):
+    """The failing step is not a balanced one, a truncated step is (as simulate.balanced_steps counts)."""
+    assert run_greedy(_Still(), _EndsAt(k, truncate), runs=2, cap=cap, seed=0) == [balanced, balanced]
 
 
 def test_eval_runs_need_a_second_plant():

@@ -19,9 +19,8 @@ from conftest import MAPPING, assert_refused, invoke
 
 import mpen
 from mpen.data.io import Columns
-from mpen.data.simulate import RandomPolicy, simulate_cartpole, write_dataset
+from mpen.data.simulate import RandomPolicy, balanced_steps, simulate_cartpole, write_dataset
 from mpen.data.windows import Normalizer
-from mpen.envs.gym_envs import CartPoleEnv
 from mpen.experiments import agent as ag
 from mpen.models.checkpoint import MPENModel, save_model
 from mpen.models.mpen import MPENConfig, init_params
@@ -186,23 +185,20 @@ def test_load_refuses_weights_beyond_the_size_limit(tmp_path, monkeypatch):
 CAP, RUNS = 2_000, 10
 
 
+class NoForce:
+    """The middle action (no force) at every step: the plant left to itself."""
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, observation, last_action=None) -> int:
+        return 1
+
+
 def balanced(policy, runs: int = RUNS, seed: int = 7) -> list[int]:
-    """Steps without failure per run of ``policy`` on the partially observed cart-pole (None: no force), from
-    the same fresh starts for every policy."""
-    env, out = CartPoleEnv(observation="partial"), []
-    for r in range(runs):
-        obs, _ = env.reset(seed=seed + r)
-        if policy is not None:
-            policy.reset()
-        steps = 0
-        while steps < CAP:
-            action = 1 if policy is None else int(policy.act(obs))
-            obs, _, failed, _, _ = env.step(action)
-            if failed:
-                break
-            steps += 1
-        out.append(steps)
-    return out
+    """Balanced steps per run of ``policy`` on the partially observed cart-pole, from the same fresh starts
+    for every policy."""
+    return balanced_steps(policy, runs, CAP, seed=seed).tolist()
 
 
 # about 2,100 rows of random actions; an MPEN 24 wide with the observation head (as mpen-lqr's), on fewer lags
@@ -237,11 +233,11 @@ def test_planned_regulator_balances_far_longer_than_no_force(cart_pole):
     assert meta["lqr"]["regulate"] == {"x": 1.0, "x_dot": 1.0, "theta": 10.0}
     assert meta["lqr"]["action_values"] == {"0": -1.0, "1": 0.0, "2": 1.0}
     assert meta["rows"] == cart_pole["rows"]
-    steps, idle, rand = balanced(policy), balanced(None), balanced(RandomPolicy(0))
+    steps, idle, rand = balanced(policy), balanced(NoForce()), balanced(RandomPolicy(0))
     print(f"lqr policy: {sorted(steps)}; no force: {sorted(idle)}; random: {sorted(rand)}")
-    # measured: median 305 (XLA's default compilation) and 164.5 (the suite's fast compilation of
-    # scripts/test, whose network differs in its last bits), no force 36.5: a regulator that pushes the wrong
-    # way fails within about 20 steps
+    # measured on these starts: median 303.5 (XLA's default compilation) and 169 (the suite's fast
+    # compilation of scripts/test, whose network differs in its last bits), no force 42.5: a regulator that
+    # pushes the wrong way fails within about 20 steps
     assert np.median(steps) > 3 * max(np.median(idle), np.median(rand))
     assert np.min(steps) > max(np.max(idle), np.max(rand))
 

@@ -1565,14 +1565,14 @@ def learn(
 
         import gymnasium
 
-        from mpen.files import parse_json
+        from mpen.files import absent_or_empty, parse_json
         from mpen.learn import LearnConfig, write_result
         from mpen.learn import learn as run_learn
         from mpen.planners import resolve
         from mpen.provenance import provenance
         from mpen.registration import register_envs
 
-        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if absent_or_empty(out):
             raise ValueError(f"--out {out} exists and is not an empty directory; not replacing it")
         resolve(method)
         lqr_given = {

@@ -379,14 +379,15 @@ def write_dir_atomically(
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
         write(tmp)
-        _move_into_place(tmp, path, problem or _absent_or_empty)
+        _move_into_place(tmp, path, problem or absent_or_empty)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 
-def _absent_or_empty(path: Path) -> str | None:
-    """The default of :func:`write_dir_atomically`: replace nothing but an empty directory."""
+def absent_or_empty(path: Path) -> str | None:
+    """None where ``path`` is absent or an empty directory (what :func:`write_dir_atomically` replaces by
+    default), else why not; for a command's check of its output before it does any work."""
     if not os.path.lexists(path):
         return None
     if path.is_dir() and not path.is_symlink() and not any(path.iterdir()):

@@ -167,7 +167,8 @@ class Plant:
 
 
 def run_greedy(policy: Any, env: Any, runs: int, cap: int, seed: int) -> list[int]:
-    """Steps each of ``runs`` greedy episodes lasted (at most ``cap``), from ``env.reset(seed=seed + k)``."""
+    """Balanced steps of each of ``runs`` greedy episodes from ``env.reset(seed=seed + k)``: the steps that
+    did not terminate, up to ``cap`` (a truncated step counts; as ``simulate.balanced_steps``)."""
     out = []
     for k in range(runs):
         obs, _ = env.reset(seed=seed + k)
@@ -175,8 +176,10 @@ def run_greedy(policy: Any, env: Any, runs: int, cap: int, seed: int) -> list[in
         steps = 0
         while steps < cap:
             obs, _, terminated, truncated, _ = env.step(policy.act(obs))
+            if terminated:
+                break
             steps += 1
-            if terminated or truncated:
+            if truncated:
                 break
         out.append(steps)
     return out
@@ -233,21 +236,22 @@ def learn(
     def dataset():
         return read_dataset(log.frame(), columns, name="the plant's log")
 
-    def fit_model():
+    def fit_model(data):
         if say:
             say(f"fitting the network on {len(log.rows):,} transitions")
         each = None if epoch is None else lambda n, best, active: epoch(n)
-        return fit(dataset(), dict(cfg.network), training, seed=cfg.seed, warn=say, progress=each)
+        return fit(data, dict(cfg.network), training, seed=cfg.seed, warn=say, progress=each)
 
     settings = planner_settings(cfg, obs_names, n_actions)
     for _ in range(cfg.random):
         plant.step(env.action_space.sample())
-    model = fit_model()
+    data = dataset()  # the log read once per block, for the refit and the plan alike
+    model = fit_model(data)
     history: list[dict] = []
     refits = set(cfg.retrain_points())
     online = 0
     while True:
-        policy = plan(model, dataset(), cfg.method, settings, seed=cfg.seed)
+        policy = plan(model, data, cfg.method, settings, seed=cfg.seed)
         row = {"transitions": len(log.rows), "online": online, "episodes": log.episode}
         if cfg.eval_runs:
             steps = run_greedy(policy, eval_env, cfg.eval_runs, cfg.eval_cap, (cfg.seed + 1_000_003) % 2**31)
@@ -272,8 +276,9 @@ def learn(
         history.append(row)
         if progress:
             progress(row)
+        data = dataset()
         if any(online - block < r <= online for r in refits):
-            model = fit_model()
+            model = fit_model(data)
     return LearnResult(policy, model, log.frame(), history)
 
 
