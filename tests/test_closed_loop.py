@@ -330,6 +330,7 @@ def test_network_keys_of_networks_trained_before_the_options_stay():
     from mpen.models import training
 
     old = {"transitions": m.transitions, "network": asdict(m.network), "training": asdict(m.training)}
+    old["training_version"] = training.TRAINING_VERSION
     for part, later in (("network", net.LATER_FIELDS), ("training", training.LATER_FIELDS)):
         for name in later:  # added after the first cached networks (input_clip, input_noise, ...)
             del old[part][name]
@@ -344,6 +345,23 @@ def test_network_keys_of_networks_trained_before_the_options_stay():
         mpen_state.network_key(dataclasses.replace(m, retrain_every=-2), 3),  # the loop leaves the first one
     }
     assert len(keys) == 5 and f"{digest}-seed3" in keys
+
+
+def test_the_cache_misses_when_the_training_code_changes(tmp_path, monkeypatch):
+    """A cached network is reused under the same training code, and trained afresh once TRAINING_VERSION
+    changes (the cache never hands out a network that older training code made)."""
+    from mpen.models import training
+
+    m = dataclasses.replace(TINY.mpen, transitions=300, training=TrainConfig(max_epochs=1, batch_size=64))
+    first = mpen_state.train_condition_mpens([5], m, cache_dir=tmp_path)
+    calls = []
+    real = mpen_state.train_mpens
+    monkeypatch.setattr(mpen_state, "train_mpens", lambda *a, **k: calls.append(1) or real(*a, **k))
+    again = mpen_state.train_condition_mpens([5], m, cache_dir=tmp_path)
+    assert calls == [] and again.trained[0].val_loss == first.trained[0].val_loss
+    monkeypatch.setattr(training, "TRAINING_VERSION", training.TRAINING_VERSION + 1)
+    mpen_state.train_condition_mpens([5], m, cache_dir=tmp_path)
+    assert calls == [1] and len(list(tmp_path.iterdir())) == 2
 
 
 def test_mpen_lqr_refits_its_regulator_on_the_retrained_states():

@@ -39,6 +39,7 @@ from mpen.experiments.protocol import (
     run_online,
     seed_records,
 )
+from mpen.models import training as training_code
 from mpen.models.checkpoint import MPENModel, load_model, save_model
 from mpen.models.mpen import MPENConfig, windows_for
 from mpen.models.recall import encode_windows
@@ -133,10 +134,11 @@ def with_plant_inputs(mpen: MPENSettings, protocol: ProtocolConfig) -> MPENSetti
 
 
 def network_key(mpen: MPENSettings, seed: int, distractors: int = 0, start_spread: float = 0.0) -> str:
-    """A name for the network one trial trains: equal settings and seed give the same network. Only what
-    changes the first network counts, and settings that came later count only away from their defaults (so
-    the keys of networks trained before they existed stay)."""
+    """A name for the network one trial trains: equal training code, settings and seed give the same
+    network. The key holds the training code's version (``TRAINING_VERSION``) and what changes the first
+    network; settings that came later count only away from their defaults."""
     settings = {
+        "training_version": training_code.TRAINING_VERSION,
         "transitions": mpen.transitions,
         "network": mpen.network.to_dict(),  # asdict less later fields at their defaults: old keys stay
         "training": mpen.training.to_dict(),  # likewise
@@ -212,7 +214,8 @@ def train_condition_mpens(
                     "train_loss": r.train_loss,
                     "val_loss": r.val_loss,
                     "best_epoch": r.best_epoch,
-                    "training": mpen.training.to_dict(),  # likewise
+                    "training": mpen.training.to_dict(),
+                    "training_version": training_code.TRAINING_VERSION,
                     "seed": seeds[i],
                 }
                 model = MPENModel(cfg, r.params, norms[i], list(range(cartpole.N_ACTIONS)), meta=meta)
