@@ -1678,5 +1678,9 @@ def _simulate_ib(
     _info(f"{len(df):,} rows, {df['episode'].nunique():,} episodes in {out}")
 
 
+from mpen.cli_claims import claims_app  # noqa: E402  (its own module: the command line of mpen.preregistered)
+
+app.add_typer(claims_app, name="claims")
+
 if __name__ == "__main__":
     app()

@@ -1,0 +1,397 @@
+"""Pre-registered claims: a TOML file lists each number a document states, as the command that measures
+it, the checks on its result and the block of seeds it is measured on, before it is run; a claim is run
+once, on a block no setting was chosen on, and its result is stored beside the file with the commit that
+produced it.
+
+The file (``claims/claims.toml`` in the repository)::
+
+    [spent]                      # development data: no claim may use these seeds
+    seeds = [[0, 24], [1000, 1029]]
+
+    [claims.NAME]
+    says = "what the documents state, in words"
+    command = ["reproduce", "--preset", "efficient"]   # an `mpen reproduce` command without --seed,
+    seeds = [20000, 20024]       # --trials and --out: the block (first, last) gives those
+    machine = "the machine it is meant for"
+    checks = [{condition = "mpen-lqr", metric = "solved_within", within = 10000, at_least = 0.9}]
+
+A check's metric is a field of the run's summary (``summary.json``: ``solved_fraction``,
+``median_transitions_to_solve``, ``kept_solved``, ``late_balanced_median``, ...) or ``solved_within``
+(the share of trials first solved by ``within`` transitions on the run's axis); it has ``at_least`` or
+``at_most``. A result holds its claim's definition and its digest: changing a claim after its run is
+found by :func:`check_file`, and running it again is refused (its block is spent).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import subprocess
+import sys
+import time
+import tomllib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mpen.limits import MAX_SEED, MAX_TRIALS
+
+MAX_CLAIMS_BYTES = 1 * 2**20  # the claims file
+MAX_CLAIMS = 1_000  # claims in one file
+MAX_CHECKS = 100  # checks of one claim
+RESULT_FORMAT = "mpen-claim-result"
+OWN_OPTIONS = ("--seed", "--trials", "--out")  # the runner sets them from the claim
+METRICS = (
+    "solved_fraction",
+    "median_transitions_to_solve",
+    "final_balanced_mean",
+    "final_balanced_median",
+    "late_balanced_mean",
+    "late_balanced_median",
+    "late_runs_at_cap",
+    "final_solved_fraction",
+    "kept_solved",
+    "solved_within",
+)
+
+
+class ClaimsError(ValueError):
+    """A claims file, claim or result that cannot be used (one line)."""
+
+
+@dataclass(frozen=True)
+class Check:
+    """One condition's metric against a bound (``at_least`` or ``at_most``)."""
+
+    condition: str
+    metric: str
+    bound: float
+    at_least: bool
+    within: int | None = None  # solved_within only
+
+    def value(self, summary: list[dict], doc: dict, axis: str) -> float | None:
+        """The metric on a run (None: undefined there, e.g. a median transitions to solve of a condition
+        that solved fewer than half of its trials)."""
+        if self.metric == "solved_within":
+            from mpen.experiments.results import solved_at
+
+            trials = doc["conditions"][self.condition]["trials"]
+            firsts = [solved_at(t, axis) for t in trials]
+            return sum(f is not None and f <= self.within for f in firsts) / len(trials)
+        row = next(r for r in summary if r["condition"] == self.condition)
+        value = row[self.metric]
+        return None if value is None else float(value)
+
+    def holds(self, value: float | None) -> bool:
+        if value is None or not math.isfinite(value):
+            return False
+        return value >= self.bound if self.at_least else value <= self.bound
+
+    def to_dict(self) -> dict:
+        out: dict[str, Any] = {"condition": self.condition, "metric": self.metric}
+        if self.within is not None:
+            out["within"] = self.within
+        out["at_least" if self.at_least else "at_most"] = self.bound
+        return out
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One pre-registered claim of a claims file."""
+
+    name: str
+    says: str
+    command: tuple[str, ...]
+    first_seed: int
+    last_seed: int
+    machine: str
+    checks: tuple[Check, ...]
+    definition: dict  # the claim's table as the file has it
+
+    @property
+    def trials(self) -> int:
+        return self.last_seed - self.first_seed + 1
+
+    @property
+    def digest(self) -> str:
+        """SHA-256 of the definition (what a stored result must match)."""
+        return hashlib.sha256(json.dumps(self.definition, sort_keys=True).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class ClaimsFile:
+    path: Path
+    spent: tuple[tuple[int, int], ...]  # seed blocks (first, last) that informed choices
+    claims: dict[str, Claim]
+
+    @property
+    def results(self) -> Path:
+        return self.path.parent / "results"
+
+    def result_path(self, name: str) -> Path:
+        return self.results / name / "result.json"
+
+    def run_dir(self, name: str) -> Path:
+        return self.results / name / "run"
+
+
+def _block(value: Any, where: str) -> tuple[int, int]:
+    ok = (
+        isinstance(value, list)
+        and len(value) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+    )
+    if not ok or not 0 <= value[0] <= value[1] <= MAX_SEED:
+        raise ClaimsError(f"{where}: a seed block is [first, last] with 0 <= first <= last <= {MAX_SEED}")
+    return value[0], value[1]
+
+
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ClaimsError(f"{where}: must be a finite number")
+    return float(value)
+
+
+def _check(raw: Any, where: str) -> Check:
+    if not isinstance(raw, dict):
+        raise ClaimsError(f"{where}: a check is a table (condition, metric, at_least or at_most)")
+    unknown = set(raw) - {"condition", "metric", "at_least", "at_most", "within"}
+    if unknown:
+        raise ClaimsError(f"{where}: unknown keys {', '.join(sorted(unknown))}")
+    condition, metric = raw.get("condition"), raw.get("metric")
+    if not isinstance(condition, str) or not condition:
+        raise ClaimsError(f"{where}: condition must be a condition's name")
+    if metric not in METRICS:
+        raise ClaimsError(f"{where}: metric must be one of {', '.join(METRICS)}")
+    if ("at_least" in raw) == ("at_most" in raw):
+        raise ClaimsError(f"{where}: give exactly one of at_least and at_most")
+    key = "at_least" if "at_least" in raw else "at_most"
+    within = raw.get("within")
+    if (metric == "solved_within") != (within is not None):
+        raise ClaimsError(f"{where}: within (transitions) goes with the metric solved_within, and only there")
+    if within is not None and (isinstance(within, bool) or not isinstance(within, int) or within < 0):
+        raise ClaimsError(f"{where}: within must be a non-negative integer")
+    return Check(condition, metric, _number(raw[key], f"{where}: {key}"), key == "at_least", within)
+
+
+def _claim(name: str, raw: Any, where: str) -> Claim:
+    if not isinstance(raw, dict):
+        raise ClaimsError(f"{where}: a claim is a table")
+    need = {"says", "command", "seeds", "machine", "checks"}
+    if set(raw) != need:
+        missing, unknown = need - set(raw), set(raw) - need
+        what = [f"missing {', '.join(sorted(missing))}"] * bool(missing)
+        what += [f"unknown {', '.join(sorted(unknown))}"] * bool(unknown)
+        raise ClaimsError(f"{where}: {'; '.join(what)}")
+    if not isinstance(raw["says"], str) or not isinstance(raw["machine"], str):
+        raise ClaimsError(f"{where}: says and machine are strings")
+    command = raw["command"]
+    if not isinstance(command, list) or not command or not all(isinstance(c, str) for c in command):
+        raise ClaimsError(f"{where}: command is a list of strings, the arguments of `mpen`")
+    if command[0] != "reproduce":
+        raise ClaimsError(f"{where}: command must be an `mpen reproduce` command (its first word reproduce)")
+    own = [c for c in command if c.split("=")[0] in OWN_OPTIONS]
+    if own:
+        raise ClaimsError(f"{where}: command may not set {', '.join(own)}: the seed block sets them")
+    first, last = _block(raw["seeds"], f"{where}: seeds")
+    if last - first + 1 > MAX_TRIALS:
+        raise ClaimsError(f"{where}: at most {MAX_TRIALS:,} trials")
+    checks = raw["checks"]
+    if not isinstance(checks, list) or not 1 <= len(checks) <= MAX_CHECKS:
+        raise ClaimsError(f"{where}: checks is a list of 1 to {MAX_CHECKS} checks")
+    parsed = tuple(_check(c, f"{where}: check {i + 1}") for i, c in enumerate(checks))
+    return Claim(name, raw["says"], tuple(command), first, last, raw["machine"], parsed, raw)
+
+
+def _overlap(a: tuple[int, int], b: tuple[int, int]) -> bool:
+    return a[0] <= b[1] and b[0] <= a[1]
+
+
+def load_claims(path: Path) -> ClaimsFile:
+    """Read and check a claims file: its size, every claim, and that no claim's seeds overlap a spent
+    block or another claim's (ClaimsError, one line)."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size > MAX_CLAIMS_BYTES:
+            raise ClaimsError(f"{path}: larger than {MAX_CLAIMS_BYTES:,} bytes")
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise ClaimsError(f"cannot read the claims file {path}: {e.strerror or e}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ClaimsError(f"{path} is not valid TOML: {e}") from None
+    unknown = set(doc) - {"spent", "claims"}
+    if unknown:
+        raise ClaimsError(f"{path}: unknown tables {', '.join(sorted(unknown))} (spent, claims)")
+    spent_doc = doc.get("spent", {})
+    if (
+        not isinstance(spent_doc, dict)
+        or set(spent_doc) - {"seeds"}
+        or not isinstance(spent_doc.get("seeds", []), list)
+    ):
+        raise ClaimsError(f"{path}: [spent] holds seeds = [[first, last], ...]")
+    spent = tuple(_block(b, f"{path}: spent seeds") for b in spent_doc.get("seeds", []))
+    raw_claims = doc.get("claims", {})
+    if not isinstance(raw_claims, dict) or len(raw_claims) > MAX_CLAIMS:
+        raise ClaimsError(f"{path}: [claims] holds at most {MAX_CLAIMS} claims")
+    claims = {n: _claim(n, c, f"{path}: claim {n}") for n, c in raw_claims.items()}
+    for c in claims.values():
+        if not c.name.replace("-", "").replace("_", "").isalnum():
+            raise ClaimsError(f"{path}: claim name {c.name!r}: letters, digits, - and _ only")
+        block = (c.first_seed, c.last_seed)
+        hit = next((s for s in spent if _overlap(block, s)), None)
+        if hit:
+            raise ClaimsError(f"{path}: claim {c.name}'s seeds overlap the spent block {hit[0]}-{hit[1]}")
+        other = next(
+            (o for o in claims.values() if o.name < c.name and _overlap(block, (o.first_seed, o.last_seed))),
+            None,
+        )
+        if other:
+            raise ClaimsError(f"{path}: claims {other.name} and {c.name} share seeds; a block is used once")
+    return ClaimsFile(path, spent, claims)
+
+
+def _git(args: list[str], cwd: Path) -> str:
+    done = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=30)
+    if done.returncode != 0:
+        raise ClaimsError(f"git {' '.join(args)} failed in {cwd}: {done.stderr.strip() or done.returncode}")
+    return done.stdout
+
+
+def committed_tree(where: Path, results: Path) -> str:
+    """The commit of the clean checkout holding ``where`` (ClaimsError if a tracked file has changes; the
+    results folder may change, it is where results go)."""
+    top = Path(_git(["rev-parse", "--show-toplevel"], where).strip())
+    outside = f":(exclude){Path(results).resolve().relative_to(top.resolve()).as_posix()}"
+    changed = _git(["status", "--porcelain", "--untracked-files=no", "--", ".", outside], top).strip()
+    if changed:
+        first = changed.splitlines()[0]
+        raise ClaimsError(
+            f"the checkout has uncommitted changes ({first.strip()}, ...): a claim runs on a commit"
+        )
+    return _git(["rev-parse", "HEAD"], top).strip()
+
+
+def evaluate(claim: Claim, run_dir: Path) -> list[dict]:
+    """Every check of ``claim`` on the finished run in ``run_dir``: its value and whether it holds."""
+    doc = json.loads((run_dir / "results.json").read_text())
+    summary = json.loads((run_dir / "summary.json").read_text())
+    axis = summary[0]["axis"] if summary else "transitions"
+    out = []
+    for c in claim.checks:
+        if c.condition not in doc["conditions"]:
+            raise ClaimsError(f"claim {claim.name}: the run has no condition {c.condition}")
+        value = c.value(summary, doc, axis)
+        out.append({**c.to_dict(), "value": value, "holds": c.holds(value)})
+    return out
+
+
+def subprocess_mpen(args: Sequence[str]) -> int:
+    """Run ``mpen ARGS`` in a fresh process of this Python (its progress goes to this process's stderr)."""
+    return subprocess.run([sys.executable, "-m", "mpen", *args]).returncode
+
+
+def run_claim(
+    claims: ClaimsFile,
+    name: str,
+    extra: Sequence[str] = (),
+    mpen: Callable[[Sequence[str]], int] = subprocess_mpen,
+    provenance: Callable[[], dict] | None = None,
+) -> dict:
+    """Run claim ``name`` once at the checkout's commit and store its result (the returned document) in
+    ``results/NAME/result.json`` beside the claims file; a run interrupted before its result resumes from
+    ``results/NAME/run``. ``extra``: options that change where it runs, not what (``--workers``)."""
+    if name not in claims.claims:
+        raise ClaimsError(
+            f"no claim {name!r} in {claims.path} (claims: {', '.join(claims.claims) or 'none'})"
+        )
+    claim = claims.claims[name]
+    result = claims.result_path(name)
+    if result.exists():
+        raise ClaimsError(
+            f"claim {name} was run already ({result}); a block is used once: register a new claim"
+        )
+    commit = committed_tree(claims.path.parent, claims.results)
+    run_dir = claims.run_dir(name)
+    args = [*claim.command, "--seed", str(claim.first_seed), "--trials", str(claim.trials)]
+    args += ["--out", str(run_dir), *extra]
+    started = time.time()
+    code = mpen(args)
+    if code != 0:
+        raise ClaimsError(f"claim {name}: mpen {' '.join(claim.command[:1])} exited {code}; no result stored")
+    if committed_tree(claims.path.parent, claims.results) != commit:
+        raise ClaimsError(
+            f"claim {name}: the checkout moved off {commit[:12]} during the run; no result stored"
+        )
+    checks = evaluate(claim, run_dir)
+    doc = {
+        "format": RESULT_FORMAT,
+        "claim": name,
+        "says": claim.says,
+        "holds": all(c["holds"] for c in checks),
+        "checks": checks,
+        "commit": commit,
+        "seeds": [claim.first_seed, claim.last_seed],
+        "command": ["mpen", *args],
+        "wall_seconds": round(time.time() - started, 1),
+        "definition": claim.definition,
+        "definition_sha256": claim.digest,
+    }
+    if provenance is not None:
+        doc["provenance"] = provenance()
+    from mpen.files import write_atomically
+
+    write_atomically(result, json.dumps(doc, indent=1))
+    return doc
+
+
+def check_file(claims: ClaimsFile) -> list[str]:
+    """What is wrong with the stored results (empty: nothing): a result whose claim is gone or changed
+    since its run, or whose checks no longer follow from its run's files."""
+    problems = []
+    if claims.results.is_dir():
+        for entry in sorted(claims.results.iterdir()):
+            result = entry / "result.json"
+            if not result.is_file():
+                continue
+            if result.stat().st_size > MAX_CLAIMS_BYTES:
+                problems.append(f"{result}: larger than {MAX_CLAIMS_BYTES:,} bytes")
+                continue
+            try:
+                doc = json.loads(result.read_text())
+            except (OSError, ValueError) as e:
+                problems.append(f"{result}: unreadable ({e})")
+                continue
+            claim = claims.claims.get(entry.name)
+            if not isinstance(doc, dict) or doc.get("format") != RESULT_FORMAT:
+                problems.append(f"{result}: not a claim result")
+            elif claim is None:
+                problems.append(f"{result}: its claim {entry.name} is no longer in {claims.path}")
+            elif doc.get("definition_sha256") != claim.digest:
+                problems.append(
+                    f"claim {entry.name} was changed after its run (its result is of another definition)"
+                )
+            else:
+                try:
+                    again = evaluate(claim, claims.run_dir(entry.name))
+                except (OSError, ValueError, KeyError) as e:
+                    problems.append(f"claim {entry.name}: its run cannot be read ({e})")
+                    continue
+                if again != doc.get("checks"):
+                    problems.append(
+                        f"claim {entry.name}: its stored checks do not follow from its run's files"
+                    )
+    return problems
+
+
+def status(claims: ClaimsFile, name: str) -> str:
+    """registered (not run), running (a run directory, no result yet), holds or fails."""
+    result = claims.result_path(name)
+    if result.is_file():
+        try:
+            return "holds" if json.loads(result.read_text()).get("holds") else "fails"
+        except (OSError, ValueError):
+            return "unreadable"
+    return "running" if claims.run_dir(name).exists() else "registered"

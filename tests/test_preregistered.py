@@ -1,0 +1,150 @@
+"""Pre-registered claims (mpen.preregistered, `mpen claims`): the file's checks (a seed block spent or used
+twice, the runner's own options, malformed checks), a claim run once at a clean commit with its result
+checked against the run's own summary, and a changed claim or a dirty checkout found."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import pytest
+from conftest import invoke
+
+from mpen.preregistered import ClaimsError, check_file, load_claims, run_claim
+
+TINY = [
+    "reproduce", "--conditions", "full", "--eval-runs", "2", "--set", "protocol.random_steps=300",
+    "--set", "protocol.budget=600", "--set", "protocol.replan_every=300",
+    "--set", "protocol.eval_cap=200",
+]  # fmt: skip
+
+
+def claims_toml(seeds=(50000, 50001), command=TINY, checks=None, spent="[[0, 24], [1000, 1029]]", extra=""):
+    checks = checks or [
+        '{condition = "full", metric = "final_balanced_mean", at_least = 1}',
+        '{condition = "full", metric = "solved_within", within = 600, at_most = 1}',
+    ]
+    return (
+        f"[spent]\nseeds = {spent}\n\n[claims.tiny]\nsays = 'full balances'\n"
+        f"command = {json.dumps(list(command))}\nseeds = {list(seeds)}\nmachine = 'any'\n"
+        f"checks = [{', '.join(checks)}]\n{extra}"
+    )
+
+
+def write(tmp_path, text):
+    path = tmp_path / "claims" / "claims.toml"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(text)
+    return path
+
+
+OTHER = "\n[claims.other]\nsays = 'x'\ncommand = ['reproduce']\nseeds = [50001, 50003]\nmachine = 'any'\n"
+OTHER += "checks = [{condition = 'full', metric = 'kept_solved', at_least = 0.9}]\n"
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        (claims_toml(seeds=(1020, 1040)), "overlap the spent block 1000-1029"),
+        (claims_toml(extra=OTHER), "share seeds"),
+        (claims_toml(command=[*TINY, "--seed", "3"]), "may not set --seed"),
+        (claims_toml(command=[*TINY, "--out=x"]), "may not set --out"),
+        (claims_toml(command=["fit", "--data", "x"]), "mpen reproduce"),
+        (
+            claims_toml(checks=['{condition = "full", metric = "luck", at_least = 1}']),
+            "metric must be one of",
+        ),
+        (
+            claims_toml(checks=['{condition = "full", metric = "kept_solved", at_least = 1, at_most = 2}']),
+            "exactly one",
+        ),
+        (claims_toml(checks=['{condition = "full", metric = "solved_within", at_least = 1}']), "within"),
+        (claims_toml(seeds=(5, 2)), "seed block"),
+        (claims_toml(spent="[[3]]"), "seed block"),
+        ("[claims.a]\nsays = 1", "missing"),
+        ("[claims", "not valid TOML"),
+    ],
+)
+def test_a_bad_claims_file_is_one_line_and_exit_2(tmp_path, text, message):
+    path = write(tmp_path, text)
+    with pytest.raises(ClaimsError, match=message):
+        load_claims(path)
+    res = invoke("claims", "list", "--file", path)
+    assert (
+        res.exit_code == 2 and message.split()[0] in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    )
+
+
+def test_an_oversized_claims_file_is_refused_before_it_is_read(tmp_path):
+    path = write(tmp_path, "#" * (2**20 + 1))
+    with pytest.raises(ClaimsError, match="larger than"):
+        load_claims(path)
+
+
+def git(repo, *args):
+    base = ["git", "-c", "user.email=t@t", "-c", "user.name=t", "-c", "commit.gpgsign=false"]
+    subprocess.run([*base, *args], cwd=repo, check=True, capture_output=True)
+
+
+@pytest.fixture
+def repo(tmp_path):
+    path = write(tmp_path, claims_toml())
+    git(tmp_path, "init", "-q")
+    git(tmp_path, "add", "claims/claims.toml")
+    git(tmp_path, "commit", "-q", "-m", "register")
+    return path
+
+
+def test_a_claim_runs_once_at_a_commit_and_its_result_follows_from_its_run(repo):
+    """`mpen claims run` (the real path: mpen reproduce in a fresh process) stores the result with the
+    commit and the definition's digest; its values are those of the run's own summary; a second run is
+    refused, and `check` finds nothing wrong until the claim is changed."""
+    res = invoke("claims", "run", "tiny", "--file", repo, "--workers", "1")
+    assert res.exit_code == 0, (res.stdout, res.stderr, res.exception)
+    assert "claim tiny holds" in res.stdout
+    claims = load_claims(repo)
+    doc = json.loads(claims.result_path("tiny").read_text())
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo.parent, capture_output=True, text=True)
+    assert doc["commit"] == head.stdout.strip() and doc["seeds"] == [50000, 50001]
+    assert doc["definition_sha256"] == claims.claims["tiny"].digest and doc["holds"]
+    run = json.loads((claims.run_dir("tiny") / "results.json").read_text())
+    assert [t["seed"] for t in run["conditions"]["full"]["trials"]] == [50000, 50001]
+    summary = json.loads((claims.run_dir("tiny") / "summary.json").read_text())
+    assert doc["checks"][0]["value"] == summary[0]["final_balanced_mean"]
+    solved = [t["solved_at"] for t in run["conditions"]["full"]["trials"]]
+    assert doc["checks"][1]["value"] == sum(s is not None for s in solved) / 2  # the axis ends at 600
+    assert check_file(claims) == [] and invoke("claims", "check", "--file", repo).exit_code == 0
+    assert "holds" in invoke("claims", "list", "--file", repo).stdout
+
+    again = invoke("claims", "run", "tiny", "--file", repo)
+    assert again.exit_code == 2 and "run already" in again.stderr
+
+    repo.write_text(repo.read_text().replace("at_least = 1}", "at_least = 2}"))
+    git(repo.parent, "commit", "-q", "-am", "move the bar")
+    assert any("changed after its run" in p for p in check_file(load_claims(repo)))
+    assert invoke("claims", "check", "--file", repo).exit_code == 1
+
+
+def test_a_claim_is_not_run_on_uncommitted_changes(repo):
+    (repo.parent / "notes.txt").write_text("untracked files do not count")
+    repo.write_text(repo.read_text() + "\n# an uncommitted edit\n")
+    calls = []
+    with pytest.raises(ClaimsError, match="uncommitted changes"):
+        run_claim(load_claims(repo), "tiny", mpen=lambda args: calls.append(args) or 0)
+    assert calls == [] and not (repo.parent / "results").exists()
+
+
+def test_an_unknown_claim_and_a_failed_run_store_nothing(repo):
+    claims = load_claims(repo)
+    with pytest.raises(ClaimsError, match="no claim 'nope'"):
+        run_claim(claims, "nope")
+    with pytest.raises(ClaimsError, match="exited 3"):
+        run_claim(claims, "tiny", mpen=lambda args: 3)
+    assert not claims.result_path("tiny").exists()
+
+
+def test_the_repositorys_claims_file_is_valid_and_its_results_match():
+    from pathlib import Path
+
+    claims = load_claims(Path(__file__).resolve().parents[1] / "claims" / "claims.toml")
+    assert claims.claims and check_file(claims) == []
