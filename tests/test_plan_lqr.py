@@ -235,7 +235,7 @@ def test_planned_regulator_balances_far_longer_than_no_force(cart_pole):
     assert meta["rows"] == cart_pole["rows"]
     steps, idle, rand = balanced(policy), balanced(NoForce()), balanced(RandomPolicy(0))
     print(f"lqr policy: {sorted(steps)}; no force: {sorted(idle)}; random: {sorted(rand)}")
-    # measured on these starts: median 303.5 (XLA's default compilation) and 169 (the suite's fast
+    # measured on these starts: median 303.5 (XLA's default compilation) and 266 (the suite's fast
     # compilation of scripts/test, whose network differs in its last bits), no force 42.5: a regulator that
     # pushes the wrong way fails within about 20 steps
     assert np.median(steps) > 3 * max(np.median(idle), np.median(rand))
