@@ -59,7 +59,7 @@ def rows(lines: dict[str, dict[int, list[tuple[float, bool]]]]) -> list[dict]:
     return table
 
 
-def draw(table: list[dict], out: Path, cap: float) -> None:
+def draw(table: list[dict], out: Path, cap: float, title: str | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -78,6 +78,8 @@ def draw(table: list[dict], out: Path, cap: float) -> None:
         ax.axvline(10_000, color="grey", lw=0.8, ls="--")
         ax.grid(alpha=0.3)
     left.legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
 
@@ -90,6 +92,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True, help="the PNG to write")
     ap.add_argument("--csv", type=Path, help="the table to write")
     ap.add_argument("--cap", type=float, default=100_000)
+    ap.add_argument("--title", help="a line above both panels (the seeds; development or claim)")
     args = ap.parse_args()
     lines: dict[str, dict[int, list[tuple[float, bool]]]] = {}
     for run in args.runs:
@@ -100,7 +103,7 @@ def main() -> None:
     if args.peer:
         lines[args.peer_name] = peer_points(args.peer)
     table = rows(lines)
-    draw(table, args.out, args.cap)
+    draw(table, args.out, args.cap, args.title)
     if args.csv:
         with open(args.csv, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(table[0]))
