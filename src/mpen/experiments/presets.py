@@ -73,9 +73,10 @@ PRESETS["efficient"] = {
     "mpen-lqr:protocol.random_steps": "0",
     "mpen-lqr:protocol.budget": "48000",  # 50,000 plant transitions in all, as every other condition
     "mpen-lqr:protocol.deploy": "latest",  # the trial rule delays the first solves (same dev seeds)
-    # the closed loop: the network retrained on all data at 2,000, 4,000, 8,000, ... online transitions (dev
+    # the closed loop: the network retrained on all data at 1,000, 2,000, 4,000, ... online transitions (dev
     # seeds 1000-1009); the regulator refits at every re-plan, so a new state meaning costs it nothing
     "mpen-lqr:mpen.retrain_every": "-2",
+    "mpen-lqr:mpen.retrain_start": "1000",
     "lqr.fit_horizon": "10",  # acts on a learned state only (mpen-lqr)
 }
 
