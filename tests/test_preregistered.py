@@ -134,6 +134,16 @@ def test_a_claim_is_not_run_on_uncommitted_changes(repo):
     assert calls == [] and not (repo.parent / "results").exists()
 
 
+def test_a_claim_is_not_run_from_an_uncommitted_claims_file(tmp_path):
+    path = write(tmp_path, claims_toml())
+    (tmp_path / "README").write_text("a commit without the claims file")
+    git(tmp_path, "init", "-q")
+    git(tmp_path, "add", "README")
+    git(tmp_path, "commit", "-q", "-m", "first")
+    with pytest.raises(ClaimsError, match="not committed"):
+        run_claim(load_claims(path), "tiny", mpen=lambda args: 0)
+
+
 def test_an_unknown_claim_and_a_failed_run_store_nothing(repo):
     claims = load_claims(repo)
     with pytest.raises(ClaimsError, match="no claim 'nope'"):

@@ -256,7 +256,8 @@ def load_claims(path: Path) -> ClaimsFile:
 def _git(args: list[str], cwd: Path) -> str:
     done = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=30)
     if done.returncode != 0:
-        raise ClaimsError(f"git {' '.join(args)} failed in {cwd}: {done.stderr.strip() or done.returncode}")
+        why = done.stderr.strip().splitlines()[0] if done.stderr.strip() else f"exit {done.returncode}"
+        raise ClaimsError(f"git {' '.join(args)} failed in {cwd}: {why}")
     return done.stdout
 
 
@@ -264,8 +265,10 @@ def committed_tree(where: Path, results: Path) -> str:
     """The commit of the clean checkout holding ``where`` (ClaimsError if a tracked file has changes; the
     results folder may change, it is where results go)."""
     top = Path(_git(["rev-parse", "--show-toplevel"], where).strip())
-    outside = f":(exclude){Path(results).resolve().relative_to(top.resolve()).as_posix()}"
-    changed = _git(["status", "--porcelain", "--untracked-files=no", "--", ".", outside], top).strip()
+    spec = ["."]
+    if Path(results).resolve().is_relative_to(top.resolve()):
+        spec.append(f":(exclude){Path(results).resolve().relative_to(top.resolve()).as_posix()}")
+    changed = _git(["status", "--porcelain", "--untracked-files=no", "--", *spec], top).strip()
     if changed:
         first = changed.splitlines()[0]
         raise ClaimsError(
@@ -314,6 +317,11 @@ def run_claim(
             f"claim {name} was run already ({result}); a block is used once: register a new claim"
         )
     commit = committed_tree(claims.path.parent, claims.results)
+    tracked = subprocess.run(
+        ["git", "ls-files", "--error-unmatch", claims.path.name], cwd=claims.path.parent, capture_output=True
+    )
+    if tracked.returncode != 0:
+        raise ClaimsError(f"{claims.path} is not committed: a claim runs as the commit registered it")
     run_dir = claims.run_dir(name)
     args = [*claim.command, "--seed", str(claim.first_seed), "--trials", str(claim.trials)]
     args += ["--out", str(run_dir), *extra]
