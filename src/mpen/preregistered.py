@@ -317,11 +317,11 @@ def run_claim(
             f"claim {name} was run already ({result}); a block is used once: register a new claim"
         )
     commit = committed_tree(claims.path.parent, claims.results)
-    tracked = subprocess.run(
-        ["git", "ls-files", "--error-unmatch", claims.path.name], cwd=claims.path.parent, capture_output=True
-    )
-    if tracked.returncode != 0:
-        raise ClaimsError(f"{claims.path} is not committed: a claim runs as the commit registered it")
+    try:
+        _git(["ls-files", "--error-unmatch", claims.path.name], claims.path.parent)
+    except ClaimsError:
+        why = f"{claims.path} is not committed: a claim runs as the commit registered it"
+        raise ClaimsError(why) from None
     run_dir = claims.run_dir(name)
     args = [*claim.command, "--seed", str(claim.first_seed), "--trials", str(claim.trials)]
     args += ["--out", str(run_dir), *extra]
