@@ -19,7 +19,14 @@ from mpen.rl.table import TableConfig
 
 AXES = ("transitions", "transitions_total")
 SCOPE = ":"  # --set CONDITION:KEY=VALUE sets KEY for that condition only
-WHOLE_RUN = ("conditions", "trials", "seed", "axis", "protocol.eval_cap")  # never for one condition only
+WHOLE_RUN = (
+    "conditions",
+    "trials",
+    "seed",
+    "axis",
+    "protocol.eval_cap",
+    "protocol.prior",
+)  # never for one condition only
 
 
 @dataclass(frozen=True)

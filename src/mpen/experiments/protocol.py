@@ -22,6 +22,7 @@ block); the cut-off rows are left out of planning (:func:`planning_rows`).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -47,6 +48,7 @@ from mpen.rl.table import (
 
 DEPLOY_RULES = ("latest", "trial", "fqe")
 DEPLOY_TIES = ("newest", "deployed")  # protocol.deploy_ties: who wins a tie of the "trial" rule
+PRIORS = ("none", "random")  # protocol.prior: the data every condition gets before the online protocol
 REFRESH_STREAM = 0x2E5E7  # fold_in data of the fresh Q networks' keys after a refresh (+ transitions)
 
 
@@ -74,6 +76,10 @@ class ProtocolConfig:
     explore_cap: int = 0  # > 0: an exploration episode that has run this many steps without failing is cut
     # off and a fresh one starts (more starts per block; the cut-off row is left out of planning); 0 =
     # episodes run until they fail (the paper)
+    prior: str = "none"  # "random": every condition begins with the same mpen.transitions random-action
+    # transitions per trial (the networks' training data; the conditions without a network seed their
+    # table, Q networks or model with the same rows), counted in transitions_total; "none": only the
+    # network conditions have them (the paper)
 
     def __post_init__(self) -> None:
         for name in (
@@ -110,6 +116,8 @@ class ProtocolConfig:
             raise ValueError(f"protocol.deploy_tolerance must be at least 0, got {self.deploy_tolerance}")
         if not 0.0 <= self.start_spread < 2.4:
             raise ValueError(f"protocol.start_spread must be in [0, 2.4), got {self.start_spread}")
+        if self.prior not in PRIORS:
+            raise ValueError(f"protocol.prior must be one of {', '.join(PRIORS)}, got {self.prior!r}")
 
 
 @dataclass
@@ -622,6 +630,51 @@ def random_rollouts(
     keys, start_keys = jax.vmap(jax.random.split, out_axes=1)(keys)
     state, buf = ag.start_batch(spec, agents, start_keys)
     return jax.tree.map(np.asarray, ag.explore(spec, agents, state, buf, keys, n, 1.0)[3])
+
+
+def shared_prior(
+    spec: ag.AgentSpec,
+    agents: list[dict],
+    seeds: list[int],
+    n: int,
+    distractors: int = 0,
+    start_spread: float = 0.0,
+) -> list[dict]:
+    """Per trial the ``n`` random-action transitions of ``protocol.prior=random``: the plant steps the MPEN
+    conditions' networks train on (:func:`random_rollouts` of the partial view with the run's
+    ``distractors``), as ``prior_data`` records of the agent ``spec`` (its own features of what its view
+    shows of those steps: the true state for "full", the observation for "partial", and the distractors
+    it sees). The last row's ``x_next`` is the features after it (one plant step more is simulated)."""
+    if spec.distractors not in (0, distractors):
+        raise ValueError(f"the agent sees {spec.distractors} distractors, the plant has {distractors}")
+    rec = random_rollouts(seeds, n + 1, "partial", distractors, start_spread)
+    z = rec["obs"].shape[-1] - distractors  # the partial view's own observables
+    view = rec["state"] if spec.view == "full" else rec["obs"][..., :z]
+    shown = np.concatenate([view, rec["obs"][..., z : z + spec.distractors]], axis=-1)
+    first = np.concatenate([np.ones((len(seeds), 1), bool), rec["terminal"][:, :-1]], axis=1)
+    x = np.asarray(ag.replay_features(spec, stack_agents(agents), shown, rec["action"], first))
+    return [
+        {
+            "x": x[i, :n],
+            "action": rec["action"][i, :n],
+            "reward": rec["reward"][i, :n],
+            "terminal": rec["terminal"][i, :n],
+            "x_next": x[i, 1 : n + 1],
+            "obs": shown[i, :n],
+            "state": rec["state"][i, :n],
+            "first": first[i, :n],
+        }
+        for i in range(len(seeds))
+    ]
+
+
+def prior_digest(state: np.ndarray, action: np.ndarray, reward: np.ndarray, terminal: np.ndarray) -> str:
+    """A short fingerprint of prior transitions (true states, actions, rewards, failures): conditions that
+    got the same rows show the same digest in results.json."""
+    h = hashlib.sha256()
+    for part, dtype in ((state, np.float64), (action, np.int64), (reward, np.float64), (terminal, bool)):
+        h.update(np.ascontiguousarray(np.asarray(part, dtype)).tobytes())
+    return h.hexdigest()[:16]
 
 
 @dataclass(frozen=True)

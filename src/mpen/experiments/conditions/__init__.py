@@ -100,10 +100,18 @@ PLANNER_SETTINGS = (
 )
 
 
+SHARED_PRIOR_FAMILIES = ("raw", "floor", "stacking")  # seed their planner with protocol.prior=random's rows
+# (the network conditions train on them)
+PRIOR_SETTINGS = ("mpen.transitions", "mpen.initial", "protocol.distractors", "protocol.start_spread")
+
+
 def plans_on_prior_data(name: str, cfg: ExperimentConfig) -> bool:
-    """Whether condition ``name`` begins its records with the network's training data (and so can make its
-    first plan before any online transition: ``protocol.random_steps=0``)."""
+    """Whether condition ``name`` begins its records with data from before the online protocol (the shared
+    random transitions of ``protocol.prior=random``, or the network's training data), and so can make its
+    first plan before any online transition: ``protocol.random_steps=0``."""
     if name == "mpen-lqr":
+        return True
+    if cfg.protocol.prior == "random" and get(name).family in SHARED_PRIOR_FAMILIES:
         return True
     return (name == "mpen" and cfg.mpen.table_seed) or (name == "mpen-nfq" and cfg.mpen.q_seed)
 
@@ -112,7 +120,10 @@ def check_settings(cfg: ExperimentConfig) -> None:
     """Refuse (ValueError, one line) a protocol setting given to a condition on which it has no effect
     (``protocol.vote`` > 1 without a table, ``protocol.q_snapshots`` > 1 without Q networks) instead of
     running it silently without, ``protocol.q_snapshots`` > 1 without an ensemble to join, and
-    ``protocol.random_steps=0`` for a condition with no data to plan on before its first step."""
+    ``protocol.random_steps=0`` for a condition with no data to plan on before its first step, and a
+    ``protocol.prior=random`` whose rows would differ between conditions (:data:`PRIOR_SETTINGS` set for
+    one condition alone) or would not be random (``mpen.initial``)."""
+    _check_prior(cfg)
     for name in cfg.conditions:
         own = cfg.for_condition(name)
         protocol = own.protocol
@@ -132,6 +143,22 @@ def check_settings(cfg: ExperimentConfig) -> None:
                 )
         if protocol.q_snapshots > 1 and own.nfq.ensemble < 2:
             raise ValueError(f"protocol.q_snapshots > 1 acts on ensembles; {name!r} needs nfq.ensemble >= 2")
+
+
+def _check_prior(cfg: ExperimentConfig) -> None:
+    if cfg.protocol.prior != "random":
+        return
+    for cond, key, _ in cfg.condition_sets:
+        if key in PRIOR_SETTINGS:
+            raise ValueError(
+                f"protocol.prior=random gives every condition the same random transitions; {key} is set for "
+                f"{cond!r} alone: set it for the whole run (--set {key}=VALUE)"
+            )
+    if cfg.mpen.initial != "random":
+        raise ValueError(
+            f"protocol.prior=random: the networks' first data must be random too (mpen.initial=random, got "
+            f"{cfg.mpen.initial!r})"
+        )
 
 
 def help_text() -> str:

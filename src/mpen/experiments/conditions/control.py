@@ -24,10 +24,12 @@ from mpen.data.transitions import Transitions
 from mpen.envs.cartpole import N_ACTIONS
 from mpen.experiments import agent as ag
 from mpen.experiments.closed_loop import Retrainer, StateLog
+from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
 from mpen.experiments.conditions.mpen_state import (
     TrainedNetworks,
     first_states,
+    prior_entries,
     train_condition_mpens,
     with_plant_inputs,
     with_training_info,
@@ -300,4 +302,5 @@ def _run_control(
     results = run_rounds(
         seeds, cfg.protocol, mpen, settings, control, setup, ctx.epoch_cb, ctx.point_cb, ctx.workers, log
     )
-    return with_training_info(results, setup.trained, log)
+    results = with_training_info(results, setup.trained, log)
+    return prior_.annotate(results, prior_entries(setup, cfg, planner=True))  # control.build reads the data

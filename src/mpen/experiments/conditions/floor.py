@@ -7,8 +7,10 @@ it (:mod:`mpen.rl.lqr`), on the same online protocol and counting as every other
   first step as if the angle before had been 0), and the force of the action before, which that
   difference lags behind (unpenalized by the regulator: weight 0 beside ``lqr.state_weights``).
 
-Both ignore ``protocol.distractors`` (the regulator acts on the four cart-pole features). The same regulator
-on the MPEN's state (``mpen-lqr``, :mod:`.mpen_state`) uses :class:`Regulators` with a latent state.
+Both ignore ``protocol.distractors`` (the regulator acts on the four cart-pole features); under
+``protocol.prior=random`` both fit their first model on the shared random transitions (:mod:`.prior`).
+The same regulator on the MPEN's state (``mpen-lqr``, :mod:`.mpen_state`) uses :class:`Regulators` with a
+latent state.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 
 from mpen.envs import cartpole
 from mpen.experiments import agent as ag
+from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
 from mpen.experiments.protocol import TrialResult, raw_agents, run_online
 from mpen.rl import lqr as lqr_
@@ -87,9 +90,20 @@ def run_lqr(view: str, seeds: list[int], cfg: ExperimentConfig, ctx: RunContext)
         agent |= control
         if stack:
             agent["stack_mean"], agent["stack_proj"] = velocity_projection()
-    return run_online(
-        spec, agents, seeds, cfg.protocol, cfg.table, progress=ctx.point_cb, fqe=cfg.fqe, planner=planner
+    prior = prior_.shared(spec, agents, seeds, cfg)  # protocol.prior=random: the shared random rows first
+    results = run_online(
+        spec,
+        agents,
+        seeds,
+        cfg.protocol,
+        cfg.table,
+        prior_data=prior.records,
+        progress=ctx.point_cb,
+        fqe=cfg.fqe,
+        offline=prior.offline,
+        planner=planner,
     )
+    return prior_.annotate(results, prior.entries)
 
 
 def run_full_lqr(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:

@@ -27,6 +27,7 @@ from mpen.data.windows import Normalizer, Windows
 from mpen.envs import cartpole
 from mpen.experiments import agent as ag
 from mpen.experiments.closed_loop import Retrainer, StateLog, online_transitions, retrain_schedule
+from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
 from mpen.experiments.conditions.floor import Regulators
 from mpen.experiments.protocol import (
@@ -311,7 +312,19 @@ def run_on_state(
         finish=final_diagnostics(cfg_net, nets.norms, log, n_prior, retrainer or [r.params for r in trained]),
         planner=planner,
     )
-    return with_training_info(results, trained, log, retrainer)
+    results = with_training_info(results, trained, log, retrainer)
+    return prior_.annotate(results, prior_entries(nets, cfg, seeded))
+
+
+def prior_entries(nets: TrainedNetworks, cfg: ExperimentConfig, planner: bool) -> list[dict]:
+    """Per trial the ``prior`` entry of a network condition: its network's first data (:mod:`.prior`)."""
+    kind = prior_.network_kind(cfg)
+    return [
+        prior_.entry(
+            kind, {"state": s, "action": d.action, "reward": d.reward, "terminal": d.terminal}, planner
+        )
+        for d, s in zip(nets.data, nets.states, strict=True)
+    ]
 
 
 def with_training_info(

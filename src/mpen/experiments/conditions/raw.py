@@ -2,7 +2,8 @@
 observation (x, x_dot, angle), into the table (the paper's references, Fig. 2) or into fitted Q iteration.
 
 ``full`` and ``observed`` ignore ``protocol.distractors`` (a table on 3 + D raw observables is not
-possible); ``full-nfq`` and ``observed-nfq`` see them.
+possible); ``full-nfq`` and ``observed-nfq`` see them. Under ``protocol.prior=random`` each begins with the
+shared random transitions (:mod:`.prior`).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from mpen.experiments import agent as ag
+from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
 from mpen.experiments.protocol import TrialResult, raw_agents, run_online
 
@@ -21,16 +23,39 @@ def run_table(view: str, seeds: list[int], cfg: ExperimentConfig, ctx: RunContex
     """The raw view into the grid and policy iteration (16 bins per dimension for the 3-D observation)."""
     spec = ag.AgentSpec(view, 0, False)
     agents = raw_agents(spec.obs_dim, len(seeds))
-    return run_online(spec, agents, seeds, cfg.protocol, cfg.table, progress=ctx.point_cb, fqe=cfg.fqe)
+    prior = prior_.shared(spec, agents, seeds, cfg)
+    results = run_online(
+        spec,
+        agents,
+        seeds,
+        cfg.protocol,
+        cfg.table,
+        prior_data=prior.records,
+        progress=ctx.point_cb,
+        fqe=cfg.fqe,
+        offline=prior.offline,
+    )
+    return prior_.annotate(results, prior.entries)
 
 
 def run_nfq(view: str, seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
     """The raw view (and any distractors) into fitted Q iteration."""
     spec = ag.AgentSpec(view, 0, False, controller="q", distractors=cfg.protocol.distractors)
     agents = raw_agents(spec.obs_dim, len(seeds))
-    return run_online(
-        spec, agents, seeds, cfg.protocol, cfg.table, progress=ctx.point_cb, nfq=cfg.nfq, fqe=cfg.fqe
+    prior = prior_.shared(spec, agents, seeds, cfg)
+    results = run_online(
+        spec,
+        agents,
+        seeds,
+        cfg.protocol,
+        cfg.table,
+        prior_data=prior.records,
+        progress=ctx.point_cb,
+        nfq=cfg.nfq,
+        fqe=cfg.fqe,
+        offline=prior.offline,
     )
+    return prior_.annotate(results, prior.entries)
 
 
 def run_full(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:

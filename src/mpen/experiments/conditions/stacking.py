@@ -17,8 +17,16 @@ import numpy as np
 from mpen.data.windows import Normalizer, Windows, make_windows
 from mpen.envs import cartpole
 from mpen.experiments import agent as ag
+from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
-from mpen.experiments.protocol import TrialResult, random_transitions, raw_agents, run_online, seed_records
+from mpen.experiments.protocol import (
+    TrialResult,
+    as_transitions,
+    random_rollouts,
+    raw_agents,
+    run_online,
+    seed_records,
+)
 from mpen.rl.table import fit_grid
 
 if TYPE_CHECKING:
@@ -61,7 +69,8 @@ def run_stack(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[
     """``stack``: PCA of the stacked inputs, fitted on each trial's random data, into the table."""
     protocol, table, mpen = cfg.protocol, cfg.table, cfg.mpen
     k, dims = _stack_size(mpen.stack), mpen.network.state_dim
-    data = random_transitions(seeds, mpen.transitions, "partial", protocol.distractors, protocol.start_spread)
+    rec = random_rollouts(seeds, mpen.transitions, "partial", protocol.distractors, protocol.start_spread)
+    data = [as_transitions(rec, i) for i in range(len(seeds))]
     agents, grids, prior = [], [], []
     for d in data:
         norm, mean, axes, states = stack_features(d, k, dims)
@@ -71,18 +80,22 @@ def run_stack(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[
         )
         prior.append(seed_records(d, states))
     spec = ag.AgentSpec("partial", k - 1, False, distractors=protocol.distractors, stack=k)
-    return run_online(
+    seeded = mpen.table_seed or protocol.prior == "random"  # the projection's data are the shared rows
+    results = run_online(
         spec,
         agents,
         seeds,
         protocol,
         table,
         fixed_grids=grids,
-        prior_data=prior if mpen.table_seed else None,
+        prior_data=prior if seeded else None,
         progress=ctx.point_cb,
         fqe=cfg.fqe,
         offline=mpen.transitions,  # the random data of the projection are plant transitions too
     )
+    kind = prior_.network_kind(cfg)
+    rows = [{k: rec[k][i] for k in ("state", "action", "reward", "terminal")} for i in range(len(seeds))]
+    return prior_.annotate(results, [prior_.entry(kind, r, seeded) for r in rows])
 
 
 def run_stack_nfq(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
@@ -103,6 +116,17 @@ def run_stack_nfq(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> l
         {**a, "stack_mean": np.zeros(width), "stack_proj": np.eye(width)}
         for a in raw_agents(spec.obs_dim, len(seeds))
     ]
-    return run_online(
-        spec, agents, seeds, protocol, cfg.table, progress=ctx.point_cb, nfq=cfg.nfq, fqe=cfg.fqe
+    prior = prior_.shared(spec, agents, seeds, cfg)  # protocol.prior=random: the shared random rows first
+    results = run_online(
+        spec,
+        agents,
+        seeds,
+        protocol,
+        cfg.table,
+        prior_data=prior.records,
+        progress=ctx.point_cb,
+        nfq=cfg.nfq,
+        fqe=cfg.fqe,
+        offline=prior.offline,
     )
+    return prior_.annotate(results, prior.entries)

@@ -41,6 +41,7 @@ LATER_DEFAULTS: dict[str, Any] = {
     "protocol.vote": 1,
     "protocol.explore_cap": 0,
     "protocol.q_snapshots": 1,
+    "protocol.prior": "none",
     # the settings of mpen-mpc, a whole section (MPCSettings at its defaults)
     "mpc": {
         "candidates": "nudge",
