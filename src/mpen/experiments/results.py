@@ -50,7 +50,8 @@ def summary_rows(doc: dict, cap: int, axis: str = "transitions") -> list[dict]:
     steps, and the late balanced steps (each trial's mean over its last LATE_POINTS curve points; less noisy
     than the final point alone); whether trials are still solved at their last point, and ``kept_solved``:
     over the solved trials, the mean share of curve points from the first solved one on that are still
-    solved."""
+    solved; ``before_online``: the plant transitions per trial before the online protocol (a network's
+    training data, ``protocol.prior``'s shared rows), the most of any trial."""
     rows = []
     for name, cond in doc["conditions"].items():
         trials = cond["trials"]
@@ -77,11 +78,17 @@ def summary_rows(doc: dict, cap: int, axis: str = "transitions") -> list[dict]:
                 "late_runs_at_cap": float(late_runs.mean()),
                 "final_solved_fraction": float(np.mean(end_solved)) if trials else 0.0,
                 "kept_solved": float(np.mean(kept)) if kept else None,
+                "before_online": max((_before_online(t) for t in trials), default=0),
                 "cap": cap,
                 "axis": axis,
             }
         )
     return rows
+
+
+def _before_online(trial: dict) -> int:
+    first = trial["curve"][0] if trial["curve"] else {}
+    return int(first.get("transitions_total", first.get("transitions", 0)) - first.get("transitions", 0))
 
 
 def _kept_solved(curve: list[dict], cap: int) -> float:
@@ -204,10 +211,17 @@ def write_all(out: Path, doc: dict, cap: int, axis: str = "transitions") -> list
 
 
 def print_summary(rows: list[dict], wall: dict, console) -> None:
-    """The summary rows as a table on a rich ``console``."""
+    """The summary rows as a table on a rich ``console``, its caption the transitions each condition had
+    before the online protocol and whether the counts include them."""
     from rich.table import Table
 
-    table = Table(title="Summary (per condition over trials)")
+    axis = rows[0]["axis"] if rows else "transitions"
+    before = ", ".join(f"{r['condition']} {r.get('before_online', 0):,}" for r in rows)
+    counted = "counted" if axis == "transitions_total" else "not counted"
+    table = Table(
+        title="Summary (per condition over trials)",
+        caption=f"transitions per trial before the online protocol ({counted} above): {before}",
+    )
     for col in (
         "condition",
         "trials solved",
