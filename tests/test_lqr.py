@@ -257,7 +257,8 @@ def test_mpen_lqr_plans_first_on_the_networks_data_and_counts_it():
     efficient = apply_preset(ExperimentConfig(), "efficient")
     check_settings(efficient)
     assert efficient.for_condition("mpen-lqr").protocol.random_steps == 0
+    plain = override(efficient, "protocol.prior", "none")  # without the shared rows: nothing to plan on
     with pytest.raises(ValueError, match="random_steps=0"):
-        check_settings(override(efficient, "full-nfq:protocol.random_steps", "0"))
+        check_settings(override(plain, "full-nfq:protocol.random_steps", "0"))
     with pytest.raises(ValueError, match="prior data"):
         run_condition("full-lqr", [3], override(cfg, "protocol.random_steps", "0"))

@@ -64,14 +64,16 @@ PRESETS["efficient"] = {
     **PRESETS["recommended"],  # the comparison conditions (full-nfq, stack-nfq) at their best measured
     "conditions": "mpen-lqr,full-lqr,observed-lqr,full-nfq,stack-nfq",
     "axis": "transitions_total",
-    # the MPEN into the regulator, dev seeds 1000-1004 (docs/data-efficiency.md): 2,000 random transitions
-    # train the network (the observation head, weight 0.1, anchors the read-out of the observables), its
-    # first plan is on them (no online random steps), and the state's model is fitted to predict the
-    # observables 10 steps ahead
-    "mpen-lqr:mpen.transitions": "2000",
+    # equal data: every condition begins with the same 2,000 random transitions per trial, plans first on
+    # them (no online random steps) and runs 48,000 online, 50,000 plant transitions in all
+    "protocol.prior": "random",
+    "mpen.transitions": "2000",
+    "protocol.random_steps": "0",
+    "protocol.budget": "48000",
+    # the MPEN into the regulator, dev seeds 1000-1004 (docs/data-efficiency.md): the 2,000 random
+    # transitions train the network (the observation head, weight 0.1, anchors the read-out of the
+    # observables), and the state's model is fitted to predict the observables 10 steps ahead
     "mpen-lqr:mpen.network.observation_weight": "0.1",
-    "mpen-lqr:protocol.random_steps": "0",
-    "mpen-lqr:protocol.budget": "48000",  # 50,000 plant transitions in all, as every other condition
     "mpen-lqr:protocol.deploy": "latest",  # the trial rule delays the first solves (same dev seeds)
     # the closed loop: the network retrained on all data at 1,000, 2,000, 4,000, ... online transitions (dev
     # seeds 1000-1009); the regulator refits at every re-plan, so a new state meaning costs it nothing
