@@ -736,3 +736,27 @@ def test_model_without_columns_is_refused_by_later_commands(work, tmp_path):
     )
     assert res.exit_code == 0, res.stderr
     assert len(read_table(tmp_path / "s.csv")) == len(work["df"])
+
+
+def test_failures_left_unnamed_are_warned_about_and_a_plan_without_signal_refused(work, tmp_path):
+    """The log's failures without their column: `fit` warns with the flags to use; `plan --method table`
+    refuses in one line (its rows would all carry reward 0, the failing last rows being left out) and
+    writes nothing; with --terminal-on-last the failures count again and it plans."""
+    df = work["df"].drop(columns=["terminal"])
+    write_dataset(tmp_path / "log.csv", df)
+    mapping = [a for a in MAPPING if a not in ("--terminal", "terminal")]
+    res = invoke("fit", "--data", tmp_path / "log.csv", *mapping, *SMALL_NET, "--out", tmp_path / "model")
+    assert res.exit_code == 0, res.stderr
+    warning = next(line for line in res.stderr.splitlines() if line.startswith("mpen: warning:"))
+    assert (
+        "lowest reward (-1)" in warning and "50 of 53 episodes" in warning and "--terminal-on-last" in warning
+    )
+    plan = ["plan", "--data", tmp_path / "log.csv", "--model", tmp_path / "model", "--bins", "4"]
+    res = invoke(*plan, "--out", tmp_path / "p")
+    assert res.exit_code == 2 and not (tmp_path / "p").exists()
+    error = res.stderr.strip().splitlines()[-1]
+    assert error.startswith("mpen: error: every reward the planner would learn from is 0"), res.stderr
+    assert "--terminal-on-last" in error
+    res = invoke(*plan, "--terminal-on-last", "--out", tmp_path / "q")
+    assert res.exit_code == 0, res.stderr
+    assert "mpen: warning" not in res.stderr and mpen.load_policy(tmp_path / "q").meta["iterations"] > 1

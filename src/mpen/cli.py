@@ -471,6 +471,15 @@ def _warn(message: str) -> None:
     typer.echo(f"mpen: warning: {message}", err=True)
 
 
+def _warn_unnamed_failures(dataset) -> None:
+    """A warning when the log's episodes look as if they end in failures that no column names."""
+    from mpen.data.failures import unnamed_failures
+
+    hint = unnamed_failures(dataset.transitions)
+    if hint is not None:
+        _warn(hint)
+
+
 def _info(message: str) -> None:
     typer.echo(message, err=True)
 
@@ -800,6 +809,7 @@ def fit(
             raise ValueError(f"--data {data} is inside --out {out}; write the model somewhere else")
         writer_class = _tensorboard_writer() if tensorboard is not None else None
         dataset = read_dataset(data, cols)
+        _warn_unnamed_failures(dataset)
 
         from dataclasses import replace
 
@@ -1228,6 +1238,7 @@ def plan(
         _, dataset, _ = _read_for_model(
             data, m, obs, action, reward, episode, time, terminal, terminal_on_last
         )
+        _warn_unnamed_failures(dataset)
         if old is not None:
             check_comparable(old, dataset.columns.obs, m.action_labels)
         if planner.work is None:
@@ -1415,6 +1426,7 @@ def evaluate_policy(
         given |= dict(terminal=terminal, terminal_on_last=terminal_on_last)
         dataset = read_for_policy(data, p, **given)
         _info(f"mpen: columns: {policy_columns(p, **given).describe()}")
+        _warn_unnamed_failures(dataset)
         (result,) = _estimate_with_progress([p], dataset, cfg, seed, features)
         doc = result | {"data": str(data), "policy": str(policy)}
         doc_text = json.dumps(doc, indent=1, allow_nan=False) + "\n"

@@ -10,6 +10,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from mpen.data.failures import check_reward_signal
 from mpen.data.io import DataError, Dataset
 from mpen.data.transitions import Transitions
 from mpen.limits import MAX_ACTIONS, MAX_LAGS
@@ -122,7 +123,9 @@ def transition_records(
     every row that has a successor or failed (a truncated episode's last row has neither and is left out).
     ``x``: one grid cell (N,) or one continuous state (N, D) per row; after a failure x_next is the row's own
     x (failures are absorbing). ``action``: the action index (N,) of every row (default: ``t.action``, the
-    indices of discrete labels)."""
+    indices of discrete labels). Rows with one reward and no failure are refused (ValueError: nothing to
+    plan on, :func:`mpen.data.failures.check_reward_signal`)."""
+    check_reward_signal(t)
     n = t.n
     last = np.zeros(n, bool)
     last[np.r_[t.episode_starts[1:], n] - 1] = True
