@@ -31,7 +31,9 @@ def test_point_summary_median_and_solved():
 
 def test_task_progress_writes_epochs_and_points(tmp_path):
     path = tmp_path / "t.json"
-    rep = pg.TaskProgress(path, "mpen", (5, 6, 7, 8, 9), budget=4000, max_epochs=50, training_share=0.4)
+    rep = pg.TaskProgress(
+        path, "mpen", (5, 6, 7, 8, 9), budget=4000, max_epochs=50, training_share=0.4, retrain_epochs=20
+    )
     assert json.loads(path.read_text())["stage"] == "starting"
     ctx = RunContext(rep)
     ctx.epoch_cb(0, np.zeros(5), np.array([1, 1, 0, 1, 0], bool))
@@ -41,13 +43,17 @@ def test_task_progress_writes_epochs_and_points(tmp_path):
     state = json.loads(path.read_text())  # curve points are always written
     assert state | {"time": 0} == {
         "condition": "mpen", "seeds": [5, 9], "trials": 5, "budget": 4000, "max_epochs": 50,
-        "training_share": 0.4, "stage": "curve", "epoch": 1, "active": 3, "transitions": 2000,
-        "balanced_median": 37.0, "solved": 1, "time": 0,
+        "retrain_epochs": 20, "training_share": 0.4, "stage": "curve", "epoch": 1, "active": 3,
+        "transitions": 2000, "balanced_median": 37.0, "solved": 1, "time": 0,
     }  # fmt: skip
     text = pg.describe(state)
     assert text == "mpen 5-9: 2,000/4,000 transitions, median 37 steps, 1/5 solved"
     assert pg.fraction(state) == 0.4 + 0.6 * 0.5
     assert pg.fraction(state | {"stage": "training", "epoch": 25}) == 0.4 * 0.5
+    rep("epoch", {"epoch": 6, "active": np.ones(4, bool)})  # after a curve point: a retraining, its own cap
+    again = rep.state
+    assert again["stage"] == "retraining" and pg.fraction(again) == pg.fraction(state)  # no step back
+    assert pg.describe(again) == "mpen 5-9: retraining at 2,000/4,000 transitions, epoch 7/20 (4 networks)"
 
 
 def test_reporter_rate_heartbeat_and_eta(tmp_path, monkeypatch):

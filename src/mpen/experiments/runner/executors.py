@@ -35,7 +35,13 @@ def run_task(
         own = cfg.for_condition(condition)
         share = TRAINING_SHARE if get(condition).trains_mpen else 0.0
         progress = TaskProgress(
-            Path(progress_file), condition, seeds, own.protocol.budget, own.mpen.training.max_epochs, share
+            Path(progress_file),
+            condition,
+            seeds,
+            own.protocol.budget,
+            own.mpen.training.max_epochs,
+            share,
+            own.mpen.retrain_epochs,
         )
     results = run_condition(condition, list(seeds), cfg, progress=progress, cache_dir=cache, workers=1)
     seconds = time.perf_counter() - t0

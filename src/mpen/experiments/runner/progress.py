@@ -52,6 +52,7 @@ class TaskProgress:
         budget: int,
         max_epochs: int,
         training_share: float = 0.0,
+        retrain_epochs: int = 0,
     ):
         self.path = Path(path)
         self.state: dict[str, Any] = {
@@ -60,6 +61,7 @@ class TaskProgress:
             "trials": len(seeds),
             "budget": int(budget),
             "max_epochs": int(max_epochs),
+            "retrain_epochs": int(retrain_epochs),
             "training_share": float(training_share),
             "stage": "starting",
         }
@@ -67,9 +69,10 @@ class TaskProgress:
         self._write()
 
     def __call__(self, stage: str, info: dict) -> None:
-        if stage == "epoch":
+        if stage == "epoch":  # after a curve point: a retraining (the closed loop), at the curve's place
             active = np.asarray(info.get("active", []), bool)
-            self.state |= {"stage": "training", "epoch": int(info["epoch"]) + 1, "active": int(active.sum())}
+            stage_name = "retraining" if "transitions" in self.state else "training"
+            self.state |= {"stage": stage_name, "epoch": int(info["epoch"]) + 1, "active": int(active.sum())}
         elif stage == "point":
             self.state |= {"stage": "curve", "transitions": int(info["transitions"])}
             for k in ("balanced_median", "solved"):
@@ -93,6 +96,12 @@ def describe(state: dict) -> str:
     name = f"{state['condition']} {state['seeds'][0]}-{state['seeds'][1]}"
     if state.get("stage") == "training":
         return f"{name}: training epoch {state['epoch']}/{state['max_epochs']} ({state['active']} networks)"
+    if state.get("stage") == "retraining":
+        cap = state.get("retrain_epochs") or state["max_epochs"]
+        return (
+            f"{name}: retraining at {state['transitions']:,}/{state['budget']:,} transitions, epoch "
+            f"{state['epoch']}/{cap} ({state['active']} networks)"
+        )
     if state.get("stage") == "curve":
         text = f"{name}: {state['transitions']:,}/{state['budget']:,} transitions"
         if "balanced_median" in state:
@@ -106,7 +115,7 @@ def fraction(state: dict) -> float:
     """How far a task is, 0..1: its networks' first training counts as ``training_share`` of the task (by
     epochs), the rest by transitions."""
     share = state.get("training_share", 0.0)
-    if state.get("stage") == "curve" and state.get("budget"):
+    if state.get("stage") in ("curve", "retraining") and state.get("budget"):
         return share + (1 - share) * min(1.0, state["transitions"] / state["budget"])
     if state.get("stage") == "training" and state.get("max_epochs"):
         return share * min(1.0, state["epoch"] / state["max_epochs"])
