@@ -24,7 +24,7 @@ from mpen.experiments.protocol import (
     stack_agents,
     trial_keys,
 )
-from mpen.experiments.results import summary_rows
+from mpen.experiments.results import curve_label, figure_png, summary_rows
 from mpen.rl.discretize import Discretizer
 
 SEEDS = [3, 4]
@@ -114,6 +114,11 @@ def test_full_and_mpen_see_the_same_random_rows_and_count_them():
     }
     rows = {r["condition"]: r["before_online"] for r in summary_rows(doc, cap=TINY.protocol.eval_cap)}
     assert rows == {"full": n, "plain": 0}  # the summary table says what came before the online protocol
+    assert (
+        curve_label("full", 2, n, "transitions") == "full (mean of 2; 600 transitions before the online ones)"
+    )
+    assert curve_label("full", 2, n, "transitions_total") == "full (mean of 2)"  # counted on that axis
+    assert figure_png(doc, TINY.protocol.eval_cap, "transitions_total")[:4] == b"\x89PNG"
 
 
 def test_prior_random_is_one_for_the_whole_run():

@@ -110,21 +110,35 @@ def curves_csv(doc: dict) -> str:
     return buf.getvalue()
 
 
+def curve_label(name: str, trials: int, before: int, axis: str) -> str:
+    """A condition's legend entry: its name, the trials averaged, and on the online axis the transitions it
+    had before the online protocol (which that axis does not show)."""
+    extra = f"; {before:,} transitions before the online ones" if before and axis == "transitions" else ""
+    return f"{name} (mean of {trials}{extra})"
+
+
 def figure_png(doc: dict, cap: int, axis: str = "transitions") -> bytes:
     """Balanced steps (log scale) against transitions (on ``axis``): mean over trials with an interquartile
-    band."""
+    band; on "transitions_total" a dashed line where the online protocol starts, on "transitions" the
+    legend says how many transitions a condition had before the online ones."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
+    starts = set()
     for name, cond in doc["conditions"].items():
         x = np.array([point_count(p, axis) for p in cond["trials"][0]["curve"]])
         y = np.array([[p["balanced_mean"] for p in t["curve"]] for t in cond["trials"]])
         lo, hi = np.percentile(y, [25, 75], axis=0)
-        (line,) = ax.plot(x, y.mean(0), label=f"{name} (mean of {len(y)})", lw=2)
+        before = max((_before_online(t) for t in cond["trials"]), default=0)
+        (line,) = ax.plot(x, y.mean(0), label=curve_label(name, len(y), before, axis), lw=2)
         ax.fill_between(x, np.maximum(lo, 1), np.maximum(hi, 1), color=line.get_color(), alpha=0.2)
+        if before and axis == "transitions_total":
+            starts.add(before)
+    for i, at in enumerate(sorted(starts)):  # where the online protocol starts on the all-transitions axis
+        ax.axvline(at, color="0.4", ls="--", lw=0.8, label="online protocol starts" if i == 0 else None)
     ax.axhline(cap, color="k", ls=":", lw=1, label=f"solved ({cap:,} steps)")
     ax.set_yscale("log")
     ax.set_ylim(10, cap * 2)
