@@ -14,7 +14,7 @@ from conftest import TINY
 from mpen.experiments import agent as ag
 from mpen.experiments.conditions import check_settings, run_condition
 from mpen.experiments.config import ExperimentConfig, override
-from mpen.experiments.presets import apply_preset
+from mpen.experiments.presets import apply_preset, quick
 from mpen.experiments.protocol import (
     ProtocolConfig,
     grid_arrays,
@@ -144,3 +144,14 @@ def test_the_efficient_preset_gives_every_condition_the_same_rows():
     ns = {cfg.for_condition(c).mpen.transitions for c in cfg.conditions}
     budgets = {cfg.for_condition(c).protocol.budget for c in cfg.conditions}
     assert ns == {2_000} and budgets == {48_000}  # 50,000 plant transitions in all for each
+
+
+def test_the_efficient_quick_run_is_the_pipeline_beside_the_floor_and_the_raw_observation():
+    """The README's main job (--preset efficient --quick): the same settings on fewer trials and data."""
+    cfg = quick(apply_preset(ExperimentConfig(), "efficient"))
+    check_settings(cfg)  # the raw observation's table plans first on the shared rows too
+    assert cfg.conditions == ("mpen-lqr", "full-lqr", "observed") and cfg.trials == 3
+    assert cfg.protocol.budget == 1_000 and cfg.protocol.prior == "random" and cfg.mpen.transitions == 2_000
+    lqr = cfg.for_condition("mpen-lqr")
+    assert lqr.mpen.retrain_every == -2 and lqr.mpen.network.observation_weight == 0.1
+    assert quick(ExperimentConfig()).trials == 5  # the other presets keep the generic reduced run

@@ -221,7 +221,8 @@ def reproduce(
         typer.Option(
             "--quick",
             help="reduced but honest run: 5 trials, 10,000 transitions each, 10 evaluation runs per point, "
-            "MPEN training capped at 60 epochs",
+            "MPEN training capped at 60 epochs; with --preset efficient its own: mpen-lqr, full-lqr and "
+            "observed, 3 trials to 3,000 transitions in all, training capped at 60 epochs (about 2 minutes)",
         ),
     ] = False,
     budget: Annotated[int | None, typer.Option(help="online transitions per trial")] = None,
@@ -277,8 +278,8 @@ def reproduce(
 ) -> None:
     """The paper's experiment (Fig. 2): policy iteration on the full state, raw observation, MPEN state."""
     from mpen.experiments.config import ExperimentConfig, override
-    from mpen.experiments.config import quick as make_quick
     from mpen.experiments.presets import apply_preset
+    from mpen.experiments.presets import quick as make_quick
 
     try:
         cfg = apply_preset(ExperimentConfig(), preset)

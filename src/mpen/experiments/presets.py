@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 
 from mpen.experiments.config import ExperimentConfig, override
+from mpen.experiments.config import quick as reduced
 
 PRESETS: dict[str, dict[str, str]] = {
     "paper": {},
@@ -81,6 +82,29 @@ PRESETS["efficient"] = {
     "mpen-lqr:mpen.retrain_start": "1000",
     "lqr.fit_horizon": "10",  # acts on a learned state only (mpen-lqr)
 }
+
+
+# --quick of a preset that has its own reduced run: the data-efficient pipeline's in about two minutes on a
+# 2-core machine (docs/data-efficiency.md), the MPEN state beside the true state's regulator and the raw
+# observation's table, every condition from the same 2,000 random transitions, 3,000 in all
+QUICK: dict[str, dict[str, str]] = {
+    "efficient": {
+        "conditions": "mpen-lqr,full-lqr,observed",
+        "trials": "3",
+        "protocol.budget": "1000",
+        "mpen.training.max_epochs": "60",
+    },
+}
+
+
+def quick(cfg: ExperimentConfig) -> ExperimentConfig:
+    """``--quick``: the preset's own reduced run (:data:`QUICK`), else
+    :func:`mpen.experiments.config.quick`."""
+    if cfg.preset not in QUICK:
+        return reduced(cfg)
+    for key, value in QUICK[cfg.preset].items():
+        cfg = override(cfg, key, value)
+    return cfg
 
 
 def apply_preset(cfg: ExperimentConfig, name: str) -> ExperimentConfig:
