@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from mpen.cli import app
 from mpen.experiments import conditions as reg
-from mpen.experiments.conditions import control, floor, mpen_state, observation, raw, stacking
+from mpen.experiments.conditions import control, floor, mpen_state, observation, prior, raw, stacking
 from mpen.experiments.conditions.base import Condition, RunContext
 from mpen.experiments.config import ExperimentConfig, override
 from mpen.experiments.runner import Task, slow_first
@@ -126,7 +126,7 @@ def test_trains_mpen_says_whether_a_network_is_trained(name, monkeypatch):
 
     for module in (mpen_state, control):
         monkeypatch.setattr(module, "train_condition_mpens", trains)
-    for module in (raw, mpen_state, stacking, observation, control, floor):
+    for module in (raw, mpen_state, stacking, observation, control, floor, prior):
         if hasattr(module, "run_online"):
             monkeypatch.setattr(module, "run_online", online)
     cfg = override(ExperimentConfig(), "mpen.transitions", "50")

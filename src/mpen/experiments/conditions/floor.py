@@ -24,7 +24,7 @@ from mpen.envs import cartpole
 from mpen.experiments import agent as ag
 from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
-from mpen.experiments.protocol import TrialResult, raw_agents, run_online
+from mpen.experiments.protocol import TrialResult, raw_agents
 from mpen.rl import lqr as lqr_
 
 if TYPE_CHECKING:
@@ -90,20 +90,7 @@ def run_lqr(view: str, seeds: list[int], cfg: ExperimentConfig, ctx: RunContext)
         agent |= control
         if stack:
             agent["stack_mean"], agent["stack_proj"] = velocity_projection()
-    prior = prior_.shared(spec, agents, seeds, cfg)  # protocol.prior=random: the shared random rows first
-    results = run_online(
-        spec,
-        agents,
-        seeds,
-        cfg.protocol,
-        cfg.table,
-        prior_data=prior.records,
-        progress=ctx.point_cb,
-        fqe=cfg.fqe,
-        offline=prior.offline,
-        planner=planner,
-    )
-    return prior_.annotate(results, prior.entries)
+    return prior_.run_online_shared(spec, agents, seeds, cfg, ctx, planner=planner)
 
 
 def run_full_lqr(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:

@@ -12,9 +12,10 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, NamedTuple
 
 from mpen.experiments import agent as ag
-from mpen.experiments.protocol import TrialResult, prior_digest, shared_prior
+from mpen.experiments.protocol import TrialResult, prior_digest, run_online, shared_prior
 
 if TYPE_CHECKING:
+    from mpen.experiments.conditions.base import RunContext
     from mpen.experiments.config import ExperimentConfig
 
 
@@ -37,6 +38,28 @@ def shared(spec: ag.AgentSpec, agents: list[dict], seeds: list[int], cfg: Experi
     n = cfg.mpen.transitions
     records = shared_prior(spec, agents, seeds, n, protocol.distractors, protocol.start_spread)
     return Prior(records, n, [entry("random", r, planner=True) for r in records])
+
+
+def run_online_shared(
+    spec: ag.AgentSpec, agents: list[dict], seeds: list[int], cfg: ExperimentConfig, ctx: RunContext, **kw
+) -> list[TrialResult]:
+    """The online protocol of a condition without a network (:func:`run_online`; ``kw``: its planner
+    options, e.g. ``nfq`` or ``planner``), its records beginning with the shared random rows under
+    ``protocol.prior=random`` (:func:`shared`), and every trial's ``prior`` entry."""
+    prior = shared(spec, agents, seeds, cfg)
+    results = run_online(
+        spec,
+        agents,
+        seeds,
+        cfg.protocol,
+        cfg.table,
+        prior_data=prior.records,
+        progress=ctx.point_cb,
+        fqe=cfg.fqe,
+        offline=prior.offline,
+        **kw,
+    )
+    return annotate(results, prior.entries)
 
 
 def entry(kind: str, records: dict, planner: bool) -> dict:

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 from mpen.experiments import agent as ag
 from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
-from mpen.experiments.protocol import TrialResult, raw_agents, run_online
+from mpen.experiments.protocol import TrialResult, raw_agents
 
 if TYPE_CHECKING:
     from mpen.experiments.config import ExperimentConfig
@@ -23,39 +23,14 @@ def run_table(view: str, seeds: list[int], cfg: ExperimentConfig, ctx: RunContex
     """The raw view into the grid and policy iteration (16 bins per dimension for the 3-D observation)."""
     spec = ag.AgentSpec(view, 0, False)
     agents = raw_agents(spec.obs_dim, len(seeds))
-    prior = prior_.shared(spec, agents, seeds, cfg)
-    results = run_online(
-        spec,
-        agents,
-        seeds,
-        cfg.protocol,
-        cfg.table,
-        prior_data=prior.records,
-        progress=ctx.point_cb,
-        fqe=cfg.fqe,
-        offline=prior.offline,
-    )
-    return prior_.annotate(results, prior.entries)
+    return prior_.run_online_shared(spec, agents, seeds, cfg, ctx)
 
 
 def run_nfq(view: str, seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
     """The raw view (and any distractors) into fitted Q iteration."""
     spec = ag.AgentSpec(view, 0, False, controller="q", distractors=cfg.protocol.distractors)
     agents = raw_agents(spec.obs_dim, len(seeds))
-    prior = prior_.shared(spec, agents, seeds, cfg)
-    results = run_online(
-        spec,
-        agents,
-        seeds,
-        cfg.protocol,
-        cfg.table,
-        prior_data=prior.records,
-        progress=ctx.point_cb,
-        nfq=cfg.nfq,
-        fqe=cfg.fqe,
-        offline=prior.offline,
-    )
-    return prior_.annotate(results, prior.entries)
+    return prior_.run_online_shared(spec, agents, seeds, cfg, ctx, nfq=cfg.nfq)
 
 
 def run_full(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:

@@ -116,17 +116,4 @@ def run_stack_nfq(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> l
         {**a, "stack_mean": np.zeros(width), "stack_proj": np.eye(width)}
         for a in raw_agents(spec.obs_dim, len(seeds))
     ]
-    prior = prior_.shared(spec, agents, seeds, cfg)  # protocol.prior=random: the shared random rows first
-    results = run_online(
-        spec,
-        agents,
-        seeds,
-        protocol,
-        cfg.table,
-        prior_data=prior.records,
-        progress=ctx.point_cb,
-        nfq=cfg.nfq,
-        fqe=cfg.fqe,
-        offline=prior.offline,
-    )
-    return prior_.annotate(results, prior.entries)
+    return prior_.run_online_shared(spec, agents, seeds, cfg, ctx, nfq=cfg.nfq)
