@@ -4,7 +4,9 @@ and at least 10x the raw observation's (``mpen.experiments.claims``).
 
     python benchmarks/claim_ci.py runs/recommended/results.json [--a mpen --against full=1 observed=10]
 
-Prints one markdown table; ``--json OUT`` also writes the numbers.
+Prints one markdown table and, per condition, the plant transitions in all at which its late points lie: a
+comparison at equal data has them equal (``protocol.prior=random``); under the paper's protocol the network
+conditions' lie further on by their networks' data. ``--json OUT`` also writes the numbers.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import json
 from pathlib import Path
 
 from mpen.experiments.claims import claim, late_by_seed
+from mpen.experiments.results import LATE_POINTS, point_count
 from mpen.files import write_atomically
 
 
@@ -42,13 +45,20 @@ def main() -> None:
             f"| {args.a} >= {c.factor:g} x {b} | {c.median_a:,.0f} | {ia} | {c.median_b:,.0f} | {ib} "
             f"| {holds} | {c.share:.0%} |"
         )
-    for name in doc["conditions"]:
+    spans = {}
+    for name, cond in doc["conditions"].items():
         late = sorted(late_by_seed(doc, name).values())
         good = sum(v > args.good for v in late)
+        tails = [t["curve"][-LATE_POINTS:] for t in cond["trials"]]
+        points = [point_count(p, "transitions_total") for tail in tails for p in tail]
+        spans[name] = (min(points), max(points))
         print(
-            f"{name}: {good} of {len(late)} trials above {args.good:,.0f} late; sorted: "
+            f"{name}: {good} of {len(late)} trials above {args.good:,.0f} late (late points at "
+            f"{spans[name][0]:,}-{spans[name][1]:,} transitions in all); sorted: "
             + " ".join(f"{v:,.0f}" for v in late)
         )
+    if len(set(spans.values())) > 1:
+        print("the late points lie at different transitions in all: not a comparison at equal data")
     if args.json:
         write_atomically(args.json, json.dumps(out, indent=1))
 
