@@ -41,3 +41,8 @@ def test_no_hint_when_the_failures_are_named_or_the_pattern_is_absent():
     failing = log([[-1, -1, -1], [-1, -1]], terminal=True)  # -1 per step, failures named: a signal
     assert constant_planning_reward(failing) is None
     check_reward_signal(failing)
+
+
+def test_last_rows_marks_each_episodes_end():
+    t = log([[0, 0, -1], [0], [0, 0]])
+    np.testing.assert_array_equal(t.last_rows, [False, False, True, True, False, True])

@@ -145,9 +145,7 @@ def policy_log(policy: Policy, data: Dataset, features: str = "state") -> dict[s
     states = policy.recall(t.obs, labels, starts)
     pi = policy.logged_choices(t.obs, labels, starts, states=states)
     x = fqe_features(policy, t.obs, actions, starts, states, features)
-    last = np.zeros(t.n, bool)
-    last[np.r_[t.episode_starts[1:], t.n] - 1] = True
-    keep = ~last | t.terminal
+    keep = ~t.last_rows | t.terminal
     if not keep.any():
         raise DataError("no transitions to evaluate with (every episode has a single row)")
     x_next = np.where(t.terminal[:, None], x, np.r_[x[1:], x[-1:]])

@@ -15,21 +15,13 @@ from mpen.data.transitions import Transitions
 FLAGS = "name the failure column (--terminal COLUMN) or use --terminal-on-last"
 
 
-def last_rows(t: Transitions) -> np.ndarray:
-    """True on every episode's last row."""
-    last = np.zeros(t.n, bool)
-    if t.n:
-        last[np.r_[t.episode_starts[1:], t.n] - 1] = True
-    return last
-
-
 def unnamed_failures(t: Transitions) -> str | None:
     """Why the log looks as if its episodes end in failures that nothing names, or None: no row is terminal,
     and the lowest reward is found on episodes' last rows only, strictly below the reward of every other
     row (the pattern of a failure reward with the failure column left out)."""
     if t.n == 0 or t.terminal.any():
         return None
-    last = last_rows(t)
+    last = t.last_rows
     if last.all():
         return None
     lowest = float(t.reward.min())
@@ -49,7 +41,7 @@ def constant_planning_reward(t: Transitions) -> float | None:
     failure a constant reward still ranks policies: by how long they last)."""
     if t.terminal.any():
         return None
-    keep = ~last_rows(t)
+    keep = ~t.last_rows
     r = t.reward[keep]
     if len(r) == 0 or not np.all(r == r[0]):
         return None

@@ -69,6 +69,14 @@ class Transitions:
         return np.flatnonzero(np.r_[True, self.episode[1:] != self.episode[:-1]])
 
     @property
+    def last_rows(self) -> np.ndarray:
+        """True on every episode's last row (N,)."""
+        last = np.zeros(self.n, bool)
+        if self.n:
+            last[np.r_[self.episode_starts[1:], self.n] - 1] = True
+        return last
+
+    @property
     def position(self) -> np.ndarray:
         """Position of every row within its episode (0 at the episode's first row)."""
         starts = self.episode_starts

@@ -126,10 +126,7 @@ def transition_records(
     indices of discrete labels). Rows with one reward and no failure are refused (ValueError: nothing to
     plan on, :func:`mpen.data.failures.check_reward_signal`)."""
     check_reward_signal(t)
-    n = t.n
-    last = np.zeros(n, bool)
-    last[np.r_[t.episode_starts[1:], n] - 1] = True
-    keep = ~last | t.terminal
+    keep = ~t.last_rows | t.terminal
     x_next = np.r_[x[1:], x[-1:]]
     failed = t.terminal.reshape(-1, *([1] * (x.ndim - 1)))
     x_next = np.where(failed, x, x_next)

@@ -196,8 +196,7 @@ def log_records(data: Dataset, states: np.ndarray, obs: np.ndarray) -> dict[str,
     n = t.n
     first = np.zeros(n, bool)
     first[t.episode_starts] = True
-    last = np.zeros(n, bool)
-    last[np.r_[t.episode_starts[1:], n] - 1] = True
+    last = t.last_rows
     return {
         "x": states,
         "x_next": np.r_[states[1:], states[-1:]],
