@@ -11,7 +11,7 @@ The file (``claims/claims.toml`` in the repository)::
     [claims.NAME]
     says = "what the documents state, in words"
     command = ["reproduce", "--preset", "efficient"]   # an `mpen reproduce` command without --seed,
-    seeds = [20000, 20024]       # --trials and --out: the block (first, last) gives those
+    seeds = [21000, 21024]       # --trials and --out: the block (first, last) gives those
     machine = "the machine it is meant for"
     checks = [{condition = "mpen-lqr", metric = "solved_within", within = 10000, at_least = 0.9}]
 
