@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Create or reuse .venv-peer for the RecurrentPPO peer benchmark (benchmarks/peer_ppo.py): mpen itself plus
+# Create or reuse .venv-peer for the RecurrentPPO peer benchmark (studies/data_efficiency/peer_ppo.py): mpen itself plus
 # the `benchmarks` extra (torch CPU, sb3-contrib), pinned by requirements.lock.
 # Kept apart from .venv so that neither the tests nor CI install torch.
 set -euo pipefail

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import re
+import sys
 from pathlib import Path
 
 import pandas as pd
@@ -23,6 +24,12 @@ from mpen.models.mpen import MPENConfig
 from mpen.models.rcnn import ControlConfig
 from mpen.models.training import TrainConfig
 from mpen.rl.nfq import NFQConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+# the studies' helper modules (studies/NAME/*.py import their siblings by name, as a script run from its
+# folder does): the tests of those modules import them the same way
+STUDY_FOLDERS = sorted(p for p in (ROOT / "studies").iterdir() if p.is_dir())
+sys.path.extend(str(p) for p in STUDY_FOLDERS if str(p) not in sys.path)
 
 OBS = ["x", "x_dot", "theta"]
 PAST, FUTURE, STATE = 3, 4, 3
@@ -59,11 +66,13 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
-def load_benchmark(name: str):
-    """The script benchmarks/NAME.py as a module (the benchmarks are scripts, not a package)."""
+def load_script(relpath: str):
+    """A study's or benchmark's script (a path from the repository's root) as a module: they are scripts,
+    not a package (their helper modules are importable through :data:`STUDY_FOLDERS`)."""
     import importlib.util
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    path = ROOT / relpath
+    name = path.stem
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

@@ -1,4 +1,4 @@
-"""The paper's claim with its uncertainty (mpen.experiments.claims): the late values are the summary's, and
+"""The paper's claim with its uncertainty (paper_claim): the late values are the summary's, and
 the bootstrap share converges to the exact share over all equally likely resamples of the seeds."""
 
 from __future__ import annotations
@@ -7,8 +7,8 @@ import itertools
 
 import numpy as np
 import pytest
+from paper_claim import claim, late_by_seed
 
-from mpen.experiments.claims import claim, late_by_seed
 from mpen.experiments.results import LATE_POINTS, summary_rows
 
 

@@ -5,10 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from mpen.data.simulate_ib import ib_episodes
-from mpen.envs import industrial_benchmark as ib
-from mpen.envs.ib_filter import (
+from ib_filter import (
     bad_alpha_pdf,
     eta_cdf,
     eta_pdf,
@@ -17,6 +14,9 @@ from mpen.envs.ib_filter import (
     observation_floor,
     reward_variance_now,
 )
+
+from mpen.data.simulate_ib import ib_episodes
+from mpen.envs import industrial_benchmark as ib
 
 N = 100_000
 

@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from ib_floor import conditional_reward_variance, forecast_floor, random_action_episodes
 
 from mpen.envs import industrial_benchmark as ib
-from mpen.envs.ib_floor import conditional_reward_variance, forecast_floor, random_action_episodes
 
 K = 4000
 

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import load_benchmark
+from conftest import load_script
 
 from mpen.envs import cartpole
 from mpen.experiments import agent as ag
@@ -579,8 +579,9 @@ def test_trial_rule_deploys_the_policy_whose_block_failed_least(deploy_runs, tie
 
 @pytest.mark.slow
 def test_replayed_ties_kept_deploys_what_a_real_run_deploys(deploy_runs):
-    # benchmarks/replay_deploy.py rebuilds deploy_ties=deployed from a default run: the same policies
-    replay = load_benchmark("replay_deploy")
+    # studies/stable_control/replay_deploy.py rebuilds deploy_ties=deployed from a default run: the same
+    # policies
+    replay = load_script("studies/stable_control/replay_deploy.py")
     _, (trial, _), (sticky, _) = deploy_runs
     for a, b in zip(trial, sticky, strict=True):
         kept = replay.ties_kept_index(a.curve)

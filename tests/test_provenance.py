@@ -58,9 +58,9 @@ def test_command_line(tmp_path, monkeypatch):
     assert command_line(["/x/.venv/bin/mpen", "reproduce", "--out", "a b"]) == "mpen reproduce --out 'a b'"
     assert command_line(["/x/src/mpen/cli.py", "plan"]) == "mpen plan"
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "benchmarks").mkdir()
-    script = tmp_path / "benchmarks" / "study.py"
-    assert command_line([str(script), "--trials", "3"]) == "python benchmarks/study.py --trials 3"
+    (tmp_path / "studies" / "tools").mkdir(parents=True)
+    script = tmp_path / "studies" / "tools" / "study.py"
+    assert command_line([str(script), "--trials", "3"]) == "python studies/tools/study.py --trials 3"
 
 
 @pytest.mark.skipif(not HAS_GIT, reason="needs git")

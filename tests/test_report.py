@@ -1,4 +1,5 @@
-"""benchmarks/report.py: a result table with its command, seeds and commit from a tiny run's own files, saved
+"""studies/tools/report.py: a result table with its command, seeds and commit from a tiny run's own files,
+saved
 as docs/results/NAME.json and refreshed into a page between markers."""
 
 from __future__ import annotations
@@ -8,12 +9,12 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import load_benchmark
+from conftest import load_script
 from typer.testing import CliRunner
 
 from mpen.cli import app
 
-report = load_benchmark("report")
+report = load_script("studies/tools/report.py")
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +65,7 @@ def test_save_and_refresh_a_page(run_dir, tmp_path):
     assert text.startswith("# Page\n\nText before.\n\n<!-- table: tiny -->\n| condition |")
     assert report.render(saved) + "<!-- /table -->\n\nbetween\n" + other in text
     assert "old table" not in text
-    report.refresh(page, results)
+    report.refresh(page)  # by default from the page's own results/ folder (here the same)
     assert page.read_text() == text  # idempotent
     with pytest.raises(report.ReportError, match="later"):
         report.refresh(page, results, strict=True)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import load_benchmark
+from conftest import load_script
 from typer.testing import CliRunner
 
 from mpen.cli import app
@@ -420,8 +420,8 @@ def test_grid_points_and_names():
 
 
 def test_named_points_need_not_form_a_grid(reference, tmp_path):
-    """benchmarks/study.py's variants: points of overrides by name, one table with a column per key."""
-    study = load_benchmark("study")
+    """studies/tools/study.py's variants: points of overrides by name, one table with a column per key."""
+    study = load_script("studies/tools/study.py")
     points = dict(map(study.parse_variant, ["default", "strict:table.min_count=9,table.gamma=0.95"]))
     assert points == {"default": {}, "strict": {"table.min_count": "9", "table.gamma": "0.95"}}
     base = ExperimentConfig()

@@ -212,8 +212,9 @@ def reproduce(
         str,
         typer.Option(
             help="named settings applied first: paper (the paper's, the default), recommended (the best "
-            "measured; docs/closed-loop.md) or efficient (the data-efficient pipeline mpen-lqr beside its "
-            "comparisons; docs/data-efficiency.md); --quick, the options and --set then change what they name"
+            "measured; studies/closed_loop/README.md) or efficient (the data-efficient pipeline mpen-lqr "
+            "beside its comparisons; studies/data_efficiency/README.md); --quick, the options and --set "
+            "then change what they name"
         ),
     ] = "paper",
     quick: Annotated[
@@ -1439,7 +1440,7 @@ def evaluate_policy(
         if result["outside"] is not None:
             said += (
                 f"; the Q fits lie outside the feasible values on {100 * result['outside']:.0f} % of the "
-                "rows (high: a diverged fit, see docs/off-policy-evaluation.md)"
+                "rows (high: a diverged fit, see studies/off_policy/README.md)"
             )
         _info(said)
 

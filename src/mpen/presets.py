@@ -3,7 +3,7 @@
 ``default`` is the paper's network and training (the MPENConfig and TrainConfig defaults), measured on the
 cart-pole. ``plant`` is for data like an industrial plant's: many observables, continuous actions, effects
 that arrive several steps late, rewards in the hundreds with long tails. It was chosen on development logs of
-the Industrial Benchmark and is reported on held-out episodes in docs/industrial-benchmark.md:
+the Industrial Benchmark and is reported on held-out episodes in studies/industrial_benchmark/README.md:
 
 - a wider network with a bottleneck (``hidden_dim`` 32, ``state_dim`` 8): the delayed effects and the hidden
   states need more than four tanh units;

@@ -7,7 +7,7 @@ next states, ``pi(x')``, and at the episodes' first states, so any policy (a tab
 a policy network) is evaluated the same way. The value is the mean over the log's episodes of
 ``Q(x_0, pi(x_0))``: the expected discounted return from the log's start distribution.
 
-What makes the estimate accurate (measured in docs/off-policy-evaluation.md):
+What makes the estimate accurate (measured in studies/off_policy/README.md):
 
 - **Enough iterations.** Each iteration carries the value one step further back; from Q = 0, K iterations
   count only what happens within K steps, so a policy that fails after 300 steps looks perfect after 100

@@ -72,8 +72,9 @@ class MPENSettings:
     # raw observation: the MPEN adds the hidden variables, the observation keeps the cart position exact)
     stack: int = 4  # the stack baseline: the last this many observations and actions, PCA to state_dim
     stack_valid: bool = False  # stack-nfq: the stacked features also hold the slots' valid flags
-    # the closed loop (docs/closed-loop.md): retrain also every retrain_every online transitions (> 0), or
-    # geometrically (-g: at retrain_start, g retrain_start, g^2 retrain_start, ...); 0 = only retrain_at
+    # the closed loop (studies/closed_loop/README.md): retrain also every retrain_every online
+    # transitions (> 0), or geometrically (-g: at retrain_start, g retrain_start, g^2 retrain_start, ...);
+    # 0 = only retrain_at
     retrain_every: int = 0
     retrain_start: int = 2_000  # the first retraining of a geometric schedule
     retrain_q: str = "reset"  # *-nfq after a retraining: "reset" the Q networks (scaling refitted) or "keep"

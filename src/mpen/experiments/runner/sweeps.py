@@ -1,7 +1,7 @@
 """The one sweep tool: many runs of one base configuration, each point a set of ``--set`` overrides, all of
 their tasks on one executor (:func:`run_points`), and one table across them (``sweep.csv``, ``sweep.md``,
 ``sweep.json``). Points come from a grid (``--grid KEY=V1,V2``, a sweep file; :func:`sweep`) or are named
-variants (``benchmarks/study.py``)."""
+variants (``studies/tools/study.py``)."""
 
 from __future__ import annotations
 
