@@ -26,9 +26,9 @@ from conftest import MAPPING, SMALL_NET, invoke
 from test_hostile_files import bounded
 
 import mpen
-from mpen.files import ModelFileError
+from mpen.deploy.files import ModelFileError
+from mpen.deploy.policy import PolicyFileError, PolicyInputError
 from mpen.models.checkpoint import load_model
-from mpen.policy import PolicyFileError, PolicyInputError
 
 ADDRESS_SPACE = 3 * 2**30  # RLIMIT_AS of the harness: a refusal that allocated instead would die here
 SECONDS = 20  # wall time one refusal may take

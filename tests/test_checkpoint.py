@@ -11,8 +11,8 @@ import jax
 import numpy as np
 import pytest
 
-from mpen import files
 from mpen.data.windows import Normalizer
+from mpen.deploy import files
 from mpen.models import checkpoint as ck
 from mpen.models.checkpoint import CONFIG, WEIGHTS, ModelFileError, MPENModel, load_model, save_model
 from mpen.models.mpen import MPENConfig, init_params

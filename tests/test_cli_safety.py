@@ -16,7 +16,7 @@ from conftest import MAPPING, SMALL_NET, assert_refused, invoke
 import mpen
 from mpen.data.io import read_dataset
 from mpen.data.simulate import write_dataset
-from mpen.files import OutputError, write_dir_atomically
+from mpen.deploy.files import OutputError, write_dir_atomically
 from mpen.models.checkpoint import load_model
 from mpen.pipeline import model_columns, plan
 from mpen.rl.table import TableConfig
@@ -148,7 +148,7 @@ def test_an_output_never_lands_in_the_model_directory(fitted, tmp_path):
 
 
 def test_write_atomically_checks_the_inputs_again_before_the_rename(tmp_path):
-    from mpen.files import write_atomically
+    from mpen.deploy.files import write_atomically
 
     src = tmp_path / "in.csv"
     src.write_text("keep")
@@ -203,7 +203,7 @@ def test_a_file_made_at_out_during_plan_is_kept(fitted, tmp_path, monkeypatch):
 
 def test_the_save_checks_again_what_it_moves_aside(tmp_path):
     """A directory that appears right after the last check is moved aside, found foreign, and put back."""
-    from mpen.policy import replace_problem
+    from mpen.deploy.policy import replace_problem
 
     out, calls = tmp_path / "d", []
 
@@ -222,7 +222,7 @@ def test_the_save_checks_again_what_it_moves_aside(tmp_path):
 
 def test_the_final_rename_never_replaces_a_directory_that_appeared(tmp_path, monkeypatch):
     """The last race: the directory appears between the check and the rename; the rename itself refuses."""
-    import mpen.files as files
+    import mpen.deploy.files as files
 
     out = tmp_path / "d"
 

@@ -21,6 +21,14 @@ from mpen.cli import app
 from mpen.data.io import Columns, read_dataset
 from mpen.data.simulate import write_dataset
 from mpen.data.simulate_ib import simulate_ib
+from mpen.deploy.policy import (
+    CONFIG,
+    PolicyFileError,
+    PolicyInputError,
+    head_outputs,
+    load_policy,
+    save_policy,
+)
 from mpen.models.checkpoint import save_model
 from mpen.models.rcnn import ControlConfig
 from mpen.models.training import TrainConfig
@@ -28,7 +36,6 @@ from mpen.pipeline import fit, plan
 from mpen.planners.common import action_grid, nearest_action, recalled_states
 from mpen.planners.mpc import Settings as MPCSettings
 from mpen.planners.rcnn import _lead
-from mpen.policy import CONFIG, PolicyFileError, PolicyInputError, head_outputs, load_policy, save_policy
 from mpen.rl.nfq import NFQConfig
 from mpen.rl.table import TableConfig
 

@@ -214,7 +214,7 @@ def test_constructors_and_transform_reject_bad_input():
 def test_rl_layer_does_not_import_jax():
     # the table stage is NumPy/SciPy only; the fitted Q learners (nfq.py, and fqe.py, which evaluates a fixed
     # policy with the same networks) and the one-step models of model-based evaluation (model_ope.py) are the
-    # JAX parts here; their deployed form (mpen.policy) is NumPy
+    # JAX parts here; their deployed form (mpen.deploy.policy) is NumPy
     for path in Path(discretize_module.__file__).parent.glob("*.py"):
         if path.name in ("nfq.py", "fqe.py", "model_ope.py"):
             continue

@@ -19,10 +19,10 @@ from conftest import assert_refused, invoke
 from safetensors.numpy import load_file, save_file
 
 import mpen
-from mpen.files import ModelFileError
-from mpen.limits import MAX_JSON_BYTES, MAX_LAGS, MAX_TABLE_STATES
+from mpen.deploy.files import ModelFileError
+from mpen.deploy.limits import MAX_JSON_BYTES, MAX_LAGS, MAX_TABLE_STATES
+from mpen.deploy.policy import PolicyFileError, load_policy, save_policy
 from mpen.models.checkpoint import load_model
-from mpen.policy import PolicyFileError, load_policy, save_policy
 
 MEMORY_BOUND = 32 * 2**20  # bytes a refusal may allocate (the files here are a few kB)
 

@@ -74,7 +74,7 @@ def test_the_graph_was_read():
     assert "mpen.experiments.config" not in GRAPH["mpen.experiments.conditions.raw"]  # type checking only
 
 
-USER_PATH = ("mpen.pipeline", "mpen.planners", "mpen.policy", "mpen.wrappers", "mpen.files")
+USER_PATH = ("mpen.pipeline", "mpen.planners", "mpen.deploy", "mpen.wrappers")
 BELOW = ("mpen.rl", "mpen.models", "mpen.data", "mpen.envs", "mpen.registration")
 
 
@@ -83,9 +83,12 @@ BELOW = ("mpen.rl", "mpen.models", "mpen.data", "mpen.envs", "mpen.registration"
     [
         (USER_PATH + BELOW, ("mpen.experiments", "mpen.cli")),
         (("mpen.rl",), ("mpen.models", "mpen.envs", "mpen.data", "mpen.pipeline", "mpen.planners")),
-        (("mpen.models",), ("mpen.envs", "mpen.pipeline", "mpen.planners", "mpen.policy")),
-        (("mpen.data",), ("mpen.models", "mpen.pipeline", "mpen.planners", "mpen.policy")),
-        (("mpen.policy", "mpen.files"), ("mpen.models", "mpen.data", "mpen.envs", "mpen.pipeline")),
+        (("mpen.models",), ("mpen.envs", "mpen.pipeline", "mpen.planners", "mpen.deploy.policy")),
+        (("mpen.data",), ("mpen.models", "mpen.pipeline", "mpen.planners", "mpen.deploy.policy")),
+        (
+            ("mpen.deploy",),
+            ("mpen.models", "mpen.data", "mpen.envs", "mpen.pipeline", "mpen.planners"),
+        ),
     ],
     ids=["user-path-not-experiments", "rl", "models", "data", "deployable-policy"],
 )

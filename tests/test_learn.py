@@ -164,8 +164,8 @@ def test_cli_learn_writes_a_run_directory(tmp_path):
     from typer.testing import CliRunner
 
     from mpen.cli import app
+    from mpen.deploy.policy import load_policy
     from mpen.models.checkpoint import load_model
-    from mpen.policy import load_policy
 
     out = tmp_path / "run"
     args = ["learn", "--env", ENV, "--out", str(out), "--method", "fixed", "--random", "300"]

@@ -15,13 +15,8 @@ from test_policy import CONFIGS, LABELS, NORM, OBS, csv_data, make_model, random
 
 from mpen.data.io import Columns
 from mpen.data.simulate import balanced_steps, run_lengths
-from mpen.models import mpen as net
-from mpen.models.checkpoint import MPENModel
-from mpen.mpc import MPCController
-from mpen.offpolicy import policy_log
-from mpen.pipeline import plan
-from mpen.planners.mpc import Settings, candidate_plans
-from mpen.policy import (
+from mpen.deploy.mpc import MPCController
+from mpen.deploy.policy import (
     CONFIG,
     WEIGHTS,
     PolicyFileError,
@@ -30,6 +25,11 @@ from mpen.policy import (
     load_policy,
     save_policy,
 )
+from mpen.models import mpen as net
+from mpen.models.checkpoint import MPENModel
+from mpen.offpolicy import policy_log
+from mpen.pipeline import plan
+from mpen.planners.mpc import Settings, candidate_plans
 
 __all__ = ["csv_data"]  # the fixture, shared with test_policy
 

@@ -205,7 +205,7 @@ def test_pessimism_is_mean_less_k_sd_of_the_members():
     "ensemble,pessimism,scaling", [(1, 0.0, "whiten"), (4, 1.0, "whiten"), (3, 0.0, "refit")]
 )
 def test_deployable_head_computes_the_same_q_in_numpy(ensemble, pessimism, scaling):
-    from mpen.policy import head_outputs
+    from mpen.deploy.policy import head_outputs
 
     cfg = nfq.NFQConfig(hidden=(6, 5), ensemble=ensemble, pessimism=pessimism, scaling=scaling)
     q = jax.tree.map(lambda v: v[0], nfq.init_batch(jax.random.split(jax.random.PRNGKey(3), 1), 4, 3, cfg))

@@ -19,8 +19,8 @@ from mpen.data.simulate import (
     run_lengths,
     simulate_cartpole,
 )
+from mpen.deploy.policy import Policy, RecallNet, load_policy, save_policy
 from mpen.offpolicy import choose, evaluate_policies, policy_log
-from mpen.policy import Policy, RecallNet, load_policy, save_policy
 from mpen.rl.fqe import FQEConfig
 
 FULL = ("x", "x_dot", "theta", "theta_dot")

@@ -18,7 +18,7 @@ from conftest import FUTURE, MAPPING, OBS, PAST, SMALL_NET, STATE, invoke
 import mpen
 from mpen.data.io import Columns, read_dataset, read_table
 from mpen.data.simulate import simulate_cartpole, write_dataset
-from mpen.files import flatten_tree
+from mpen.deploy.files import flatten_tree
 from mpen.models.checkpoint import MPENModel, load_model
 from mpen.models.rcnn import ControlConfig
 from mpen.models.recall import encode_transitions

@@ -21,10 +21,7 @@ import mpen
 from mpen.data.io import Columns
 from mpen.data.simulate import RandomPolicy, balanced_steps, simulate_cartpole, write_dataset
 from mpen.data.windows import Normalizer
-from mpen.experiments import agent as ag
-from mpen.models.checkpoint import MPENModel, save_model
-from mpen.models.mpen import MPENConfig, init_params
-from mpen.policy import (
+from mpen.deploy.policy import (
     WEIGHTS,
     LinearController,
     Policy,
@@ -33,6 +30,9 @@ from mpen.policy import (
     load_policy,
     save_policy,
 )
+from mpen.experiments import agent as ag
+from mpen.models.checkpoint import MPENModel, save_model
+from mpen.models.mpen import MPENConfig, init_params
 
 OBS = ("x", "x_dot", "theta")
 CART_POLE_COST = "x=1,x_dot=1,theta=10"  # the experiments' lqr.observation_weights
@@ -174,7 +174,7 @@ def test_load_refuses_weights_beyond_the_size_limit(tmp_path, monkeypatch):
     model = random_model((0, 1, 2))
     reg = LinearController(gain=np.ones(3), bias=0.0, forces=np.array([-1.0, 0.0, 1.0]), deadband=0.0)
     save_policy(tmp_path / "p", lqr_policy(model, reg))
-    monkeypatch.setattr("mpen.policy.MAX_WEIGHTS_BYTES", 100)
+    monkeypatch.setattr("mpen.deploy.policy.MAX_WEIGHTS_BYTES", 100)
     with pytest.raises(PolicyFileError, match=r"has \d+ bytes; the limit is 100"):
         load_policy(tmp_path / "p")
 

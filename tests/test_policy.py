@@ -20,12 +20,7 @@ from mpen.data.io import Columns, read_dataset
 from mpen.data.simulate import simulate_cartpole, write_dataset
 from mpen.data.transitions import Transitions
 from mpen.data.windows import Normalizer, make_windows
-from mpen.models.checkpoint import MPENModel, save_model
-from mpen.models.mpen import MPENConfig, init_params
-from mpen.models.recall import encode_transitions, encode_windows
-from mpen.pipeline import plan
-from mpen.planners.common import transition_records
-from mpen.policy import (
+from mpen.deploy.policy import (
     CONFIG,
     WEIGHTS,
     PolicyFileError,
@@ -36,6 +31,11 @@ from mpen.policy import (
     load_policy,
     save_policy,
 )
+from mpen.models.checkpoint import MPENModel, save_model
+from mpen.models.mpen import MPENConfig, init_params
+from mpen.models.recall import encode_transitions, encode_windows
+from mpen.pipeline import plan
+from mpen.planners.common import transition_records
 from mpen.rl.discretize import Discretizer
 from mpen.wrappers import MPENStateWrapper
 
@@ -481,14 +481,14 @@ def test_import_mpen_stays_light():
     """`import mpen` loads neither JAX nor the policy module; mpen.load_policy imports it on first use."""
     code = (
         "import sys, mpen\n"
-        "light = 'jax' not in sys.modules and 'mpen.policy' not in sys.modules\n"
+        "light = 'jax' not in sys.modules and 'mpen.deploy.policy' not in sys.modules\n"
         "f = mpen.load_policy\n"
-        "print(light, 'mpen.policy' in sys.modules, f.__module__, 'jax' in sys.modules)\n"
+        "print(light, 'mpen.deploy.policy' in sys.modules, f.__module__, 'jax' in sys.modules)\n"
     )
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
     )
-    assert out.stdout.split() == ["True", "True", "mpen.policy", "False"]
+    assert out.stdout.split() == ["True", "True", "mpen.deploy.policy", "False"]
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         _ = mpen.nope
 

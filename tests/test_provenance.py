@@ -17,9 +17,9 @@ from typer.testing import CliRunner
 from mpen import __version__
 from mpen.cli import app
 from mpen.data.windows import Normalizer
+from mpen.deploy.policy import Policy, RecallNet, load_policy, save_policy
 from mpen.models.checkpoint import CONFIG, MPENModel, load_model, save_model
 from mpen.models.mpen import MPENConfig, init_params
-from mpen.policy import Policy, RecallNet, load_policy, save_policy
 from mpen.provenance import PACKAGES, command_line, cpu_model, git_state, provenance
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 from mpen.cli import app
 from mpen.data.transitions import Transitions
 from mpen.data.windows import Normalizer
+from mpen.deploy.policy import Policy, RecallNet, load_policy, save_policy
 from mpen.envs import cartpole
 from mpen.envs.plant import CartPolePlant
 from mpen.experiments import agent as ag
@@ -33,7 +34,6 @@ from mpen.models.checkpoint import MPENModel
 from mpen.models.mpen import MPENConfig, init_params, windows_for
 from mpen.models.recall import OnlineFilter, encode_windows
 from mpen.models.training import TrainConfig, train_mpens
-from mpen.policy import Policy, RecallNet, load_policy, save_policy
 from mpen.rl.discretize import Discretizer, bin_index
 from mpen.rl.table import TableConfig, fit_grid, grid_arrays
 

@@ -13,7 +13,7 @@ register_envs()
 def __getattr__(name: str) -> Any:
     """``mpen.load_policy``, imported on first use."""
     if name == "load_policy":
-        from mpen.policy import load_policy
+        from mpen.deploy.policy import load_policy
 
         return load_policy
     raise AttributeError(f"module 'mpen' has no attribute {name!r}")

@@ -24,7 +24,7 @@ try:  # typer >= 0.2x carries its own copy of click
 except ImportError:  # pragma: no cover
     import click.exceptions as _usage  # type: ignore[no-redef]
 
-from mpen.limits import MAX_FIT_HORIZON, MAX_INTEGER_OPTION, MAX_SEED, check_memory
+from mpen.deploy.limits import MAX_FIT_HORIZON, MAX_INTEGER_OPTION, MAX_SEED, check_memory
 
 
 def _is_integer(param) -> bool:
@@ -312,8 +312,8 @@ def reproduce(
         if grid or sweep:
             axes = runner.parse_grid(grid or [])
             if sweep is not None:
-                from mpen.files import check_input_file
-                from mpen.limits import MAX_SWEEP_BYTES
+                from mpen.deploy.files import check_input_file
+                from mpen.deploy.limits import MAX_SWEEP_BYTES
 
                 check_input_file(sweep, "sweep file", ValueError, MAX_SWEEP_BYTES)
                 file_grid, file_set = runner.load_sweep(sweep)
@@ -332,7 +332,7 @@ def reproduce(
             )
         if chunk < 1 or workers < 0:
             raise ValueError("--chunk must be at least 1 and --workers at least 0")
-        from mpen.files import check_writable
+        from mpen.deploy.files import check_writable
 
         check_writable(out)
         if cache is not None:
@@ -387,7 +387,7 @@ def config_keys() -> None:
 def _check_grid_size(axes: dict) -> None:
     """A sweep's grid (the product of its axes' lengths) of at most MAX_SWEEP_POINTS runs, checked before
     any point's configuration is built."""
-    from mpen.limits import MAX_SWEEP_POINTS
+    from mpen.deploy.limits import MAX_SWEEP_POINTS
 
     points = math.prod(len(v) for v in axes.values())
     if points > MAX_SWEEP_POINTS:
@@ -403,7 +403,7 @@ def _run_checker(workers: int, chunk: int):
     the trial count and seed range, and one task's memory against the limit."""
 
     def check(cfg) -> None:
-        from mpen.limits import MAX_TRIALS
+        from mpen.deploy.limits import MAX_TRIALS
 
         _check_run_config(cfg)
         if cfg.trials > MAX_TRIALS:
@@ -801,7 +801,7 @@ def fit(
             weight_average=weight_average,
             noise_window=noise_window,
         )
-        from mpen.files import check_not_input, check_writable
+        from mpen.deploy.files import check_not_input, check_writable
         from mpen.models.checkpoint import replace_problem
 
         _check_out_dir(out, replace_problem)
@@ -923,7 +923,7 @@ def evaluate(
     stdout, or --out as JSON or CSV; --figure draws it."""
 
     def body() -> None:
-        from mpen.files import check_not_input, check_output, write_atomically
+        from mpen.deploy.files import check_not_input, check_output, write_atomically
         from mpen.pipeline import check_ridge
         from mpen.pipeline import evaluate as evaluate_model
         from mpen.report import horizon_png, report_bytes, report_format
@@ -961,7 +961,7 @@ def evaluate(
 
 
 def same_path(a: Path, b: Path) -> bool:
-    from mpen.files import same_file
+    from mpen.deploy.files import same_file
 
     return same_file(a, b)
 
@@ -991,7 +991,7 @@ def encode(
         import pandas as pd
 
         from mpen.data.io import file_format, write_table
-        from mpen.files import check_not_input, check_output
+        from mpen.deploy.files import check_not_input, check_output
         from mpen.pipeline import encode as encode_states
 
         file_format(out)
@@ -1167,11 +1167,11 @@ def plan(
     nearest (rcnn feeds the MPEN the set's actions weighted by the policy's probabilities)."""
 
     def body() -> None:
-        from mpen.files import check_not_input, check_writable
-        from mpen.limits import MAX_LAGS
+        from mpen.deploy.files import check_not_input, check_writable
+        from mpen.deploy.limits import MAX_LAGS
+        from mpen.deploy.policy import replace_problem, save_policy
         from mpen.pipeline import plan as plan_policy
         from mpen.planners.common import action_grid
-        from mpen.policy import replace_problem, save_policy
 
         planner, fixed = planners.resolve(method.value)
         given = {"gamma": gamma, "bins": bins, "min_count": min_count, "failure_prior": failure_prior}
@@ -1212,8 +1212,8 @@ def plan(
         check_writable(out)
         fqe_cfg = old = None
         if incumbent is not None:
+            from mpen.deploy.policy import load_policy
             from mpen.offpolicy import check_comparable
-            from mpen.policy import load_policy
 
             fqe_cfg = _estimate_settings(
                 eval_method, eval_gamma, bootstrap, fqe_iterations, fqe_steps, 0.9, model_lags, model_steps
@@ -1410,9 +1410,9 @@ def evaluate_policy(
     the log), with a bootstrap interval over episodes. No plant needed; see docs/off-policy-evaluation.md."""
 
     def body() -> None:
-        from mpen.files import check_not_input, check_output, write_atomically
+        from mpen.deploy.files import check_not_input, check_output, write_atomically
+        from mpen.deploy.policy import load_policy
         from mpen.offpolicy import FEATURES, policy_columns, read_for_policy
-        from mpen.policy import load_policy
 
         cfg = _estimate_settings(
             method, gamma, bootstrap, fqe_iterations, fqe_steps, level, model_lags, model_steps
@@ -1481,7 +1481,7 @@ def simulate(
     def body() -> None:
         from mpen.data.io import file_format
         from mpen.data.simulate import distractor_columns, simulate_cartpole, write_dataset
-        from mpen.files import check_output
+        from mpen.deploy.files import check_output
 
         file_format(out)
         check_output(out, "--out", overwrite)
@@ -1579,7 +1579,7 @@ def learn(
 
         import gymnasium
 
-        from mpen.files import absent_or_empty, parse_json
+        from mpen.deploy.files import absent_or_empty, parse_json
         from mpen.learn import LearnConfig, write_result
         from mpen.learn import learn as run_learn
         from mpen.planners import resolve

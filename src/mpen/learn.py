@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpen.limits import MAX_INTEGER_OPTION, MAX_LEARN_TRANSITIONS
+from mpen.deploy.limits import MAX_INTEGER_OPTION, MAX_LEARN_TRANSITIONS
 
 RETRAIN = ("geometric", "never")
 
@@ -316,10 +316,10 @@ def write_result(out: Path, result: LearnResult, info: Mapping[str, Any]) -> Non
     """Write ``out`` (absent or empty) at once: policy/ and model/ (the last ones), log.csv (every
     transition), history.csv and history.png (one row per block) and learn.json (``info``: the settings and
     where they ran)."""
-    from mpen.files import write_dir_atomically
+    from mpen.deploy.files import write_dir_atomically
+    from mpen.deploy.policy import save_policy
     from mpen.models.checkpoint import save_model
     from mpen.pipeline import training_files
-    from mpen.policy import save_policy
 
     def write(tmp: Path) -> None:
         save_policy(tmp / "policy", result.policy)

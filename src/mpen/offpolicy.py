@@ -1,7 +1,8 @@
 """Off-policy evaluation of deployable policies on a log (`mpen evaluate-policy`, `mpen plan --incumbent`).
 
-The policy's own recall encodes the log (:meth:`mpen.policy.Policy.recall`, with the actions that were
-applied), its controller gives its actions there (:meth:`mpen.policy.Policy.logged_choices`), and fitted Q
+The policy's own recall encodes the log (:meth:`mpen.deploy.policy.Policy.recall`, with the actions that were
+applied), its controller gives its actions there (:meth:`mpen.deploy.policy.Policy.logged_choices`), and
+fitted Q
 evaluation (:mod:`mpen.rl.fqe`) estimates its expected discounted return from the log's episode starts, with
 a bootstrap interval over episodes. Nothing here depends on how the policy was planned (a table, a Q
 network, a recurrent-control network, model-predictive control): every policy is evaluated the same way.
@@ -26,9 +27,9 @@ import numpy as np
 import pandas as pd
 
 from mpen.data.io import Columns, DataError, Dataset, read_dataset
-from mpen.files import label_key
-from mpen.limits import check_memory
-from mpen.policy import Policy
+from mpen.deploy.files import label_key
+from mpen.deploy.limits import check_memory
+from mpen.deploy.policy import Policy
 from mpen.rl import fqe as fqe_
 from mpen.rl import model_ope
 

@@ -11,7 +11,7 @@
 Later commands read files with the column settings stored in the model (``model_columns``); ``evaluate``,
 ``encode`` and ``plan`` also take a DataFrame or a path and read it that way. The planners are the table
 of :mod:`mpen.planners`. Settings that would exhaust
-memory are refused before training (:func:`training_memory`, :mod:`mpen.limits`).
+memory are refused before training (:func:`training_memory`, :mod:`mpen.deploy.limits`).
 """
 
 from __future__ import annotations
@@ -28,13 +28,13 @@ import pandas as pd
 from mpen import planners
 from mpen.data.io import Columns, DataError, Dataset, read_dataset
 from mpen.data.windows import Normalizer, Windows, make_windows
-from mpen.limits import MAX_LAGS, MAX_MEMBERS, MAX_RIDGE_FEATURES, check_memory
+from mpen.deploy.limits import MAX_LAGS, MAX_MEMBERS, MAX_RIDGE_FEATURES, check_memory
+from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
 from mpen.models.mpen import MPENConfig, predict, windows_for
 from mpen.models.noise_weights import inverse_variance_weights, local_noise_variance, weigh_targets
 from mpen.models.training import LR_SCHEDULES, VAL_SPLITS, TrainConfig, train_mpens
 from mpen.planners.common import Steps, recalled_states
-from mpen.policy import Policy
 from mpen.presets import FORECASTS, get_preset
 
 Progress = Callable[[int, np.ndarray, np.ndarray], None]
@@ -154,7 +154,7 @@ def training_memory(cfg: MPENConfig, training: TrainConfig, n_rows: int) -> int:
     return _window_bytes(cfg, n_rows) + batch + full + 6 * 4 * cfg.n_params + ridge
 
 
-_check_memory = check_memory  # one memory check for every command (mpen.limits)
+_check_memory = check_memory  # one memory check for every command (mpen.deploy.limits)
 
 
 def _warn_constant(data: Dataset, warn: Callable[[str], None] | None) -> None:

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mpen.limits import MAX_SEED, MAX_TRIALS
+from mpen.deploy.limits import MAX_SEED, MAX_TRIALS
 
 MAX_CLAIMS_BYTES = 1 * 2**20  # the claims file
 MAX_CLAIMS = 1_000  # claims in one file
@@ -349,7 +349,7 @@ def run_claim(
     }
     if provenance is not None:
         doc["provenance"] = provenance()
-    from mpen.files import write_atomically
+    from mpen.deploy.files import write_atomically
 
     write_atomically(result, json.dumps(doc, indent=1))
     return doc

@@ -6,7 +6,7 @@ observable plant through the learned Markov state:
 
 The state s_t summarizes every observation up to z_t and every action up to a_{t-1}, so the wrapper needs
 the action applied at each step: it wraps ``reset`` and ``step`` (not a pure ObservationWrapper). The recall
-is the NumPy one of the deployable policy (:class:`mpen.policy.StateFilter`), equal to the JAX recall.
+is the NumPy one of the deployable policy (:class:`mpen.deploy.policy.StateFilter`), equal to the JAX recall.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from mpen.policy import Policy, RecallNet, StateFilter
+from mpen.deploy.policy import Policy, RecallNet, StateFilter
 
 
 class MPENStateWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):

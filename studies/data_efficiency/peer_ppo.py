@@ -193,7 +193,7 @@ def train(args) -> dict:
     from stable_baselines3.common.vec_env import VecNormalize
 
     import mpen  # noqa: F401  (registers the environments)
-    from mpen.files import write_atomically
+    from mpen.deploy.files import write_atomically
 
     torch.set_num_threads(1)
     import jax

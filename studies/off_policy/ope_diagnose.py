@@ -32,11 +32,11 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 
 from mpen.data.io import read_dataset
+from mpen.deploy.policy import load_policy
 from mpen.envs import cartpole
 from mpen.envs.cartpole import PARTIAL_INDICES
 from mpen.envs.plant import CartPolePlant, NumpyPlant
 from mpen.offpolicy import fqe_features, policy_log
-from mpen.policy import load_policy
 from mpen.rl import fqe, nfq
 
 NEVER = 10**9  # steps to failure of a rollout that did not fail within the cap

@@ -28,8 +28,8 @@ from ope_truth import columns, markdown
 from scipy.stats import spearmanr
 
 from mpen.data.io import read_dataset
+from mpen.deploy.policy import load_policy
 from mpen.offpolicy import evaluate_policies, evaluate_with_model, policy_log
-from mpen.policy import load_policy
 from mpen.rl.fqe import FQEConfig, episode_counts
 from mpen.rl.model_ope import ModelEvalConfig
 

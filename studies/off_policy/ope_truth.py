@@ -30,10 +30,10 @@ from scipy.stats import spearmanr
 from mpen import planners
 from mpen.data.io import Columns, read_dataset
 from mpen.data.simulate import discounted_return, run_lengths, simulate_cartpole, write_dataset
+from mpen.deploy.policy import Policy, save_policy
 from mpen.models.training import TrainConfig
 from mpen.offpolicy import evaluate_policies
 from mpen.pipeline import fit, plan
-from mpen.policy import Policy, save_policy
 from mpen.rl.fqe import FQEConfig
 
 OBS = {"partial": ("x", "x_dot", "theta"), "full": ("x", "x_dot", "theta", "theta_dot")}

@@ -17,8 +17,8 @@ from pathlib import Path
 
 from paper_claim import claim, late_by_seed
 
+from mpen.deploy.files import write_atomically
 from mpen.experiments.results import LATE_POINTS, point_count
-from mpen.files import write_atomically
 
 
 def main() -> None:

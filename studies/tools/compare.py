@@ -16,8 +16,8 @@ import io
 import json
 from pathlib import Path
 
+from mpen.deploy.files import write_atomically
 from mpen.experiments.results import figure_png, summary_rows
-from mpen.files import write_atomically
 
 
 def load(spec: str) -> tuple[str, dict, float | None]:

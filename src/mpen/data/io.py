@@ -37,8 +37,8 @@ import numpy as np
 import pandas as pd
 
 from mpen.data.transitions import Transitions
-from mpen.files import check_input_file, label_key, read_head, sniff
-from mpen.limits import MAX_ACTIONS, MAX_MAGNITUDE, READ_FACTOR, check_memory, memory_limit_bytes
+from mpen.deploy.files import check_input_file, label_key, read_head, sniff
+from mpen.deploy.limits import MAX_ACTIONS, MAX_MAGNITUDE, READ_FACTOR, check_memory, memory_limit_bytes
 
 FORMATS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet", ".npz": "npz"}
 TRUE_STRINGS = {"1", "true", "t", "yes", "y"}
@@ -265,7 +265,8 @@ EXPECTED_MAGIC = {"parquet": (b"PAR1", "a Parquet file"), "npz": (b"PK\x03\x04",
 
 def check_data_file(path: Path, fmt: str) -> None:
     """Before a data file is parsed: a regular file (the shared check of every input file), small enough
-    to parse within the memory limit (:data:`mpen.limits.READ_FACTOR` bytes per byte), and of the format
+    to parse within the memory limit (:data:`mpen.deploy.limits.READ_FACTOR` bytes per byte), and of the
+    format
     its extension names by its first bytes (a gzip file named .csv, a CSV named .parquet); DataError with
     one line otherwise."""
     target, st = check_input_file(path, "data file", DataError)
@@ -699,7 +700,7 @@ def write_table(
     """Write a table by file extension through a temporary file and a rename (never half a file); never
     over one of the ``inputs`` (checked again right before the rename), nor, without ``overwrite``, over
     any existing file."""
-    from mpen.files import write_atomically
+    from mpen.deploy.files import write_atomically
 
     data = table_bytes(df, file_format(path))
     write_atomically(Path(path), data, [Path(p) for p in inputs], overwrite=overwrite)

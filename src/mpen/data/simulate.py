@@ -216,7 +216,7 @@ class ControllerPolicy:
 def run_lengths(
     policy: Any, runs: int, cap: int, seed: int = 0, view: str = "partial", chunk: int = 1000
 ) -> np.ndarray:
-    """Balanced steps per run of a deployable policy (:class:`mpen.policy.Policy`: ``net`` and
+    """Balanced steps per run of a deployable policy (:class:`mpen.deploy.policy.Policy`: ``net`` and
     ``choose``) from fresh starts, all runs stepped side by side: the batched twin of
     :func:`balanced_steps` without distractors (same start states for the same seed, the same recall and
     controller, vectorized over runs; ``chunk`` runs at a time). The policy's action labels must be the

@@ -9,7 +9,7 @@ and say after every (re)training what its state knows.
   training program (``mpen_state``'s loop and ``mpen-rcnn``'s data rounds use it).
 - :class:`StateLog`: the state diagnostics of every trial, in ``results.json`` under ``"mpen"``:
   ``"state_r2"`` (linear and k-nearest-neighbour read-outs of the true x, x_dot, theta, theta_dot on held-out
-  blocks of the most recent data, :mod:`mpen.experiments.diagnostics`) and ``"reward_mse"`` (the network's
+  blocks of the most recent data, :mod:`mpen.experiments.analysis`) and ``"reward_mse"`` (the network's
   reward error per horizon on the same held-out blocks).
 """
 
@@ -24,8 +24,7 @@ import numpy as np
 from mpen.data.transitions import Transitions
 from mpen.data.windows import Normalizer, Windows
 from mpen.envs import cartpole
-from mpen.experiments.analysis import reward_error_per_horizon
-from mpen.experiments.diagnostics import block_split, readout_r2
+from mpen.experiments.analysis import block_split, readout_r2, reward_error_per_horizon
 from mpen.models.mpen import MPENConfig, windows_for
 from mpen.models.training import TrainConfig, TrainResult, train_mpens
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpen.files import write_atomically
+from mpen.deploy.files import write_atomically
 
 LATE_POINTS = 10  # curve points averaged for the less noisy "late" statistics
 AXES = ("transitions", "transitions_total")

@@ -6,7 +6,7 @@ clear error.
 
 A model directory is untrusted input: both files are read only if they are regular files (a symbolic link
 only to a file inside the directory) below a size limit, every size in config.json is bounded
-(:mod:`mpen.limits`) and checked against the weight shapes, and the weights must be finite.
+(:mod:`mpen.deploy.limits`) and checked against the weight shapes, and the weights must be finite.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from safetensors import SafetensorError
 from safetensors.numpy import load, save_file
 
 from mpen.data.windows import Normalizer
-from mpen.files import (
+from mpen.deploy.files import (
     ModelFileError,
     check_normalization,
     dir_problem,
@@ -32,7 +32,7 @@ from mpen.files import (
     read_json,
     write_dir_atomically,
 )
-from mpen.limits import MAX_ACTIONS, MAX_MEMBERS, MAX_WEIGHTS_BYTES
+from mpen.deploy.limits import MAX_ACTIONS, MAX_MEMBERS, MAX_WEIGHTS_BYTES
 from mpen.models.mpen import MPENConfig
 from mpen.provenance import provenance
 

@@ -35,7 +35,7 @@ import numpy as np
 
 from mpen.data.transitions import Transitions
 from mpen.data.windows import Normalizer, Windows, make_windows
-from mpen.limits import MAX_LAGS, MAX_PARAMETERS
+from mpen.deploy.limits import MAX_LAGS, MAX_PARAMETERS
 
 Params = dict
 # written to config.json only when not at these defaults

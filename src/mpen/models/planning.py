@@ -1,5 +1,6 @@
 """Model-predictive control through one MPEN, in JAX: the decision of the online protocol's ``mpc``
-controller (condition ``mpen-mpc``). The deployable float64 NumPy controller is :mod:`mpen.mpc`; both score
+controller (condition ``mpen-mpc``). The deployable float64 NumPy controller is :mod:`mpen.deploy.mpc`; both
+score
 the same candidate plans (:func:`mpen.planners.mpc.candidate_plans`) the same way.
 """
 

@@ -1,4 +1,4 @@
-"""Planners: from a trained MPEN and a file of transitions to a deployable :class:`mpen.policy.Policy`.
+"""Planners: from a trained MPEN and a file of transitions to a deployable :class:`mpen.deploy.policy.Policy`.
 
     policy = plan(model, data)                           # grid + counted model + policy iteration
     policy = plan(model, data, "quantile")               # the same on an equal-frequency grid
@@ -22,12 +22,12 @@ from importlib import import_module
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
-from mpen.limits import check_memory
+from mpen.deploy.limits import check_memory
 
 if TYPE_CHECKING:
     from mpen.data.io import Dataset
+    from mpen.deploy.policy import Policy
     from mpen.models.checkpoint import MPENModel
-    from mpen.policy import Policy
 
 
 @dataclass(frozen=True)

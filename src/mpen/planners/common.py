@@ -13,10 +13,10 @@ import numpy as np
 from mpen.data.failures import check_reward_signal
 from mpen.data.io import DataError, Dataset
 from mpen.data.transitions import Transitions
-from mpen.limits import MAX_ACTIONS, MAX_LAGS
+from mpen.deploy.limits import MAX_ACTIONS, MAX_LAGS
+from mpen.deploy.policy import Policy, RecallNet
 from mpen.models.checkpoint import MPENModel
 from mpen.models.recall import encode_transitions
-from mpen.policy import Policy, RecallNet
 
 Steps = Callable[[int, int], None]  # progress(done, total) of a planner's iterations or steps
 
@@ -150,7 +150,7 @@ def model_summary(model: MPENModel) -> dict:
 def model_policy(
     model: MPENModel, data: Dataset, meta: dict, action_set: np.ndarray | None = None, **controller: Any
 ) -> Policy:
-    """The policy on the model's recall with the controller given as :class:`mpen.policy.Policy` fields
+    """The policy on the model's recall with the controller given as :class:`mpen.deploy.policy.Policy` fields
     (``head=`` a network, ``mpc=`` an mpc controller); its actions are the model's action labels, or the
     actions of ``action_set`` (continuous models); ``meta`` gets the data file's name."""
     return Policy(

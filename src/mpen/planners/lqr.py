@@ -25,11 +25,11 @@ from typing import Any
 import numpy as np
 
 from mpen.data.io import Dataset
-from mpen.files import label_key
-from mpen.limits import MAX_FIT_HORIZON
+from mpen.deploy.files import label_key
+from mpen.deploy.limits import MAX_FIT_HORIZON
+from mpen.deploy.policy import LinearController, Policy
 from mpen.models.checkpoint import MPENModel
 from mpen.planners.common import Steps, model_policy, model_summary, recalled_states
-from mpen.policy import LinearController, Policy
 from mpen.rl import lqr as lqr_
 
 MEMORY_HINT = "use a smaller --fit-horizon or fewer --regulate columns"

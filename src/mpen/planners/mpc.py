@@ -1,6 +1,6 @@
 """The model-predictive planner: no training at all; the policy carries the model's networks and a set of
 candidate plans, and at every step applies the first action of the plan whose forecast rewards are best
-(:class:`mpen.mpc.MPCController`).
+(:class:`mpen.deploy.mpc.MPCController`).
 
 Candidates (``MPCConfig.candidates``): "nudge" (each action once, then the rest action for the remaining
 steps: one step of policy improvement on resting, re-planned at every step), "held" (each action for the
@@ -15,9 +15,10 @@ import jax
 import numpy as np
 
 from mpen.data.io import Dataset
-from mpen.files import label_key
+from mpen.deploy.files import label_key
+from mpen.deploy.mpc import PARTS, MPCController
+from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
-from mpen.mpc import PARTS, MPCController
 from mpen.planners.common import (
     Steps,
     check_through_model,
@@ -26,7 +27,6 @@ from mpen.planners.common import (
     n_actions,
     planning_actions,
 )
-from mpen.policy import Policy
 
 CANDIDATES = ("nudge", "held", "both")
 MEMORY_HINT = "use a smaller --horizon"

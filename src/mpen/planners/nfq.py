@@ -9,6 +9,7 @@ import jax
 import numpy as np
 
 from mpen.data.io import Dataset
+from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
 from mpen.planners.common import (
     Steps,
@@ -19,7 +20,6 @@ from mpen.planners.common import (
     recalled_states,
     transition_records,
 )
-from mpen.policy import Policy
 from mpen.rl import nfq as nfq_
 from mpen.rl.nfq import NFQConfig
 

@@ -8,7 +8,8 @@ import jax
 import numpy as np
 
 from mpen.data.io import Dataset
-from mpen.files import flatten_tree
+from mpen.deploy.files import flatten_tree
+from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
 from mpen.models.rcnn import ControlConfig, train_policies
 from mpen.planners.common import (
@@ -20,7 +21,6 @@ from mpen.planners.common import (
     planning_actions,
     recalled_states,
 )
-from mpen.policy import Policy
 
 Settings = ControlConfig
 MEMORY_HINT = "use a smaller --horizon or fewer rows"

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from mpen.data.io import Dataset
-from mpen.limits import MAX_TABLE_STATES
+from mpen.deploy.limits import MAX_TABLE_STATES
+from mpen.deploy.policy import Policy, RecallNet
 from mpen.models.checkpoint import MPENModel
 from mpen.planners.common import (
     Steps,
@@ -18,7 +19,6 @@ from mpen.planners.common import (
     recalled_states,
     transition_records,
 )
-from mpen.policy import Policy, RecallNet
 from mpen.rl.table import TableConfig, fit_grid, grid_arrays, plan_table
 
 Settings = TableConfig

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg, optimize
 
-from mpen.limits import MAX_FIT_HORIZON
+from mpen.deploy.limits import MAX_FIT_HORIZON
 
 
 @dataclass(frozen=True)

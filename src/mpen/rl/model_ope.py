@@ -6,7 +6,8 @@ unavoidable), and a Q network's fitted iteration diverges there. This module lea
 once for every policy: a network maps the last ``lags + 1`` observations and actions of a row to the next
 observation (as a change), the reward and the probability that the transition fails. The policy is then
 run in closed loop through the model from the observations of the log's first rows, choosing its actions
-from its own recall of the simulated history (every kind of controller, :meth:`mpen.policy.Policy.choose`),
+from its own recall of the simulated history (every kind of controller,
+:meth:`mpen.deploy.policy.Policy.choose`),
 and its value is the expected discounted return of those rollouts, each step's reward weighted by the
 probability of not having failed before it. Plant dynamics are smooth where a value function is not, which
 is why a model may extrapolate further than a Q function; where neither the model nor the log knows what
@@ -285,7 +286,8 @@ def rollout_values(
     """(M, E) expected discounted returns of ``policy`` from E start observations (raw units) through each
     of the M models, every step's reward weighted by the probability of no failure before it.
 
-    ``policy``: a deployable policy (:class:`mpen.policy.Policy`: ``net`` with ``past``, ``action_dim`` and
+    ``policy``: a deployable policy (:class:`mpen.deploy.policy.Policy`: ``net`` with ``past``,
+    ``action_dim`` and
     ``normalize``, and ``choose``), stepped side by side on all M x E rollouts with its own recall windows,
     as :func:`mpen.data.simulate.run_lengths` steps it on the plant. ``to_model_action`` (A,) maps the
     policy's action indices to the log's (the model's)."""

@@ -113,7 +113,8 @@ def q_values(q: dict, x: jax.Array) -> jax.Array:
 
 
 def as_head(q: dict) -> dict:
-    """The network as a deployable controller head (float64 NumPy, :func:`mpen.policy.head_outputs`): the
+    """The network as a deployable controller head (float64 NumPy, :func:`mpen.deploy.policy.head_outputs`):
+    the
     whitening folded into the first layer, the fitting flag dropped, "pessimism" kept for an ensemble."""
     q = jax.tree.map(lambda v: np.asarray(v, np.float64), q)
     layers = {k: dict(v) for k, v in q["layers"].items()}

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from mpen.files import write_atomically
+from mpen.deploy.files import write_atomically
 
 HEARTBEAT_SECONDS = 60.0  # a line at least this often while a task runs, changed or not
 WRITE_SECONDS = 1.0  # a task writes its state at most this often (curve points always)

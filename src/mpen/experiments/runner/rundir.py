@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mpen.files import write_atomically
+from mpen.deploy.files import write_atomically
 from mpen.provenance import provenance
 
 RUN_FORMAT = "mpen-run"

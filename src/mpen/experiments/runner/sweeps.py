@@ -13,8 +13,8 @@ import re
 from pathlib import Path
 from typing import Any
 
+from mpen.deploy.files import write_atomically
 from mpen.experiments.runner.driver import run_many
-from mpen.files import write_atomically
 
 
 def parse_grid(items: list[str]) -> dict[str, list[str]]:

@@ -7,7 +7,8 @@ averaged over the networks less ``pessimism`` times their standard deviation. Th
 plan is applied, and the next step plans anew (a receding horizon). With the plans "each action once, then
 the rest action" this is one step of policy improvement on resting, re-planned at every step.
 
-No JAX: the deployable policy (:mod:`mpen.policy`) runs it on a plant's computer. The member networks are
+No JAX: the deployable policy (:mod:`mpen.deploy.policy`) runs it on a plant's computer. The member networks
+are
 stored with a leading member axis on every weight (M, ...), as ``forecast_members`` of a model are.
 """
 
@@ -17,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mpen.connectors import connector as _connector
-from mpen.limits import MAX_LAGS, MAX_MEMBERS
+from mpen.deploy.connectors import connector as _connector
+from mpen.deploy.limits import MAX_LAGS, MAX_MEMBERS
 
 MAX_MPC_WORK = 2_000_000  # members x plans x horizon: the network steps of one decision
 # the parts of a network an mpc controller keeps (bridge and expand exist when the width differs from S)
@@ -85,7 +86,7 @@ class MPCController:
 
     def states(self, obs: np.ndarray, prev_action: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """Every network's state (M, N, S) for N normalized recall windows: obs (N, P+1, Z), prev_action
-        (N, P+1, A), valid (N, P+1) (the windows of :class:`mpen.policy.StateFilter`)."""
+        (N, P+1, A), valid (N, P+1) (the windows of :class:`mpen.deploy.policy.StateFilter`)."""
         m = self.members
         n_members, n = self.n_members, obs.shape[0]
         h = np.zeros((n_members, n, m["past"]["out"]["b"].shape[1]))

@@ -3,7 +3,8 @@
 The controller is a grid with a policy table (``mpen plan``, policy iteration) or a small network on the
 recalled state: a Q network (``--method nfq``, the action with the largest Q value) or the recurrent-control
 policy network behind the MPEN's expand layer (``--method rcnn``, the action with the largest logit); or
-model-predictive control (``--method mpc``, :mod:`mpen.mpc`): the model's networks score candidate plans
+model-predictive control (``--method mpc``, :mod:`mpen.deploy.mpc`): the model's networks score candidate
+plans
 from the recall window at every step; or a linear regulator on the recalled state (``--method lqr``,
 :class:`LinearController`).
 
@@ -20,7 +21,8 @@ linear regulator's gain, bias, action values and dead band).
 Version 1 directories (always a table) still load. Loading reads JSON and safetensors only (no pickle, no
 code), and refuses a directory that is corrupt, incomplete or of another format version. A policy directory
 is untrusted input: its files are read only if they are regular files below a size limit, every size in
-policy.json is bounded (:mod:`mpen.limits`) and must agree with the weight shapes, and weights must be finite.
+policy.json is bounded (:mod:`mpen.deploy.limits`) and must agree with the weight shapes, and weights must be
+finite.
 
 ``predict(observations)`` is the batched twin of ``act``: the actions for a whole sequence of observations
 (one or more episodes), vectorized when the applied actions are given.
@@ -41,8 +43,8 @@ from typing import Any
 
 import numpy as np
 
-from mpen.connectors import connector as _connector
-from mpen.files import (
+from mpen.deploy.connectors import connector as _connector
+from mpen.deploy.files import (
     ModelFileError,
     check_normalization,
     dir_problem,
@@ -52,7 +54,7 @@ from mpen.files import (
     read_json,
     write_dir_atomically,
 )
-from mpen.limits import (
+from mpen.deploy.limits import (
     MAX_ACTIONS,
     MAX_LAGS,
     MAX_MAGNITUDE,
@@ -60,7 +62,7 @@ from mpen.limits import (
     MAX_TABLE_STATES,
     MAX_WEIGHTS_BYTES,
 )
-from mpen.mpc import MPCController
+from mpen.deploy.mpc import MPCController
 from mpen.provenance import provenance
 from mpen.rl.discretize import bin_index
 

@@ -1,5 +1,6 @@
-"""The MPEN's connectors in float64 NumPy, for the deployable policy (:mod:`mpen.policy`) and the mpc
-controller (:mod:`mpen.mpc`): one function for one network or for M at once (weights with a leading member
+"""The MPEN's connectors in float64 NumPy, for the deployable policy (:mod:`mpen.deploy.policy`) and the mpc
+controller (:mod:`mpen.deploy.mpc`): one function for one network or for M at once (weights with a leading
+member
 axis), no JAX."""
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mpen.experiments import diagnostics as dg
+from mpen.experiments import analysis as dg
 
 
 def test_block_split_alternates_episodes_and_cuts_long_ones():

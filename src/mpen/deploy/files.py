@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from mpen.limits import MAX_JSON_BYTES, MAX_JSON_DEPTH, MAX_MAGNITUDE
+from mpen.deploy.limits import MAX_JSON_BYTES, MAX_JSON_DEPTH, MAX_MAGNITUDE
 
 MIN_STD = 1e-8  # the smallest standard deviation a normalization is fitted with (smaller ones become 1)
 
