@@ -21,11 +21,10 @@ import jax
 import numpy as np
 
 from mpen.data.windows import Normalizer
-from mpen.deploy.mpc import PARTS, MPCController
+from mpen.deploy.mpc import PARTS, MPCController, candidate_plans
 from mpen.deploy.policy import Policy, RecallNet
 from mpen.models.checkpoint import MPENModel
 from mpen.models.mpen import MPENConfig, init_params
-from mpen.planners.mpc import candidate_plans
 
 
 def make_policy(members: int, n_plans: int, horizon: int) -> Policy:

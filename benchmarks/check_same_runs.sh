@@ -19,6 +19,9 @@ $M reproduce --conditions mpen-nfq,mpen-rcnn --trials 2 --budget 3000 $S --set m
 $M reproduce --conditions full,observed,mpen --trials 2 --budget 3000 $S --set table.method=sigma --set table.rotate=pca --out $OUT/sigma --workers 2 2>$OUT/sigma.log
 $M reproduce --conditions full,observed --trials 2 --budget 3000 --set table.method=quantile --set table.rotate=whiten --set table.refit=false --out $OUT/quantile --workers 2 2>$OUT/quantile.log
 $M reproduce --conditions full,observed --trials 2 --budget 2000 --grid table.gamma=0.9,0.95 --out $OUT/grid --workers 2 2>$OUT/grid.log
+# the data-efficient pipeline (equal data, the regulator, the closed loop) and MPC
+$M reproduce --preset efficient --quick --set mpen.training.max_epochs=5 --out $OUT/efficient --workers 2 2>$OUT/efficient.log
+$M reproduce --conditions mpen-mpc,full-lqr,observed-lqr --trials 2 --budget 2000 $S --set mpc.rounds=1 --set mpc.round_transitions=500 --out $OUT/mpc-lqr --workers 2 2>$OUT/mpc-lqr.log
 # the user path
 $M simulate --out $OUT/log.csv --episodes 150 --seed 3 2>>$OUT/user.log
 $M simulate --out $OUT/log-d.csv --episodes 60 --behaviour-episodes 20 --seed 4 --distractors 5 2>>$OUT/user.log
@@ -32,5 +35,16 @@ $M plan --data $OUT/log.csv --model $OUT/model --out $OUT/policy-rcnn --method r
 $M plan --data $OUT/log-d.csv --model $OUT/model-d --out $OUT/policy-d --method sigma 2>>$OUT/user.log
 $M evaluate --data $OUT/log.csv --model $OUT/model --out $OUT/eval.json 2>>$OUT/user.log
 $M encode --data $OUT/log.csv --model $OUT/model --out $OUT/states.csv 2>>$OUT/user.log
+$M plan --data $OUT/log.csv --model $OUT/model --out $OUT/policy-lqr --method lqr 2>>$OUT/user.log
+$M plan --data $OUT/log.csv --model $OUT/model --out $OUT/policy-mpc --method mpc 2>>$OUT/user.log
+$M evaluate-policy --data $OUT/log.csv --policy $OUT/policy-table $F --gamma 0.95 --bootstrap 20 --fqe-iterations 5 --out $OUT/ope-fqe.json 2>>$OUT/user.log
+$M evaluate-policy --data $OUT/log.csv --policy $OUT/policy-nfq $F --gamma 0.95 --bootstrap 20 --method model --model-steps 50 --out $OUT/ope-model.json 2>>$OUT/user.log
+# an Industrial Benchmark log: fit with the plant preset, plan, evaluate
+$M simulate --plant ib --setpoint 10,50,90 --episodes 6 --max-steps 200 --seed 5 --out $OUT/ib.csv 2>>$OUT/user.log
+I="--obs p,v,g,h,f,c --action delta_v,delta_g,delta_h --reward reward --episode episode --time t"
+$M fit --data $OUT/ib.csv $I --preset plant --max-epochs 3 --past 5 --future 5 --out $OUT/model-ib 2>>$OUT/user.log
+$M evaluate --data $OUT/ib.csv --model $OUT/model-ib --out $OUT/eval-ib.json 2>>$OUT/user.log
+$M plan --data $OUT/ib.csv --model $OUT/model-ib --method mpc --out $OUT/policy-ib-mpc 2>>$OUT/user.log
+$M plan --data $OUT/ib.csv --model $OUT/model-ib --method nfq --iterations 3 --steps 20 --out $OUT/policy-ib-nfq 2>>$OUT/user.log
 .venv/bin/python benchmarks/check_same.py trace $OUT/trace.npz 2>>$OUT/user.log
 echo done

@@ -18,6 +18,7 @@ from mpen.experiments.conditions import mpen_state, run_condition
 from mpen.experiments.conditions.mpen_state import MPENSettings
 from mpen.models.checkpoint import MPENModel
 from mpen.models.recall import OnlineFilter
+from mpen.models.settings import MPEN_LATER_FIELDS, TRAIN_LATER_FIELDS
 from mpen.models.training import TrainConfig
 from mpen.rl.table import TableConfig, fit_grid
 
@@ -326,12 +327,11 @@ def test_network_keys_of_networks_trained_before_the_options_stay():
     from dataclasses import asdict
 
     m = MPENSettings()
-    from mpen.models import mpen as net
     from mpen.models import training
 
     old = {"transitions": m.transitions, "network": asdict(m.network), "training": asdict(m.training)}
     old["training_version"] = training.TRAINING_VERSION
-    for part, later in (("network", net.LATER_FIELDS), ("training", training.LATER_FIELDS)):
+    for part, later in (("network", MPEN_LATER_FIELDS), ("training", TRAIN_LATER_FIELDS)):
         for name in later:  # added after the first cached networks (input_clip, input_noise, ...)
             del old[part][name]
     digest = hashlib.sha256(json.dumps(old, sort_keys=True).encode()).hexdigest()[:16]

@@ -5,6 +5,8 @@ envs knows nothing else of mpen, and no two modules import each other (directly 
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -129,3 +131,27 @@ def test_no_import_circle():
         if m not in state:
             cycle = dfs(m)
             assert cycle is None, " -> ".join(cycle)
+
+
+SETTINGS = (
+    "mpen.experiments.config",
+    "mpen.experiments.settings",
+    "mpen.models.settings",
+    "mpen.rl.settings",
+)
+
+
+def test_the_settings_layer_loads_no_jax():
+    """Every setting of a run, its validation and its dotted keys, without JAX: importing the settings
+    modules, building the default configuration and overriding a key load neither JAX nor a network."""
+    code = (
+        "import sys\n"
+        f"for m in {SETTINGS!r}: __import__(m)\n"
+        "from mpen.experiments.config import ExperimentConfig, override\n"
+        "cfg = override(ExperimentConfig(), 'mpen.network.hidden_dim', '24')\n"
+        "cfg.to_dict()\n"
+        "print(sorted(m for m in sys.modules if m == 'jax' or m.startswith(('jax.', 'optax'))))\n"
+    )
+    run = [sys.executable, "-c", code]
+    out = subprocess.run(run, capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == "[]"

@@ -15,7 +15,7 @@ from test_policy import CONFIGS, LABELS, NORM, OBS, csv_data, make_model, random
 
 from mpen.data.io import Columns
 from mpen.data.simulate import balanced_steps, run_lengths
-from mpen.deploy.mpc import MPCController
+from mpen.deploy.mpc import MPCController, candidate_plans
 from mpen.deploy.policy import (
     CONFIG,
     WEIGHTS,
@@ -29,7 +29,7 @@ from mpen.models import mpen as net
 from mpen.models.checkpoint import MPENModel
 from mpen.offpolicy import policy_log
 from mpen.pipeline import plan
-from mpen.planners.mpc import Settings, candidate_plans
+from mpen.planners.mpc import Settings
 
 __all__ = ["csv_data"]  # the fixture, shared with test_policy
 

@@ -13,7 +13,8 @@ from mpen.cli import app
 from mpen.data.io import Columns, read_dataset
 from mpen.data.simulate_ib import simulate_ib
 from mpen.models.checkpoint import load_model
-from mpen.models.mpen import LATER_FIELDS, MPENConfig
+from mpen.models.settings import MPEN_LATER_FIELDS as LATER_FIELDS
+from mpen.models.settings import MPENConfig
 from mpen.models.training import TrainConfig
 from mpen.pipeline import fit
 from mpen.presets import PRESETS, get_preset, presets_help

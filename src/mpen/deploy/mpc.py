@@ -124,3 +124,27 @@ class MPCController:
     def choose(self, obs: np.ndarray, prev_action: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """The controller action (N,) for N recall windows: the first action of the best-scored plan."""
         return self.plans[np.argmax(self.scores(obs, prev_action, valid), axis=1), 0]
+
+
+CANDIDATES = ("nudge", "held", "both")
+
+
+def check_candidates(kind: str) -> None:
+    if kind not in CANDIDATES:
+        raise ValueError(f"mpc candidates must be one of {', '.join(CANDIDATES)}, got {kind!r}")
+
+
+def candidate_plans(kind: str, n_actions: int, horizon: int, rest: int | None) -> np.ndarray:
+    """The plans (C, H) of controller action indices: "held" (action k at every step), "nudge" (action k,
+    then ``rest``), or "both" (held, then nudge, without the duplicate plan of resting throughout)."""
+    check_candidates(kind)
+    actions = np.arange(n_actions, dtype=np.int64)
+    held = np.repeat(actions[:, None], horizon, axis=1)
+    if kind == "held":
+        return held
+    assert rest is not None
+    nudge = np.full((n_actions, horizon), rest, np.int64)
+    nudge[:, 0] = actions
+    if kind == "nudge":
+        return nudge
+    return np.concatenate([held, np.delete(nudge, rest, axis=0)]) if horizon > 1 else held

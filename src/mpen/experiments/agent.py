@@ -312,7 +312,6 @@ def evaluate(spec: AgentSpec, agent: dict, keys: jax.Array, cap: int) -> np.ndar
             )
 
 
-INITIAL_DATA = ("random", "persistent", "behaviour")  # what the MPEN first trains on (mpen.initial)
 ANGLE = 2  # the pole angle's place in the plant's observation (both views: x, x_dot, angle, ...)
 PD_GAINS = (18.0, 3.0)  # the operator's controller: push by the sign of 18 angle + 3 angular velocity
 

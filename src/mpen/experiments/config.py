@@ -9,12 +9,9 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from mpen.experiments.conditions import PAPER_CONDITIONS
-from mpen.experiments.conditions.control import MPCSettings, RCNNSettings
-from mpen.experiments.conditions.mpen_state import MPENSettings
-from mpen.experiments.protocol import ProtocolConfig
-from mpen.rl.fqe import FQEConfig
+from mpen.experiments.settings import MPCSettings, MPENSettings, ProtocolConfig, RCNNSettings
 from mpen.rl.lqr import LQRConfig
-from mpen.rl.nfq import NFQConfig
+from mpen.rl.settings import FQEConfig, NFQConfig
 from mpen.rl.table import TableConfig
 
 AXES = ("transitions", "transitions_total")

@@ -33,6 +33,7 @@ import numpy as np
 from mpen.data.transitions import Transitions
 from mpen.envs.cartpole import TASK_RANGES
 from mpen.experiments import agent as ag
+from mpen.experiments.settings import InitialData, ProtocolConfig
 from mpen.rl import fqe as fqe_
 from mpen.rl import nfq as nfq_
 from mpen.rl.discretize import Discretizer
@@ -46,78 +47,7 @@ from mpen.rl.table import (
     same_grid,
 )
 
-DEPLOY_RULES = ("latest", "trial", "fqe")
-DEPLOY_TIES = ("newest", "deployed")  # protocol.deploy_ties: who wins a tie of the "trial" rule
-PRIORS = ("none", "random")  # protocol.prior: the data every condition gets before the online protocol
 REFRESH_STREAM = 0x2E5E7  # fold_in data of the fresh Q networks' keys after a refresh (+ transitions)
-
-
-@dataclass(frozen=True)
-class ProtocolConfig:
-    """Online exploration and evaluation (paper section 4 unless marked)."""
-
-    budget: int = 50_000  # transitions per trial (the paper's curves level off well before)
-    random_steps: int = 1_000  # initial random exploration
-    replan_every: int = 1_000  # a new policy every this many transitions
-    epsilon: float = 0.15  # random-action probability while exploring
-    eval_runs: int = 10  # greedy runs from fresh starts per curve point
-    eval_cap: int = 100_000  # a run that balances this long counts as solved
-    distractors: int = 0  # irrelevant observables appended to the partial view (mpen.envs.distractors)
-    deploy: str = "latest"  # which policy is deployed and evaluated: "latest" (the paper), "trial", "fqe"
-    deploy_tolerance: float = 0.0  # "fqe": the candidate may be rated this much lower and still replace
-    deploy_ties: str = "newest"  # "trial": an equal failure count deploys the "newest" policy or keeps the
-    # "deployed" one
-    start_spread: float = 0.0  # > 0: exploration and the networks' data start with the cart uniform in
-    # +-start_spread (a change of the plant; evaluation runs start as in the task, +-0.05)
-    vote: int = 1  # the table conditions: act on the majority action of the last this many plans on the same
-    # grid (ties: the newest); 1 = the newest plan alone (the paper)
-    q_snapshots: int = 1  # the Q conditions: act on the ensemble members of the last this many fits together
-    # (their lower confidence bound with nfq.pessimism); 1 = the newest fit alone
-    explore_cap: int = 0  # > 0: an exploration episode that has run this many steps without failing is cut
-    # off and a fresh one starts (more starts per block; the cut-off row is left out of planning); 0 =
-    # episodes run until they fail (the paper)
-    prior: str = "none"  # "random": every condition begins with the same mpen.transitions random-action
-    # transitions per trial (the networks' training data; the conditions without a network seed their
-    # table, Q networks or model with the same rows), counted in transitions_total; "none": only the
-    # network conditions have them (the paper)
-
-    def __post_init__(self) -> None:
-        for name in (
-            "budget",
-            "replan_every",
-            "eval_runs",
-            "eval_cap",
-            "vote",
-            "q_snapshots",
-        ):
-            if getattr(self, name) < 1:
-                raise ValueError(f"protocol.{name} must be at least 1, got {getattr(self, name)}")
-        if self.distractors < 0:
-            raise ValueError(f"protocol.distractors must be at least 0, got {self.distractors}")
-        if (
-            self.random_steps < 0
-        ):  # 0: the first plan on a condition's own prior data (mpen-lqr's network data)
-            raise ValueError(f"protocol.random_steps must be at least 0, got {self.random_steps}")
-        if self.explore_cap < 0:
-            raise ValueError(f"protocol.explore_cap must be at least 0 (0 = off), got {self.explore_cap}")
-        if self.budget < self.random_steps:
-            raise ValueError(
-                f"protocol.budget ({self.budget}) must be at least random_steps ({self.random_steps})"
-            )
-        if not 0.0 <= self.epsilon <= 1.0:
-            raise ValueError(f"protocol.epsilon must be in [0, 1], got {self.epsilon}")
-        if self.deploy not in DEPLOY_RULES:
-            raise ValueError(f"protocol.deploy must be one of {', '.join(DEPLOY_RULES)}, got {self.deploy!r}")
-        if self.deploy_ties not in DEPLOY_TIES:
-            raise ValueError(
-                f"protocol.deploy_ties must be one of {', '.join(DEPLOY_TIES)}, got {self.deploy_ties!r}"
-            )
-        if not self.deploy_tolerance >= 0:
-            raise ValueError(f"protocol.deploy_tolerance must be at least 0, got {self.deploy_tolerance}")
-        if not 0.0 <= self.start_spread < 2.4:
-            raise ValueError(f"protocol.start_spread must be in [0, 2.4), got {self.start_spread}")
-        if self.prior not in PRIORS:
-            raise ValueError(f"protocol.prior must be one of {', '.join(PRIORS)}, got {self.prior!r}")
 
 
 @dataclass
@@ -675,25 +605,6 @@ def prior_digest(state: np.ndarray, action: np.ndarray, reward: np.ndarray, term
     for part, dtype in ((state, np.float64), (action, np.int64), (reward, np.float64), (terminal, bool)):
         h.update(np.ascontiguousarray(np.asarray(part, dtype)).tobytes())
     return h.hexdigest()[:16]
-
-
-@dataclass(frozen=True)
-class InitialData:
-    """What a network first trains on: "random" actions (the paper), "persistent" random actions (held for
-    a geometric number of steps of mean ``persistence``) or "behaviour" (the operator's PD controller on the
-    observed angle, epsilon-greedy with ``epsilon``); :func:`mpen.experiments.agent.operator_rollouts`."""
-
-    mode: str = "random"
-    persistence: float = 5.0
-    epsilon: float = 0.3
-
-    def __post_init__(self) -> None:
-        if self.mode not in ag.INITIAL_DATA:
-            raise ValueError(f"mpen.initial must be one of {', '.join(ag.INITIAL_DATA)}, got {self.mode!r}")
-        if not 1.0 <= self.persistence < float("inf"):
-            raise ValueError(f"mpen.persistence must be at least 1, got {self.persistence}")
-        if not 0.0 <= self.epsilon <= 1.0:
-            raise ValueError(f"mpen.behaviour_epsilon must be in [0, 1], got {self.epsilon}")
 
 
 def initial_rollouts(

@@ -26,8 +26,6 @@ add up over delays, values far out in the tails where tanh saturates) need not b
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import asdict, dataclass
-from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -35,127 +33,9 @@ import numpy as np
 
 from mpen.data.transitions import Transitions
 from mpen.data.windows import Normalizer, Windows, make_windows
-from mpen.deploy.limits import MAX_LAGS, MAX_PARAMETERS
+from mpen.models.settings import MPENConfig
 
 Params = dict
-# written to config.json only when not at these defaults
-LATER_FIELDS = {"target": "reward", "linear_skip": False, "input_clip": 0.0, "observation_weight": 0.0}
-
-
-def fields_without_later_defaults(config, later: dict) -> dict:
-    """``asdict(config)`` less the fields added later (``later``: name -> default) that are at their default,
-    so the settings recorded in model files and the cache keys of earlier trainings stay as they were."""
-    return {k: v for k, v in asdict(config).items() if not (k in later and v == later[k])}
-
-
-@dataclass(frozen=True)
-class MPENConfig:
-    """Architecture of one MPEN (every field is stored in the model's config.json)."""
-
-    obs_dim: int
-    action_dim: int  # one-hot width for discrete actions, number of columns for continuous ones
-    past: int = 10  # past lags: observations z_{-P}..z_0 feed the past network
-    future: int = 25  # future lags: rewards r_0..r_F are the targets
-    state_dim: int = 4  # size of the extracted state s_0
-    hidden_dim: int = 0  # width of the past and future networks; 0 = state_dim (clusters merged)
-    connector: Literal["linear", "mlp"] = "linear"  # transition connectors: matrix + tanh, or small MLP
-    mlp_hidden: int = 16  # hidden width of "mlp" connectors
-    reward_hidden: int = 16  # hidden width of the reward output g(s, a)
-    # "reward": the MPEN (eq. 5-6); "observation": the observation-predicting baseline of eq. 3 (the
-    # dynamically consistent RNN of the paper's refs [2, 4]): same past/future structure, but the output
-    # g(u_k, a_k) predicts the normalized observation z_{t+k} (all obs_dim of them) at k = 0..F
-    target: Literal["reward", "observation"] = "reward"
-    linear_skip: bool = False  # a bias-free linear map of its input added to every connector and the output
-    # > 0: the normalized observations entering the past network are clipped at +-input_clip (in sd of the
-    # training data), the same in training and in every recall (JAX, NumPy, policy files); 0 = off
-    input_clip: float = 0.0
-    # > 0 (with target="reward"): a second output head predicts the normalized observations z_{t+k} at
-    # k = 0..F from the same states, and its mean squared error, times this weight, joins the reward loss:
-    # an auxiliary task that makes the state keep what the observations show even where rewards are rare
-    # (it also pulls irrelevant observables into the state); 0 = the paper's reward-only MPEN
-    observation_weight: float = 0.0
-
-    def __post_init__(self) -> None:
-        for name in (
-            "obs_dim",
-            "action_dim",
-            "past",
-            "future",
-            "state_dim",
-            "hidden_dim",
-            "mlp_hidden",
-            "reward_hidden",
-        ):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"MPEN setting {name} must be a non-negative integer, got {v!r}")
-        for name in ("obs_dim", "action_dim", "state_dim", "reward_hidden"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"MPEN setting {name} must be at least 1")
-        if not isinstance(self.linear_skip, bool):
-            raise ValueError(f"MPEN setting linear_skip must be true or false, got {self.linear_skip!r}")
-        if self.connector not in ("linear", "mlp"):
-            raise ValueError(f"unknown connector {self.connector!r}: use 'linear' or 'mlp'")
-        if self.target not in ("reward", "observation"):
-            raise ValueError(f"unknown target {self.target!r}: use 'reward' or 'observation'")
-        clip = self.input_clip
-        if isinstance(clip, bool) or not isinstance(clip, int | float) or not 0 <= clip < float("inf"):
-            raise ValueError(f"MPEN setting input_clip must be a finite number >= 0, got {clip!r}")
-        ow = self.observation_weight
-        if isinstance(ow, bool) or not isinstance(ow, int | float) or not 0 <= ow < float("inf"):
-            raise ValueError(f"MPEN setting observation_weight must be a finite number >= 0, got {ow!r}")
-        if ow and self.target != "reward":
-            raise ValueError("MPEN setting observation_weight is for target='reward' (an auxiliary head)")
-        for name in ("past", "future"):
-            if getattr(self, name) > MAX_LAGS:
-                raise ValueError(
-                    f"MPEN setting {name} must be at most {MAX_LAGS:,}, got {getattr(self, name):,}"
-                )
-        if self.n_params > MAX_PARAMETERS:
-            raise ValueError(
-                f"this MPEN would have {self.n_params:,} weights; the limit is {MAX_PARAMETERS:,} "
-                "(use a smaller hidden_dim, state_dim or mlp_hidden)"
-            )
-
-    @property
-    def n_params(self) -> int:
-        """Number of weights (the sizes of :func:`init_params`, computed without building them)."""
-        h, s, z, a = self.width, self.state_dim, self.obs_dim, self.action_dim
-
-        skip = self.linear_skip
-
-        def conn(n_in: int, n_out: int) -> int:
-            lin = n_in * n_out if skip else 0
-            if self.connector == "mlp":
-                m = self.mlp_hidden
-                return n_in * m + m + m * n_out + n_out + lin
-            return n_in * n_out + n_out + lin
-
-        rh = self.reward_hidden
-
-        def head(out: int) -> int:
-            return (h + a) * rh + rh + rh * out + out + ((h + a) * out if skip else 0)
-
-        heads = head(1 if self.target == "reward" else z) + (head(z) if self.observation_weight else 0)
-        total = conn(h + z + a + 1, h) + 2 * conn(h + a, h) + heads
-        return total + (conn(h, s) + conn(s, h) if h != s else 0)
-
-    @property
-    def width(self) -> int:
-        """Width of the past and future recurrent clusters."""
-        return self.hidden_dim or self.state_dim
-
-    def to_dict(self) -> dict:
-        """Every field; those added later (``LATER_FIELDS``) only when they are not at their default."""
-        return fields_without_later_defaults(self, LATER_FIELDS)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> MPENConfig:
-        fields = cls.__dataclass_fields__
-        unknown = set(d) - set(fields)
-        if unknown:
-            raise ValueError(f"unknown MPEN config fields: {sorted(unknown)}")
-        return cls(**d)
 
 
 def windows_for(

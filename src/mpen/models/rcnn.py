@@ -22,7 +22,6 @@ with M the identity (discrete actions, one-hot inputs) or the action set (contin
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 
 import jax
 import jax.numpy as jnp
@@ -30,27 +29,7 @@ import numpy as np
 import optax
 
 from mpen.models import mpen as net
-
-
-@dataclass(frozen=True)
-class ControlConfig:
-    """Policy network and its training through the frozen MPEN."""
-
-    hidden: int = 32  # policy MLP hidden width (tanh)
-    horizon: int = 0  # steps through the future network; 0 = the MPEN's own future lags + 1
-    gamma: float = 1.0  # discount of the predicted rewards
-    steps: int = 1_500  # gradient steps
-    batch_size: int = 256  # start states per step
-    learning_rate: float = 3e-3
-    entropy: float = 0.01  # entropy bonus at the start, fading linearly to 0 at the end
-    # train through every network of a model fitted with restarts (``mpen fit --forecast mean``): the policy
-    # reads the kept network's state, every network predicts the rewards of its actions, and the objective is
-    # their mean less ``pessimism`` times their standard deviation per step
-    members: bool = False
-    pessimism: float = 0.0
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+from mpen.models.settings import ControlConfig
 
 
 def init_policy(key: jax.Array, in_dim: int, n_actions: int, hidden: int) -> dict:

@@ -21,76 +21,13 @@ import optax
 
 from mpen.data.windows import Windows
 from mpen.models import mpen as net
-from mpen.models.noise_weights import check_noise_window
+from mpen.models.settings import TrainConfig
 
 BATCH_FIELDS = ("obs", "prev_action", "valid", "future_action", "reward", "mask")
 NOISE_STREAM = 0x7FFFFFFF  # fold_in data of the input noise's key (row keys use the row index)
 TRAINING_VERSION = 2  # bump when a change to training alters the networks it produces (cache keys use it)
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    """Optimization settings (stored with the model)."""
-
-    learning_rate: float = 3e-3  # Adam step size
-    batch_size: int = 128  # windows per minibatch
-    max_epochs: int = 300  # hard cap on passes over the training windows
-    patience: int = 20  # stop after this many epochs without a better validation loss
-    grad_clip: float = 1.0  # global gradient-norm clip
-    val_fraction: float = 0.2  # share of episodes held out for early stopping
-    optimizer: str = "adam"  # "adam" or "sgd"
-    # "constant", or "cosine": the step size decays along a half cosine from learning_rate to
-    # learning_rate * final_lr over max_epochs (early stopping may end training before)
-    lr_schedule: str = "constant"
-    final_lr: float = 0.01  # with lr_schedule="cosine": the last step size as a share of learning_rate
-    # weight of the error at horizon k (k = 0..F) in the loss: horizon_decay ** k (1: all horizons alike,
-    # as in the paper; below 1 puts the present and the near future first). Training and validation loss.
-    horizon_decay: float = 1.0
-    weight_decay: float = 0.0  # decoupled weight decay per step (AdamW; with sgd added to the gradient)
-    input_noise: float = 0.0  # sd of Gaussian noise added to the normalized past observations (training only)
-    # the validation episodes of a fit with restarts: "shared" (every restart holds out the same ones, so
-    # their validation losses compare) or "folds" (restart k holds out the k-th block of episodes, so the
-    # restarts together train on every episode; see mpen.pipeline.fit)
-    val_split: str = "shared"
-    # > 0: validate (and keep) an exponential moving average of the weights over the minibatch updates,
-    # this decay per update (0.999: about the last 1,000 updates); training goes on from the raw weights
-    weight_average: float = 0.0
-    # > 0: weigh each reward target by the inverse of its noise variance, estimated from a horizon-0 ridge
-    # regression's squared residuals over this many rows around it (mpen.models.noise_weights); 0: alike
-    noise_window: int = 0
-
-    def __post_init__(self) -> None:
-        check_noise_window(self.noise_window)
-        noise = self.input_noise
-        if isinstance(noise, bool) or not isinstance(noise, int | float) or not 0 <= noise < float("inf"):
-            raise ValueError(f"training setting input_noise must be a finite number >= 0, got {noise!r}")
-        avg = self.weight_average
-        if isinstance(avg, bool) or not isinstance(avg, int | float) or not 0 <= avg < 1:
-            raise ValueError(f"training setting weight_average must be in [0, 1), got {avg!r}")
-
-    def to_dict(self) -> dict:
-        """Every field; those added later (``LATER_FIELDS``) only when not at their default."""
-        return net.fields_without_later_defaults(self, LATER_FIELDS)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> TrainConfig:
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown training settings: {sorted(unknown)}")
-        return cls(**d)
-
-
-# fields added after the first model files: recorded only when not at these defaults
-LATER_FIELDS = {
-    "lr_schedule": "constant",
-    "final_lr": 0.01,
-    "horizon_decay": 1.0,
-    "weight_decay": 0.0,
-    "input_noise": 0.0,
-    "val_split": "shared",
-    "weight_average": 0.0,
-    "noise_window": 0,
-}
 LR_SCHEDULES = ("constant", "cosine")
 VAL_SPLITS = ("shared", "folds")
 

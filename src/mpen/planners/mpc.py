@@ -16,7 +16,7 @@ import numpy as np
 
 from mpen.data.io import Dataset
 from mpen.deploy.files import label_key
-from mpen.deploy.mpc import PARTS, MPCController
+from mpen.deploy.mpc import PARTS, MPCController, candidate_plans, check_candidates
 from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
 from mpen.planners.common import (
@@ -28,7 +28,6 @@ from mpen.planners.common import (
     planning_actions,
 )
 
-CANDIDATES = ("nudge", "held", "both")
 MEMORY_HINT = "use a smaller --horizon"
 
 
@@ -84,27 +83,6 @@ def rest_index(model: MPENModel, action_set: np.ndarray | None, rest: str | None
     if len(hit) != 1:
         raise ValueError(f"rest action {vec.tolist()} is not in the action set (choose one of its rows)")
     return int(hit[0])
-
-
-def check_candidates(kind: str) -> None:
-    if kind not in CANDIDATES:
-        raise ValueError(f"mpc candidates must be one of {', '.join(CANDIDATES)}, got {kind!r}")
-
-
-def candidate_plans(kind: str, n_actions: int, horizon: int, rest: int | None) -> np.ndarray:
-    """The plans (C, H) of controller action indices: "held" (action k at every step), "nudge" (action k,
-    then ``rest``), or "both" (held, then nudge, without the duplicate plan of resting throughout)."""
-    check_candidates(kind)
-    actions = np.arange(n_actions, dtype=np.int64)
-    held = np.repeat(actions[:, None], horizon, axis=1)
-    if kind == "held":
-        return held
-    assert rest is not None
-    nudge = np.full((n_actions, horizon), rest, np.int64)
-    nudge[:, 0] = actions
-    if kind == "nudge":
-        return nudge
-    return np.concatenate([held, np.delete(nudge, rest, axis=0)]) if horizon > 1 else held
 
 
 def plan(

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 from functools import partial
 
 import jax
@@ -45,57 +44,7 @@ import numpy as np
 import optax
 
 from mpen.rl import nfq
-
-
-@dataclass(frozen=True)
-class FQEConfig:
-    """Fitted Q evaluation: the Q network, its iterations, and the bootstrap interval."""
-
-    gamma: float = 0.99  # discount of the value that is estimated
-    hidden: tuple[int, ...] = (32, 32)  # tanh hidden layers
-    iterations: int = 0  # fitted iterations (a frozen target each); 0 = horizons / (1 - gamma)
-    horizons: float = 5.0  # iterations = 0: this many effective horizons 1 / (1 - gamma) (gamma^K = e^-5)
-    steps: int = 20  # Adam steps per iteration (one Adam state throughout)
-    batch_size: int = 256
-    learning_rate: float = 1e-3
-    decay: float = 0.2  # share of the iterations at the end over which the step size falls to 1/10
-    target_margin: float = 1.0  # targets clipped to the feasible range widened by this many widths
-    bootstrap: int = 0  # replicates over episodes for the interval (0 = point estimate only)
-    level: float = 0.9  # central mass of the percentile interval
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
-        if not 0.0 <= self.gamma < 1.0:
-            raise ValueError(f"fqe.gamma must be in [0, 1), got {self.gamma}")
-        for name in ("steps", "batch_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"fqe.{name} must be at least 1, got {getattr(self, name)}")
-        if self.iterations < 0:
-            raise ValueError(f"fqe.iterations must be at least 0 (0: automatic), got {self.iterations}")
-        if not 0 < self.horizons < 1e3:
-            raise ValueError(f"fqe.horizons must be in (0, 1000), got {self.horizons}")
-        if self.bootstrap < 0:
-            raise ValueError(f"fqe.bootstrap must be at least 0, got {self.bootstrap}")
-        if not 0.0 < self.level < 1.0:
-            raise ValueError(f"fqe.level must be in (0, 1), got {self.level}")
-        if not 0 < self.learning_rate < math.inf:
-            raise ValueError(f"fqe.learning_rate must be positive, got {self.learning_rate}")
-        if not 0.0 <= self.decay <= 1.0:
-            raise ValueError(f"fqe.decay must be in [0, 1], got {self.decay}")
-        if not 0.0 <= self.target_margin < math.inf:
-            raise ValueError(f"fqe.target_margin must be at least 0, got {self.target_margin}")
-        if not self.hidden or min(self.hidden) < 1:
-            raise ValueError(f"fqe.hidden must be positive layer widths, got {self.hidden}")
-
-    @property
-    def n_iterations(self) -> int:
-        """The iterations that run: ``iterations``, or ``horizons / (1 - gamma)`` (at least 1)."""
-        if self.iterations:
-            return self.iterations
-        return max(1, math.ceil(self.horizons / (1.0 - self.gamma)))
-
-    def to_dict(self) -> dict:
-        return asdict(self) | {"n_iterations": self.n_iterations}
+from mpen.rl.settings import FQEConfig
 
 
 def value_range(reward: np.ndarray, terminal: np.ndarray, gamma: float) -> tuple[float, float]:

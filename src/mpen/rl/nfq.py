@@ -25,7 +25,6 @@ leads to.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
 from functools import partial
 
 import jax
@@ -33,52 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-OPTIMIZERS = ("adam", "rprop")
-SCALINGS = ("refit", "fixed", "whiten", "whiten-refit")
-
-
-@dataclass(frozen=True)
-class NFQConfig:
-    """Fitted Q iteration: network, iterations and optimizer."""
-
-    gamma: float = 0.9  # discount (the paper's table discount; higher values are an option)
-    hidden: tuple[int, ...] = (32, 32)  # tanh hidden layers of the Q network
-    iterations: int = 20  # fitted-Q iterations per re-fit (each builds new targets)
-    steps: int = 100  # optimizer steps per iteration
-    batch_size: int = 512  # transitions per step ("adam"); "rprop" uses all transitions (full batch)
-    optimizer: str = "adam"  # "adam" (minibatch) or "rprop" (full batch, the original NFQ)
-    learning_rate: float = 1e-3  # Adam step size (Rprop adapts its own)
-    warm_start: bool = True  # continue from the previous network (else every iteration starts afresh)
-    average: float = 0.0  # > 0: targets and actions use a running average of the weights (Polyak, this rate)
-    scaling: str = "refit"  # input scaling: "refit" (standardize on every fit's data), "fixed" (the first
-    # fit's standardization, kept), "whiten" (PCA whitening of the first fit's data, kept), "whiten-refit"
-    terminal_fraction: float = 0.0  # share of every minibatch drawn from the failing transitions ("adam")
-    ensemble: int = 1  # Q networks fitted side by side (own init and minibatches); targets and actions use
-    # their mean Q, less ``pessimism`` times their standard deviation
-    pessimism: float = 0.0  # ensembles: act and bootstrap on mean - pessimism * sd over the members
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
-        if self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"nfq.optimizer must be one of {', '.join(OPTIMIZERS)}, got {self.optimizer!r}")
-        if not 0.0 <= self.gamma < 1.0:
-            raise ValueError(f"nfq.gamma must be in [0, 1), got {self.gamma}")
-        for name in ("iterations", "steps", "batch_size", "ensemble"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"nfq.{name} must be at least 1, got {getattr(self, name)}")
-        if self.scaling not in SCALINGS:
-            raise ValueError(f"nfq.scaling must be one of {', '.join(SCALINGS)}, got {self.scaling!r}")
-        if not 0.0 <= self.terminal_fraction <= 1.0:
-            raise ValueError(f"nfq.terminal_fraction must be in [0, 1], got {self.terminal_fraction}")
-        if not self.pessimism >= 0.0:
-            raise ValueError(f"nfq.pessimism must be at least 0, got {self.pessimism}")
-        if self.pessimism > 0 and self.ensemble < 2:
-            raise ValueError("nfq.pessimism needs an ensemble (nfq.ensemble >= 2): it is the members' spread")
-        if not self.hidden or min(self.hidden) < 1:
-            raise ValueError(f"nfq.hidden must be positive layer widths, got {self.hidden}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+from mpen.rl.settings import NFQConfig
 
 
 def init_q(key: jax.Array, in_dim: int, n_actions: int, hidden: tuple[int, ...]) -> dict:

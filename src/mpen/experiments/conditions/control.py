@@ -42,78 +42,12 @@ from mpen.experiments.protocol import (
     summarize,
     trial_keys,
 )
-from mpen.models.planning import plan_inputs
-from mpen.models.rcnn import ControlConfig, train_policies
+from mpen.experiments.settings import MPCSettings, RCNNSettings
+from mpen.models.rcnn import train_policies
 from mpen.models.recall import encode_windows
 
 if TYPE_CHECKING:
     from mpen.experiments.config import ExperimentConfig
-
-
-@dataclass(frozen=True)
-class RCNNSettings:
-    """Recurrent control on the MPEN state: the policy's training and the closed-loop data rounds."""
-
-    control: ControlConfig = field(default_factory=ControlConfig)
-    rounds: int = 0  # closed-loop rounds after the first policy (0 = pure batch RL on the random data)
-    round_transitions: int = 2_500  # plant transitions collected with the current policy per round
-    epsilon: float = 0.1  # random-action probability while collecting
-    start_states: int = 8_192  # start states per trial for policy training (sampled from the recalled states)
-
-    def __post_init__(self) -> None:
-        if self.rounds < 0 or self.round_transitions < 1 or self.start_states < 1:
-            raise ValueError("rcnn.rounds must be >= 0, rcnn.round_transitions and start_states >= 1")
-        if not 0.0 <= self.epsilon <= 1.0:
-            raise ValueError(f"rcnn.epsilon must be in [0, 1], got {self.epsilon}")
-
-
-@dataclass(frozen=True)
-class MPCSettings:
-    """Model-predictive control on the MPEN (``mpen-mpc``): the candidate plans and the closed-loop rounds.
-
-    The plans are those of ``mpen plan --method mpc`` (:func:`mpen.planners.mpc.candidate_plans`): "nudge"
-    (each action once, then ``rest_action``), "held" (each action throughout) or "both"."""
-
-    candidates: str = "nudge"
-    horizon: int = 0  # steps of a plan; 0 = the MPEN's future lags + 1
-    gamma: float = 1.0  # weight gamma^h of the forecast reward h steps ahead
-    rest_action: int = 1  # the action index of resting (the cart-pole's 1: no push)
-    rounds: int = 0  # closed-loop rounds after the first controller (0 = the MPEN of the random data only)
-    round_transitions: int = 2_500  # plant transitions collected with the current controller per round
-    epsilon: float = 0.1  # random-action probability while collecting
-
-    def __post_init__(self) -> None:
-        from mpen.planners.mpc import check_candidates
-
-        check_candidates(self.candidates)
-        if self.horizon < 0 or self.rounds < 0 or self.round_transitions < 1:
-            raise ValueError("mpc.horizon and mpc.rounds must be >= 0, mpc.round_transitions >= 1")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"mpc.gamma must be in (0, 1], got {self.gamma}")
-        if not 0.0 <= self.epsilon <= 1.0:
-            raise ValueError(f"mpc.epsilon must be in [0, 1], got {self.epsilon}")
-
-    def plans(self, n_actions: int, future: int) -> np.ndarray:
-        """The candidate plans (C, H) of action indices for an MPEN with ``future`` future lags."""
-        from mpen.planners.mpc import candidate_plans
-
-        if not 0 <= self.rest_action < n_actions:
-            raise ValueError(
-                f"mpc.rest_action must be an action index in [0, {n_actions}), got {self.rest_action}"
-            )
-        horizon = self.horizon or future + 1
-        rest = None if self.candidates == "held" else self.rest_action
-        return candidate_plans(self.candidates, n_actions, horizon, rest)
-
-    def agent_arrays(self, future: int) -> dict:
-        """One trial's entries of the agent dict for the "mpc" controller (:mod:`mpen.experiments.agent`): the
-        cart-pole's plans, their one-hot action inputs and the weight gamma^h of each step."""
-        plans = self.plans(N_ACTIONS, future)
-        return {
-            "plans": plans.astype(np.int32),
-            "plan_inputs": plan_inputs(plans, N_ACTIONS),
-            "plan_weights": (self.gamma ** np.arange(plans.shape[1])).astype(np.float32),
-        }
 
 
 @dataclass(frozen=True)

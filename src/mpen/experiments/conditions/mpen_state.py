@@ -15,7 +15,7 @@ import dataclasses
 import hashlib
 import json
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
@@ -26,12 +26,11 @@ from mpen.data.transitions import Transitions
 from mpen.data.windows import Normalizer, Windows
 from mpen.envs import cartpole
 from mpen.experiments import agent as ag
-from mpen.experiments.closed_loop import Retrainer, StateLog, online_transitions, retrain_schedule
+from mpen.experiments.closed_loop import Retrainer, StateLog, online_transitions
 from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
 from mpen.experiments.conditions.floor import Regulators
 from mpen.experiments.protocol import (
-    InitialData,
     ProtocolConfig,
     TrialResult,
     as_transitions,
@@ -40,91 +39,16 @@ from mpen.experiments.protocol import (
     run_online,
     seed_records,
 )
+from mpen.experiments.settings import MPENSettings
 from mpen.models import training as training_code
 from mpen.models.checkpoint import MPENModel, load_model, save_model
 from mpen.models.mpen import MPENConfig, windows_for
 from mpen.models.recall import encode_windows
-from mpen.models.training import TrainConfig, TrainResult, train_mpens
+from mpen.models.training import TrainResult, train_mpens
 from mpen.rl.table import TableConfig, fit_grid
 
 if TYPE_CHECKING:
     from mpen.experiments.config import ExperimentConfig
-
-GRIDS = ("training", "visited")
-RETRAIN_Q = ("reset", "keep")
-
-
-@dataclass(frozen=True)
-class MPENSettings:
-    """How the MPEN condition builds its state estimator."""
-
-    transitions: int = 25_000  # transitions per trial for training the network (before the online protocol)
-    network: MPENConfig = field(default_factory=lambda: MPENConfig(obs_dim=3, action_dim=3))
-    training: TrainConfig = field(default_factory=TrainConfig)
-    table_seed: bool = False  # the table conditions: also put the network's training transitions into the
-    # table (option)
-    q_seed: bool = False  # the *-nfq conditions: also put them into the Q data (option)
-    retrain_at: tuple[
-        int, ...
-    ] = ()  # online transition counts at which to retrain on all data so far (option)
-    retrain_epochs: int = 60  # epoch cap of each warm-started retraining
-    features: str = "state"  # what mpen-nfq's Q network reads: "state", or "state+obs" (also the current
-    # raw observation: the MPEN adds the hidden variables, the observation keeps the cart position exact)
-    stack: int = 4  # the stack baseline: the last this many observations and actions, PCA to state_dim
-    stack_valid: bool = False  # stack-nfq: the stacked features also hold the slots' valid flags
-    # the closed loop (studies/closed_loop/README.md): retrain also every retrain_every online
-    # transitions (> 0), or geometrically (-g: at retrain_start, g retrain_start, g^2 retrain_start, ...);
-    # 0 = only retrain_at
-    retrain_every: int = 0
-    retrain_start: int = 2_000  # the first retraining of a geometric schedule
-    retrain_q: str = "reset"  # *-nfq after a retraining: "reset" the Q networks (scaling refitted) or "keep"
-    grid: str = "training"  # the table's grid: "training" (fitted on the network's training states, refitted
-    # after each retraining) or "visited" (fitted on the states in the table, refitted as table.refit says)
-    initial: str = "random"  # the network's first data: "random", "persistent" or "behaviour" actions
-    persistence: float = 5.0  # "persistent": mean number of steps a random action is held
-    behaviour_epsilon: float = 0.3  # "behaviour": random-action probability around the PD controller
-    diagnose_rows: int = 5_000  # state diagnostics on the last this many rows of the agent's data (0 = off)
-
-    def __post_init__(self) -> None:
-        if self.features not in ("state", "state+obs"):
-            raise ValueError(f"mpen.features must be 'state' or 'state+obs', got {self.features!r}")
-        try:
-            at = tuple(sorted(int(v) for v in self.retrain_at))
-        except (TypeError, ValueError):
-            raise ValueError(f"mpen.retrain_at must be transition counts, got {self.retrain_at!r}") from None
-        object.__setattr__(self, "retrain_at", at)
-        if self.retrain_every == -1:
-            raise ValueError("mpen.retrain_every must be > 0 (every N transitions), 0, or <= -2 (geometric)")
-        if self.retrain_start < 1 or self.retrain_epochs < 1 or self.diagnose_rows < 0:
-            raise ValueError("mpen.retrain_start and retrain_epochs must be at least 1, diagnose_rows >= 0")
-        if self.retrain_q not in RETRAIN_Q:
-            raise ValueError(f"mpen.retrain_q must be one of {', '.join(RETRAIN_Q)}, got {self.retrain_q!r}")
-        if self.grid not in GRIDS:
-            raise ValueError(f"mpen.grid must be one of {', '.join(GRIDS)}, got {self.grid!r}")
-        InitialData(self.initial, self.persistence, self.behaviour_epsilon)  # validates those three
-
-    def seeds_records(self, controller: str) -> bool:
-        """Whether an agent with ``controller`` ("table", "q" or "linear") begins its records with the
-        network's training transitions (``table_seed`` for the table, ``q_seed`` for a Q network; always for
-        the regulator, whose model is refitted from all rows at every re-plan)."""
-        if controller == "linear":
-            return True
-        return self.q_seed if controller == "q" else self.table_seed
-
-    @property
-    def initial_data(self) -> InitialData:
-        return InitialData(self.initial, self.persistence, self.behaviour_epsilon)
-
-    def schedule(self, protocol: ProtocolConfig) -> tuple[int, ...]:
-        """The online transition counts of the retrainings (:func:`closed_loop.retrain_schedule`)."""
-        return retrain_schedule(
-            self.retrain_at,
-            self.retrain_every,
-            self.retrain_start,
-            protocol.random_steps,
-            protocol.replan_every,
-            protocol.budget,
-        )
 
 
 def with_plant_inputs(mpen: MPENSettings, protocol: ProtocolConfig) -> MPENSettings:
