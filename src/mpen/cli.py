@@ -1453,7 +1453,14 @@ def simulate(
     episodes: Annotated[
         int | None, Opt(help="episodes with uniformly random actions (default: cartpole 1000, ib 30)")
     ] = None,
-    behaviour_episodes: Annotated[int, Opt(help="episodes of the epsilon-greedy linear controller")] = 0,
+    behaviour_episodes: Annotated[int, Opt(help="episodes of the epsilon-greedy --controller")] = 0,
+    controller: Annotated[
+        str,
+        Opt(
+            help="the behaviour episodes' controller: linear (sees the full state, balances) or pd (the "
+            "observed angle only: balances a few hundred steps at --epsilon 0.2, then the cart drifts off)"
+        ),
+    ] = "linear",
     epsilon: Annotated[
         float | None,
         Opt(help="random-action probability of the controller (default 0.1), or around --action (ib, 0)"),
@@ -1488,6 +1495,7 @@ def simulate(
         if plant == "ib":
             given = {"--behaviour-episodes": behaviour_episodes, "--distractors": distractors}
             bad = [name for name, value in given.items() if value] + (["--view"] if view != "partial" else [])
+            bad += ["--controller"] if controller != "linear" else []
             if bad:
                 raise ValueError(f"{', '.join(bad)} only for --plant cartpole")
             _simulate_ib(out, episodes, max_steps, epsilon, seed, setpoint, action, overwrite)
@@ -1501,12 +1509,14 @@ def simulate(
         epsilon_ = 0.1 if epsilon is None else epsilon
         if distractors < 0:
             raise ValueError(f"--distractors must be at least 0, got {distractors}")
+        if controller not in ("linear", "pd"):
+            raise ValueError(f"--controller must be linear or pd, got {controller!r}")
         columns = 7 + (view.value == "full") + distractors
         _check_log_memory(episodes_ + behaviour_episodes, max_steps_, columns, "--distractors")
         extra = distractor_columns(distractors, seed) if distractors else None
         with _Progress("simulating", episodes_ + behaviour_episodes, "episode") as bar:
             args = (episodes_, behaviour_episodes, epsilon_, max_steps_, seed, view.value, extra)
-            df = simulate_cartpole(*args, progress=bar.update)
+            df = simulate_cartpole(*args, progress=bar.update, controller=controller)
         write_dataset(out, df, overwrite=overwrite)
         _info(f"{len(df):,} rows, {df['episode'].nunique():,} episodes in {out}")
 

@@ -5,8 +5,10 @@ NumpyPlant`), in the row convention of :mod:`mpen.data.transitions`: row t holds
 the action applied at t, the reward of that transition (-1 on failure, else 0) and ``terminal`` (the
 transition failed). An episode that reaches ``max_steps`` rows without failing is truncated.
 
-Two behaviours: uniformly random actions, and an epsilon-greedy hand-made linear controller that sees the
-full state, ``sign(1.0 x + 1.5 x_dot + 18 theta + 3 theta_dot)`` -> push right, else push left.
+Two behaviours: uniformly random actions, and an epsilon-greedy hand-made controller: "linear" sees the
+full state, ``sign(1.0 x + 1.5 x_dot + 18 theta + 3 theta_dot)`` -> push right, else push left; "pd" sees
+the observed angle only, ``sign(18 theta_t + 3 (theta_t - theta_{t-1}) / tau)`` (no cart position term: the
+cart drifts, so it balances for a while and then fails, a mediocre plant controller).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from mpen.envs.cartpole import N_ACTIONS, PARTIAL_INDICES, STATE_NAMES
 from mpen.envs.plant import CartPolePlant, NumpyPlant
 
 CONTROLLER_GAINS = np.array([1.0, 1.5, 18.0, 3.0])
+PD_GAINS = (18.0, 3.0)  # the "pd" controller: angle and the angle's difference quotient
+CONTROLLERS = ("linear", "pd")
 LEFT, NONE, RIGHT = 0, 1, 2
 
 #: extra(states (N, 4), rng) -> {column name: values (N,)}: observables added to the file (e.g. distractors).
@@ -53,20 +57,36 @@ def controller_action(state: np.ndarray, target: float = 0.0) -> int:
     return RIGHT if float(CONTROLLER_GAINS @ error) > 0 else LEFT
 
 
+def pd_action(angle: float, prev_angle: float) -> int:
+    """The "pd" controller on the observed angle: push right when 18 angle + 3 (angle - previous angle) /
+    tau is positive, else left."""
+    u = PD_GAINS[0] * angle + PD_GAINS[1] * (angle - prev_angle) / cartpole.DEFAULT_PARAMS.tau
+    return RIGHT if u > 0 else LEFT
+
+
 def simulate_episode(
-    rng: np.random.Generator, epsilon: float | None, max_steps: int, target: float = 0.0
+    rng: np.random.Generator,
+    epsilon: float | None,
+    max_steps: int,
+    target: float = 0.0,
+    controller: str = "linear",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One episode: states (T, 4) before each action, actions (T,), terminal (T,). epsilon None: random;
-    else epsilon-greedy of the controller steering to the cart position ``target``."""
+    else epsilon-greedy of ``controller`` ("linear" steering to the cart position ``target``, or "pd", whose
+    first step sees no change of angle)."""
     plant = NumpyPlant(CartPolePlant("full"))
     plant.reset_cart(rng)
     states, actions, terms = [], [], []
+    prev_angle = float(plant.cart[2])
     for _ in range(max_steps):
         state = plant.cart
         if epsilon is None or rng.random() < epsilon:
             action = int(rng.integers(N_ACTIONS))
+        elif controller == "pd":
+            action = pd_action(float(state[2]), prev_angle)
         else:
             action = controller_action(state, target)
+        prev_angle = float(state[2])
         _, term = plant.step(action)
         states.append(state)
         actions.append(action)
@@ -86,10 +106,12 @@ def simulate_cartpole(
     extra: ExtraColumns | None = None,
     target_spread: float = 0.0,
     progress: Callable[[int], None] | None = None,
+    controller: str = "linear",
 ) -> pd.DataFrame:
     """A cart-pole log: ``random_episodes`` of random actions, then ``behaviour_episodes`` of the
-    epsilon-greedy controller (``target_spread`` > 0: each steering to its own cart position, uniform in
-    [-target_spread, target_spread], so that the log also holds a balanced pole near the track's ends).
+    epsilon-greedy ``controller`` ("linear" or "pd", the module's docstring; ``target_spread`` > 0, linear
+    only: each steering to its own cart position, uniform in [-target_spread, target_spread], so that the
+    log also holds a balanced pole near the track's ends).
     Columns: episode, t, the observed state variables (x, x_dot, theta for ``view="partial"``; also
     theta_dot for ``"full"``), any ``extra`` columns, action (0 left, 1 none, 2 right), reward,
     terminal, behaviour ("random" or "controller"). Same seed, same file. ``progress(episodes done)`` is
@@ -103,6 +125,8 @@ def simulate_cartpole(
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     if view not in ("partial", "full"):
         raise ValueError(f"view must be 'partial' or 'full', got {view!r}")
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
     if not 0.0 <= target_spread < math.inf:
         raise ValueError(f"target_spread must be a finite value >= 0, got {target_spread}")
     rng = np.random.default_rng(seed)
@@ -112,7 +136,7 @@ def simulate_cartpole(
         # the target is drawn only when asked for, so that logs without one stay what they were
         steered = eps is not None and target_spread > 0
         target = float(rng.uniform(-target_spread, target_spread)) if steered else 0.0
-        states, actions, terms = simulate_episode(rng, eps, max_steps, target)
+        states, actions, terms = simulate_episode(rng, eps, max_steps, target, controller)
         parts.append((i, states, actions, terms, "random" if eps is None else "controller"))
         if progress is not None:
             progress(i + 1)
