@@ -1,0 +1,109 @@
+"""One d3rlpy algorithm on one cart-pole log with k stacked frames, trained offline and measured on the
+plant (run by ``run.py`` in the virtual environment of ``venv.sh``; mpen is installed there too).
+
+    .venv-offline/bin/python studies/offline_peer/d3rlpy_run.py --data log.csv --obs x,x_dot,theta \\
+        --algo DiscreteCQL --stack 2 --steps 20000 --runs 20 --cap 100000 --seed 5000 --out cell.json
+
+The frames: the input at row t is the observation z_t, then for j = 1..k-1 the observation z_{t-j} and
+the one-hot action a_{t-j} (zeros before the episode's first row), so k = 1 is the observation alone.
+The log's failures are d3rlpy's terminals; an episode's last row that is not a failure (a truncated
+episode) is a timeout. On the plant the policy keeps the same frames of what it saw and did.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import d3rlpy
+import numpy as np
+import pandas as pd
+import torch
+from frames import N_ACTIONS, Stacked, frames
+
+from mpen.data.simulate import balanced_steps
+
+
+def make(name: str, seed: int, scaler: str):
+    d3rlpy.seed(seed)
+    torch.manual_seed(seed)
+    kw = (
+        {"observation_scaler": d3rlpy.preprocessing.StandardObservationScaler()}
+        if scaler == "standard"
+        else {}
+    )
+    config = getattr(d3rlpy.algos, f"{name}Config")(**kw)
+    return config.create(device="cpu:0")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--obs", required=True, help="observation columns, comma-separated")
+    p.add_argument("--algo", required=True, help="DQN, DoubleDQN, DiscreteCQL or DiscreteBCQ")
+    p.add_argument("--stack", type=int, default=1)
+    p.add_argument("--steps", type=int, default=20_000)
+    p.add_argument("--scaler", default="none", help="none (d3rlpy's default) or standard")
+    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--cap", type=int, default=100_000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-seed", type=int, default=0)
+    p.add_argument("--distractors", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    log = pd.read_csv(args.data)
+    cols = args.obs.split(",")
+    obs, action = log[cols].to_numpy(np.float32), log["action"].to_numpy(np.int64)
+    episode = log["episode"].to_numpy()
+    first = np.r_[True, episode[1:] != episode[:-1]]
+    last = np.r_[episode[1:] != episode[:-1], True]
+    failed = log["terminal"].to_numpy(bool)
+    x = frames(obs, action, first, args.stack)
+    dataset = d3rlpy.dataset.MDPDataset(
+        observations=x,
+        actions=action,
+        rewards=log["reward"].to_numpy(np.float32),
+        terminals=failed.astype(np.float32),
+        timeouts=(last & ~failed).astype(np.float32),
+        action_space=d3rlpy.ActionSpace.DISCRETE,
+        action_size=N_ACTIONS,
+    )
+    algo = make(args.algo, args.seed, args.scaler)
+    t0 = time.time()
+    algo.fit(
+        dataset,
+        n_steps=args.steps,
+        n_steps_per_epoch=min(args.steps, 10_000),
+        logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
+        show_progress=False,
+    )
+    t1 = time.time()
+    steps = balanced_steps(
+        Stacked(algo, args.stack, len(cols)),  # the plant shows the view, then the distractors, as the log
+        args.runs,
+        args.cap,
+        seed=args.eval_seed,
+        distractors=args.distractors,
+    )
+    out = {
+        "algo": args.algo,
+        "stack": args.stack,
+        "steps_trained": args.steps,
+        "scaler": args.scaler,
+        "train_s": t1 - t0,
+        "eval_s": time.time() - t1,
+        "steps": [int(s) for s in steps],
+        "median": float(np.median(steps)),
+        "at_cap": int((steps >= args.cap).sum()),
+        "runs": args.runs,
+        "d3rlpy": d3rlpy.__version__,
+        "torch": torch.__version__,
+    }
+    args.out.write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

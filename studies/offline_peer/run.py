@@ -1,0 +1,230 @@
+"""From a plant's log to a policy, mpen against d3rlpy on the same logs (issue 39), measured on the plant.
+
+    python studies/offline_peer/run.py --out runs/offline-dev --seeds 5000,5001 --kinds random,pd,pd-d16
+    python studies/offline_peer/run.py --out runs/offline-dev --report        # results.json and table.md
+
+For every log (``logs.py``: a kind and a seed, 25,000 rows) it runs, each as one resumable cell
+(``OUT/cells/LOG/NAME.json``, skipped when there):
+
+- ``behaviour``: the logging controller itself on the plant (the random actions, or the PD rule with its
+  random actions), the row to beat;
+- every mpen variant of :data:`MPEN_VARIANTS`: ``mpen fit`` + ``mpen plan`` on the log as a user runs them
+  (the command line, the failure column named), then the policy directory on the plant;
+- every d3rlpy algorithm and frame stack of ``--d3rlpy`` and ``--stacks`` (``d3rlpy_run.py`` in its own
+  virtual environment, ``venv.sh``; left out with ``--d3rlpy ''``).
+
+Every policy is measured the same way: ``--runs`` greedy runs on the partially observed cart-pole (and the
+log's distractors) from fresh starts, capped at ``--cap`` balanced steps (``mpen.data.simulate.
+balanced_steps``, with a seed of its own per log that no log or fit uses).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from logs import KINDS, TRANSITIONS, obs_columns, write_log
+
+from mpen.data.simulate import balanced_steps, pd_action
+from mpen.deploy.policy import load_policy
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+EVAL_SEED_OFFSET = 7_919  # the plant runs' seed: the log's seed plus this (no log or fit draws from it)
+COLUMNS = ["--action", "action", "--reward", "reward", "--episode", "episode", "--time", "t"]
+COLUMNS += ["--terminal", "terminal"]
+# name -> (mpen fit options, mpen plan options): the defaults first, then the documented variants
+MPEN_VARIANTS: dict[str, tuple[list[str], list[str]]] = {
+    "mpen table": ([], []),
+    "mpen nfq": ([], ["--method", "nfq"]),
+    "mpen mpc": ([], ["--method", "mpc"]),
+    "mpen lqr (head)": (
+        ["--hidden-dim", "24", "--observation-weight", "0.1"],
+        ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
+    ),
+}
+D3RLPY_ALGOS = ("DQN", "DoubleDQN", "DiscreteCQL", "DiscreteBCQ")
+
+
+class Behaviour:
+    """The logging controller as a policy on the plant: uniformly random actions, or the PD rule on the
+    observed angle with its random actions (``reset``/``act`` as :func:`balanced_steps` steps it)."""
+
+    def __init__(self, kind: str, seed: int):
+        self.spec, self.rng = KINDS[kind], np.random.default_rng(seed)
+        self.prev: float | None = None
+
+    def reset(self) -> None:
+        self.prev = None
+
+    def act(self, observation: np.ndarray) -> int:
+        angle = float(observation[2])
+        prev, self.prev = (angle if self.prev is None else self.prev), angle
+        if self.spec.controller is None or self.rng.random() < self.spec.epsilon:
+            return int(self.rng.integers(3))
+        return pd_action(angle, prev)
+
+
+def steps_summary(steps: np.ndarray, cap: int) -> dict:
+    steps = [int(s) for s in steps]
+    return {
+        "steps": steps,
+        "median": float(statistics.median(steps)),
+        "at_cap": sum(s >= cap for s in steps),
+        "runs": len(steps),
+    }
+
+
+def mpen(cmd: list[str], log: Path) -> None:
+    """One `mpen` command of the user's path; its messages go to a log file beside the cell."""
+    with open(log, "a") as f:
+        subprocess.run([sys.executable, "-m", "mpen", *cmd], check=True, stdout=f, stderr=f, cwd=ROOT)
+
+
+def run_mpen(name: str, data: Path, kind: str, work: Path, args) -> dict:
+    fit_opts, plan_opts = MPEN_VARIANTS[name]
+    fit_opts = fit_opts + args.fit_extra.split()
+    tag = "-".join(fit_opts).replace("--", "") or "default"  # variants with the same fit share the model
+    model = work / f"model-{tag}"
+    policy = work / ("policy-" + name.replace(" ", "-").replace("(", "").replace(")", ""))
+    t0 = time.time()
+    if not (model / "config.json").exists():
+        fit = ["fit", "--data", data, "--obs", ",".join(obs_columns(kind)), *COLUMNS, *fit_opts]
+        mpen([*fit, "--out", model], work / "mpen.log")
+    t1 = time.time()
+    shutil.rmtree(policy, ignore_errors=True)  # left by an interrupted cell (plan refuses to replace it)
+    mpen(["plan", "--data", data, "--model", model, *plan_opts, "--out", policy], work / "mpen.log")
+    t2 = time.time()
+    steps = evaluate(load_policy(policy), kind, args)
+    return {"fit_s": t1 - t0, "plan_s": t2 - t1, "eval_s": time.time() - t2, **steps_summary(steps, args.cap)}
+
+
+def evaluate(policy, kind: str, args) -> np.ndarray:
+    return balanced_steps(
+        policy,
+        args.runs,
+        args.cap,
+        seed=args.log_seed + EVAL_SEED_OFFSET,
+        distractors=KINDS[kind].distractors,
+    )
+
+
+def run_d3rlpy(algo: str, stack: int, data: Path, kind: str, out: Path, args) -> dict:
+    python = subprocess.run([HERE / "venv.sh"], capture_output=True, text=True, check=True).stdout.strip()
+    cmd = [
+        python,
+        HERE / "d3rlpy_run.py",
+        "--data",
+        data,
+        "--obs",
+        ",".join(obs_columns(kind)),
+        "--algo",
+        algo,
+    ]
+    cmd += ["--stack", stack, "--steps", args.d3rlpy_steps, "--runs", args.runs, "--cap", args.cap]
+    cmd += ["--seed", args.log_seed, "--eval-seed", args.log_seed + EVAL_SEED_OFFSET]
+    cmd += ["--distractors", KINDS[kind].distractors, "--out", out]
+    with open(out.with_suffix(".log"), "w") as f:
+        subprocess.run([str(c) for c in cmd], check=True, stdout=f, stderr=f, cwd=ROOT)
+    return json.loads(out.read_text())
+
+
+def cells(args) -> list[tuple[str, str]]:
+    """(cell name, what) of one log, in the order they run."""
+    out = [("behaviour", "behaviour")] + [(n, "mpen") for n in args.mpen]
+    return out + [(f"d3rlpy {a} k={k}", "d3rlpy") for a in args.d3rlpy for k in args.stacks]
+
+
+def run_log(kind: str, seed: int, args) -> None:
+    log_dir = args.out / "cells" / f"{kind}-{seed}"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    data = write_log(kind, seed, args.out / "logs" / f"{kind}-{seed}.csv", args.transitions)
+    args.log_seed = seed
+    for name, what in cells(args):
+        path = log_dir / (name.replace(" ", "_").replace("=", "") + ".json")
+        if path.exists():
+            continue
+        print(f"offline_peer: {kind}-{seed}: {name}", file=sys.stderr, flush=True)
+        t0 = time.time()
+        if what == "behaviour":
+            steps = evaluate(Behaviour(kind, seed + EVAL_SEED_OFFSET + 1), kind, args)
+            cell = {"eval_s": time.time() - t0, **steps_summary(steps, args.cap)}
+        elif what == "mpen":
+            cell = run_mpen(name, data, kind, log_dir, args)
+        else:
+            algo, k = name.split()[1], int(name.split("k=")[1])
+            cell = run_d3rlpy(algo, k, data, kind, path.with_name(path.stem + "-raw.json"), args)
+        cell |= {"log": f"{kind}-{seed}", "kind": kind, "seed": seed, "method": name}
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(cell, indent=1) + "\n")
+        os.replace(tmp, path)
+
+
+def report(out: Path) -> str:
+    """results.json (every cell) and table.md: per log kind and method, the median over logs of the
+    policies' median balanced steps, and how many logs' policies balanced every run to the cap."""
+    rows = [
+        json.loads(p.read_text()) for p in sorted((out / "cells").glob("*/*.json")) if "-raw" not in p.name
+    ]
+    (out / "results.json").write_text(json.dumps(rows, indent=1) + "\n")
+    kinds = sorted({r["kind"] for r in rows})
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    lines = ["| method | " + " | ".join(kinds) + " |", "|---" * (len(kinds) + 1) + "|"]
+    for m in methods:
+        parts = []
+        for k in kinds:
+            got = [r for r in rows if r["method"] == m and r["kind"] == k]
+            if not got:
+                parts.append("")
+                continue
+            med = statistics.median(r["median"] for r in got)
+            solved = sum(r["at_cap"] == r["runs"] for r in got)
+            parts.append(f"{med:,.0f} ({solved}/{len(got)} at cap)")
+        lines.append(f"| {m} | " + " | ".join(parts) + " |")
+    table = "\n".join(lines) + "\n"
+    (out / "table.md").write_text(table)
+    return table
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--seeds", default="5000", help="log seeds, comma-separated")
+    p.add_argument("--kinds", default=",".join(KINDS), help=f"log kinds ({', '.join(KINDS)})")
+    p.add_argument("--mpen", default=",".join(MPEN_VARIANTS), help="mpen variants (MPEN_VARIANTS)")
+    p.add_argument("--d3rlpy", default=",".join(D3RLPY_ALGOS), help="d3rlpy algorithms ('' for none)")
+    p.add_argument("--stacks", default="1,2,4", help="d3rlpy frame stacks k")
+    p.add_argument("--d3rlpy-steps", type=int, default=20_000, help="d3rlpy gradient steps")
+    p.add_argument("--runs", type=int, default=20, help="greedy runs per policy on the plant")
+    p.add_argument("--cap", type=int, default=100_000, help="balanced steps that count as solved")
+    p.add_argument("--transitions", type=int, default=TRANSITIONS, help="rows per log")
+    p.add_argument("--fit-extra", default="", help="options added to every mpen fit (e.g. for a quick try)")
+    p.add_argument("--report", action="store_true", help="only write results.json and table.md")
+    args = p.parse_args(argv)
+    if not args.report:
+        args.mpen = [m for m in args.mpen.split(",") if m]
+        args.d3rlpy = [a for a in args.d3rlpy.split(",") if a]
+        args.stacks = [int(k) for k in args.stacks.split(",") if k]
+        unknown = [m for m in args.mpen if m not in MPEN_VARIANTS] + [
+            a for a in args.d3rlpy if a not in D3RLPY_ALGOS
+        ]
+        unknown += [k for k in args.kinds.split(",") if k not in KINDS]
+        if unknown:
+            p.error(f"unknown {', '.join(unknown)}")
+        for seed in (int(s) for s in args.seeds.split(",")):
+            for kind in args.kinds.split(","):
+                run_log(kind, seed, args)
+    print(report(args.out), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

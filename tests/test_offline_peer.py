@@ -1,0 +1,69 @@
+"""studies/offline_peer: the logs, the frames a memoryless peer learns from and acts on, and the study's
+pipeline end to end on a tiny log (mpen's side and the logging controller; d3rlpy stays optional)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from conftest import load_script
+from frames import N_ACTIONS, Stacked, frames
+from logs import KINDS, make_log, obs_columns
+
+
+def test_logs_have_their_size_and_behaviour():
+    for kind in ("random", "pd-d16"):
+        log = make_log(kind, 11, transitions=1_500)
+        assert len(log) == 1_500 and list(log.columns[2:5]) == ["x", "x_dot", "theta"]
+        assert set(obs_columns(kind)) <= set(log.columns)
+        assert len(obs_columns(kind)) == 3 + KINDS[kind].distractors
+    pd_log, random_log = make_log("pd", 11, transitions=1_500), make_log("random", 11, transitions=1_500)
+    assert (pd_log["behaviour"] == "controller").all() and (random_log["behaviour"] == "random").all()
+    assert pd_log.groupby("episode").size().median() > 5 * random_log.groupby("episode").size().median()
+    np.testing.assert_array_equal(make_log("pd", 11, 700), pd_log.iloc[:700])  # a prefix: same seed, same log
+
+
+class Replay:
+    """A fake learner: records what it is shown and answers with the logged actions, in order."""
+
+    def __init__(self, actions):
+        self.actions, self.seen = list(actions), []
+
+    def predict(self, x):
+        self.seen.append(x[0])
+        return np.array([self.actions[len(self.seen) - 1]])
+
+
+def test_the_plant_policy_sees_the_frames_it_was_trained_on():
+    log = make_log("pd", 3, transitions=600)
+    obs, action = log[obs_columns("pd")].to_numpy(np.float32), log["action"].to_numpy()
+    first = (log["t"] == 0).to_numpy()
+    for k in (1, 2, 4):
+        x = frames(obs, action, first, k)
+        assert x.shape == (600, 3 + (k - 1) * (3 + N_ACTIONS))
+        replay = Replay(action)
+        policy = Stacked(replay, k, 3)
+        for i in range(600):
+            if first[i]:
+                policy.reset()
+            assert policy.act(obs[i]) == action[i]
+        np.testing.assert_array_equal(np.array(replay.seen), x)
+    x2 = frames(obs, action, first, 2)
+    i = int(np.flatnonzero(~first)[0])
+    np.testing.assert_array_equal(x2[i, 3:6], obs[i - 1])
+    np.testing.assert_array_equal(x2[i, 6:], np.eye(3)[action[i - 1]])
+    assert not x2[first][:, 3:].any(), "nothing before an episode's first row"
+
+
+def test_the_study_runs_end_to_end_on_a_tiny_log(tmp_path):
+    run = load_script("studies/offline_peer/run.py")
+    args = ["--out", tmp_path, "--seeds", "2", "--kinds", "pd", "--mpen", "mpen table", "--d3rlpy", ""]
+    args += ["--transitions", "2000", "--runs", "3", "--cap", "300"]
+    args += ["--fit-extra", "--max-epochs 3 --past 3 --future 4 --batch-size 64"]
+    assert run.main([str(a) for a in args]) == 0
+    rows = json.loads((tmp_path / "results.json").read_text())
+    assert [r["method"] for r in rows] == ["behaviour", "mpen table"]
+    for r in rows:
+        assert r["runs"] == 3 and len(r["steps"]) == 3 and all(0 <= s <= 300 for s in r["steps"])
+    assert "| behaviour |" in (tmp_path / "table.md").read_text()
+    assert run.main([str(a) for a in args]) == 0, "a finished run resumes with nothing left to do"
