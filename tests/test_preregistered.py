@@ -158,3 +158,30 @@ def test_the_repositorys_claims_file_is_valid_and_its_results_match():
 
     claims = load_claims(Path(__file__).resolve().parents[1] / "claims" / "claims.toml")
     assert claims.claims and check_file(claims) == []
+
+
+def test_stored_results_are_read_with_bounds(tmp_path):
+    """A result file that is a FIFO, oversized or not JSON is reported in one line by `check` and `list`
+    (never opened for reading, never read without end), and a run's summary is read the same way."""
+    import os
+
+    from mpen.preregistered import MAX_CLAIMS_BYTES, evaluate, status
+
+    claims = load_claims(write(tmp_path, claims_toml()))
+    folder = claims.result_path("tiny").parent
+    folder.mkdir(parents=True)
+    os.mkfifo(claims.result_path("tiny"))
+    assert status(claims, "tiny") == "unreadable"
+    os.remove(claims.result_path("tiny"))
+    claims.result_path("tiny").write_bytes(b" " * (MAX_CLAIMS_BYTES + 1))
+    assert status(claims, "tiny") == "unreadable"
+    (problem,) = check_file(claims)
+    assert "the limit is" in problem and "\n" not in problem
+    claims.result_path("tiny").write_text("[1, 2")
+    assert "not valid JSON" in check_file(claims)[0]
+    run = claims.run_dir("tiny")
+    run.mkdir(parents=True)
+    (run / "results.json").write_text('{"conditions": {}}')
+    os.mkfifo(run / "summary.json")
+    with pytest.raises(ClaimsError, match="summary"):
+        evaluate(claims.claims["tiny"], run)

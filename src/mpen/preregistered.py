@@ -27,6 +27,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -36,7 +37,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mpen.deploy.limits import MAX_SEED, MAX_TRIALS
+from mpen.deploy.files import parse_json, read_bounded, read_json
+from mpen.deploy.limits import MAX_JSON_BYTES, MAX_SEED, MAX_TRIALS
 
 MAX_CLAIMS_BYTES = 1 * 2**20  # the claims file
 MAX_CLAIMS = 1_000  # claims in one file
@@ -279,8 +281,11 @@ def committed_tree(where: Path, results: Path) -> str:
 
 def evaluate(claim: Claim, run_dir: Path) -> list[dict]:
     """Every check of ``claim`` on the finished run in ``run_dir``: its value and whether it holds."""
-    doc = json.loads((run_dir / "results.json").read_text())
-    summary = json.loads((run_dir / "summary.json").read_text())
+    doc = read_json(run_dir / "results.json", "the run's results", ClaimsError, MAX_JSON_BYTES)
+    data = read_bounded(run_dir / "summary.json", "the run's summary", ClaimsError, MAX_JSON_BYTES)
+    summary = parse_json(data, f"the run's summary {run_dir / 'summary.json'}", ClaimsError)
+    if not isinstance(summary, list) or not all(isinstance(row, dict) for row in summary):
+        raise ClaimsError(f"{run_dir / 'summary.json'} does not hold a list of condition rows")
     axis = summary[0]["axis"] if summary else "transitions"
     out = []
     for c in claim.checks:
@@ -362,15 +367,12 @@ def check_file(claims: ClaimsFile) -> list[str]:
     if claims.results.is_dir():
         for entry in sorted(claims.results.iterdir()):
             result = entry / "result.json"
-            if not result.is_file():
-                continue
-            if result.stat().st_size > MAX_CLAIMS_BYTES:
-                problems.append(f"{result}: larger than {MAX_CLAIMS_BYTES:,} bytes")
+            if not os.path.lexists(result):
                 continue
             try:
-                doc = json.loads(result.read_text())
-            except (OSError, ValueError) as e:
-                problems.append(f"{result}: unreadable ({e})")
+                doc = read_json(result, "the claim result", ClaimsError, MAX_CLAIMS_BYTES)
+            except ClaimsError as e:
+                problems.append(str(e))
                 continue
             claim = claims.claims.get(entry.name)
             if not isinstance(doc, dict) or doc.get("format") != RESULT_FORMAT:
@@ -384,7 +386,7 @@ def check_file(claims: ClaimsFile) -> list[str]:
             else:
                 try:
                     again = evaluate(claim, claims.run_dir(entry.name))
-                except (OSError, ValueError, KeyError) as e:
+                except (OSError, ValueError, KeyError, ClaimsError) as e:
                     problems.append(f"claim {entry.name}: its run cannot be read ({e})")
                     continue
                 if again != doc.get("checks"):
@@ -397,9 +399,10 @@ def check_file(claims: ClaimsFile) -> list[str]:
 def status(claims: ClaimsFile, name: str) -> str:
     """registered (not run), running (a run directory, no result yet), holds or fails."""
     result = claims.result_path(name)
-    if result.is_file():
+    if os.path.lexists(result):  # a file, or something in its place that read_json refuses unopened
         try:
-            return "holds" if json.loads(result.read_text()).get("holds") else "fails"
-        except (OSError, ValueError):
+            doc = read_json(result, "the claim result", ClaimsError, MAX_CLAIMS_BYTES)
+        except ClaimsError:
             return "unreadable"
+        return "holds" if doc.get("holds") else "fails"
     return "running" if claims.run_dir(name).exists() else "registered"
