@@ -173,8 +173,8 @@ def main() -> None:
     protocol.OVERLAP_EVALUATION = args.overlap
 
     from mpen.experiments.config import ExperimentConfig, override
-    from mpen.experiments.config import quick as make_quick
     from mpen.experiments.presets import apply_preset
+    from mpen.experiments.presets import quick as make_quick
 
     cfg = apply_preset(ExperimentConfig(), args.preset)
     if args.quick:

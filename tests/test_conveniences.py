@@ -240,9 +240,9 @@ def _help(*args) -> str:
 
 
 def test_help_texts_match_the_code():
-    from mpen.experiments.config import ExperimentConfig, quick
+    from mpen.experiments.config import ExperimentConfig, reduced
 
-    q = quick(ExperimentConfig())
+    q = reduced(ExperimentConfig())
     text = _help("reproduce")
     p, epochs = q.protocol, q.mpen.training.max_epochs
     want = f"{q.trials} trials, {p.budget:,} transitions each, {p.eval_runs} evaluation runs per point, "

@@ -63,8 +63,9 @@ class ExperimentConfig:
         return [self.seed + i for i in range(self.trials)]
 
 
-def quick(cfg: ExperimentConfig) -> ExperimentConfig:
-    """A reduced but honest run: fewer trials, a shorter budget, fewer evaluation runs, shorter training."""
+def reduced(cfg: ExperimentConfig) -> ExperimentConfig:
+    """A reduced but honest run (``--quick`` of a preset without its own, :mod:`mpen.experiments.presets`):
+    fewer trials, a shorter budget, fewer evaluation runs, shorter training."""
     protocol = dataclasses.replace(cfg.protocol, budget=10_000, eval_runs=10)
     training = dataclasses.replace(cfg.mpen.training, max_epochs=60)
     return dataclasses.replace(

@@ -13,8 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from mpen.experiments.config import ExperimentConfig, override
-from mpen.experiments.config import quick as reduced
+from mpen.experiments.config import ExperimentConfig, override, reduced
 
 PRESETS: dict[str, dict[str, str]] = {
     "paper": {},
@@ -90,7 +89,7 @@ QUICK: dict[str, dict[str, str]] = {
 
 def quick(cfg: ExperimentConfig) -> ExperimentConfig:
     """``--quick``: the preset's own reduced run (:data:`QUICK`), else
-    :func:`mpen.experiments.config.quick`."""
+    :func:`mpen.experiments.config.reduced`."""
     if cfg.preset not in QUICK:
         return reduced(cfg)
     for key, value in QUICK[cfg.preset].items():
