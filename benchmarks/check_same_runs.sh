@@ -36,7 +36,7 @@ $M plan --data $OUT/log-d.csv --model $OUT/model-d --out $OUT/policy-d --method 
 $M evaluate --data $OUT/log.csv --model $OUT/model --out $OUT/eval.json 2>>$OUT/user.log
 $M encode --data $OUT/log.csv --model $OUT/model --out $OUT/states.csv 2>>$OUT/user.log
 $M plan --data $OUT/log.csv --model $OUT/model --out $OUT/policy-lqr --method lqr 2>>$OUT/user.log
-$M plan --data $OUT/log.csv --model $OUT/model --out $OUT/policy-mpc --method mpc 2>>$OUT/user.log
+$M plan --data $OUT/log.csv --model $OUT/model --out $OUT/policy-mpc --method mpc --rest-action 1 2>>$OUT/user.log
 $M evaluate-policy --data $OUT/log.csv --policy $OUT/policy-table $F --gamma 0.95 --bootstrap 20 --fqe-iterations 5 --out $OUT/ope-fqe.json 2>>$OUT/user.log
 $M evaluate-policy --data $OUT/log.csv --policy $OUT/policy-nfq $F --gamma 0.95 --bootstrap 20 --method model --model-steps 50 --out $OUT/ope-model.json 2>>$OUT/user.log
 # an Industrial Benchmark log: fit with the plant preset, plan, evaluate
