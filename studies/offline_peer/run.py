@@ -168,6 +168,16 @@ def run_log(kind: str, seed: int, args) -> None:
         os.replace(tmp, path)
 
 
+def _order(method: str) -> tuple:
+    """The table's rows: the logging controller, mpen's variants, then d3rlpy's algorithms by frame stack."""
+    if method == "behaviour":
+        return (0,)
+    if method in MPEN_VARIANTS:
+        return (1, list(MPEN_VARIANTS).index(method))
+    algo, k = method.split()[1], int(method.split("k=")[1])
+    return (2, D3RLPY_ALGOS.index(algo) if algo in D3RLPY_ALGOS else len(D3RLPY_ALGOS), k)
+
+
 def report(out: Path) -> str:
     """results.json (every cell) and table.md: per log kind and method, the median over logs of the
     policies' median balanced steps, and how many logs' policies balanced every run to the cap."""
@@ -176,7 +186,7 @@ def report(out: Path) -> str:
     ]
     (out / "results.json").write_text(json.dumps(rows, indent=1) + "\n")
     kinds = sorted({r["kind"] for r in rows})
-    methods = list(dict.fromkeys(r["method"] for r in rows))
+    methods = sorted({r["method"] for r in rows}, key=_order)
     lines = ["| method | " + " | ".join(kinds) + " |", "|---" * (len(kinds) + 1) + "|"]
     for m in methods:
         parts = []
