@@ -757,6 +757,7 @@ def test_failures_left_unnamed_are_warned_about_and_a_plan_without_signal_refuse
     error = res.stderr.strip().splitlines()[-1]
     assert error.startswith("mpen: error: every reward the planner would learn from is 0"), res.stderr
     assert "--terminal-on-last" in error
+    assert "mpen: warning" not in res.stderr, "the hint once, in the refusal"
     res = invoke(*plan, "--terminal-on-last", "--out", tmp_path / "q")
     assert res.exit_code == 0, res.stderr
     assert "mpen: warning" not in res.stderr and mpen.load_policy(tmp_path / "q").meta["iterations"] > 1

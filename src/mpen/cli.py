@@ -1240,6 +1240,10 @@ def plan(
         _, dataset, _ = _read_for_model(
             data, m, obs, action, reward, episode, time, terminal, terminal_on_last
         )
+        if planner.needs_rewards:  # refused at once, the hint in its one line (not warned, then refused)
+            from mpen.data.failures import check_reward_signal
+
+            check_reward_signal(dataset.transitions)
         _warn_unnamed_failures(dataset)
         if old is not None:
             check_comparable(old, dataset.columns.obs, m.action_labels)

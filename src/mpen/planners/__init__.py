@@ -42,6 +42,9 @@ class Planner:
     defaults: Mapping[str, Any] = field(default_factory=dict)  # Settings fields set unless given
     variants: tuple[str, ...] = ()  # other --method names that select it, each setting Settings.method
     work: tuple[str, str] | None = None  # (Settings field, unit) that progress(done, total) counts
+    # it learns from the rewards of the log's transitions, so a log whose planning rows carry one reward and
+    # no failure is refused before it plans (mpen.data.failures.check_reward_signal)
+    needs_rewards: bool = False
 
     def load(self) -> ModuleType:
         return import_module(f"mpen.planners.{self.module}")
@@ -66,10 +69,11 @@ def index(planners: Iterable[Planner]) -> dict[str, Planner]:
 PLANNERS: dict[str, Planner] = index([
     Planner("table", "table", "grid on the recalled states, counted model, policy iteration",
             ("gamma", "bins", "min_count", "failure_prior"),
-            variants=("fixed", "uniform", "sigma", "quantile")),  # the grid's rule (TableConfig.method)
+            variants=("fixed", "uniform", "sigma", "quantile"),  # the grid's rule (TableConfig.method)
+            needs_rewards=True),
     Planner("nfq", "nfq", "neural fitted Q iteration on the continuous recalled states",
             ("gamma", "iterations", "steps", "ensemble", "pessimism"), {"iterations": 100},
-            work=("iterations", "iteration")),
+            work=("iterations", "iteration"), needs_rewards=True),
     Planner("rcnn", "rcnn", "a policy network trained through the MPEN's future network (recurrent control)",
             ("gamma", "horizon", "steps", "pessimism", "members"), work=("steps", "step")),
     Planner("mpc", "mpc", "model-predictive control: candidate plans scored by the MPEN at every step",
