@@ -16,6 +16,7 @@ import typer
 from typer.core import TyperGroup
 
 from mpen import planners
+from mpen.cli_fail import fail
 from mpen.experiments import conditions as registry
 from mpen.presets import PRESETS, presets_help
 
@@ -87,12 +88,6 @@ class _OneLineErrors(TyperGroup):
 
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__, cls=_OneLineErrors)
-
-
-def fail(message: str) -> None:
-    """One line on stderr, exit code 2."""
-    typer.echo(f"mpen: error: {message}", err=True)
-    raise typer.Exit(2)
 
 
 def _version(value: bool) -> None:

@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from mpen.cli_fail import fail
+
 claims_app = typer.Typer(
     no_args_is_help=True,
     help="pre-registered claims: each runs once, on a seed block no setting was chosen on",
@@ -21,12 +23,7 @@ def _load(path: Path):
     try:
         return load_claims(path)
     except ClaimsError as e:
-        _fail(str(e))
-
-
-def _fail(message: str) -> None:
-    typer.echo(f"mpen: error: {message}", err=True)
-    raise typer.Exit(2)
+        fail(str(e))
 
 
 @claims_app.command("list")
@@ -57,7 +54,7 @@ def run(
     try:
         doc = run_claim(claims, name, extra, provenance=lambda: provenance(jax=False))
     except ClaimsError as e:
-        _fail(str(e))
+        fail(str(e))
     for c in doc["checks"]:
         bound = f">= {c['at_least']:g}" if "at_least" in c else f"<= {c['at_most']:g}"
         within = f" (within {c['within']:,})" if "within" in c else ""
