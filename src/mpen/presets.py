@@ -2,34 +2,22 @@
 
 ``default`` is the paper's network and training (the MPENConfig and TrainConfig defaults), measured on the
 cart-pole. ``plant`` is for data like an industrial plant's: many observables, continuous actions, effects
-that arrive several steps late, rewards in the hundreds with long tails. It was chosen on development logs of
-the Industrial Benchmark and is reported on held-out episodes in studies/industrial_benchmark/README.md:
+that arrive several steps late, rewards in the hundreds with long tails. It was chosen on development logs
+of the Industrial Benchmark; what each of its settings does, and what it was measured against, is in
+studies/industrial_benchmark/README.md. In short:
 
-- a wider network with a bottleneck (``hidden_dim`` 32, ``state_dim`` 8): the delayed effects and the hidden
-  states need more than four tanh units;
-- ``linear_skip``: a linear path beside every tanh layer, so that large, nearly linear effects are carried
-  without saturating;
-- ``horizon_decay`` 0.7: the near horizons count most in the loss (otherwise the large errors of the far
-  horizons decide the fit and the present reward is forecast worse than by a linear regression);
-- a cosine learning-rate schedule on every episode (``val_fraction`` 0): nothing is held out (against the
-  validated fit it replaced, 5 of 21 episodes held out: a third more data, horizon 0 lower on all four logs
-  measured by 2-6 %). The model then has no validation episodes: score it on episodes it did not train on
-  (``mpen evaluate --data test.csv``), or give ``--val-fraction 0.2 --noise-window 0`` for the validated fit;
-- every reward target weighed by 1 / its noise variance (``noise_window`` 25: estimated over the 25 rows
-  around it from a ridge regression's residuals), over 300 epochs (``max_epochs`` and ``patience`` 300):
-  unweighted, the network learns the noise of its noisy training rows, and 300 epochs made that worse (200
-  was the preset's before); weighted, it stops learning that noise, and 300 epochs lower horizon 0 in the
-  median of three fit seeds on logs 2 and 0 (234 against 242, 512 against 523), at 1.5-1.8x the fit time.
-  ``--noise-window 0 --max-epochs 200 --patience 200`` gives the unweighted fit of before;
-- four restarts (``restarts`` 4): four initializations as one program, the lowest loss kept for the state
-  (on every log the far horizons 11-14 % better; the fit costs nearly four times one);
-- the mean of the four restarts' forecasts (``forecast`` "mean"; the state stays the kept restart's): below
-  the in-sample ridge at every horizon on every log, where the kept restart alone was not at horizon 0.
+- a wider network with a bottleneck (``hidden_dim`` 32, ``state_dim`` 8) and a linear path beside every
+  tanh layer (``linear_skip``), for delayed, large, nearly linear effects;
+- the near horizons weighted most in the loss (``horizon_decay`` 0.7);
+- every episode trained on (``val_fraction`` 0) with a cosine learning-rate schedule over 300 epochs: the
+  model has no validation episodes, so score it on episodes it did not train on (``mpen evaluate --data
+  test.csv``), or give ``--val-fraction 0.2 --noise-window 0`` for a validated fit;
+- every reward target weighted by the inverse of its noise variance (``noise_window`` 25);
+- four restarts trained as one program (``restarts`` 4), the lowest loss kept for the state and the mean of
+  their forecasts as the reward forecast (``forecast`` "mean");
 - a second head that also forecasts the observations (``observation_weight`` 1) and 30 past lags
-  (``past`` 30): lower at horizons 5-25 on all four logs measured (horizon 25 by 37-69 %), at horizon 0
-  on three (by 5-11 %; the fourth +0.7 %), and a model whose forecasts of held actions rank them right,
-  which a planner needs (``mpen plan --method mpc``); the fit takes 879-1,339 s a log on 2 cores, and
-  episodes shorter than the window's 31 rows are skipped (``--past 10`` beside the preset for short ones).
+  (``past`` 30), which a planner of held actions needs (``mpen plan --method mpc``); episodes shorter than
+  the window's 31 rows are skipped (``--past 10`` beside the preset for short ones).
 
 Options given explicitly (on the command line, or in ``network`` / ``training``) override a preset's values.
 """
