@@ -37,7 +37,7 @@ def test_table_conditions_are_the_papers_and_the_baselines():
 
 
 def test_a_vote_for_the_table_conditions_alone_is_accepted():
-    from mpen.cli import _check_run_config
+    from mpen.cli.reproduce import check_run_config as _check_run_config
 
     cfg = override(ExperimentConfig(conditions=("full", "full-nfq", "mpen-rcnn")), "full:protocol.vote", "3")
     _check_run_config(cfg)  # the Q and recurrent conditions keep vote 1

@@ -56,7 +56,7 @@ def test_packages_cover_the_declared_dependencies():
 
 def test_command_line(tmp_path, monkeypatch):
     assert command_line(["/x/.venv/bin/mpen", "reproduce", "--out", "a b"]) == "mpen reproduce --out 'a b'"
-    assert command_line(["/x/src/mpen/cli.py", "plan"]) == "mpen plan"
+    assert command_line(["/x/src/mpen/cli/__main__.py", "plan"]) == "mpen plan"
     monkeypatch.chdir(tmp_path)
     (tmp_path / "studies" / "tools").mkdir(parents=True)
     script = tmp_path / "studies" / "tools" / "study.py"

@@ -99,7 +99,7 @@ def command_line(argv: list[str] | None = None) -> str:
     """The command that is running, as one would type it again (``mpen ...`` for the CLI)."""
     argv = list(sys.argv if argv is None else argv)
     first = Path(argv[0]) if argv else Path("python")
-    if first.name == "mpen" or first.as_posix().endswith("mpen/cli.py"):
+    if first.name == "mpen" or first.as_posix().endswith("mpen/cli/__main__.py"):
         head = ["mpen"]
     elif first.suffix == ".py":
         try:

@@ -1,7 +1,7 @@
 """The command reference (``docs/cli.md``), generated from the commands themselves, so that it says what
 ``mpen COMMAND --help`` says:
 
-    python -m mpen.cli_reference > docs/cli.md
+    python -m mpen.cli.reference > docs/cli.md
 
 A test regenerates it and compares it with the committed page.
 """
@@ -17,7 +17,7 @@ from mpen.cli import app
 
 HEADER = """# Command reference
 
-Every `mpen` command with its options, generated from the commands (`python -m mpen.cli_reference >
+Every `mpen` command with its options, generated from the commands (`python -m mpen.cli.reference >
 docs/cli.md`; a test keeps it current). `mpen COMMAND --help` says the same; how the commands fit
 together is in [your own data](your-own-data.md) and [the paper's experiment](paper-reproduction.md).
 """

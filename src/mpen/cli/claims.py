@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from mpen.cli_fail import fail
+from mpen.cli.common import fail
 
 claims_app = typer.Typer(
     no_args_is_help=True,

@@ -1,0 +1,184 @@
+"""`mpen evaluate-policy`: off-policy estimates of a policy's value from a log (also the settings `plan
+--incumbent` uses)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+from mpen.cli.common import (
+    ActionOverride,
+    DataOpt,
+    EpisodeOverride,
+    ObsOverride,
+    Opt,
+    OverwriteOpt,
+    Progress,
+    RewardOverride,
+    TerminalOnLastOverride,
+    TerminalOverride,
+    TimeOverride,
+    at_least,
+    column_list,
+    note,
+    run_body,
+    warn_unnamed_failures,
+)
+
+BootstrapOpt = Annotated[
+    int, Opt(help="bootstrap replicates over episodes, each a refit of FQE (0 = no interval)")
+]
+
+
+FQEIterationsOpt = Annotated[
+    int, Opt("--fqe-iterations", help="FQE iterations (0 = 5 / (1 - gamma), enough to reach the horizon)")
+]
+
+
+FQEStepsOpt = Annotated[int, Opt("--fqe-steps", help="FQE optimizer steps per iteration")]
+
+
+ModelLagsOpt = Annotated[
+    int,
+    Opt("--model-lags", help="--method model: earlier rows the one-step model sees beside the current one"),
+]
+
+
+ModelStepsOpt = Annotated[int, Opt("--model-steps", help="--method model: Adam steps of each one-step model")]
+
+
+LevelOpt = Annotated[float, Opt(help="central mass of the bootstrap interval")]
+
+
+def fqe_settings(gamma: float, bootstrap: int, iterations: int, steps: int, level: float):
+    """FQEConfig of the evaluate-policy / plan --incumbent options (ValueError with the option's name)."""
+    from mpen.rl.fqe import FQEConfig
+
+    if not 0 < gamma < 1:
+        raise ValueError(f"--gamma must be in (0, 1), got {gamma}")
+    at_least("--bootstrap", bootstrap, 0)
+    at_least("--fqe-iterations", iterations, 0)
+    at_least("--fqe-steps", steps, 1)
+    if not 0 < level < 1:
+        raise ValueError(f"--level must be in (0, 1), got {level}")
+    return FQEConfig(gamma=gamma, bootstrap=bootstrap, iterations=iterations, steps=steps, level=level)
+
+
+def estimate_settings(
+    method: str,
+    gamma: float,
+    bootstrap: int,
+    iterations: int,
+    steps: int,
+    level: float,
+    lags: int,
+    model_steps: int,
+):
+    """The settings of the off-policy method named by --method / --eval-method: FQEConfig (fqe) or
+    ModelEvalConfig (model); ValueError with the option's name."""
+    from mpen.offpolicy import METHODS
+
+    if method not in METHODS:
+        raise ValueError(f"the off-policy method must be one of {', '.join(METHODS)}, got {method!r}")
+    fqe_cfg = fqe_settings(gamma, bootstrap, iterations, steps, level)
+    if method == "fqe":
+        return fqe_cfg
+    from mpen.rl.model_ope import ModelEvalConfig
+
+    at_least("--model-lags", lags, 0)
+    at_least("--model-steps", model_steps, 1)
+    return ModelEvalConfig(gamma=gamma, bootstrap=bootstrap, level=level, lags=lags, steps=model_steps)
+
+
+def estimate_bar(cfg) -> Progress:
+    """The progress bar of an off-policy estimate: FQE's iterations or the one-step models' steps."""
+    if hasattr(cfg, "n_iterations"):
+        return Progress("fitted Q evaluation", cfg.n_iterations, "iteration")
+    return Progress("one-step models of the log", cfg.steps, "step")
+
+
+def _estimate_with_progress(policies: list, dataset, cfg, seed: int, features: str = "state") -> list[dict]:
+    from mpen.offpolicy import estimate
+
+    with estimate_bar(cfg) as bar:
+        return estimate(policies, dataset, cfg, seed, features, lambda k, n: bar.update(k))
+
+
+def evaluate_policy(
+    data: DataOpt,
+    policy: Annotated[Path, Opt("--policy", help="policy directory written by `mpen plan`")],
+    gamma: Annotated[float, Opt(help="discount of the value estimated, in (0, 1)")],
+    out: Annotated[Path, Opt(help="JSON file to write: gamma, value, ci_low, ci_high, episodes, method")],
+    bootstrap: BootstrapOpt = 20,
+    seed: Annotated[int, Opt(help="random seed of the fits and the resampling (same seed, same result)")] = 0,
+    fqe_iterations: FQEIterationsOpt = 0,
+    fqe_steps: FQEStepsOpt = 20,
+    level: LevelOpt = 0.9,
+    method: Annotated[
+        str,
+        Opt(
+            help="fqe (fitted Q evaluation of the policy's value) or model (the policy rolled out through "
+            "one-step models of the log, one per bootstrap resample)"
+        ),
+    ] = "fqe",
+    model_lags: ModelLagsOpt = 1,
+    model_steps: ModelStepsOpt = 60000,
+    features: Annotated[
+        str,
+        Opt(
+            help="fqe: inputs of the evaluation's Q function: state (the policy's recalled state), state+obs "
+            "(and the observation), state+stack (and the previous observation and action)"
+        ),
+    ] = "state",
+    obs: ObsOverride = None,
+    action: ActionOverride = None,
+    reward: RewardOverride = None,
+    episode: EpisodeOverride = None,
+    time: TimeOverride = None,
+    terminal: TerminalOverride = None,
+    terminal_on_last: TerminalOnLastOverride = None,
+    overwrite: OverwriteOpt = False,
+) -> None:
+    """Off-policy evaluation: the expected discounted return of a policy from the first rows of a log's
+    episodes, estimated by fitted Q evaluation on the logged transitions (the policy's own recall encodes
+    the log), with a bootstrap interval over episodes. No plant needed; see docs/off-policy-evaluation.md."""
+
+    def body() -> None:
+        from mpen.deploy.files import check_not_input, check_output, write_atomically
+        from mpen.deploy.policy import load_policy
+        from mpen.offpolicy import FEATURES, policy_columns, read_for_policy
+
+        cfg = estimate_settings(
+            method, gamma, bootstrap, fqe_iterations, fqe_steps, level, model_lags, model_steps
+        )
+        if features not in FEATURES:
+            raise ValueError(f"--features must be one of {', '.join(FEATURES)}, got {features!r}")
+        if out.suffix.lower() != ".json":
+            raise ValueError(f"--out {out}: use a .json file")
+        check_not_input(out, [data], [policy])
+        check_output(out, "--out", overwrite)
+        p = load_policy(policy)
+        given = dict(
+            obs=column_list(obs), action=column_list(action), reward=reward, episode=episode, time=time
+        )
+        given |= dict(terminal=terminal, terminal_on_last=terminal_on_last)
+        dataset = read_for_policy(data, p, **given)
+        note(f"mpen: columns: {policy_columns(p, **given).describe()}")
+        warn_unnamed_failures(dataset)
+        (result,) = _estimate_with_progress([p], dataset, cfg, seed, features)
+        doc = result | {"data": str(data), "policy": str(policy)}
+        doc_text = json.dumps(doc, indent=1, allow_nan=False) + "\n"
+        write_atomically(out, doc_text, inputs=[data], overwrite=overwrite)
+        said = (
+            f"value {result['value']:.4g} ({100 * cfg.level:.0f} % interval [{result['ci_low']:.4g}, "
+            f"{result['ci_high']:.4g}]) from {result['episodes']:,} episodes in {out}"
+        )
+        if result["outside"] is not None:
+            said += (
+                f"; the Q fits lie outside the feasible values on {100 * result['outside']:.0f} % of the "
+                "rows (high: a diverged fit, see studies/off_policy/README.md)"
+            )
+        note(said)
+
+    run_body(body)

@@ -1,0 +1,341 @@
+"""`mpen plan`: plan on a model's recalled states and write a deployable policy directory."""
+
+from __future__ import annotations
+
+import math
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+from mpen import planners
+from mpen.cli.common import (
+    ActionOverride,
+    DataOpt,
+    EpisodeOverride,
+    ModelOpt,
+    ObsOverride,
+    Opt,
+    Progress,
+    RewardOverride,
+    TerminalOnLastOverride,
+    TerminalOverride,
+    TimeOverride,
+    at_least,
+    check_out_dir,
+    column_list,
+    load_model_dir,
+    note,
+    parse_levels,
+    read_with_model,
+    run_body,
+    warn_unnamed_failures,
+)
+from mpen.cli.estimate import (
+    FQEIterationsOpt,
+    FQEStepsOpt,
+    ModelLagsOpt,
+    ModelStepsOpt,
+    estimate_bar,
+    estimate_settings,
+)
+from mpen.deploy.limits import MAX_FIT_HORIZON
+
+# plan --method: the planner table's choices (a grid rule of the table planner, nfq, rcnn)
+Method = StrEnum("Method", {m: m for m in planners.cli_methods()})
+
+
+def plan(
+    data: DataOpt,
+    model: ModelOpt,
+    out: Annotated[Path, Opt(help="policy directory to write (load it with mpen.load_policy)")],
+    method: Annotated[
+        Method,
+        Opt(
+            help="policy iteration on a grid whose edges are fixed (= the robust uniform range of the "
+            "states), uniform, sigma or quantile; or nfq (fitted Q iteration on the continuous state), "
+            "rcnn (a policy trained through the MPEN), mpc (plans scored through the MPEN at every step) "
+            "or lqr (a linear regulator on the state that keeps chosen observables at a set-point)"
+        ),
+    ] = Method.fixed,
+    gamma: Annotated[float | None, Opt(help="discount (default 0.9; rcnn, mpc: 1.0)")] = None,
+    bins: Annotated[int | None, Opt(help="grid: bins per state dimension (default 8, at least 2)")] = None,
+    min_count: Annotated[
+        int | None, Opt(help="grid: pairs tried fewer times count as failure (default 5)")
+    ] = None,
+    failure_prior: Annotated[
+        float | None, Opt(help="grid: failure pseudo-counts per pair (default 0.02)")
+    ] = None,
+    iterations: Annotated[int | None, Opt(help="nfq: fitted Q iterations (default 100)")] = None,
+    horizon: Annotated[
+        int | None, Opt(help="rcnn, mpc: steps through the future network (default F+1, at most 1,000)")
+    ] = None,
+    steps: Annotated[
+        int | None, Opt(help="nfq: optimizer steps per iteration (default 100); rcnn: policy steps (1,500)")
+    ] = None,
+    ensemble: Annotated[int | None, Opt(help="nfq: Q networks fitted side by side (default 1)")] = None,
+    pessimism: Annotated[
+        float | None,
+        Opt(
+            help="nfq with --ensemble: act on the members' mean Q less this many standard deviations; rcnn "
+            "and mpc with --members: maximize the networks' mean predicted reward less this many deviations"
+        ),
+    ] = None,
+    members: Annotated[
+        bool,
+        Opt(
+            help="rcnn: train through every network of a model fitted with restarts and --forecast mean "
+            "(--preset plant), acting on the kept one's state; mpc: score plans by all those networks"
+        ),
+    ] = False,
+    candidates: Annotated[
+        str | None,
+        Opt(
+            help="mpc: the plans scored at every step: nudge (each action once, then the rest action; the "
+            "default), held (each action throughout) or both"
+        ),
+    ] = None,
+    rest_action: Annotated[
+        str | None,
+        Opt(
+            help="mpc nudge: the action after the first step, a label or comma-separated numbers (default: "
+            "the zero action of a continuous action set)"
+        ),
+    ] = None,
+    with_observation: Annotated[
+        bool, Opt(help="nfq: the Q network sees the current observation beside the recalled state")
+    ] = False,
+    regulate: Annotated[
+        str | None,
+        Opt(
+            help="lqr: the observation columns to keep at their set-point and the cost weight of each, "
+            "COLUMN=WEIGHT,... (weights per squared unit of the column; default: every column, weight 1)"
+        ),
+    ] = None,
+    setpoint: Annotated[
+        str | None, Opt(help="lqr: target values of regulated columns, COLUMN=VALUE,... (default 0)")
+    ] = None,
+    action_values: Annotated[
+        str | None,
+        Opt(
+            help="lqr: each action label's input value, LABEL=VALUE,... with 0 the action without force, "
+            "e.g. left=-10,none=0,right=10 (default: numeric labels centred on their range, 0,1,2 -> -1,0,1)"
+        ),
+    ] = None,
+    action_weight: Annotated[
+        float | None,
+        Opt(help="lqr: cost of a force of one gap between action values, beside the weights (default 1)"),
+    ] = None,
+    deadband: Annotated[
+        float | None,
+        Opt(
+            help="lqr: the action of value 0 where the regulator's force is below this many gaps between "
+            "action values (default 0.05; 0 without an action of value 0)"
+        ),
+    ] = None,
+    ridge: Annotated[
+        float | None, Opt(help="lqr: ridge term of the least-squares fits, relative (default 1e-6)")
+    ] = None,
+    fit_horizon: Annotated[
+        int | None,
+        Opt(
+            help="lqr: steps ahead the state's model is refined to predict the regulated observables "
+            f"(default 10, at most {MAX_FIT_HORIZON}; 1: one-step fits)"
+        ),
+    ] = None,
+    seed: Annotated[int, Opt(help="random seed of the nfq / rcnn network (same seed, same policy)")] = 0,
+    incumbent: Annotated[
+        Path | None,
+        Opt(
+            help="the policy deployed now: keep it unless the off-policy estimate on --data (--eval-method) "
+            "rates the new one better beyond doubt (its ci_low above the incumbent's value); --out gets the "
+            "one kept"
+        ),
+    ] = None,
+    eval_gamma: Annotated[
+        float, Opt(help="--incumbent: discount of the off-policy estimates, in (0, 1)")
+    ] = 0.99,
+    bootstrap: Annotated[int, Opt(help="--incumbent: bootstrap replicates of the estimates")] = 20,
+    eval_method: Annotated[
+        str, Opt(help="--incumbent: the off-policy method, fqe or model (as `mpen evaluate-policy --method`)")
+    ] = "fqe",
+    fqe_iterations: FQEIterationsOpt = 0,
+    fqe_steps: FQEStepsOpt = 20,
+    model_lags: ModelLagsOpt = 1,
+    model_steps: ModelStepsOpt = 60000,
+    action_levels: Annotated[
+        str | None,
+        Opt(
+            help="continuous actions: comma-separated levels per action dimension; the policy chooses among "
+            "their product set, e.g. -1,0,1 (the default) gives 27 actions for 3 action columns"
+        ),
+    ] = None,
+    obs: ObsOverride = None,
+    action: ActionOverride = None,
+    reward: RewardOverride = None,
+    episode: EpisodeOverride = None,
+    time: TimeOverride = None,
+    terminal: TerminalOverride = None,
+    terminal_on_last: TerminalOnLastOverride = None,
+) -> None:
+    """Plan on the recalled states and write a policy directory: a grid with policy iteration (--method
+    fixed, uniform, sigma or quantile), neural fitted Q iteration (nfq), a policy trained through the
+    MPEN's future network (rcnn), model-predictive control through the MPEN at every step (mpc), or a linear
+    regulator on the state that keeps the --regulate observables at their set-point (lqr; discrete actions,
+    each label's input value from --action-values or the label itself); the planners are the table of
+    mpen.planners. Continuous actions (every method but lqr): the policy chooses among a discrete set of
+    actions (--action-levels) and emits the chosen action's vector; every logged action counts as the set's
+    nearest (rcnn feeds the MPEN the set's actions weighted by the policy's probabilities)."""
+
+    def body() -> None:
+        from mpen.deploy.files import check_not_input, check_writable
+        from mpen.deploy.policy import replace_problem, save_policy
+        from mpen.pipeline import plan as plan_policy
+        from mpen.planners.common import action_grid
+
+        given = {"gamma": gamma, "bins": bins, "min_count": min_count, "failure_prior": failure_prior}
+        given |= {"iterations": iterations, "horizon": horizon, "steps": steps}
+        given |= {"ensemble": ensemble, "pessimism": pessimism, "members": True if members else None}
+        given |= {"candidates": candidates, "rest_action": rest_action}
+        given |= {"regulate": regulate, "setpoint": setpoint, "action_values": action_values}
+        given |= {"action_weight": action_weight, "deadband": deadband, "ridge": ridge}
+        given |= {"fit_horizon": fit_horizon}
+        planner, settings = _planner_settings(method.value, given, with_observation)
+        check_out_dir(out, replace_problem)
+        check_not_input(out, [data], [model] + ([incumbent] if incumbent is not None else []))
+        check_writable(out)
+        fqe_cfg = old = None
+        if incumbent is not None:
+            from mpen.deploy.policy import load_policy
+
+            fqe_cfg = estimate_settings(
+                eval_method, eval_gamma, bootstrap, fqe_iterations, fqe_steps, 0.9, model_lags, model_steps
+            )
+            old = load_policy(incumbent)
+        m = load_model_dir(model)
+        action_set = None
+        if action_levels is not None:
+            if m.discrete:
+                raise ValueError("--action-levels is for models trained on continuous actions")
+            action_set = action_grid(parse_levels(action_levels), m.config.action_dim)
+        if not m.discrete and incumbent is not None:
+            raise ValueError("--incumbent compares policies of discrete actions; this model's are continuous")
+        _check_against_model(planner, m, settings, obs)
+        _, dataset, _ = read_with_model(
+            data, m, obs, action, reward, episode, time, terminal, terminal_on_last
+        )
+        if planner.needs_rewards:  # refused at once, the hint in its one line (not warned, then refused)
+            from mpen.data.failures import check_reward_signal
+
+            check_reward_signal(dataset.transitions)
+        warn_unnamed_failures(dataset)
+        if old is not None:
+            from mpen.offpolicy import check_comparable
+
+            check_comparable(old, dataset.columns.obs, m.action_labels)
+        args = (m, dataset, method.value, settings, seed)
+        if planner.work is None:
+            policy = plan_policy(*args, None, action_set, with_observation)
+        else:
+            field, unit = planner.work
+            with Progress(planner.name, getattr(settings, field), unit) as bar:
+                policy = plan_policy(*args, lambda k, n: bar.update(k), action_set, with_observation)
+        if old is not None:
+            policy, kept_incumbent = _keep_better(old, policy, dataset, fqe_cfg, seed, eval_gamma)
+            if kept_incumbent:
+                save_policy(out, policy)
+                note(f"incumbent policy kept in {out} (both estimates in its policy.json, meta.deployment)")
+                return
+        save_policy(out, policy)
+        note(_written(policy, planner.name, out))
+
+    run_body(body)
+
+
+def _planner_settings(method: str, given: dict, with_observation: bool):
+    """The planner of ``--method`` and its settings from the options given (None: not given); ValueError
+    naming the option for one the method does not take or a value out of its range."""
+    from mpen.deploy.limits import MAX_LAGS
+
+    planner, fixed = planners.resolve(method)
+    given = {k: v for k, v in given.items() if v is not None}
+    wrong = [k for k in given if k not in planner.options]
+    if wrong:
+        options = ", ".join(f"--{k.replace('_', '-')}" for k in wrong)
+        takes = ", ".join(f"--{k.replace('_', '-')}" for k in planner.options)
+        raise ValueError(f"{options}: not an option of --method {method} (it takes {takes})")
+    for name, low in (("bins", 2), ("min_count", 1), ("iterations", 1), ("horizon", 1), ("steps", 1)):
+        at_least(f"--{name.replace('_', '-')}", given.get(name), low)
+    at_least("--ensemble", given.get("ensemble"), 1)
+    pessimism, horizon = given.get("pessimism"), given.get("horizon")
+    at_least("--pessimism", pessimism, 0.0)
+    if pessimism is not None and not math.isfinite(pessimism):
+        raise ValueError(f"--pessimism must be finite, got {pessimism}")
+    if horizon is not None and horizon > MAX_LAGS:
+        raise ValueError(f"--horizon must be at most {MAX_LAGS:,}, got {horizon:,}")
+    prior = given.get("failure_prior")
+    if prior is not None and not 0 <= prior < float("inf"):
+        raise ValueError(f"--failure-prior must be finite and >= 0, got {prior}")
+    gamma = given.get("gamma")
+    undiscounted = planner.name in ("rcnn", "mpc")  # a sum of predicted rewards over a finite horizon
+    if gamma is not None and not (0 < gamma <= 1 if undiscounted else 0 <= gamma < 1):
+        allowed = "(0, 1]" if undiscounted else "[0, 1)"
+        raise ValueError(f"--gamma must be in {allowed} for --method {method}, got {gamma}")
+    settings = planner.settings(**given, **fixed)
+    if with_observation and planner.name != "nfq":
+        raise ValueError(f"--with-observation: not an option of --method {method} (nfq takes it)")
+    return planner, settings
+
+
+def _check_against_model(planner, model, settings, obs: str | None) -> None:
+    """A planner's own check of its settings against the model and its observation columns (lqr's
+    regulated columns), before the data are read; columns that cannot be named are left to the reading."""
+    check = getattr(planner.load(), "check", None)
+    if check is None:
+        return
+    from mpen.pipeline import columns_for_model
+
+    try:
+        names = list(columns_for_model(model, obs=column_list(obs)).obs)
+    except ValueError:
+        return  # reading the data says why
+    check(model, settings, names)
+
+
+def _keep_better(old, new, dataset, cfg, seed: int, gamma: float):
+    """The policy to deploy, the incumbent ``old`` or the ``new`` one, by their off-policy estimates on the
+    log (said on stderr), and whether it is the incumbent."""
+    from mpen.offpolicy import choose
+
+    with estimate_bar(cfg) as bar:
+        kept, record = choose(old, new, dataset, cfg, seed, lambda k, n: bar.update(k))
+    inc, cand = record["incumbent"], record["candidate"]
+    note(
+        f"mpen: off-policy estimates (gamma {gamma}): incumbent {inc['value']:.4g} "
+        f"[{inc['ci_low']:.4g}, {inc['ci_high']:.4g}], new {cand['value']:.4g} "
+        f"[{cand['ci_low']:.4g}, {cand['ci_high']:.4g}]; kept the "
+        + ("new policy" if record["kept"] == "candidate" else "incumbent")
+    )
+    return kept, record["kept"] == "incumbent"
+
+
+def _written(policy, planner: str, out: Path) -> str:
+    """The line that says what was written."""
+    meta = policy.meta
+    if policy.controller == "table":
+        return (
+            f"policy in {out} ({meta['visited_cells']:,} of {meta['cells']:,} cells visited, "
+            f"{meta['transitions']:,} transitions, {meta['iterations']} policy iterations)"
+        )
+    if policy.controller == "lqr":
+        return (
+            f"lqr policy in {out} (regulating {', '.join(meta['lqr']['regulate'])}; closed-loop spectral "
+            f"radius of the model {meta['closed_loop_radius']:.4g}; fitted on {meta['rows']:,} rows)"
+        )
+    if policy.controller == "mpc":
+        c = policy.mpc
+        return (
+            f"mpc policy in {out} ({len(c.plans):,} plans of {c.horizon} steps, scored by {c.n_members} "
+            f"network{'s' if c.n_members > 1 else ''} at every step)"
+        )
+    used = meta.get("transitions", meta.get("start_states"))
+    return f"{planner} policy in {out} (trained on {used:,} rows)"
