@@ -1,5 +1,6 @@
 """Tests for the named settings of `mpen fit --preset` (mpen.presets): the table is valid, the CLI and the
-library apply it the same way, explicit options override it, the default preset is the old behaviour."""
+library apply it the same way, explicit options override it, the default preset is the old behaviour, and
+without --preset fit chooses by the data."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from mpen.models.settings import MPEN_LATER_FIELDS as LATER_FIELDS
 from mpen.models.settings import MPENConfig
 from mpen.models.training import TrainConfig
 from mpen.pipeline import fit
-from mpen.presets import PRESETS, get_preset, presets_help
+from mpen.presets import PRESETS, get_preset, preset_for, presets_help
 
 COLS = ["--obs", "p,v,g,h,f,c", "--action", "delta_v,delta_g,delta_h", "--reward", "reward"]
 COLS += ["--episode", "episode", "--time", "t"]
@@ -86,17 +87,39 @@ def test_cli_preset_writes_its_settings_and_options_override(ib_log, tmp_path):
 
 
 def test_default_preset_is_the_old_behaviour(ib_log, tmp_path):
-    a = invoke("fit", "--data", ib_log, *COLS, *SMALL, "--out", tmp_path / "a")
-    b = invoke("fit", "--data", ib_log, *COLS, *SMALL, "--preset", "default", "--out", tmp_path / "b")
-    assert a.exit_code == b.exit_code == 0
-    da, db = (json.loads((tmp_path / x / "config.json").read_text()) for x in "ab")
-    assert da["mpen"] == db["mpen"] == MPENConfig(6, 3, past=2, future=3).to_dict()
+    a = invoke("fit", "--data", ib_log, *COLS, *SMALL, "--preset", "default", "--out", tmp_path / "a")
+    assert a.exit_code == 0, a.stderr
+    da = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert da["mpen"] == MPENConfig(6, 3, past=2, future=3).to_dict()
     assert set(da["mpen"]) == set(MPENConfig.__dataclass_fields__) - set(LATER_FIELDS)  # at defaults
-    assert (
-        da["meta"]["training"] == db["meta"]["training"] == TrainConfig(max_epochs=1, batch_size=64).to_dict()
-    )
-    assert "preset" not in da["meta"] and "preset" not in db["meta"]
+    assert da["meta"]["training"] == TrainConfig(max_epochs=1, batch_size=64).to_dict()
+    assert "preset" not in da["meta"] and "mpen: preset" not in a.stderr
+
+
+def test_without_a_preset_fit_chooses_by_the_actions_and_says_so(ib_log, tmp_path):
+    """--preset auto (the default): continuous actions -> plant, discrete labels -> default; one line says
+    which and why, and the model is the one the named preset gives."""
+    from mpen.data.simulate import simulate_cartpole
+
+    assert preset_for(True)[0] == "plant" and preset_for(False)[0] == "default"
+    small = [*SMALL, "--restarts", "1"]
+    a = invoke("fit", "--data", ib_log, *COLS, *small, "--out", tmp_path / "a")
+    b = invoke("fit", "--data", ib_log, *COLS, *small, "--preset", "plant", "--out", tmp_path / "b")
+    assert a.exit_code == b.exit_code == 0, a.stderr
+    assert "mpen: preset plant (the actions are continuous; --preset default for" in a.stderr
+    da, db = (json.loads((tmp_path / x / "config.json").read_text()) for x in "ab")
+    assert da["mpen"] == db["mpen"] and da["meta"]["preset"] == "plant"
     assert da["meta"]["val_loss"] == db["meta"]["val_loss"]
+    log = tmp_path / "cartpole.csv"
+    simulate_cartpole(6, 0, 0.1, 60, 0, "partial", None).to_csv(log, index=False)
+    cart = ["--obs", "x,x_dot,theta", "--action", "action", "--reward", "reward", "--episode", "episode"]
+    c = invoke("fit", "--data", log, *cart, *SMALL, "--out", tmp_path / "c")
+    d = invoke("fit", "--data", log, *cart, *SMALL, "--preset", "default", "--out", tmp_path / "d")
+    assert c.exit_code == d.exit_code == 0, c.stderr
+    assert "mpen: preset default (the actions are discrete labels; --preset plant for" in c.stderr
+    dc, dd = (json.loads((tmp_path / x / "config.json").read_text()) for x in "cd")
+    assert dc["mpen"] == dd["mpen"] and "preset" not in dc["meta"]
+    assert dc["meta"]["val_loss"] == dd["meta"]["val_loss"]
 
 
 def test_unknown_preset_is_a_usage_error(ib_log, tmp_path):

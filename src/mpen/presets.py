@@ -130,6 +130,19 @@ PRESETS: Mapping[str, Preset] = MappingProxyType(
 )
 
 
+AUTO = "auto"  # mpen fit's default: the preset chosen by the data (preset_for)
+
+
+def preset_for(continuous: bool) -> tuple[str, str]:
+    """The preset `mpen fit --preset auto` takes for a log, and why: ``plant`` for continuous actions (where
+    it was measured better than the defaults: the Industrial Benchmark's logs), else ``default``. The number
+    of observables does not choose: the plant settings were not measured better on many observables with
+    discrete actions."""
+    if continuous:
+        return "plant", "the actions are continuous"
+    return "default", "the actions are discrete labels"
+
+
 def get_preset(name: str) -> Preset:
     """The preset of that name (checked); ValueError naming the known ones otherwise."""
     if name not in PRESETS:
@@ -140,4 +153,6 @@ def get_preset(name: str) -> Preset:
 
 def presets_help() -> str:
     """The table of presets as one paragraph for `mpen fit --help`."""
-    return "; ".join(f"{n}: {p.summary} ({p.options() or 'no options'})" for n, p in PRESETS.items())
+    auto = f"{AUTO} (the default): plant for continuous actions, else default, said in one line"
+    named = [f"{n}: {p.summary} ({p.options() or 'no options'})" for n, p in PRESETS.items()]
+    return "; ".join([auto, *named])

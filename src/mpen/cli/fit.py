@@ -20,7 +20,7 @@ from mpen.cli.common import (
     warn,
     warn_unnamed_failures,
 )
-from mpen.presets import PRESETS, presets_help
+from mpen.presets import AUTO, PRESETS, presets_help
 
 
 class ActionType(StrEnum):
@@ -34,7 +34,7 @@ class Connector(StrEnum):
     mlp = "mlp"
 
 
-PresetName = StrEnum("PresetName", {n: n for n in PRESETS})
+PresetName = StrEnum("PresetName", {n: n for n in (AUTO, *PRESETS)})
 
 
 class LRSchedule(StrEnum):
@@ -69,7 +69,7 @@ def fit(
     preset: Annotated[
         PresetName,
         Opt(help=f"named settings, which the options below override. {presets_help()}"),
-    ] = PresetName.default,
+    ] = PresetName.auto,
     past: Annotated[int | None, Opt(help="past lags P (default 10, at most 1,000)")] = None,
     future: Annotated[int | None, Opt(help="future reward steps F (default 25, at most 1,000)")] = None,
     state_dim: Annotated[int | None, Opt(help="size of the extracted state (default 4)")] = None,
@@ -183,19 +183,6 @@ def fit(
             sort_by_time=sort_by_time,
             action_type=action_type.value,
         )
-        from mpen.presets import get_preset
-
-        named = get_preset(preset.value)
-        network = named.network_settings(
-            past=past,
-            future=future,
-            state_dim=state_dim,
-            hidden_dim=hidden_dim,
-            connector=None if connector is None else connector.value,
-            linear_skip=linear_skip,
-            reward_hidden=reward_hidden,
-            observation_weight=observation_weight,
-        )
         train_set = dict(
             max_epochs=max_epochs,
             patience=patience,
@@ -221,23 +208,46 @@ def fit(
         writer_class = _tensorboard_writer() if tensorboard is not None else None
         dataset = read_dataset(data, cols)
         warn_unnamed_failures(dataset)
+        from mpen.presets import get_preset, preset_for
+
+        name, chosen = preset.value, ""
+        if name == AUTO:  # said once the settings are known to be valid (an error stays one line)
+            name, why = preset_for(dataset.continuous)
+            other = "default" if name == "plant" else "plant"
+            chosen = f"preset {name} ({why}; --preset {other} for the other settings)"
+        named = get_preset(name)
+        network = named.network_settings(
+            past=past,
+            future=future,
+            state_dim=state_dim,
+            hidden_dim=hidden_dim,
+            connector=None if connector is None else connector.value,
+            linear_skip=linear_skip,
+            reward_hidden=reward_hidden,
+            observation_weight=observation_weight,
+        )
 
         from dataclasses import replace
 
         from mpen.models.checkpoint import save_model
         from mpen.pipeline import prepare_fit, train_prepared, training_files
 
-        tcfg = named.train_config(**train_set)
-        setup = prepare_fit(
-            dataset,
-            network,
-            tcfg,
-            min_episode_length,
-            warn=warn,
-            restarts=named.restarts_given(restarts),
-            forecast=named.forecast_given(forecast),
-        )
-        setup = replace(setup, preset=None if preset.value == "default" else preset.value)
+        try:
+            tcfg = named.train_config(**train_set)
+            setup = prepare_fit(
+                dataset,
+                network,
+                tcfg,
+                min_episode_length,
+                warn=warn,
+                restarts=named.restarts_given(restarts),
+                forecast=named.forecast_given(forecast),
+            )
+        except ValueError as e:
+            raise ValueError(f"{e} (with the {chosen})" if chosen else str(e)) from None
+        if chosen:
+            note(f"mpen: {chosen}")
+        setup = replace(setup, preset=None if name == "default" else name)
         t = setup.data.transitions
         note(f"{data}: {t.n:,} rows, {setup.data.n_episodes:,} episodes, {int(t.terminal.sum()):,} failures")
         writer = None if writer_class is None else writer_class(str(tensorboard))
