@@ -12,7 +12,7 @@ import pytest
 from conftest import TINY
 
 from mpen.data.windows import Normalizer
-from mpen.experiments import protocol as protocol_module
+from mpen.experiments import online_stages
 from mpen.experiments.closed_loop import StateLog, padded_rows, retrain_schedule
 from mpen.experiments.conditions import mpen_state, run_condition
 from mpen.experiments.conditions.mpen_state import MPENSettings
@@ -72,14 +72,14 @@ def table_loop():
 
         return spy
 
-    plan = protocol_module.plan_table
+    plan = online_stages.plan_table
 
     def spying_plan(d, grid, table, n_actions):
         seen["plans"].append((len(d["x"]), grid))
         return plan(d, grid, table, n_actions)
 
     mp.setattr(mpen_state, "make_retrainer", spying_make)
-    mp.setattr(protocol_module, "plan_table", spying_plan)
+    mp.setattr(online_stages, "plan_table", spying_plan)
     try:
         res = run("mpen")
     finally:

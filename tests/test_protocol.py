@@ -127,11 +127,11 @@ def test_other_seeds_other_results(online):
 def test_vote_acts_on_the_majority_of_the_last_plans(monkeypatch, online):
     """protocol.vote=3: every evaluated (and explored) policy is the majority of the last three plans, ties to
     the newest; vote=1 is the protocol as before."""
-    from mpen.experiments import protocol as protocol_module
+    from mpen.experiments import online_stages
     from mpen.rl.table import majority_policy
 
     planned, acted = [], []
-    plan = protocol_module.plan_table
+    plan = online_stages.plan_table
 
     def spying_plan(*args, **kwargs):
         out = plan(*args, **kwargs)
@@ -144,7 +144,7 @@ def test_vote_acts_on_the_majority_of_the_last_plans(monkeypatch, online):
         acted.append(np.asarray(agents["policy"]))
         return evaluate(spec, agents, *args)
 
-    monkeypatch.setattr(protocol_module, "plan_table", spying_plan)
+    monkeypatch.setattr(online_stages, "plan_table", spying_plan)
     monkeypatch.setattr(ag, "evaluate", spying_evaluate)
     voted = run_online(FULL, raw_agents(4, 2), SEEDS, dataclasses.replace(PC, vote=3), TableConfig())
     per_trial = [planned[i::2] for i in range(2)]  # the protocol plans trial 0, then trial 1, per point

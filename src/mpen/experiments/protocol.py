@@ -31,23 +31,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpen.data.transitions import Transitions
-from mpen.envs.cartpole import TASK_RANGES
 from mpen.experiments import agent as ag
+from mpen.experiments.online_stages import (
+    PlannerStage,
+    QStage,
+    TableStage,
+    joined_rows,
+    planning_rows,
+)
 from mpen.experiments.settings import InitialData, ProtocolConfig
 from mpen.rl import fqe as fqe_
 from mpen.rl import nfq as nfq_
 from mpen.rl.discretize import Discretizer
-from mpen.rl.table import (
-    TableConfig,
-    fit_grid,
-    grid_arrays,
-    grid_dims,
-    majority_policy,
-    plan_table,
-    same_grid,
-)
-
-REFRESH_STREAM = 0x2E5E7  # fold_in data of the fresh Q networks' keys after a refresh (+ transitions)
+from mpen.rl.table import TableConfig, grid_arrays, grid_dims
 
 
 @dataclass
@@ -87,16 +83,6 @@ def episode_ages(age: np.ndarray, ends: np.ndarray) -> np.ndarray:
     n = ends.shape[1]
     last = np.where(ends.any(axis=1), n - 1 - np.argmax(ends[:, ::-1], axis=1), -1)
     return np.where(last < 0, age + n, n - 1 - last).astype(np.int32)
-
-
-def planning_rows(records: dict) -> dict:
-    """The records a planner learns from: all but the rows after which an exploration episode was cut off
-    (``protocol.explore_cap``), whose next state is not known."""
-    cut = records.get("truncated")
-    if cut is None or not cut.any():
-        return records
-    keep = ~np.asarray(cut, bool)
-    return {k: np.asarray(v)[keep] for k, v in records.items()}
 
 
 def next_states(states: np.ndarray) -> np.ndarray:
@@ -185,134 +171,38 @@ def run_online(
     if protocol.start_spread != spec.start_spread:
         spec = dataclasses.replace(spec, start_spread=protocol.start_spread)
     t = len(seeds)
-    bins = table.bins or (16 if spec.obs_dim == 3 and not (spec.use_mpen or spec.stack) else 8)
     keys = [trial_keys(s) for s in seeds]
-    grids = list(fixed_grids) if fixed_grids is not None else [None] * t
-    dims = feature_dim(spec, base_agents[0])
-    task_ranges = fixed_grids is None and not spec.use_mpen and table.method == "fixed"  # not fitted
-    tabular = spec.controller == "table" and planner is None
-    grid_k = dims if task_ranges or not tabular else grid_dims(table, dims)
-    n_states = bins**grid_k if tabular else 1  # a Q network or another controller needs no policy table
-
-    use_q = spec.controller == "q"
-    if use_q and nfq is None:
+    if spec.controller == "q" and nfq is None:
         nfq = nfq_.NFQConfig()
-    q_keys = jnp.stack([k["nfq"] for k in keys])
-    q_params = nfq_.init_batch(q_keys, dims, spec.n_actions, nfq) if use_q else None
     capacity = protocol.budget + (len(prior_data[0]["x"]) if prior_data is not None else 0)
+    stage = _stage(spec, base_agents, keys, protocol, table, fixed_grids, nfq, reset_q, planner, capacity)
 
-    placeholder = Discretizer(  # the grid before the first plan (never used: the first steps are random)
-        Discretizer.from_ranges(-np.ones(grid_k), np.ones(grid_k), bins).edges,
-        rotation=np.eye(dims)[:, :grid_k],
-    )
+    def agents_now() -> dict:
+        stacked = stack_agents([{**base_agents[i], **stage.arrays(i)} for i in range(t)])
+        return stacked | stage.batched()
 
-    controls: list[dict] = [{} for _ in range(t)]  # per trial the planner's arrays (planner)
-
-    def agents_with(policies: list[np.ndarray]) -> dict:
-        out = []
-        for i in range(t):
-            grid = grids[i] if grids[i] is not None else placeholder
-            arrays = {**base_agents[i], **grid_arrays(grid), "policy": policies[i].astype(np.int32)}
-            out.append(arrays | controls[i])
-        stacked = stack_agents(out)
-        if use_q:
-            stacked["q"] = acting_q()
-        return stacked
-
-    fits: list[dict] = []  # the layers of the last protocol.q_snapshots fits (protocol.q_snapshots > 1)
-
-    def acting_q() -> dict:
-        """The Q networks the policy acts on: the newest fit, or its members beside the fits' before it
-        (always ``q_snapshots`` fits' worth: until there are that many, the oldest counts for the missing
-        ones, which leaves the members' mean and standard deviation as they are)."""
-        if protocol.q_snapshots == 1:
-            return q_params
-        if q_params["layers"]["l0"]["w"].ndim != 4:
-            raise ValueError("protocol.q_snapshots > 1 needs an ensemble (nfq.ensemble > 1)")
-        held = fits or [q_params["layers"]]
-        held = [held[0]] * (protocol.q_snapshots - len(held)) + held
-        layers = jax.tree.map(lambda *ws: jnp.concatenate(ws, axis=1), *held)
-        return {**q_params, "layers": layers}
-
-    policies = [np.zeros(n_states, np.int64) for _ in range(t)]
-    agents = agents_with(policies)
-    explore_keys = jnp.stack([k["explore"] for k in keys])
-    explore_keys, start_keys = jax.vmap(jax.random.split, out_axes=1)(explore_keys)
-    state, buf = ag.start_batch(spec, agents, start_keys)
-    data: list[dict[str, list]] = [{} for _ in range(t)]
-    if prior_data is not None:
-        for i in range(t):
-            data[i] = {k: [np.asarray(v)] for k, v in prior_data[i].items()}
-            if protocol.explore_cap:  # the prior rows were never cut off
-                data[i]["truncated"] = [np.zeros(len(prior_data[i]["x"]), bool)]
-    fresh = np.ones(t, dtype=bool)  # the next recorded row starts an episode
-    cap = protocol.explore_cap
-    age = np.zeros(t, np.int32)  # steps the current exploration episode has run (protocol.explore_cap)
-
-    def collect(n_steps: int, epsilon: float) -> None:
-        nonlocal state, buf, explore_keys, fresh, age
-        state, buf, explore_keys, rec = ag.explore(
-            spec, agents, state, buf, explore_keys, n_steps, epsilon, cap, jnp.asarray(age) if cap else None
-        )
-        rec = jax.tree.map(np.asarray, rec)
-        ends = rec["terminal"] | rec["truncated"] if cap else rec["terminal"]
-        for i in range(t):
-            for k, v in rec.items():
-                data[i].setdefault(k, []).append(v[i])
-            data[i].setdefault("first", []).append(np.r_[fresh[i], ends[i][:-1]])
-            fresh[i] = ends[i][-1]
-        age = episode_ages(age, ends)
-
-    def do_refresh(done: int) -> None:
-        nonlocal base_agents, grids, agents, q_params
-        joined = [{k: np.concatenate(v) for k, v in d.items()} for d in data]
-        base_agents, new_grids, joined = refresh(done, joined)
-        grids = list(new_grids)
-        if use_q and reset_q:  # the state changed meaning: fresh Q networks, their scaling refitted
-            fresh_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(q_keys, REFRESH_STREAM + done)
-            q_params = nfq_.init_batch(fresh_keys, dims, spec.n_actions, nfq)
-            fits.clear()
-        agents = agents_with(policies)
-        last = np.asarray(ag.features_batch(spec, agents, buf))  # the state after the last recorded row
-        for i in range(t):
-            joined[i]["x_next"][-1] = last[i]
-            data[i] = {k: [v] for k, v in joined[i].items()}
-        deployer.refreshed()
-        voter.clear()  # the features changed meaning: earlier tables are not comparable
-
-    voter = Voter(t, protocol.vote, spec.n_actions)
+    agents = agents_now()
+    plant = _Exploration(spec, protocol, keys, agents, prior_data)
     results = [TrialResult(seed=s) for s in seeds]
     if fqe is None:
-        fqe = fqe_.FQEConfig(gamma=nfq.gamma if use_q else table.gamma)
+        fqe = fqe_.FQEConfig(gamma=nfq.gamma if spec.controller == "q" else table.gamma)
     deployer = Deployment(protocol, spec, fqe, capacity)
     curve = Curve(spec, protocol, results, offline, progress)
     try:
         if protocol.random_steps:
-            collect(protocol.random_steps, 1.0)
+            plant.collect(agents, protocol.random_steps, 1.0)
         done = protocol.random_steps
         point = 0
         while True:
             if refresh is not None and done in refresh_at:
-                do_refresh(done)
-            if planner is not None:
-                rows = [planning_rows({k: np.concatenate(v) for k, v in d.items()}) for d in data]
-                controls = planner(done, rows)
-            elif use_q:
-                joined = [planning_rows({k: np.concatenate(v) for k, v in d.items()}) for d in data]
-                fit_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(q_keys, point)
-                q_params = nfq_.fit_q(nfq, q_params, joined, fit_keys, capacity=capacity)
-                if protocol.q_snapshots > 1:
-                    fits[:] = [*fits, q_params["layers"]][-protocol.q_snapshots :]
-            else:
-                for i in range(t):
-                    d = planning_rows({k: np.concatenate(v) for k, v in data[i].items()})
-                    if fixed_grids is None and (grids[i] is None or table.refit):
-                        ranges = None if spec.use_mpen else TASK_RANGES[spec.view]
-                        grids[i] = fit_grid(d["x"], bins, table, ranges)
-                    planned = plan_table(d, grids[i], table, spec.n_actions)[1].policy
-                    policies[i] = voter.add(i, planned, grids[i])
-            agents = agents_with(policies)
-            deployed, notes = deployer.choose(agents, data, point)
+                base_agents, grids, joined = refresh(done, [joined_rows(d) for d in plant.data])
+                stage.refreshed(done, grids)
+                agents = agents_now()
+                plant.refreshed(agents, joined)
+                deployer.refreshed()
+            stage.replan(done, point, plant.data)
+            agents = agents_now()
+            deployed, notes = deployer.choose(agents, plant.data, point)
             eval_keys = jnp.stack(
                 [jax.random.split(jax.random.fold_in(k["eval"], point), protocol.eval_runs) for k in keys]
             )
@@ -321,8 +211,7 @@ def run_online(
             if done >= protocol.budget:
                 break
             n = min(protocol.replan_every, protocol.budget - done)
-            collect(n, protocol.epsilon)
-            failures = np.array([int(np.sum(data[i]["terminal"][-1])) for i in range(t)])
+            failures = plant.collect(agents, n, protocol.epsilon)
             curve.explored(failures)  # how the newest policy did on the plant while it explored
             deployer.explored(agents, failures)
             done += n
@@ -331,8 +220,73 @@ def run_online(
     finally:
         curve.close()
     if finish is not None:
-        finish(done, [{k: np.concatenate(v) for k, v in d.items()} for d in data])
+        finish(done, [joined_rows(d) for d in plant.data])
     return results
+
+
+def _stage(spec, base_agents, keys, protocol, table, fixed_grids, nfq, reset_q, planner, capacity):
+    """The condition's RL stage (:mod:`mpen.experiments.online_stages`): a ``planner`` function's, the Q
+    networks' (``spec.controller == "q"``) or the table's."""
+    t = len(keys)
+    bins = table.bins or (16 if spec.obs_dim == 3 and not (spec.use_mpen or spec.stack) else 8)
+    dims = feature_dim(spec, base_agents[0])
+    task_ranges = fixed_grids is None and not spec.use_mpen and table.method == "fixed"  # not fitted
+    tabular = spec.controller == "table" and planner is None
+    grid_k = dims if task_ranges or not tabular else grid_dims(table, dims)
+    n_states = bins**grid_k if tabular else 1  # a Q network or another controller needs no policy table
+    grid = dict(trials=t, fixed_grids=fixed_grids, bins=bins, grid_k=grid_k, dims=dims, n_states=n_states)
+    if planner is not None:
+        return PlannerStage(planner, **grid)
+    if spec.controller == "q":
+        q_keys = jnp.stack([k["nfq"] for k in keys])
+        return QStage(spec, nfq, q_keys, protocol.q_snapshots, reset_q, capacity, **grid)
+    return TableStage(spec, table, protocol.vote, **grid)
+
+
+class _Exploration:
+    """The trials' plant episodes under the acting policy and every transition recorded: per trial the
+    records (the prior data first, then one block per call of ``collect``; "first" marks episode starts,
+    "truncated" the rows where ``protocol.explore_cap`` cut an exploration episode off)."""
+
+    def __init__(self, spec, protocol: ProtocolConfig, keys: list[dict], agents: dict, prior_data):
+        t = len(keys)
+        self.spec, self.cap = spec, protocol.explore_cap
+        explore_keys = jnp.stack([k["explore"] for k in keys])
+        self.keys, start_keys = jax.vmap(jax.random.split, out_axes=1)(explore_keys)
+        self.state, self.buf = ag.start_batch(spec, agents, start_keys)
+        self.data: list[dict[str, list]] = [{} for _ in range(t)]
+        if prior_data is not None:
+            for i in range(t):
+                self.data[i] = {k: [np.asarray(v)] for k, v in prior_data[i].items()}
+                if self.cap:  # the prior rows were never cut off
+                    self.data[i]["truncated"] = [np.zeros(len(prior_data[i]["x"]), bool)]
+        self.fresh = np.ones(t, dtype=bool)  # the next recorded row starts an episode
+        self.age = np.zeros(t, np.int32)  # steps the current exploration episode has run (explore_cap)
+
+    def collect(self, agents: dict, n_steps: int, epsilon: float) -> np.ndarray:
+        """``n_steps`` epsilon-greedy steps of every trial, recorded; per trial the block's failures."""
+        cap = self.cap
+        age = jnp.asarray(self.age) if cap else None
+        self.state, self.buf, self.keys, rec = ag.explore(
+            self.spec, agents, self.state, self.buf, self.keys, n_steps, epsilon, cap, age
+        )
+        rec = jax.tree.map(np.asarray, rec)
+        ends = rec["terminal"] | rec["truncated"] if cap else rec["terminal"]
+        for i, d in enumerate(self.data):
+            for k, v in rec.items():
+                d.setdefault(k, []).append(v[i])
+            d.setdefault("first", []).append(np.r_[self.fresh[i], ends[i][:-1]])
+            self.fresh[i] = ends[i][-1]
+        self.age = episode_ages(self.age, ends)
+        return np.array([int(np.sum(d["terminal"][-1])) for d in self.data])
+
+    def refreshed(self, agents: dict, joined: list[dict]) -> None:
+        """The records with the retrained features (``joined``, one array per key); the last row's next
+        state is the new features' of the plant's current history."""
+        last = np.asarray(ag.features_batch(self.spec, agents, self.buf))
+        for i, d in enumerate(joined):
+            d["x_next"][-1] = last[i]
+            self.data[i] = {k: [v] for k, v in d.items()}
 
 
 OVERLAP_EVALUATION = True  # False: every evaluation runs at its point, in the calling thread (profiling)
@@ -400,29 +354,6 @@ class Curve:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-class Voter:
-    """``protocol.vote``: per trial the last ``k`` policy tables planned on one grid, and their majority
-    (:func:`mpen.rl.table.majority_policy`); a new grid starts the history afresh."""
-
-    def __init__(self, trials: int, k: int, n_actions: int):
-        self.k, self.n_actions = k, n_actions
-        self.history: list[list[np.ndarray]] = [[] for _ in range(trials)]
-        self.grids: list[Discretizer | None] = [None] * trials
-
-    def clear(self) -> None:
-        self.history = [[] for _ in self.history]
-
-    def add(self, i: int, policy: np.ndarray, grid: Discretizer) -> np.ndarray:
-        """Record trial ``i``'s new plan on ``grid``; returns the policy it acts on."""
-        if self.k == 1:
-            return policy
-        if not same_grid(self.grids[i], grid):
-            self.history[i] = []
-        self.grids[i] = grid
-        self.history[i] = [*self.history[i], policy][-self.k :]
-        return majority_policy(self.history[i], self.n_actions)
-
-
 def _pick(mask: np.ndarray, a: dict, b: dict) -> dict:
     """Per trial (leading axis) the arrays of ``a`` where ``mask``, else of ``b``."""
     m = jnp.asarray(mask)
@@ -472,7 +403,7 @@ class Deployment:
             self.deployed = candidates
             self.deployed_generation = np.full(t, self.generation)
             return candidates, [{"deployed": "newest"} for _ in range(t)]
-        joined = [planning_rows({k: np.concatenate(v) for k, v in d.items()}) for d in data]
+        joined = [planning_rows(joined_rows(d)) for d in data]
         own = None
         stale = self.deployed_generation < self.generation
         if stale.any():  # the deployed policy's own features of the records (planned before a refresh)
