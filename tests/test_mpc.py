@@ -243,3 +243,23 @@ def test_planner_refusals(csv_data):
         MPCController(members.forecast_members, np.array([[3]]), np.ones(1), np.eye(3))
     with pytest.raises(ValueError, match="network steps a decision"):
         MPCController(members.forecast_members, np.zeros((100_000, 11), np.int64), np.ones(11), np.eye(3))
+
+
+def test_the_default_rest_action_of_numeric_labels_is_the_middle_one():
+    """Without --rest-action, nudge rests on the numeric label in the middle of the labels' range (the
+    action without force, as lqr centres numeric labels); labels without one still need it named."""
+    from types import SimpleNamespace
+
+    from mpen.planners.mpc import rest_index
+
+    for labels, want in (([0, 1, 2], 1), ([-1, 0, 1], 1), ([2, 0, 1], 2), ([0.0, 5.0, 7.0, 20.0], None)):
+        model = SimpleNamespace(action_labels=labels)
+        if want is None:
+            with pytest.raises(ValueError, match="need the rest action among the labels"):
+                rest_index(model, None, None)
+        else:
+            assert rest_index(model, None, None) == want
+    for labels in ([0, 1], ["left", "none", "right"]):
+        with pytest.raises(ValueError, match="need the rest action among the labels"):
+            rest_index(SimpleNamespace(action_labels=labels), None, None)
+    assert rest_index(SimpleNamespace(action_labels=[0, 1, 2]), None, "2") == 2  # a named one wins

@@ -98,7 +98,8 @@ def plan(
         str | None,
         Opt(
             help="mpc nudge: the action after the first step, a label or comma-separated numbers (default: "
-            "the zero action of a continuous action set)"
+            "the zero action of a continuous action set, or the numeric label in the middle of the labels' "
+            "range, 1 of 0,1,2)"
         ),
     ] = None,
     with_observation: Annotated[

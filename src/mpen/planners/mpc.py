@@ -4,8 +4,9 @@ candidate plans, and at every step applies the first action of the plan whose fo
 
 Candidates (``MPCConfig.candidates``): "nudge" (each action once, then the rest action for the remaining
 steps: one step of policy improvement on resting, re-planned at every step), "held" (each action for the
-whole horizon), or "both". The rest action is the action set's zero action for continuous actions, or
-``rest_action`` (a label, or comma-separated numbers)."""
+whole horizon), or "both". The rest action is ``rest_action`` (a label, or comma-separated numbers), by
+default the action set's zero action for continuous actions, or the numeric label in the middle of the
+labels' range (1 of 0, 1, 2: the action without force, as the lqr planner centres numeric labels)."""
 
 from __future__ import annotations
 
@@ -52,23 +53,40 @@ class Settings:
     members: bool = False  # score by every network of a model fitted with --forecast mean (mean less ...)
     pessimism: float = 0.0  # ... this many standard deviations of their sums)
     rest_action: str | None = (
-        None  # the rest action of "nudge" (default: the zero action of a continuous set)
+        None  # the rest action of "nudge" (default: the zero action, or the middle numeric label)
     )
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
+def _middle_label(keys: list[str]) -> int | None:
+    """The index of the numeric label in the middle of the labels' range (0 of 0, 1, 2 and of -1, 0, 1:
+    the action without force, as the lqr planner centres numeric labels), or None without one."""
+    try:
+        values = np.asarray([float(k) for k in keys])
+    except ValueError:
+        return None
+    if not np.all(np.isfinite(values)):
+        return None
+    hit = np.flatnonzero(values == (values.min() + values.max()) / 2)
+    return int(hit[0]) if len(hit) == 1 else None
+
+
 def rest_index(model: MPENModel, action_set: np.ndarray | None, rest: str | None) -> int:
     """The controller index of the rest action ``rest`` (a label, or comma-separated numbers of a
-    continuous action in the set; default for continuous actions: the zero action)."""
+    continuous action in the set); by default the zero action of a continuous set, or the numeric label in
+    the middle of the labels' range (1 of 0, 1, 2)."""
     if action_set is None:
-        if rest is None:
-            labels = ", ".join(repr(v) for v in model.action_labels)
-            raise ValueError(
-                f"mpc candidates 'nudge' need the rest action among the labels {labels} (--rest-action)"
-            )
         keys = [str(label_key(v)) for v in model.action_labels]
+        if rest is None:
+            middle = _middle_label(keys)
+            if middle is None:
+                labels = ", ".join(repr(v) for v in model.action_labels)
+                raise ValueError(
+                    f"mpc candidates 'nudge' need the rest action among the labels {labels} (--rest-action)"
+                )
+            return middle
         if rest not in keys:
             raise ValueError(f"rest action {rest!r} is not one of the model's labels {', '.join(keys)}")
         return keys.index(rest)
