@@ -45,12 +45,31 @@ COLUMNS += ["--terminal", "terminal"]
 MPEN_VARIANTS: dict[str, tuple[list[str], list[str]]] = {
     "mpen table": ([], []),
     "mpen nfq": ([], ["--method", "nfq"]),
-    "mpen mpc": ([], ["--method", "mpc"]),
+    "mpen mpc": ([], ["--method", "mpc", "--rest-action", "1"]),  # 1: no force
     "mpen lqr (head)": (
         ["--hidden-dim", "24", "--observation-weight", "0.1"],
         ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
     ),
+    # the development search on the regulator (documented on the page): a stronger observation head, a
+    # shorter window, one-step fits
+    "mpen lqr (head 1)": (
+        ["--hidden-dim", "24", "--observation-weight", "1"],
+        ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
+    ),
+    "mpen lqr (head 1 state 8)": (
+        ["--hidden-dim", "32", "--state-dim", "8", "--observation-weight", "1"],
+        ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
+    ),
+    "mpen lqr (head past 4)": (
+        ["--hidden-dim", "24", "--observation-weight", "0.1", "--past", "4"],
+        ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
+    ),
+    "mpen lqr (head one-step)": (
+        ["--hidden-dim", "24", "--observation-weight", "0.1"],
+        ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10", "--fit-horizon", "1"],
+    ),
 }
+DEFAULT_MPEN = ("mpen table", "mpen nfq", "mpen mpc", "mpen lqr (head)")  # without --mpen
 D3RLPY_ALGOS = ("DQN", "DoubleDQN", "DiscreteCQL", "DiscreteBCQ")
 
 
@@ -180,7 +199,7 @@ def _order(method: str) -> tuple:
 
 def report(out: Path) -> str:
     """results.json (every cell) and table.md: per log kind and method, the median over logs of the
-    policies' median balanced steps, and how many logs' policies balanced every run to the cap."""
+    policies' median balanced steps, and of all their plant runs how many balanced to the cap."""
     rows = [
         json.loads(p.read_text()) for p in sorted((out / "cells").glob("*/*.json")) if "-raw" not in p.name
     ]
@@ -196,8 +215,9 @@ def report(out: Path) -> str:
                 parts.append("")
                 continue
             med = statistics.median(r["median"] for r in got)
-            solved = sum(r["at_cap"] == r["runs"] for r in got)
-            parts.append(f"{med:,.0f} ({solved}/{len(got)} at cap)")
+            at_cap, runs = sum(r["at_cap"] for r in got), sum(r["runs"] for r in got)
+            logs = f"{len(got)} logs, " if len(got) > 1 else ""
+            parts.append(f"{med:,.0f} ({logs}{at_cap}/{runs} runs at cap)")
         lines.append(f"| {m} | " + " | ".join(parts) + " |")
     table = "\n".join(lines) + "\n"
     (out / "table.md").write_text(table)
@@ -209,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--seeds", default="5000", help="log seeds, comma-separated")
     p.add_argument("--kinds", default=",".join(KINDS), help=f"log kinds ({', '.join(KINDS)})")
-    p.add_argument("--mpen", default=",".join(MPEN_VARIANTS), help="mpen variants (MPEN_VARIANTS)")
+    p.add_argument("--mpen", default=",".join(DEFAULT_MPEN), help="mpen variants (MPEN_VARIANTS)")
     p.add_argument("--d3rlpy", default=",".join(D3RLPY_ALGOS), help="d3rlpy algorithms ('' for none)")
     p.add_argument("--stacks", default="1,2,4", help="d3rlpy frame stacks k")
     p.add_argument("--d3rlpy-steps", type=int, default=20_000, help="d3rlpy gradient steps")
