@@ -56,6 +56,18 @@ def test_aux_head_shapes_count_and_the_other_weights_unchanged():
     jax.tree.map(np.testing.assert_array_equal, a, {k: v for k, v in b.items() if k != "observation"})
 
 
+def test_observation_columns_are_checked_and_stored_only_when_given():
+    base = CONFIGS["merged-linear"]
+    for bad, match in (((Z,), "must be indices"), ((-1,), "must be indices"), ((0, 0), "twice")):
+        with pytest.raises(ValueError, match=match):
+            dataclasses.replace(base, observation_weight=1.0, observation_columns=bad)
+    with pytest.raises(ValueError, match="needs observation_weight > 0"):
+        dataclasses.replace(base, observation_columns=(0,))
+    cfg = dataclasses.replace(base, observation_weight=1.0, observation_columns=["1", 0])  # --set, a file
+    assert cfg.observation_columns == (1, 0) and MPENConfig.from_dict(cfg.to_dict()) == cfg
+    assert "observation_columns" not in dataclasses.replace(base, observation_weight=1.0).to_dict()
+
+
 def test_bad_observation_weight_is_refused():
     with pytest.raises(ValueError, match="observation_weight must be a finite number >= 0"):
         dataclasses.replace(CONFIGS["merged-linear"], observation_weight=-1.0)
@@ -69,17 +81,24 @@ def np_head(p: dict, s, a) -> np.ndarray:
     return out + x @ p["lin"]["w"] if "lin" in p else out
 
 
-@pytest.mark.parametrize("name", list(AUX))
-def test_loss_with_the_aux_head_against_numpy(name):
-    cfg = AUX[name]
+@pytest.mark.parametrize(
+    ("name", "columns"), [(n, ()) for n in AUX] + [("merged-linear", (2, 0)), ("bridge-mlp-skip", (1,))]
+)
+def test_loss_with_the_aux_head_against_numpy(name, columns):
+    """The loss of a network with the head against a NumPy loop; with ``observation_columns`` only those
+    observables' errors count (their mean)."""
+    cfg = dataclasses.replace(AUX[name], observation_columns=columns)
     params = random_params(cfg, 3)
     batch = random_batch(5, 7)
     rng = np.random.default_rng(1)
     batch["observation"] = (rng.normal(size=(5, FUTURE + 1, Z)) * batch["mask"][..., None]).astype(np.float32)
     weight = np.array([1.0, 0.5, 2.0, 0.0, 1.0], np.float32)
-    se, wsum = net.masked_sq_error(params, batch, jnp.asarray(weight), None, cfg.observation_weight)
+    se, wsum = net.masked_sq_error(
+        params, batch, jnp.asarray(weight), None, cfg.observation_weight, cfg.observation_columns
+    )
 
     p = np_params(params)
+    keep = list(columns) or list(range(Z))
     want = 0.0
     for i in range(5):
         u = np_encode(p, batch["obs"][i], batch["prev_action"][i], batch["valid"][i])
@@ -88,7 +107,7 @@ def test_loss_with_the_aux_head_against_numpy(name):
             r = np_head(p["reward"], u, a)[0]
             z = np_head(p["observation"], u, a)
             err = (r - batch["reward"][i, k]) ** 2 + cfg.observation_weight * np.mean(
-                (z - batch["observation"][i, k]) ** 2
+                (z[keep] - batch["observation"][i, k][keep]) ** 2
             )
             want += weight[i] * batch["mask"][i, k] * err
             u = np_connector(p["present" if k == 0 else "future"], np.concatenate([u, a]))
@@ -183,3 +202,24 @@ def test_fit_command_trains_the_same_network(log, fitted, tmp_path):
     model = load_model(tmp_path / "m")
     assert model.config == fitted.config
     jax.tree.map(np.testing.assert_array_equal, model.params, fitted.params)
+
+
+def test_fit_command_names_the_head_columns(log, tmp_path):
+    """`mpen fit --observation-columns` stores their indices among --obs; a column not among them, or the
+    option without the head, is refused in one line."""
+    cols = ["--obs", "x,x_dot,theta", "--action", "action", "--reward", "reward", "--episode", "episode"]
+    small = ["--past", "2", "--future", "3", "--state-dim", "2", "--max-epochs", "2"]
+    res = invoke(
+        "fit", "--data", log.path, *cols, *small, "--observation-weight", "1",
+        "--observation-columns", "theta,x", "--out", tmp_path / "m",
+    )  # fmt: skip
+    assert res.exit_code == 0, res.stderr
+    assert load_model(tmp_path / "m").config.observation_columns == (2, 0)
+    for extra, match in (
+        (["--observation-weight", "1", "--observation-columns", "x,d0"], "'d0' is not an --obs column"),
+        (["--observation-columns", "x"], "observation_columns needs observation_weight > 0"),
+    ):
+        res = invoke("fit", "--data", log.path, *cols, *small, *extra, "--out", tmp_path / "bad")
+        assert res.exit_code == 2 and not (tmp_path / "bad").exists()
+        lines = res.stderr.strip().splitlines()
+        assert match in lines[-1] and "Traceback" not in res.stderr, res.stderr

@@ -92,6 +92,14 @@ def fit(
             "the reward loss (keeps more of them in the state, irrelevant ones too; default 0 = off)"
         ),
     ] = None,
+    observation_columns: Annotated[
+        str | None,
+        Opt(
+            help="with --observation-weight: the observation columns whose forecast error counts, comma-"
+            "separated (the ones to keep in the state, e.g. those a regulator keeps at a set-point; "
+            "default: every --obs column)"
+        ),
+    ] = None,
     max_epochs: Annotated[int | None, Opt(help="epoch cap (default 300)")] = None,
     patience: Annotated[int | None, Opt(help="early-stopping patience in epochs (default 20)")] = None,
     batch_size: Annotated[int | None, Opt(help="minibatch size (default 128)")] = None,
@@ -225,6 +233,7 @@ def fit(
             linear_skip=linear_skip,
             reward_hidden=reward_hidden,
             observation_weight=observation_weight,
+            observation_columns=_head_columns(observation_columns, dataset.columns.obs),
         )
 
         from dataclasses import replace
@@ -301,3 +310,16 @@ def _tensorboard_writer():
             "--tensorboard needs the optional extra: pip install 'mpen[tensorboard]' (tensorboardX)"
         ) from None
     return SummaryWriter
+
+
+def _head_columns(names: str | None, obs: tuple[str, ...]) -> tuple[int, ...] | None:
+    """--observation-columns as indices into the observation columns (None: not given)."""
+    if names is None:
+        return None
+    given = column_list(names) or ()
+    if not given:
+        raise ValueError("--observation-columns names no column")
+    unknown = [n for n in given if n not in obs]
+    if unknown:
+        raise ValueError(f"--observation-columns: {unknown[0]!r} is not an --obs column ({', '.join(obs)})")
+    return tuple(obs.index(n) for n in given)

@@ -217,6 +217,7 @@ def masked_sq_error(
     weight: jax.Array,
     horizon_weight: jax.Array | None = None,
     observation_weight: float = 0.0,
+    observation_columns: tuple[int, ...] = (),
 ) -> tuple[jax.Array, jax.Array]:
     """Sum of weighted, masked squared reward errors (eq. 6) over a batch, and the sum of the weights.
 
@@ -224,7 +225,8 @@ def masked_sq_error(
     For an observation-predicting network ``batch["reward"]`` holds the targets z (B, F+1, Z) and the error
     of a step is the mean over the Z observables (eq. 3). With ``observation_weight > 0`` (a network with
     the auxiliary head and ``batch["observation"]`` (B, F+1, Z)) a step's error is the reward's squared
-    error plus ``observation_weight`` times the mean squared error of the observations."""
+    error plus ``observation_weight`` times the mean squared error of the observations (of those in
+    ``observation_columns`` only, when given)."""
     w = batch["mask"] * weight[:, None]
     if horizon_weight is not None:
         w = w * horizon_weight[None, :]
@@ -233,9 +235,10 @@ def masked_sq_error(
             params, batch["obs"], batch["prev_action"], batch["valid"]
         )
         pred, pred_z = jax.vmap(rollout_both, in_axes=(None, 0, 0))(params, s0, batch["future_action"])
-        err = (pred - batch["reward"]) ** 2 + observation_weight * (
-            (pred_z - batch["observation"]) ** 2
-        ).mean(-1)
+        miss = (pred_z - batch["observation"]) ** 2
+        if observation_columns:
+            miss = miss[..., jnp.asarray(observation_columns)]
+        err = (pred - batch["reward"]) ** 2 + observation_weight * miss.mean(-1)
         return jnp.sum(w * err), jnp.sum(w)
     pred = jax.vmap(predict, in_axes=(None, 0, 0, 0, 0))(
         params, batch["obs"], batch["prev_action"], batch["valid"], batch["future_action"]

@@ -11,7 +11,13 @@ from mpen.deploy.limits import MAX_LAGS, MAX_PARAMETERS
 from mpen.models.noise_weights import check_noise_window
 
 # written to config.json only when not at these defaults
-MPEN_LATER_FIELDS = {"target": "reward", "linear_skip": False, "input_clip": 0.0, "observation_weight": 0.0}
+MPEN_LATER_FIELDS = {
+    "target": "reward",
+    "linear_skip": False,
+    "input_clip": 0.0,
+    "observation_weight": 0.0,
+    "observation_columns": (),
+}
 
 
 def fields_without_later_defaults(config, later: dict) -> dict:
@@ -46,6 +52,10 @@ class MPENConfig:
     # an auxiliary task that makes the state keep what the observations show even where rewards are rare
     # (it also pulls irrelevant observables into the state); 0 = the paper's reward-only MPEN
     observation_weight: float = 0.0
+    # with observation_weight: the observables (indices into the observation columns) whose error counts in
+    # the auxiliary loss, so that the state keeps those (e.g. the ones a regulator keeps at a set-point)
+    # and not every irrelevant observable beside them; () = all of them
+    observation_columns: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         for name in (
@@ -78,6 +88,21 @@ class MPENConfig:
             raise ValueError(f"MPEN setting observation_weight must be a finite number >= 0, got {ow!r}")
         if ow and self.target != "reward":
             raise ValueError("MPEN setting observation_weight is for target='reward' (an auxiliary head)")
+        cols = self.observation_columns
+        if isinstance(cols, list | tuple):  # a list as config.json has it, strings as --set gives them
+            cols = tuple(int(c) if isinstance(c, str) and c.strip().isdigit() else c for c in cols)
+            object.__setattr__(self, "observation_columns", cols)
+        if not isinstance(cols, tuple) or not all(
+            isinstance(c, int) and not isinstance(c, bool) and 0 <= c < self.obs_dim for c in cols
+        ):
+            raise ValueError(
+                f"MPEN setting observation_columns must be indices of observables (0 to obs_dim - 1), "
+                f"got {cols!r}"
+            )
+        if len(set(cols)) != len(cols):
+            raise ValueError(f"MPEN setting observation_columns names an observable twice: {list(cols)}")
+        if cols and not ow:
+            raise ValueError("MPEN setting observation_columns needs observation_weight > 0")
         for name in ("past", "future"):
             if getattr(self, name) > MAX_LAGS:
                 raise ValueError(

@@ -130,6 +130,7 @@ def make_epoch_fn(
     n_train_max: int,
     input_clip: float = 0.0,
     observation_weight: float = 0.0,
+    observation_columns: tuple[int, ...] = (),
 ) -> Callable:
     """A jitted, trial-vmapped function: one epoch of minibatch updates plus the validation loss.
 
@@ -150,7 +151,7 @@ def make_epoch_fn(
     fields = BATCH_FIELDS + (("observation",) if observation_weight else ())
 
     def loss_fn(params, batch, weight, hw):
-        se, w = net.masked_sq_error(params, batch, weight, hw, observation_weight)
+        se, w = net.masked_sq_error(params, batch, weight, hw, observation_weight, observation_columns)
         return se / jnp.maximum(w, 1.0), (se, w)
 
     decay = float(tcfg.weight_average)
@@ -333,7 +334,8 @@ def _train_batch(
     opt_state = jax.vmap(lambda p: init_train_state(tcfg, p, steps_per_epoch(tcfg, n_train_max)))(params)
     if cfg.observation_weight and "observation" not in data:
         raise ValueError("observation_weight > 0 needs windows with observation targets (windows_for)")
-    epoch_fn = make_epoch_fn(tcfg, m, n_train_max, float(cfg.input_clip), float(cfg.observation_weight))
+    head = (float(cfg.observation_weight), tuple(cfg.observation_columns))
+    epoch_fn = make_epoch_fn(tcfg, m, n_train_max, float(cfg.input_clip), *head)
     keep = jax.jit(_keep_best)
 
     t = len(seeds)
