@@ -56,6 +56,27 @@ MPEN_VARIANTS: dict[str, tuple[list[str], list[str]]] = {
         ["--hidden-dim", "24", "--observation-weight", "1"],
         ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
     ),
+    "mpen lqr (head 1 regulated)": (  # the head forecasts only the columns the regulator keeps
+        ["--hidden-dim", "24", "--observation-weight", "1", "--observation-columns", "x,x_dot,theta"],
+        ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
+    ),
+    "mpen lqr (head 1 regulated patience 60)": (
+        [
+            "--hidden-dim",
+            "24",
+            "--observation-weight",
+            "1",
+            "--observation-columns",
+            "x,x_dot,theta",
+            "--patience",
+            "60",
+        ],
+        ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
+    ),
+    "mpen lqr (head 3 regulated)": (
+        ["--hidden-dim", "24", "--observation-weight", "3", "--observation-columns", "x,x_dot,theta"],
+        ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
+    ),
     "mpen lqr (head 1 state 8)": (
         ["--hidden-dim", "32", "--state-dim", "8", "--observation-weight", "1"],
         ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
