@@ -88,9 +88,12 @@ def test_reporter_quiet_prints_nothing(tmp_path):
 def _reproduce(tmp_path):
     env = dict(os.environ, MPEN_PROGRESS_SECONDS="0.05", COLUMNS="200")
     err = tmp_path / "stderr.txt"
+    # a curve point every 100 transitions: 20 per task, so that on a fast, idle machine some of them are
+    # still there when the reporter (every 0.05 s) looks (with 3 points a task could finish between looks)
+    many_points = ["--set", "protocol.replan_every=100"]
     with open(err, "w") as f:  # stderr is a file, not a terminal
         subprocess.run(
-            [sys.executable, "-m", "mpen.cli", *TINY_RUN, "--out", str(tmp_path / "run")],
+            [sys.executable, "-m", "mpen.cli", *TINY_RUN, *many_points, "--out", str(tmp_path / "run")],
             stderr=f, stdout=subprocess.DEVNULL, env=env, check=True, timeout=300,
         )  # fmt: skip
     return err.read_text().splitlines()
