@@ -47,6 +47,17 @@ def recalled_states(model: MPENModel, data: Dataset, params: dict | None = None)
 DEFAULT_LEVELS = (-1.0, 0.0, 1.0)  # per action dimension: the default action set {-1, 0, 1}^A
 
 
+def centred_label_values(labels: Sequence[str]) -> np.ndarray | None:
+    """Numeric action labels as their own values centred on the middle of their range (0, 1, 2 -> -1, 0, 1:
+    the label of value 0 is the action without force), or None when a label is not a number (values that
+    are not finite are returned as they come out, for the caller to refuse)."""
+    try:
+        values = np.asarray([float(n) for n in labels])
+    except ValueError:
+        return None
+    return values - (values.min() + values.max()) / 2
+
+
 def action_grid(levels: Sequence[float], action_dim: int) -> np.ndarray:
     """The product set levels^action_dim as a (K, action_dim) array, the first dimension slowest
     (index k = sum_d i_d * L^(A-1-d) with i_d the position of the level in dimension d)."""

@@ -29,7 +29,13 @@ from mpen.deploy.files import label_key
 from mpen.deploy.limits import MAX_FIT_HORIZON
 from mpen.deploy.policy import LinearController, Policy
 from mpen.models.checkpoint import MPENModel
-from mpen.planners.common import Steps, model_policy, model_summary, recalled_states
+from mpen.planners.common import (
+    Steps,
+    centred_label_values,
+    model_policy,
+    model_summary,
+    recalled_states,
+)
 from mpen.rl import lqr as lqr_
 
 MEMORY_HINT = "use a smaller --fit-horizon or fewer --regulate columns"
@@ -138,16 +144,14 @@ def action_values(model: MPENModel, settings: Settings) -> np.ndarray:
             raise ValueError(f"--action-values needs a value for every action label; {missing[0]!r} has none")
         values = np.asarray([known[n] for n in labels])
     else:
-        try:
-            values = np.asarray([float(n) for n in labels])
-        except ValueError:
+        values = centred_label_values(labels)
+        if values is None:
             raise ValueError(
                 f"the action labels ({', '.join(labels)}) are not numbers: give each its input value with "
                 "--action-values, e.g. " + ",".join(f"{n}=..." for n in labels[:3])
-            ) from None
+            )
         if not np.all(np.isfinite(values)):
             raise ValueError(f"the action labels ({', '.join(labels)}) must be finite numbers")
-        values = values - (values.min() + values.max()) / 2
     if len(np.unique(values)) != len(values):
         raise ValueError(f"the action values must be distinct, got {values.tolist()}")
     return values

@@ -22,6 +22,7 @@ from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
 from mpen.planners.common import (
     Steps,
+    centred_label_values,
     check_through_model,
     model_policy,
     model_summary,
@@ -61,15 +62,12 @@ class Settings:
 
 
 def _middle_label(keys: list[str]) -> int | None:
-    """The index of the numeric label in the middle of the labels' range (0 of 0, 1, 2 and of -1, 0, 1:
-    the action without force, as the lqr planner centres numeric labels), or None without one."""
-    try:
-        values = np.asarray([float(k) for k in keys])
-    except ValueError:
+    """The index of the numeric label in the middle of the labels' range (the one of value 0 as the lqr
+    planner centres them: 1 of 0, 1, 2 and of -1, 0, 1), or None without one."""
+    values = centred_label_values(keys)
+    if values is None or not np.all(np.isfinite(values)):
         return None
-    if not np.all(np.isfinite(values)):
-        return None
-    hit = np.flatnonzero(values == (values.min() + values.max()) / 2)
+    hit = np.flatnonzero(values == 0)
     return int(hit[0]) if len(hit) == 1 else None
 
 
