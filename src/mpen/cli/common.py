@@ -150,6 +150,13 @@ def load_model_dir(path: Path):
     return load_model(path)
 
 
+def column_overrides(obs, action, reward, episode, time, terminal, terminal_on_last) -> dict:
+    """The column options of a command that reads a log with a model's or a policy's mapping (None: not
+    given, the mapping's own), as ``columns_for_model`` and ``read_for_policy`` take them."""
+    given = dict(obs=column_list(obs), action=column_list(action), reward=reward, episode=episode, time=time)
+    return given | dict(terminal=terminal, terminal_on_last=terminal_on_last)
+
+
 def read_with_model(
     data: Path, model, obs, action, reward, episode, time, terminal, terminal_on_last, say: bool = True
 ):
@@ -158,8 +165,7 @@ def read_with_model(
     from mpen.data.io import read_table
     from mpen.pipeline import columns_for_model, read_for_model
 
-    given = dict(obs=column_list(obs), action=column_list(action), reward=reward, episode=episode, time=time)
-    given |= dict(terminal=terminal, terminal_on_last=terminal_on_last)
+    given = column_overrides(obs, action, reward, episode, time, terminal, terminal_on_last)
     cols = columns_for_model(model, **given)
     named = [f"--{k.replace('_', '-')}" for k, v in given.items() if v is not None]
     source = "the model's" + (f", with {' '.join(named)} from the command line" if named else "")

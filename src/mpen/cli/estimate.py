@@ -20,7 +20,7 @@ from mpen.cli.common import (
     TerminalOverride,
     TimeOverride,
     at_least,
-    column_list,
+    column_overrides,
     note,
     run_body,
     warn_unnamed_failures,
@@ -159,10 +159,7 @@ def evaluate_policy(
         check_not_input(out, [data], [policy])
         check_output(out, "--out", overwrite)
         p = load_policy(policy)
-        given = dict(
-            obs=column_list(obs), action=column_list(action), reward=reward, episode=episode, time=time
-        )
-        given |= dict(terminal=terminal, terminal_on_last=terminal_on_last)
+        given = column_overrides(obs, action, reward, episode, time, terminal, terminal_on_last)
         dataset = read_for_policy(data, p, **given)
         note(f"mpen: columns: {policy_columns(p, **given).describe()}")
         warn_unnamed_failures(dataset)

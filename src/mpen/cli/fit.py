@@ -316,7 +316,7 @@ def _head_columns(names: str | None, obs: tuple[str, ...]) -> tuple[int, ...] | 
     """--observation-columns as indices into the observation columns (None: not given)."""
     if names is None:
         return None
-    given = column_list(names) or ()
+    given = column_list(names)
     if not given:
         raise ValueError("--observation-columns names no column")
     unknown = [n for n in given if n not in obs]

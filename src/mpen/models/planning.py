@@ -1,7 +1,6 @@
 """Model-predictive control through one MPEN, in JAX: the decision of the online protocol's ``mpc``
 controller (condition ``mpen-mpc``). The deployable float64 NumPy controller is :mod:`mpen.deploy.mpc`; both
-score
-the same candidate plans (:func:`mpen.deploy.mpc.candidate_plans`) the same way.
+score the same candidate plans (:func:`mpen.deploy.mpc.candidate_plans`) the same way.
 """
 
 from __future__ import annotations
