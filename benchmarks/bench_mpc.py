@@ -38,7 +38,7 @@ def make_policy(members: int, n_plans: int, horizon: int) -> Policy:
     plans = candidate_plans("nudge", len(actions), horizon, 13)[:n_plans]  # 13: the zero action
     mpc = MPCController({k: v for k, v in stacked.items() if k in PARTS}, plans, np.ones(horizon), actions)
     names = [f"z{i}" for i in range(6)]
-    return Policy(RecallNet.from_model(model), None, names, action_set=actions, mpc=mpc)
+    return Policy(RecallNet.from_model(model), None, names, mpc, action_set=actions)
 
 
 def median_s(fn, repeats: int) -> float:

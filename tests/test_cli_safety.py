@@ -70,7 +70,7 @@ def test_plan_without_the_mapping_deploys_the_policy_planned_with_it(no_terminal
     one = plan(
         model, read_dataset(base / "plant.csv", cols, model.action_labels), "table", TableConfig(bins=4)
     )
-    assert not np.array_equal(one.table, mpen.load_policy(base / "p1").table)
+    assert not np.array_equal(one.controller.table, mpen.load_policy(base / "p1").controller.table)
     # each command says which mapping it used, in one line
     line = [s for s in implicit.stderr.splitlines() if s.startswith("mpen: columns")]
     assert line == [
@@ -106,8 +106,8 @@ def test_plan_terminal_on_last_replaces_the_models_terminal_column(fitted, tmp_p
     )
     assert ref.exit_code == 0
     a, b = mpen.load_policy(tmp_path / "p1"), mpen.load_policy(tmp_path / "p2")
-    np.testing.assert_array_equal(a.table, b.table)
-    np.testing.assert_array_equal(a.q, b.q)
+    np.testing.assert_array_equal(a.controller.table, b.controller.table)
+    np.testing.assert_array_equal(a.controller.q, b.controller.q)
 
 
 # --------------------------------------------------------------------------------------------------------

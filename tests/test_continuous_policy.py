@@ -109,16 +109,16 @@ def test_deployed_policy_emits_valid_3d_actions_in_the_env(ib, name):
         k = policy.action_index(a)
         np.testing.assert_array_equal(policy.action_set[k], a)
         if name in ("nfq", "rcnn"):  # the emitted action is the row of the largest output of the state
-            assert k == int(np.argmax(head_outputs(policy.head, policy.state)))
+            assert k == int(np.argmax(head_outputs(policy.controller.head, policy.state)))
         elif name == "nfq-obs":  # ... of the state and the normalized observation
             x = np.r_[policy.state, (obs - policy.net.mean) / policy.net.std]
-            assert k == int(np.argmax(head_outputs(policy.head, x)))
+            assert k == int(np.argmax(head_outputs(policy.controller.head, x)))
         elif name == "mpc":  # ... the first action of the best plan: each action once, then (0, 0, 0)
-            assert policy.mpc.plans[:, 1:].tolist() == [[policy.action_index(np.zeros(3))] * 2] * 27
+            assert policy.controller.plans[:, 1:].tolist() == [[policy.action_index(np.zeros(3))] * 2] * 27
             w = policy._filter.window()
-            assert k == int(np.argmax(policy.mpc.scores(*(x[None] for x in w))[0]))
+            assert k == int(np.argmax(policy.controller.scores(*(x[None] for x in w))[0]))
         else:
-            assert k == int(policy.table[policy.state_index])
+            assert k == int(policy.controller.table[policy.state_index])
         chosen.add(k)
         obs, *_ = env.step(a)
     # the index-to-action map round-trips for every action, and refuses others
@@ -200,7 +200,9 @@ def test_cli_plans_continuous_actions_on_given_levels_and_refuses_bad_ones(ib, t
     assert res.exit_code == 0, res.stderr
     policy = mpen.load_policy(tmp_path / "p")
     np.testing.assert_array_equal(policy.action_set, action_grid([-1.0, 1.0], 3))
-    assert policy.head["layers"]["l0"]["w"].shape[0] == 2 and policy.head["pessimism"].tolist() == [1.0]
+    assert policy.controller.head["layers"]["l0"]["w"].shape[0] == 2 and policy.controller.head[
+        "pessimism"
+    ].tolist() == [1.0]
     refusals = {
         "outside": (["--action-levels", "-2,0,2"], "leaves the logged range"),
         "text": (["--action-levels", "-1,x"], "--action-levels expects comma-separated numbers"),
@@ -240,7 +242,7 @@ def test_cli_plans_continuous_actions_on_given_levels_and_refuses_bad_ones(ib, t
     )
     assert res.exit_code == 0, res.stderr
     assert "27 plans of 2 steps, scored by 1 network at every step" in res.stderr
-    assert mpen.load_policy(tmp_path / "m").mpc.plans.tolist() == [[k, k] for k in range(27)]
+    assert mpen.load_policy(tmp_path / "m").controller.plans.tolist() == [[k, k] for k in range(27)]
 
 
 def test_rcnn_through_the_members_of_a_mean_forecast(ib):
@@ -266,7 +268,7 @@ def test_rcnn_through_the_members_of_a_mean_forecast(ib):
         plan(two, data, "rcnn", ControlConfig(steps=5, pessimism=1.0), seed=0)
     # mpc through both networks, continuous actions: each network's forecasts are its own (the networks'
     # rollouts are checked against the JAX network in test_mpc), and the score is their mean less one sd
-    mpc = plan(two, data, "mpc", MPCSettings(candidates="held", members=True, pessimism=1.0)).mpc
+    mpc = plan(two, data, "mpc", MPCSettings(candidates="held", members=True, pessimism=1.0)).controller
     assert mpc.n_members == 2 and np.array_equal(mpc.action_inputs, policy.action_set)
     window = [np.asarray(x)[None] for x in (np.zeros((3, 6)), np.zeros((3, 3)), np.r_[0.0, 0.0, 1.0])]
     window[0][0, -1] = (ib["df"][list(OBS)].to_numpy()[0] - two.obs_normalizer.mean) / two.obs_normalizer.std

@@ -298,7 +298,7 @@ def test_the_api_takes_dataframes_and_paths(fitted):
     np.testing.assert_array_equal(encode(model, fitted["csv"]), encode(model, data))
     a, b = evaluate(model, df), evaluate(model, data)
     assert a["horizons"] == b["horizons"]
-    np.testing.assert_array_equal(plan(model, df).table, plan(model, data).table)
+    np.testing.assert_array_equal(plan(model, df).controller.table, plan(model, data).controller.table)
     # the Dataset read from a DataFrame is the training data: the validation split applies
     assert evaluate(model, df, split="auto")["split"] == "validation"
 

@@ -62,7 +62,7 @@ def test_learn_counts_every_transition(short_run):
     online_failures = res.log.iloc[cfg.random :]["terminal"].sum()
     assert sum(r["block_failures"] for r in blocks) == online_failures > 0
     assert all(r["block_failures"] == r["block_episodes_ended"] for r in blocks)  # no time limit here
-    assert res.policy.controller == "table"
+    assert res.policy.kind == "table"
 
 
 def test_learn_same_seed_same_log(short_run):

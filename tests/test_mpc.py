@@ -64,7 +64,7 @@ def test_candidate_plans():
 
 def test_forecasts_equal_the_jax_network_and_the_choice_a_float64_loop(mpc_planned, csv_data):
     model, policy = mpc_planned
-    mpc = policy.mpc
+    mpc = policy.controller
     assert mpc.n_members == 2 and mpc.horizon == model.config.future + 1 and len(mpc.plans) == 5
     t = csv_data.transitions
     labels = [LABELS[a] for a in t.action]
@@ -129,7 +129,7 @@ def test_the_online_decision_is_the_deployable_controllers(mpc_planned, csv_data
     model, policy = mpc_planned
     plans = candidate_plans("both", 3, model.config.future + 1, 1)
     weights = 0.9 ** np.arange(plans.shape[1])
-    own = jax.tree.map(lambda v: np.asarray(v[:1], np.float64), policy.mpc.members)  # member 0 alone
+    own = jax.tree.map(lambda v: np.asarray(v[:1], np.float64), policy.controller.members)  # member 0 alone
     numpy_mpc = MPCController(own, plans, weights, np.eye(3), reward_scale=(0.5, 2.0))
     t = csv_data.transitions
     labels = [LABELS[a] for a in t.action]
@@ -160,7 +160,7 @@ def test_round_trip_batched_decisions_and_refusals(tmp_path, mpc_planned, csv_da
     _, policy = mpc_planned
     save_policy(tmp_path / "p", policy)
     back = load_policy(tmp_path / "p")
-    assert back.controller == "mpc" and back.meta["method"] == "mpc" and back.mpc.pessimism == 0.5
+    assert back.kind == "mpc" and back.meta["method"] == "mpc" and back.controller.pessimism == 0.5
     t = csv_data.transitions
     labels = [LABELS[a] for a in t.action]
     _, acted = run_policy(back, t, LABELS)
@@ -216,7 +216,7 @@ def test_cartpole_rollouts_of_an_mpc_policy_match_acting_one_by_one(csv_data):
     model = two_member_model("merged-linear", labels=[0, 1, 2])
     df = simulate_cartpole(3, 0, max_steps=20, seed=0)
     policy = plan(model, read_dataset(df, model_columns()), "mpc", Settings(candidates="held", horizon=3))
-    assert policy.mpc.n_members == 1  # without members: the model's own network
+    assert policy.controller.n_members == 1  # without members: the model's own network
     np.testing.assert_array_equal(run_lengths(policy, 3, 40, seed=5), balanced_steps(policy, 3, 40, seed=5))
 
 

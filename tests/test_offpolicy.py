@@ -19,6 +19,7 @@ from mpen.data.simulate import (
     run_lengths,
     simulate_cartpole,
 )
+from mpen.deploy.controllers import NetworkController
 from mpen.deploy.policy import Policy, RecallNet, load_policy, save_policy
 from mpen.offpolicy import choose, evaluate_policies, policy_log
 from mpen.rl.fqe import FQEConfig
@@ -39,7 +40,7 @@ def linear_policy(gains: np.ndarray, bias: float = 0.0) -> Policy:
         "std": np.ones(z),
         "layers": {"l0": {"w": np.stack([-gains, 0 * gains, gains], 1), "b": np.array([-bias, -1e3, bias])}},
     }
-    return Policy(net, [0, 1, 2], list(FULL), head=head)
+    return Policy(net, [0, 1, 2], list(FULL), NetworkController(head))
 
 
 G = np.asarray(CONTROLLER_GAINS, np.float64)
@@ -183,9 +184,11 @@ def test_plan_with_an_incumbent_keeps_it_or_replaces_it(fitted, table_policy, tm
     kept = json.loads((tmp_path / "same" / "policy.json").read_text())["meta"]["deployment"]
     assert kept["kept"] == "incumbent"  # the same planner on the same data: not better beyond doubt
     assert kept["candidate"]["ci_low"] <= kept["incumbent"]["value"]
-    np.testing.assert_array_equal(load_policy(tmp_path / "same").table, load_policy(table_policy).table)
+    np.testing.assert_array_equal(
+        load_policy(tmp_path / "same").controller.table, load_policy(table_policy).controller.table
+    )
     worst = load_policy(table_policy)
-    worst.table[:] = 0  # always push left
+    worst.controller.table[:] = 0  # always push left
     save_policy(tmp_path / "left", worst)
     res = invoke(
         *base,

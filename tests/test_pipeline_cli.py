@@ -475,7 +475,7 @@ def test_plan_writes_a_loadable_policy(work, tmp_path):
     res = invoke(
         "plan", "--data", work["csv"], "--model", work["model"], "--out", tmp_path / "q", "--bins", "4"
     )
-    np.testing.assert_array_equal(mpen.load_policy(tmp_path / "q").table, policy.table)
+    np.testing.assert_array_equal(mpen.load_policy(tmp_path / "q").controller.table, policy.controller.table)
     # and replanning into the same directory replaces it
     res = invoke(
         "plan", "--data", work["csv"], "--model", work["model"], "--out", tmp_path / "p", "--gamma", "0.5"
@@ -491,13 +491,13 @@ def test_plan_with_a_network_controller(work, tmp_path, method):
     assert res.exit_code == 0, res.stderr
     assert f"{method} policy in" in res.stderr
     policy = mpen.load_policy(tmp_path / "p")
-    assert policy.controller == "network" and policy.meta["method"] == method
+    assert policy.kind == "network" and policy.meta["method"] == method
     policy.reset()
     assert all(policy.act(z) in (0, 1, 2) for z in work["df"][OBS].to_numpy()[:20])
     again = invoke(*args, "--out", tmp_path / "q")
     assert again.exit_code == 0
-    for k, v in flatten_tree(policy.head).items():
-        np.testing.assert_array_equal(flatten_tree(mpen.load_policy(tmp_path / "q").head)[k], v)
+    for k, v in flatten_tree(policy.controller.head).items():
+        np.testing.assert_array_equal(flatten_tree(mpen.load_policy(tmp_path / "q").controller.head)[k], v)
     # table settings do not apply, and nothing is written
     res = invoke(*args, "--bins", "4", "--out", tmp_path / "r")
     assert_refused(res, f"--bins: not an option of --method {method}", tmp_path / "r")

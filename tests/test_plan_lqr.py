@@ -58,7 +58,7 @@ def random_model(labels: tuple, seed: int = 0, state_dim: int = 3) -> MPENModel:
 def lqr_policy(model: MPENModel, controller: LinearController) -> Policy:
     return Policy(
         net=RecallNet.from_model(model), action_labels=list(model.action_labels), obs_names=list(OBS),
-        lqr=controller, meta={"method": "lqr"},
+        controller=controller, meta={"method": "lqr"},
     )  # fmt: skip
 
 
@@ -103,9 +103,9 @@ def test_round_trip_and_act_on_the_recalled_state(tmp_path):
     save_policy(tmp_path / "p", policy)
     back = load_policy(tmp_path / "p")
     doc = json.loads((tmp_path / "p" / "policy.json").read_text())
-    assert back.controller == doc["controller"] == "lqr"
-    np.testing.assert_array_equal(back.lqr.gain, reg.gain)
-    np.testing.assert_array_equal(back.lqr.forces, reg.forces)
+    assert back.kind == doc["controller"] == "lqr"
+    np.testing.assert_array_equal(back.controller.gain, reg.gain)
+    np.testing.assert_array_equal(back.controller.forces, reg.forces)
     assert (back.lqr.bias, back.lqr.deadband) == (reg.bias, reg.deadband)
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(60, 3)) * [0.3, 0.4, 0.08]
@@ -229,7 +229,7 @@ def test_planned_regulator_balances_far_longer_than_no_force(cart_pole):
     assert "lqr policy in" in res.stderr
     policy = mpen.load_policy(out)
     meta = policy.meta
-    assert policy.controller == "lqr" and meta["stabilizing"] and meta["closed_loop_radius"] < 1
+    assert policy.kind == "lqr" and meta["stabilizing"] and meta["closed_loop_radius"] < 1
     assert meta["lqr"]["regulate"] == {"x": 1.0, "x_dot": 1.0, "theta": 10.0}
     assert meta["lqr"]["action_values"] == {"0": -1.0, "1": 0.0, "2": 1.0}
     assert meta["rows"] == cart_pole["rows"]

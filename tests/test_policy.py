@@ -20,6 +20,7 @@ from mpen.data.io import Columns, read_dataset
 from mpen.data.simulate import simulate_cartpole, write_dataset
 from mpen.data.transitions import Transitions
 from mpen.data.windows import Normalizer, make_windows
+from mpen.deploy.controllers import TableController
 from mpen.deploy.policy import (
     CONFIG,
     WEIGHTS,
@@ -27,7 +28,6 @@ from mpen.deploy.policy import (
     PolicyInputError,
     RecallNet,
     StateFilter,
-    bin_index,
     load_policy,
     save_policy,
 )
@@ -36,7 +36,7 @@ from mpen.models.mpen import MPENConfig, init_params
 from mpen.models.recall import encode_transitions, encode_windows
 from mpen.pipeline import plan
 from mpen.planners.common import transition_records
-from mpen.rl.discretize import Discretizer
+from mpen.rl.discretize import Discretizer, bin_index
 from mpen.wrappers import MPENStateWrapper
 
 LABELS = ["left", "none", "right"]
@@ -123,8 +123,8 @@ def test_policy_states_agree_with_jax_recall(planned, csv_data):
     jax_states = encode_transitions(model, t)
     np.testing.assert_allclose(states, jax_states, atol=1e-5)
     # the actions are the table's entries for the cells of the JAX states (up to float32 ties at edges)
-    grid = Discretizer(policy.edges, policy.center, policy.rotation)
-    want = [policy.action_labels[a] for a in policy.table[grid.transform(jax_states)]]
+    grid = Discretizer(policy.controller.edges, policy.controller.center, policy.controller.rotation)
+    want = [policy.action_labels[a] for a in policy.controller.table[grid.transform(jax_states)]]
     assert np.mean(np.array(chosen) == np.array(want)) > 0.995
     assert set(chosen) <= set(LABELS) and all(isinstance(c, str) for c in chosen)
 
@@ -135,12 +135,14 @@ def test_plan_uses_the_data_and_a_nontrivial_policy(planned, csv_data):
     last_rows = np.r_[t.episode_starts[1:], t.n] - 1
     truncated = int((~t.terminal[last_rows]).sum())
     assert meta["transitions"] == t.n - truncated  # every row but a truncated episode's last
-    assert 1 < meta["visited_cells"] <= meta["cells"] == len(policy.table) == 8**policy.net.state_dim
-    assert policy.q.shape == (len(policy.table), 3)
+    assert (
+        1 < meta["visited_cells"] <= meta["cells"] == len(policy.controller.table) == 8**policy.net.state_dim
+    )
+    assert policy.controller.q.shape == (len(policy.controller.table), 3)
     # greedy in its own Q values (policy iteration's fixed point), and not a constant table
-    q_chosen = policy.q[np.arange(len(policy.table)), policy.table]
-    assert np.all(q_chosen >= policy.q.max(1) - 1e-9)
-    assert len(np.unique(policy.table)) >= 2
+    q_chosen = policy.controller.q[np.arange(len(policy.controller.table)), policy.controller.table]
+    assert np.all(q_chosen >= policy.controller.q.max(1) - 1e-9)
+    assert len(np.unique(policy.controller.table)) >= 2
 
 
 def test_transition_records_drop_truncated_ends():
@@ -242,7 +244,7 @@ def test_save_load_round_trip(tmp_path, planned, csv_data):
     back = mpen.load_policy(tmp_path / "p")
     assert back.action_labels == LABELS and back.obs_names == list(OBS)
     assert back.meta == json.loads(json.dumps(policy.meta))
-    np.testing.assert_array_equal(back.table, policy.table)
+    np.testing.assert_array_equal(back.controller.table, policy.controller.table)
     t = csv_data.transitions
     s1, a1 = run_policy(policy, t, csv_data.action_labels)
     s2, a2 = run_policy(back, t, csv_data.action_labels)
@@ -255,14 +257,15 @@ def test_save_load_round_trip(tmp_path, planned, csv_data):
 
 def test_integer_labels_come_back_as_integers(tmp_path, planned):
     _, policy = planned
+    c = policy.controller
     policy2 = type(policy)(
-        policy.net, [0, 1, 2], policy.obs_names, policy.edges, policy.center, policy.rotation, policy.table
+        policy.net, [0, 1, 2], policy.obs_names, TableController(c.edges, c.center, c.rotation, c.table)
     )
     save_policy(tmp_path / "p", policy2)
     back = load_policy(tmp_path / "p")
     a = back.act([0.0, 0.0, 0.0])
     assert type(a) is int and a in (0, 1, 2)
-    assert back.q is None
+    assert back.controller.q is None
     back.act([0.0, 0.0, 0.0], last_action=np.int64(2))  # NumPy integers name the same labels
 
 
@@ -531,10 +534,10 @@ def test_network_policy_acts_like_its_jax_controller(network_planned, csv_data):
     from mpen.rl.nfq import greedy_action as q_greedy
 
     model, policy = network_planned
-    assert policy.controller == "network" and policy.n_states is None
+    assert policy.kind == "network" and policy.n_states is None
     states, chosen = run_policy(policy, csv_data.transitions, LABELS)
     np.testing.assert_allclose(states, encode_transitions(model, csv_data.transitions), atol=1e-5)
-    head = policy.head
+    head = policy.controller.head
     if policy.meta["method"] == "nfq":
         want = q_greedy(jax.tree.map(np.float32, head), states.astype(np.float32))
     else:
@@ -550,7 +553,7 @@ def test_network_policy_round_trip_and_refusals(tmp_path, network_planned, csv_d
     _, policy = network_planned
     save_policy(tmp_path / "p", policy)
     back = load_policy(tmp_path / "p")
-    assert back.controller == "network" and back.meta["method"] == policy.meta["method"]
+    assert back.kind == "network" and back.meta["method"] == policy.meta["method"]
     obs = csv_data.transitions.obs
     policy.reset()
     back.reset()

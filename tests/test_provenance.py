@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 from mpen import __version__
 from mpen.cli import app
 from mpen.data.windows import Normalizer
+from mpen.deploy.controllers import TableController
 from mpen.deploy.policy import Policy, RecallNet, load_policy, save_policy
 from mpen.models.checkpoint import CONFIG, MPENModel, load_model, save_model
 from mpen.models.mpen import MPENConfig, init_params
@@ -111,16 +112,13 @@ def test_model_and_policy_directories_carry_it_and_load_without_it(tmp_path):
         RecallNet.from_model(model),
         [0, 1, 2],
         ["a", "b", "c"],
-        edges,
-        np.zeros(2),
-        np.eye(2),
-        np.arange(4) % 3,
+        TableController(edges, np.zeros(2), np.eye(2), np.arange(4) % 3),
     )
     save_policy(tmp_path / "p", policy)
     assert json.loads((tmp_path / "p" / "policy.json").read_text())["provenance"]["packages"]["numpy"]
     _strip(tmp_path / "p", "policy.json")
     loaded = load_policy(tmp_path / "p")
-    np.testing.assert_array_equal(loaded.table, policy.table)
+    np.testing.assert_array_equal(loaded.controller.table, policy.controller.table)
 
 
 def test_run_json_carries_it_and_resuming_ignores_it(tmp_path):

@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 from mpen.cli import app
 from mpen.data.transitions import Transitions
 from mpen.data.windows import Normalizer
+from mpen.deploy.controllers import TableController
 from mpen.deploy.policy import Policy, RecallNet, load_policy, save_policy
 from mpen.envs import cartpole
 from mpen.envs.plant import CartPolePlant
@@ -63,7 +64,9 @@ def test_input_clip_is_the_same_in_every_recall(tmp_path):
     filt, net = OnlineFilter(model), RecallNet.from_model(model)
     table = np.zeros(8**CLIP.state_dim, np.int64)
     grid = Discretizer.from_ranges(-np.ones(CLIP.state_dim), np.ones(CLIP.state_dim), 8)
-    policy = Policy(net, [0, 1, 2], ["x", "x_dot", "theta"], **grid_arrays(grid), table=table)
+    policy = Policy(
+        net, [0, 1, 2], ["x", "x_dot", "theta"], TableController(**grid_arrays(grid), table=table)
+    )
     save_policy(tmp_path / "p", policy)
     loaded = load_policy(tmp_path / "p")
     assert loaded.net.input_clip == 0.5
@@ -147,7 +150,7 @@ def test_grid_on_the_leading_principal_axes(tmp_path):
     params = init_params(jax.random.PRNGKey(0), cfg)
     net = RecallNet.from_model(MPENModel(cfg, params, Normalizer.fit(x[:, :3])))
     table = rng.integers(0, 3, 36)
-    policy = Policy(net, [0, 1, 2], ["a", "b", "c"], **grid_arrays(two), table=table)
+    policy = Policy(net, [0, 1, 2], ["a", "b", "c"], TableController(**grid_arrays(two), table=table))
     save_policy(tmp_path / "k", policy)
     loaded = load_policy(tmp_path / "k")
     states = rng.normal(size=(200, 5)) @ rng.normal(size=(5, 5))

@@ -322,18 +322,18 @@ def _keep_better(old, new, dataset, cfg, seed: int, gamma: float):
 def _written(policy, planner: str, out: Path) -> str:
     """The line that says what was written."""
     meta = policy.meta
-    if policy.controller == "table":
+    if policy.kind == "table":
         return (
             f"policy in {out} ({meta['visited_cells']:,} of {meta['cells']:,} cells visited, "
             f"{meta['transitions']:,} transitions, {meta['iterations']} policy iterations)"
         )
-    if policy.controller == "lqr":
+    if policy.kind == "lqr":
         return (
             f"lqr policy in {out} (regulating {', '.join(meta['lqr']['regulate'])}; closed-loop spectral "
             f"radius of the model {meta['closed_loop_radius']:.4g}; fitted on {meta['rows']:,} rows)"
         )
-    if policy.controller == "mpc":
-        c = policy.mpc
+    if policy.kind == "mpc":
+        c = policy.controller
         return (
             f"mpc policy in {out} ({len(c.plans):,} plans of {c.horizon} steps, scored by {c.n_members} "
             f"network{'s' if c.n_members > 1 else ''} at every step)"

@@ -15,10 +15,13 @@ stored with a leading member axis on every weight (M, ...), as ``forecast_member
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 
 from mpen.deploy.connectors import connector as _connector
+from mpen.deploy.controllers import Controller, Layout, as_float64, checked_tensor, no_extra
+from mpen.deploy.files import flatten_tree
 from mpen.deploy.limits import MAX_LAGS, MAX_MEMBERS
 
 MAX_MPC_WORK = 2_000_000  # members x plans x horizon: the network steps of one decision
@@ -36,7 +39,7 @@ def _reward(p: dict, s: np.ndarray, a: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class MPCController:
+class MPCController(Controller):
     """Receding-horizon control among candidate plans, scored by the forecasts of M MPEN networks.
 
     members: MPEN weights (float64) with a leading member axis; plans (C, H): controller action indices;
@@ -50,6 +53,9 @@ class MPCController:
     action_inputs: np.ndarray
     pessimism: float = 0.0
     reward_scale: tuple[float, float] = (0.0, 1.0)
+
+    kind: ClassVar[str] = "mpc"
+    reads_window: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
         plans = np.asarray(self.plans)
@@ -124,6 +130,135 @@ class MPCController:
     def choose(self, obs: np.ndarray, prev_action: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """The controller action (N,) for N recall windows: the first action of the best-scored plan."""
         return self.plans[np.argmax(self.scores(obs, prev_action, valid), axis=1), 0]
+
+    def choose_windows(self, obs: np.ndarray, prev_action: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        return self.choose(obs, prev_action, valid)
+
+    def check(self, state_dim: int, action_dim: int, n_actions: int) -> None:
+        if self.action_inputs.shape != (n_actions, action_dim):
+            raise ValueError("the mpc controller's action inputs must be one row per action of the policy")
+
+    def tensors(self) -> dict[str, np.ndarray]:
+        out = {
+            f"mpc.members.{k}": np.ascontiguousarray(v, np.float64)
+            for k, v in flatten_tree(self.members).items()
+        }
+        out["mpc.plans"] = np.ascontiguousarray(self.plans, np.int64)
+        out["mpc.weights"] = np.ascontiguousarray(self.weights, np.float64)
+        return out
+
+    def settings(self) -> dict:
+        return {
+            "mpc": {
+                "members": self.n_members,
+                "actions": len(self.action_inputs),
+                "plans": len(self.plans),
+                "horizon": self.horizon,
+                "pessimism": float(self.pessimism),
+                "reward_scale": [float(v) for v in self.reward_scale],
+            }
+        }
+
+    @classmethod
+    def read(cls, doc: dict, t: dict[str, np.ndarray], layout: Layout) -> MPCController:
+        """The controller from policy.json's "mpc" and the tensors "mpc.*", its sizes checked both ways."""
+        if layout.controller_input != "state":
+            raise ValueError("an mpc controller reads the recall window (controller_input: state)")
+        settings = doc.get("mpc")
+        if not isinstance(settings, dict):
+            raise KeyError("an mpc policy needs its 'mpc' settings")
+        members = _member_tree(t, "mpc.members.", layout)
+        expected = {f"mpc.members.{k}" for k in flatten_tree(members)} | {"mpc.plans", "mpc.weights"}
+        no_extra(t, "mpc.", expected, "mpc")
+        plans = t.get("mpc.plans")
+        if plans is None or plans.ndim != 2 or not np.issubdtype(plans.dtype, np.integer):
+            raise KeyError("weights lack a valid 'mpc.plans' (plans, horizon) of action indices")
+        inputs = layout.action_inputs
+        sizes_seen = {
+            "members": members["past"]["out"]["b"].shape[0],
+            "actions": len(inputs),
+            "plans": plans.shape[0],
+            "horizon": plans.shape[1],
+        }
+        for key, value in sizes_seen.items():
+            if settings.get(key) != value or isinstance(settings.get(key), bool):
+                raise ValueError(
+                    f"mpc.{key} is {settings.get(key)!r} in policy.json, {value} in the weights and actions"
+                )
+        pessimism, scale = settings.get("pessimism", 0.0), settings.get("reward_scale", [0.0, 1.0])
+        numbers = isinstance(scale, list) and len(scale) == 2
+        numbers = numbers and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in [pessimism, *scale]
+        )
+        if not numbers:
+            raise ValueError("mpc.pessimism must be a number and mpc.reward_scale two numbers")
+        return cls(
+            members=as_float64(members),
+            plans=plans,
+            weights=checked_tensor(t, "mpc.weights", (plans.shape[1],)),
+            action_inputs=np.asarray(inputs, np.float64),
+            pessimism=float(pessimism),
+            reward_scale=(float(scale[0]), float(scale[1])),
+        )
+
+
+def _member_tree(t: dict[str, np.ndarray], prefix: str, layout: Layout) -> dict:
+    """The member networks stored under ``prefix`` in the tensors ``t``, every shape checked against the
+    chain of the recall's sizes (``layout``: obs_dim z, action_dim a, width h, state_dim s, the connector)
+    with a common member axis M and reward head width taken from the tensors. KeyError / ValueError on any
+    mismatch."""
+    z, a, h, s = layout.z, layout.a, layout.h, layout.s
+    first = t.get(f"{prefix}past.out.b")
+    if first is None or first.ndim != 2 or not 1 <= first.shape[0] <= MAX_MEMBERS:
+        raise KeyError(f"weights lack a valid {prefix + 'past.out.b'!r} (members, width)")
+    n = first.shape[0]
+
+    def conn(name: str, n_in: int, n_out: int) -> dict:
+        p = f"{prefix}{name}."
+        out: dict[str, Any] = {}
+        if layout.skip:
+            out["lin"] = {"w": checked_tensor(t, p + "lin.w", (n, n_in, n_out))}
+        if layout.connector == "mlp":
+            hid_b = t.get(p + "hid.b")
+            if hid_b is None or hid_b.ndim != 2 or hid_b.shape[0] != n or hid_b.shape[1] < 1:
+                raise KeyError(f"weights lack a valid {p + 'hid.b'!r}")
+            width = hid_b.shape[1]
+            out["hid"] = {
+                "w": checked_tensor(t, p + "hid.w", (n, n_in, width)),
+                "b": checked_tensor(t, p + "hid.b", (n, width)),
+            }
+            n_in = width
+        out["out"] = {
+            "w": checked_tensor(t, p + "out.w", (n, n_in, n_out)),
+            "b": checked_tensor(t, p + "out.b", (n, n_out)),
+        }
+        return out
+
+    tree = {
+        "past": conn("past", h + z + a + 1, h),
+        "present": conn("present", h + a, h),
+        "future": conn("future", h + a, h),
+    }
+    if layout.bridge:
+        tree["bridge"] = conn("bridge", h, s)
+        tree["expand"] = conn("expand", s, h)
+    r_b = t.get(f"{prefix}reward.hid.b")
+    if r_b is None or r_b.ndim != 2 or r_b.shape[0] != n or r_b.shape[1] < 1:
+        raise KeyError(f"weights lack a valid {prefix + 'reward.hid.b'!r}")
+    r = r_b.shape[1]
+    tree["reward"] = {
+        "hid": {
+            "w": checked_tensor(t, f"{prefix}reward.hid.w", (n, h + a, r)),
+            "b": checked_tensor(t, f"{prefix}reward.hid.b", (n, r)),
+        },
+        "out": {
+            "w": checked_tensor(t, f"{prefix}reward.out.w", (n, r, 1)),
+            "b": checked_tensor(t, f"{prefix}reward.out.b", (n, 1)),
+        },
+    }
+    if layout.skip:
+        tree["reward"]["lin"] = {"w": checked_tensor(t, f"{prefix}reward.lin.w", (n, h + a, 1))}
+    return tree
 
 
 CANDIDATES = ("nudge", "held", "both")

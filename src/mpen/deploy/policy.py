@@ -44,6 +44,19 @@ from typing import Any
 import numpy as np
 
 from mpen.deploy.connectors import connector as _connector
+from mpen.deploy.controllers import (
+    CONTROLLER_INPUTS,
+    Controller,
+    Layout,
+    LinearController,
+    NetworkController,
+    PolicyInputError,
+    TableController,
+    as_float64,
+    checked_tensor,
+    no_extra,
+)
+from mpen.deploy.controllers import head_outputs as head_outputs  # re-exported: part of this module's API
 from mpen.deploy.files import (
     ModelFileError,
     check_normalization,
@@ -58,20 +71,18 @@ from mpen.deploy.limits import (
     MAX_ACTIONS,
     MAX_LAGS,
     MAX_MAGNITUDE,
-    MAX_MEMBERS,
-    MAX_TABLE_STATES,
     MAX_WEIGHTS_BYTES,
 )
 from mpen.deploy.mpc import MPCController
 from mpen.provenance import provenance
-from mpen.rl.discretize import bin_index
 
 FORMAT = "mpen-policy"
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
-CONTROLLERS = ("table", "network", "mpc", "lqr")
-CONTROLLER_INPUTS = ("state", "state+observation")
-MAX_ENSEMBLE = 64  # members of an ensemble controller network
+CONTROLLER_TYPES: dict[str, type[Controller]] = {
+    c.kind: c for c in (TableController, NetworkController, MPCController, LinearController)
+}
+CONTROLLERS = tuple(CONTROLLER_TYPES)
 CONFIG = "policy.json"
 WEIGHTS = "weights.safetensors"
 OWN_FILES = (CONFIG, WEIGHTS)
@@ -79,10 +90,6 @@ OWN_FILES = (CONFIG, WEIGHTS)
 
 class PolicyFileError(ModelFileError):
     """A policy directory that is missing, corrupt, or of another format or version."""
-
-
-class PolicyInputError(ValueError):
-    """An observation or action given to a policy or filter that it cannot use."""
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -106,7 +113,7 @@ class RecallNet:
     def from_model(cls, model: Any) -> RecallNet:
         """From an :class:`mpen.models.checkpoint.MPENModel` (weights may be JAX or NumPy arrays)."""
         cfg = model.config
-        params = {k: _as_float64(model.params[k]) for k in ("past", "bridge") if k in model.params}
+        params = {k: as_float64(model.params[k]) for k in ("past", "bridge") if k in model.params}
         norm = model.obs_normalizer
         return cls(
             params, cfg.past, cfg.obs_dim, cfg.action_dim, cfg.state_dim, norm.mean, norm.std, cfg.input_clip
@@ -129,12 +136,6 @@ class RecallNet:
             x = np.concatenate([h, obs[..., k, :], prev_action[..., k, :], valid[..., k, None]], axis=-1)
             h = _connector(self.params["past"], x)
         return _connector(self.params["bridge"], h) if "bridge" in self.params else h
-
-
-def _as_float64(tree: dict) -> dict:
-    return {
-        k: _as_float64(v) if isinstance(v, dict) else np.asarray(v, dtype=np.float64) for k, v in tree.items()
-    }
 
 
 class StateFilter:
@@ -245,118 +246,30 @@ def _float_vector(value: Any, dim: int, what: str, names: str = "") -> np.ndarra
 # the policy
 
 
-def head_outputs(head: dict, states: np.ndarray) -> np.ndarray:
-    """The controller network's outputs (..., A) for MPEN states (..., S).
-
-    head = {"mean", "std": input standardization; "expand": connector (optional, the MPEN's expand layer);
-    "layers": {"l0": {"w", "b"}, ...}: tanh hidden layers and a linear output; an ensemble of K networks has
-    a leading member axis on every layer's weights (K, in, out) and biases (K, out), and its output is the
-    members' mean less "pessimism" (optional, shape (1,)) times their standard deviation}.
-    """
-    x = (np.asarray(states, np.float64) - head["mean"]) / head["std"]
-    if "expand" in head:
-        x = _connector(head["expand"], x)
-    layers = head["layers"]
-    members = layers["l0"]["w"].ndim == 3
-    if members:
-        x = np.broadcast_to(x, (layers["l0"]["w"].shape[0], *x.shape))
-    for i in range(len(layers)):
-        w, b = layers[f"l{i}"]["w"], layers[f"l{i}"]["b"]
-        x = (
-            np.einsum("k...i,kio->k...o", x, w) + b.reshape(b.shape[0], *[1] * (x.ndim - 2), -1)
-            if members
-            else x @ w + b
-        )
-        if i < len(layers) - 1:
-            x = np.tanh(x)
-    if members:
-        x = x.mean(0) - float(np.reshape(head.get("pessimism", 0.0), -1)[0]) * x.std(0)
-    return x
-
-
-@dataclass(frozen=True)
-class LinearController:
-    """A linear regulator on the recalled state (``mpen plan --method lqr``): the force
-    ``u = -gain @ s + bias``; the action of the largest of ``forces`` where u > 0, of the smallest where
-    u <= 0, and the action of the smallest |force| where ``|u| < deadband`` (the rule of the experiments'
-    agent, :func:`mpen.experiments.agent.linear_action`). ``forces`` (A,): each action's input value."""
-
-    gain: np.ndarray  # (S,)
-    bias: float
-    forces: np.ndarray  # (A,) distinct
-    deadband: float
-
-    def __post_init__(self) -> None:
-        gain, forces = np.asarray(self.gain, np.float64), np.asarray(self.forces, np.float64)
-        if gain.ndim != 1 or len(gain) < 1 or forces.ndim != 1 or not 2 <= len(forces) <= MAX_ACTIONS:
-            raise ValueError(f"an lqr controller needs a gain (S,) and 2 to {MAX_ACTIONS:,} action values")
-        numbers = np.r_[gain, forces, self.bias, self.deadband]
-        if not np.all(np.isfinite(numbers)):
-            raise ValueError("the lqr gain, bias, action values and dead band must be finite")
-        if len(np.unique(forces)) != len(forces):
-            raise ValueError("the lqr action values must be distinct")
-        if not self.deadband >= 0:
-            raise ValueError(f"the lqr dead band must be >= 0, got {self.deadband}")
-        object.__setattr__(self, "gain", gain)
-        object.__setattr__(self, "forces", forces)
-        object.__setattr__(self, "bias", float(self.bias))
-        object.__setattr__(self, "deadband", float(self.deadband))
-
-    def force(self, states: np.ndarray) -> np.ndarray:
-        """The regulator's force u (...,) for states (..., S)."""
-        return self.bias - np.asarray(states, np.float64) @ self.gain
-
-    def choose(self, states: np.ndarray) -> np.ndarray:
-        """The action indices (N,) for states (N, S)."""
-        u = self.force(states)
-        push = np.where(u > 0, np.argmax(self.forces), np.argmin(self.forces))
-        return np.where(np.abs(u) < self.deadband, np.argmin(np.abs(self.forces)), push).astype(np.int64)
-
-
 @dataclass
 class Policy:
     """Recall + controller: ``reset()``, then ``act(observation, last_action=None)`` per step.
 
-    The controller is a grid and a policy table (``edges``, ``center``, ``rotation``, ``table``), or, when
-    ``head`` is given, a network whose largest output picks the action (see :func:`head_outputs`), or
-    ``mpc``, or ``lqr`` (a :class:`LinearController` on the state). The
-    controller chooses an index: into ``action_labels`` (a model trained on discrete actions; ``act`` returns
-    the label), or into ``action_set`` (K, A) (a model trained on continuous actions, planned on a discrete
-    set of them; ``act`` returns the chosen action's vector, and the applied action is a vector too).
+    ``controller`` (:mod:`mpen.deploy.controllers`): a grid and a policy table, a network whose largest output
+    picks the action, a linear regulator on the state, or model-predictive control on the recall window
+    (:class:`mpen.deploy.mpc.MPCController`). It chooses an index: into ``action_labels`` (a model trained on
+    discrete actions; ``act`` returns the label), or into ``action_set`` (K, A) (a model trained on
+    continuous actions, planned on a discrete set of them; ``act`` returns the chosen action's vector, and
+    the applied action is a vector too).
     """
 
     net: RecallNet
     action_labels: list | None
     obs_names: list[str]
-    edges: np.ndarray | None = None  # (K, B-1) inner bin edges (K = D unless the grid is on K < D axes)
-    center: np.ndarray | None = None  # (D,)
-    rotation: np.ndarray | None = None  # (D, K)
-    table: np.ndarray | None = None  # (B**K,) action index per grid cell
-    q: np.ndarray | None = None  # (B**D, A) Q values of the planned model
+    controller: Controller
     meta: dict = field(default_factory=dict)  # planning settings and statistics
-    head: dict | None = None  # controller network (float64 NumPy), instead of the grid and table
     action_set: np.ndarray | None = None  # (K, action_dim): the actions of a continuous-action policy
-    # what the controller network sees: "state" (the MPEN state), or "state+observation" (the state and the
-    # current observation, normalized, side by side)
-    controller_input: str = "state"
-    # model-predictive control (mpen plan --method mpc): plans scored by the model's networks at every step,
-    # instead of a table or a controller network
-    mpc: MPCController | None = None
-    # a linear regulator on the recalled state (mpen plan --method lqr)
-    lqr: LinearController | None = None
 
     def __post_init__(self) -> None:
-        kinds = (self.table is not None) + (self.head is not None) + (self.mpc is not None)
-        kinds += self.lqr is not None
-        if kinds != 1:
+        if not isinstance(self.controller, Controller):
             raise ValueError(
                 "a policy needs exactly one controller: a table (with its grid), a network, mpc or lqr"
             )
-        if self.controller_input not in CONTROLLER_INPUTS or (
-            self.head is None and self.controller_input != "state"
-        ):
-            choices = ", ".join(CONTROLLER_INPUTS)
-            raise ValueError(f"controller_input must be one of {choices} (a table: state)")
         if (self.action_labels is None) == (self.action_set is None):
             raise ValueError("a policy has action labels (discrete actions) or an action set (continuous)")
         if self.action_set is not None:
@@ -372,14 +285,14 @@ class Policy:
         else:
             self.action_labels = [label_key(v) for v in self.action_labels]
             self._filter = StateFilter(self.net, self.action_labels, self.obs_names)
-        if self.mpc is not None and self.mpc.action_inputs.shape != (self.n_actions, self.net.action_dim):
-            raise ValueError("the mpc controller's action inputs must be one row per action of the policy")
-        if self.lqr is not None and (
-            self.lqr.gain.shape != (self.net.state_dim,) or self.lqr.forces.shape != (self.n_actions,)
-        ):
-            raise ValueError("the lqr controller needs one gain per state dimension and one value per action")
+        self.controller.check(self.net.state_dim, self.net.action_dim, self.n_actions)
         self._last: Any = None
         self.state_index: int | None = None
+
+    @property
+    def kind(self) -> str:
+        """The controller's kind: "table", "network", "mpc" or "lqr" (policy.json's "controller")."""
+        return self.controller.kind
 
     @property
     def n_actions(self) -> int:
@@ -409,17 +322,9 @@ class Policy:
         return self._filter.state
 
     @property
-    def controller(self) -> str:
-        if self.mpc is not None:
-            return "mpc"
-        if self.lqr is not None:
-            return "lqr"
-        return "table" if self.head is None else "network"
-
-    @property
     def n_states(self) -> int | None:
-        """Grid cells of a table policy (None for a network controller)."""
-        return None if self.table is None else len(self.table)
+        """Grid cells of a table policy (None for any other controller)."""
+        return self.controller.n_states if isinstance(self.controller, TableController) else None
 
     def reset(self) -> None:
         """Forget the history: call at every episode start."""
@@ -440,37 +345,29 @@ class Policy:
     def _decide(self, f: StateFilter, observation: Any, prev: Any) -> Any:
         """Take in one step through the filter ``f`` and return the controller's action for it."""
         s = f.update(observation, prev)
-        if self.mpc is None:
+        if not self.controller.reads_window:
             return self.action_for_state(s, observation)
         obs, prev_action, valid = f.window()
-        return self.action(int(self.mpc.choose(obs[None], prev_action[None], valid[None])[0]))
+        return self.action(int(self.controller.choose_windows(obs[None], prev_action[None], valid[None])[0]))
 
-    def controller_inputs(self, states: np.ndarray, observations: Any = None) -> np.ndarray:
-        """What the controller network sees for MPEN states (..., S): the states, or with
-        ``controller_input`` "state+observation" the states and the normalized observations (..., Z)."""
-        states = np.asarray(states, np.float64)
-        if self.controller_input == "state":
-            return states
-        if observations is None:
-            raise PolicyInputError("this policy's controller needs the observation beside the state")
-        return np.concatenate([states, self.net.normalize(observations)], axis=-1)
+    def _seen(self, observations: Any) -> np.ndarray | None:
+        """The normalized observations for a controller that sees them beside the state (else None)."""
+        if observations is None or not self.controller.needs_observation:
+            return None
+        return self.net.normalize(observations)
 
     def action_for_state(self, state: np.ndarray, observation: Any = None) -> Any:
         """The controller's action (label or vector) for a given MPEN state (S,) (and the observation it was
         recalled at, for a controller that sees it)."""
-        if self.mpc is not None:
+        if self.controller.reads_window:
             raise PolicyInputError(
-                "an mpc policy acts on the recall window, not on a state (use act / choose)"
+                f"an {self.kind} policy acts on the recall window, not on a state (use act / choose)"
             )
-        if self.head is not None:
-            x = self.controller_inputs(state, observation)
-            return self.action(int(np.argmax(head_outputs(self.head, x))))
-        if self.lqr is not None:
-            return self.action(int(self.lqr.choose(np.asarray(state, np.float64)[None])[0]))
-        self.state_index = int(
-            bin_index(np.asarray(state, np.float64), self.edges, self.center, self.rotation)
-        )
-        return self.action(int(self.table[self.state_index]))
+        state = np.asarray(state, np.float64)
+        if isinstance(self.controller, TableController):
+            self.state_index = int(self.controller.cells(state))
+            return self.action(int(self.controller.table[self.state_index]))
+        return self.action(int(self.controller.choose_states(state, self._seen(observation))))
 
     def predict(
         self,
@@ -540,7 +437,7 @@ class Policy:
         controller on the state decides on them; an mpc controller needs the windows and ignores them)."""
         obs = self._observation_matrix(observations)
         starts = self._starts(len(obs), episode_starts)
-        if self.mpc is None:
+        if not self.controller.reads_window:
             if states is None:
                 states = self._recall(obs, actions, starts, chunk)
             return self.action_indices(states, obs)
@@ -553,8 +450,8 @@ class Policy:
         """The controller's action indices (N,) for N recall windows (normalized observations (N, P+1, Z),
         the action before each (N, P+1, A), valid flags (N, P+1)); ``observations`` (N, Z): the current raw
         observations, for a controller that sees them."""
-        if self.mpc is not None:
-            return self.mpc.choose(obs, prev_action, valid)
+        if self.controller.reads_window:
+            return self.controller.choose_windows(obs, prev_action, valid)
         return self.action_indices(self.net.encode(obs, prev_action, valid), observations)
 
     def _recall(self, obs: np.ndarray, actions: Any, starts: np.ndarray, chunk: int) -> np.ndarray:
@@ -613,22 +510,19 @@ class Policy:
     def action_indices(self, states: np.ndarray, observations: Any = None) -> np.ndarray:
         """The controller's action indices (N,) (positions in ``action_labels`` or rows of ``action_set``) for
         MPEN states (N, S) (and the observations (N, Z) they were recalled at, for a controller that sees
-        them: ``controller_input`` "state+observation")."""
-        if self.mpc is not None:
-            raise PolicyInputError("an mpc policy acts on recall windows, not on states (use logged_choices)")
+        them: a network with ``inputs`` "state+observation")."""
+        if self.controller.reads_window:
+            raise PolicyInputError(
+                f"an {self.kind} policy acts on recall windows, not on states (use logged_choices)"
+            )
         states = np.asarray(states, np.float64).reshape(-1, self.net.state_dim)
-        if self.head is not None:
-            x = self.controller_inputs(states, observations)
-            return np.argmax(head_outputs(self.head, x), axis=-1).astype(np.int64)
-        if self.lqr is not None:
-            return self.lqr.choose(states)
-        return np.asarray(self.table[self.state_indices(states)], np.int64)
+        return self.controller.choose_states(states, self._seen(observations))
 
     def state_indices(self, states: np.ndarray) -> np.ndarray:
         """Grid cells of many states (N, S) (table policies only)."""
-        if self.table is None:
-            raise ValueError(f"this policy's controller is {self.controller}, not a grid")
-        return np.asarray(bin_index(np.asarray(states, np.float64), self.edges, self.center, self.rotation))
+        if not isinstance(self.controller, TableController):
+            raise ValueError(f"this policy's controller is {self.kind}, not a grid")
+        return self.controller.cells(states)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -645,37 +539,7 @@ def save_policy(path: str | Path, policy: Policy) -> None:
     tensors = {
         f"recall.{k}": np.ascontiguousarray(v, np.float64) for k, v in flatten_tree(net.params).items()
     }
-    if policy.head is not None:
-        tensors.update(
-            {f"head.{k}": np.ascontiguousarray(v, np.float64) for k, v in flatten_tree(policy.head).items()}
-        )
-    elif policy.mpc is not None:
-        mpc = policy.mpc
-        tensors.update(
-            {
-                f"mpc.members.{k}": np.ascontiguousarray(v, np.float64)
-                for k, v in flatten_tree(mpc.members).items()
-            }
-        )
-        tensors["mpc.plans"] = np.ascontiguousarray(mpc.plans, np.int64)
-        tensors["mpc.weights"] = np.ascontiguousarray(mpc.weights, np.float64)
-    elif policy.lqr is not None:
-        reg = policy.lqr
-        tensors["lqr.gain"] = np.ascontiguousarray(reg.gain, np.float64)
-        tensors["lqr.forces"] = np.ascontiguousarray(reg.forces, np.float64)
-        tensors["lqr.bias"] = np.asarray([reg.bias], np.float64)
-        tensors["lqr.deadband"] = np.asarray([reg.deadband], np.float64)
-    else:
-        tensors.update(
-            {
-                "grid.edges": np.ascontiguousarray(policy.edges, np.float64),
-                "grid.center": np.ascontiguousarray(policy.center, np.float64),
-                "grid.rotation": np.ascontiguousarray(policy.rotation, np.float64),
-                "table.policy": np.ascontiguousarray(policy.table, np.int64),
-            }
-        )
-    if policy.q is not None:
-        tensors["table.q"] = np.ascontiguousarray(policy.q, np.float64)
+    tensors.update(policy.controller.tensors())
     doc = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -698,22 +562,8 @@ def save_policy(path: str | Path, policy: Policy) -> None:
             if policy.action_set is not None
             else {}
         ),
-        "controller": policy.controller,
-        **({"controller_input": policy.controller_input} if policy.controller_input != "state" else {}),
-        **(
-            {
-                "mpc": {
-                    "members": policy.mpc.n_members,
-                    "actions": policy.n_actions,
-                    "plans": len(policy.mpc.plans),
-                    "horizon": policy.mpc.horizon,
-                    "pessimism": float(policy.mpc.pessimism),
-                    "reward_scale": [float(v) for v in policy.mpc.reward_scale],
-                }
-            }
-            if policy.mpc is not None
-            else {}
-        ),
+        "controller": policy.kind,
+        **policy.controller.settings(),
         "meta": policy.meta,
         "provenance": provenance(),  # never read back (mpen.provenance)
     }
@@ -795,19 +645,46 @@ def _recall_sizes(rc: dict) -> tuple[int, int, int, int, int]:
     )
 
 
-def checked_tensor(t: dict, name: str, shape: tuple) -> np.ndarray:
-    if name not in t:
-        raise KeyError(f"weights lack {name!r}")
-    a = t[name]
-    if a.shape != shape:
-        raise ValueError(f"{name} has shape {a.shape}, expected {shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} holds NaN or inf")
-    return a
-
-
 def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
-    rc = doc["recall"]
+    net, (connector, skip, bridge) = _read_recall(doc["recall"], doc["obs_normalizer"], t)
+    z, a = net.obs_dim, net.action_dim
+    labels, action_set, n_out = _read_actions(doc, a)
+    names = doc["obs_names"]
+    if not isinstance(names, list) or len(names) != z or not all(isinstance(v, str) for v in names):
+        raise ValueError(f"obs_names must be a list of {z} strings")
+    meta = doc.get("meta", {})
+    kind = doc.get("controller", "table")
+    if kind not in CONTROLLER_TYPES:
+        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {kind!r}")
+    seen = doc.get("controller_input", "state")
+    if seen not in CONTROLLER_INPUTS or (kind == "table" and seen != "state"):
+        raise ValueError(f"controller_input must be one of {', '.join(CONTROLLER_INPUTS)} (tables: state)")
+    layout = Layout(
+        z=z,
+        a=a,
+        h=net.width,
+        s=net.state_dim,
+        connector=connector,
+        skip=skip,
+        bridge=bridge,
+        n_actions=n_out,
+        action_inputs=np.eye(a) if action_set is None else action_set,
+        labelled=labels is not None,
+        controller_input=seen,
+    )
+    return Policy(
+        net=net,
+        action_labels=labels,
+        obs_names=names,
+        controller=CONTROLLER_TYPES[kind].read(doc, t, layout),
+        meta=meta if isinstance(meta, dict) else {},
+        action_set=action_set,
+    )
+
+
+def _read_recall(rc: dict, norm: dict, t: dict[str, np.ndarray]) -> tuple[RecallNet, tuple[str, bool, bool]]:
+    """The recall network of policy.json's "recall" and "obs_normalizer" and the tensors "recall.*", and its
+    connector (kind, linear skip, bridge)."""
     z, a, p, s, h = _recall_sizes(rc)
     connector, bridge, skip = rc["connector"], rc["bridge"], rc.get("linear_skip", False)
     if connector not in ("linear", "mlp") or not isinstance(bridge, bool) or not isinstance(skip, bool):
@@ -840,118 +717,32 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
     params = {"past": conn("recall.past", h + z + a + 1, h)}
     if bridge:
         params["bridge"] = conn("recall.bridge", h, s)
-    expected = {f"recall.{k}" for k in flatten_tree(params)}
-    extra = {k for k in t if k.startswith("recall.")} - expected
-    if extra:
-        raise ValueError(f"unexpected recall weights {sorted(extra)}")
-    norm = doc["obs_normalizer"]
+    no_extra(t, "recall.", {f"recall.{k}" for k in flatten_tree(params)}, "recall")
     try:
         mean, std = check_normalization(norm["mean"], norm["std"], z)
     except ValueError as e:
         raise ValueError(f"obs_normalizer: {e}") from None
-    labels = doc["action_labels"]
-    action_set = None
-    if labels is None:  # continuous actions: the controller chooses among the rows of "action_set"
-        action_set = _action_set(doc.get("action_set"), a)
-        n_out = len(action_set)
-    else:
-        names_ok = all(isinstance(v, int | str) for v in labels) if isinstance(labels, list) else False
-        if not names_ok or len(labels) != a:
-            raise ValueError(f"action_labels must be a list of {a} integers or strings (or null)")
-        if len({label_key(v) for v in labels}) != a:
-            raise ValueError("action_labels must be distinct")
-        if "action_set" in doc:
-            raise ValueError("action_set belongs to a policy without action labels (continuous actions)")
-        n_out = a
-    names = doc["obs_names"]
-    if not isinstance(names, list) or len(names) != z or not all(isinstance(v, str) for v in names):
-        raise ValueError(f"obs_names must be a list of {z} strings")
-    meta = doc.get("meta", {})
     clip = rc.get("input_clip", 0.0)
     if isinstance(clip, bool) or not isinstance(clip, int | float) or not 0 <= clip < float("inf"):
         raise ValueError(f"recall.input_clip must be a finite number >= 0, got {clip!r}")
-    net = RecallNet(_as_float64(params), p, z, a, s, mean, std, float(clip))
-    controller = doc.get("controller", "table")
-    if controller not in CONTROLLERS:
-        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
-    seen = doc.get("controller_input", "state")
-    if seen not in CONTROLLER_INPUTS or (controller == "table" and seen != "state"):
-        raise ValueError(f"controller_input must be one of {', '.join(CONTROLLER_INPUTS)} (tables: state)")
-    if controller == "mpc":
-        if seen != "state":
-            raise ValueError("an mpc controller reads the recall window (controller_input: state)")
-        inputs = np.eye(a) if action_set is None else action_set
-        sizes = {"z": z, "a": a, "h": h, "s": s}
-        return Policy(
-            net=net,
-            action_labels=labels,
-            obs_names=names,
-            meta=meta if isinstance(meta, dict) else {},
-            action_set=action_set,
-            mpc=_mpc(doc.get("mpc"), t, sizes, connector, skip, bridge, inputs),
-        )
-    if controller == "lqr":
-        if seen != "state" or labels is None:
-            raise ValueError(
-                "an lqr controller acts on the state (controller_input: state) among action labels"
-            )
-        return Policy(
-            net=net,
-            action_labels=labels,
-            obs_names=names,
-            meta=meta if isinstance(meta, dict) else {},
-            lqr=_lqr(t, s, n_out),
-        )
-    if controller == "network":
-        return Policy(
-            net=net,
-            action_labels=labels,
-            obs_names=names,
-            meta=meta if isinstance(meta, dict) else {},
-            head=_head(t, s + (z if seen == "state+observation" else 0), n_out),
-            action_set=action_set,
-            controller_input=seen,
-        )
-    edges = t.get("grid.edges")  # (K, B-1): K = S, or the K leading axes of the rotation (table.components)
-    if edges is None or edges.ndim != 2 or not 1 <= edges.shape[0] <= s or edges.shape[1] < 1:
-        raise ValueError(f"grid.edges must have shape (K, bins - 1) with 1 <= K <= {s}")
-    if not np.all(np.isfinite(edges)) or np.any(np.diff(edges, axis=1) <= 0):
-        raise ValueError("grid.edges must be finite and strictly ascending")
-    k = edges.shape[0]
-    if (edges.shape[1] + 1) ** min(k, 64) > MAX_TABLE_STATES:
-        raise ValueError(f"the grid has more than {MAX_TABLE_STATES:,} cells")
-    n_states = (edges.shape[1] + 1) ** k
-    table = checked_tensor(t, "table.policy", (n_states,))
-    if not np.issubdtype(table.dtype, np.integer) or table.min() < 0 or table.max() >= n_out:
-        raise ValueError(f"table.policy must hold action indices in [0, {n_out})")
-    q = checked_tensor(t, "table.q", (n_states, n_out)) if "table.q" in t else None
-    return Policy(
-        net=net,
-        action_labels=labels,
-        obs_names=names,
-        edges=edges.astype(np.float64),
-        center=checked_tensor(t, "grid.center", (s,)).astype(np.float64),
-        rotation=checked_tensor(t, "grid.rotation", (s, k)).astype(np.float64),
-        table=table.astype(np.int64),
-        q=None if q is None else q.astype(np.float64),
-        meta=meta if isinstance(meta, dict) else {},
-        action_set=action_set,
-    )
+    return RecallNet(as_float64(params), p, z, a, s, mean, std, float(clip)), (connector, skip, bridge)
 
 
-def _lqr(t: dict[str, np.ndarray], s: int, a: int) -> LinearController:
-    """The linear regulator from the tensors "lqr.*": gain (S,), action values (A,), bias and dead band
-    (1,) each, finite; no other "lqr." tensors."""
-    expected = {"lqr.gain", "lqr.forces", "lqr.bias", "lqr.deadband"}
-    extra = {k for k in t if k.startswith("lqr.")} - expected
-    if extra:
-        raise ValueError(f"unexpected lqr weights {sorted(extra)}")
-    return LinearController(
-        gain=checked_tensor(t, "lqr.gain", (s,)),
-        bias=float(checked_tensor(t, "lqr.bias", (1,))[0]),
-        forces=checked_tensor(t, "lqr.forces", (a,)),
-        deadband=float(checked_tensor(t, "lqr.deadband", (1,))[0]),
-    )
+def _read_actions(doc: dict, a: int) -> tuple[list | None, np.ndarray | None, int]:
+    """policy.json's action labels (or, for continuous actions, its action set) and how many actions the
+    controller chooses among."""
+    labels = doc["action_labels"]
+    if labels is None:  # continuous actions: the controller chooses among the rows of "action_set"
+        action_set = _action_set(doc.get("action_set"), a)
+        return None, action_set, len(action_set)
+    names_ok = all(isinstance(v, int | str) for v in labels) if isinstance(labels, list) else False
+    if not names_ok or len(labels) != a:
+        raise ValueError(f"action_labels must be a list of {a} integers or strings (or null)")
+    if len({label_key(v) for v in labels}) != a:
+        raise ValueError("action_labels must be distinct")
+    if "action_set" in doc:
+        raise ValueError("action_set belongs to a policy without action labels (continuous actions)")
+    return labels, None, a
 
 
 def _action_set(value: Any, action_dim: int) -> np.ndarray:
@@ -972,173 +763,3 @@ def _action_set(value: Any, action_dim: int) -> np.ndarray:
     if not np.all(np.isfinite(a)) or len(np.unique(a, axis=0)) != len(a):
         raise ValueError("action_set must hold distinct, finite actions")
     return a
-
-
-def _mpc(
-    doc: Any,
-    t: dict[str, np.ndarray],
-    sizes: dict,
-    connector: str,
-    skip: bool,
-    bridge: bool,
-    inputs: np.ndarray,
-) -> MPCController:
-    """The mpc controller from policy.json's "mpc" and the tensors "mpc.*", its sizes checked both ways."""
-    if not isinstance(doc, dict):
-        raise KeyError("an mpc policy needs its 'mpc' settings")
-    members = _member_tree(t, "mpc.members.", sizes, connector, skip, bridge)
-    expected = {f"mpc.members.{k}" for k in flatten_tree(members)} | {"mpc.plans", "mpc.weights"}
-    extra = {k for k in t if k.startswith("mpc.")} - expected
-    if extra:
-        raise ValueError(f"unexpected mpc weights {sorted(extra)}")
-    plans = t.get("mpc.plans")
-    if plans is None or plans.ndim != 2 or not np.issubdtype(plans.dtype, np.integer):
-        raise KeyError("weights lack a valid 'mpc.plans' (plans, horizon) of action indices")
-    n_members = members["past"]["out"]["b"].shape[0]
-    sizes_seen = {
-        "members": n_members,
-        "actions": len(inputs),
-        "plans": plans.shape[0],
-        "horizon": plans.shape[1],
-    }
-    for key, value in sizes_seen.items():
-        if doc.get(key) != value or isinstance(doc.get(key), bool):
-            raise ValueError(
-                f"mpc.{key} is {doc.get(key)!r} in policy.json, {value} in the weights and actions"
-            )
-    pessimism, scale = doc.get("pessimism", 0.0), doc.get("reward_scale", [0.0, 1.0])
-    numbers = isinstance(scale, list) and len(scale) == 2
-    numbers = numbers and all(
-        isinstance(v, int | float) and not isinstance(v, bool) for v in [pessimism, *scale]
-    )
-    if not numbers:
-        raise ValueError("mpc.pessimism must be a number and mpc.reward_scale two numbers")
-    return MPCController(
-        members=_as_float64(members),
-        plans=plans,
-        weights=checked_tensor(t, "mpc.weights", (plans.shape[1],)),
-        action_inputs=np.asarray(inputs, np.float64),
-        pessimism=float(pessimism),
-        reward_scale=(float(scale[0]), float(scale[1])),
-    )
-
-
-def _member_tree(
-    t: dict[str, np.ndarray], prefix: str, sizes: dict, connector: str, skip: bool, bridge: bool
-) -> dict:
-    """The member networks stored under ``prefix`` in the tensors ``t``, every shape checked against the
-    chain of the recall's sizes (``sizes``: obs_dim z, action_dim a, width h, state_dim s) with a common
-    member axis M and reward head width taken from the tensors. KeyError / ValueError on any mismatch."""
-    z, a, h, s = sizes["z"], sizes["a"], sizes["h"], sizes["s"]
-    first = t.get(f"{prefix}past.out.b")
-    if first is None or first.ndim != 2 or not 1 <= first.shape[0] <= MAX_MEMBERS:
-        raise KeyError(f"weights lack a valid {prefix + 'past.out.b'!r} (members, width)")
-    n = first.shape[0]
-
-    def conn(name: str, n_in: int, n_out: int) -> dict:
-        p = f"{prefix}{name}."
-        out: dict = {}
-        if skip:
-            out["lin"] = {"w": checked_tensor(t, p + "lin.w", (n, n_in, n_out))}
-        if connector == "mlp":
-            hid_b = t.get(p + "hid.b")
-            if hid_b is None or hid_b.ndim != 2 or hid_b.shape[0] != n or hid_b.shape[1] < 1:
-                raise KeyError(f"weights lack a valid {p + 'hid.b'!r}")
-            width = hid_b.shape[1]
-            out["hid"] = {
-                "w": checked_tensor(t, p + "hid.w", (n, n_in, width)),
-                "b": checked_tensor(t, p + "hid.b", (n, width)),
-            }
-            n_in = width
-        out["out"] = {
-            "w": checked_tensor(t, p + "out.w", (n, n_in, n_out)),
-            "b": checked_tensor(t, p + "out.b", (n, n_out)),
-        }
-        return out
-
-    tree = {
-        "past": conn("past", h + z + a + 1, h),
-        "present": conn("present", h + a, h),
-        "future": conn("future", h + a, h),
-    }
-    if bridge:
-        tree["bridge"] = conn("bridge", h, s)
-        tree["expand"] = conn("expand", s, h)
-    r_b = t.get(f"{prefix}reward.hid.b")
-    if r_b is None or r_b.ndim != 2 or r_b.shape[0] != n or r_b.shape[1] < 1:
-        raise KeyError(f"weights lack a valid {prefix + 'reward.hid.b'!r}")
-    r = r_b.shape[1]
-    tree["reward"] = {
-        "hid": {
-            "w": checked_tensor(t, f"{prefix}reward.hid.w", (n, h + a, r)),
-            "b": checked_tensor(t, f"{prefix}reward.hid.b", (n, r)),
-        },
-        "out": {
-            "w": checked_tensor(t, f"{prefix}reward.out.w", (n, r, 1)),
-            "b": checked_tensor(t, f"{prefix}reward.out.b", (n, 1)),
-        },
-    }
-    if skip:
-        tree["reward"]["lin"] = {"w": checked_tensor(t, f"{prefix}reward.lin.w", (n, h + a, 1))}
-    return tree
-
-
-def _head(t: dict[str, np.ndarray], s: int, a: int) -> dict:
-    """The controller network from its tensors, every shape checked against the chain S -> ... -> A."""
-    head = {"mean": checked_tensor(t, "head.mean", (s,)), "std": checked_tensor(t, "head.std", (s,))}
-    if not np.all(head["std"] > 0):
-        raise ValueError("head.std must be positive")
-    width = s
-    if any(k.startswith("head.expand.") for k in t):
-        hid = "head.expand.hid.b" in t
-        out_b = t.get("head.expand.out.b")
-        if out_b is None or out_b.ndim != 1:
-            raise KeyError("weights lack a valid 'head.expand.out.b'")
-        expand: dict = {}
-        n_in = s
-        if "head.expand.lin.w" in t:
-            expand["lin"] = {"w": checked_tensor(t, "head.expand.lin.w", (s, out_b.shape[0]))}
-        if hid:
-            m = t["head.expand.hid.b"].shape[0]
-            expand["hid"] = {
-                "w": checked_tensor(t, "head.expand.hid.w", (s, m)),
-                "b": checked_tensor(t, "head.expand.hid.b", (m,)),
-            }
-            n_in = m
-        width = out_b.shape[0]
-        expand["out"] = {
-            "w": checked_tensor(t, "head.expand.out.w", (n_in, width)),
-            "b": checked_tensor(t, "head.expand.out.b", (width,)),
-        }
-        head["expand"] = expand
-    n_layers = len({k.split(".")[2] for k in t if k.startswith("head.layers.l")})
-    if n_layers < 1:
-        raise KeyError("weights lack the controller layers 'head.layers.l0...'")
-    first_b = t.get("head.layers.l0.b")
-    members = () if first_b is None or first_b.ndim != 2 else (first_b.shape[0],)  # an ensemble
-    if members and not 2 <= members[0] <= MAX_ENSEMBLE:
-        raise ValueError(f"an ensemble controller needs 2 to {MAX_ENSEMBLE} members, got {members[0]}")
-    layers = {}
-    for i in range(n_layers):
-        b = t.get(f"head.layers.l{i}.b")
-        if b is None or b.ndim != 1 + len(members) or b.shape[: len(members)] != members:
-            raise KeyError(f"weights lack a valid 'head.layers.l{i}.b'")
-        layers[f"l{i}"] = {
-            "w": checked_tensor(t, f"head.layers.l{i}.w", (*members, width, b.shape[-1])),
-            "b": checked_tensor(t, f"head.layers.l{i}.b", b.shape),
-        }
-        width = b.shape[-1]
-    if width != a:
-        raise ValueError(f"the controller network has {width} outputs for {a} actions")
-    head["layers"] = layers
-    if "head.pessimism" in t:
-        if not members:
-            raise ValueError("head.pessimism belongs to an ensemble controller only")
-        head["pessimism"] = checked_tensor(t, "head.pessimism", (1,))
-        if not head["pessimism"] >= 0:
-            raise ValueError("head.pessimism must be at least 0")
-    expected = {f"head.{k}" for k in flatten_tree(head)}
-    extra = {k for k in t if k.startswith("head.")} - expected
-    if extra:
-        raise ValueError(f"unexpected controller weights {sorted(extra)}")
-    return _as_float64(head)

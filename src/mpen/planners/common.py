@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
 
 import jax
 import numpy as np
@@ -13,6 +12,7 @@ import numpy as np
 from mpen.data.failures import check_reward_signal
 from mpen.data.io import DataError, Dataset
 from mpen.data.transitions import Transitions
+from mpen.deploy.controllers import Controller, NetworkController
 from mpen.deploy.limits import MAX_ACTIONS, MAX_LAGS
 from mpen.deploy.policy import Policy, RecallNet
 from mpen.models.checkpoint import MPENModel
@@ -159,24 +159,34 @@ def model_summary(model: MPENModel) -> dict:
 
 
 def model_policy(
-    model: MPENModel, data: Dataset, meta: dict, action_set: np.ndarray | None = None, **controller: Any
+    model: MPENModel,
+    data: Dataset,
+    meta: dict,
+    controller: Controller,
+    action_set: np.ndarray | None = None,
 ) -> Policy:
-    """The policy on the model's recall with the controller given as :class:`mpen.deploy.policy.Policy` fields
-    (``head=`` a network, ``mpc=`` an mpc controller); its actions are the model's action labels, or the
-    actions of ``action_set`` (continuous models); ``meta`` gets the data file's name."""
+    """The policy of ``controller`` (:mod:`mpen.deploy.controllers`) on the model's recall; its actions are
+    the model's action labels, or the actions of ``action_set`` (continuous models); ``meta`` gets the
+    data file's name."""
     return Policy(
         net=RecallNet.from_model(model),
         action_labels=None if action_set is not None else list(model.action_labels),
         action_set=action_set,
         obs_names=list(data.columns.obs),
+        controller=controller,
         meta=meta | {"data_file": Path(data.path).name if data.path else None},
-        **controller,
     )
 
 
 def network_policy(
-    model: MPENModel, data: Dataset, head: dict, meta: dict, action_set: np.ndarray | None = None
+    model: MPENModel,
+    data: Dataset,
+    head: dict,
+    meta: dict,
+    action_set: np.ndarray | None = None,
+    inputs: str = "state",
 ) -> Policy:
-    """The policy of a controller network ``head`` on the model's recalled state (:func:`model_policy`)."""
+    """The policy of a controller network ``head`` on the model's recalled state (:func:`model_policy`);
+    ``inputs``: what the network sees (:class:`mpen.deploy.controllers.NetworkController`)."""
     head = jax.tree.map(lambda v: np.asarray(v, np.float64), head)
-    return model_policy(model, data, meta, action_set, head=head)
+    return model_policy(model, data, meta, NetworkController(head, inputs), action_set)

@@ -25,9 +25,10 @@ from typing import Any
 import numpy as np
 
 from mpen.data.io import Dataset
+from mpen.deploy.controllers import LinearController
 from mpen.deploy.files import label_key
 from mpen.deploy.limits import MAX_FIT_HORIZON
-from mpen.deploy.policy import LinearController, Policy
+from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
 from mpen.planners.common import (
     Steps,
@@ -269,4 +270,4 @@ def plan(
         "equilibrium_force": gap * fit.f_star,
         "model": model_summary(model),
     }
-    return model_policy(model, data, meta, lqr=controller)
+    return model_policy(model, data, meta, controller)

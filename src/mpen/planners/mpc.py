@@ -142,4 +142,4 @@ def plan(
         "mpc": settings.to_dict() | {"horizon": horizon, "plans": len(plans)},
         "model": model_summary(model),
     }
-    return model_policy(model, data, meta, aset, mpc=controller)
+    return model_policy(model, data, meta, controller, aset)

@@ -88,7 +88,5 @@ def plan(
     }
     if aset is not None:
         meta["action_counts"] = np.bincount(records["action"], minlength=len(aset)).tolist()
-    policy = network_policy(model, data, nfq_.as_head(q), meta, aset)
-    if observation:
-        policy = dataclasses.replace(policy, controller_input="state+observation")
-    return policy
+    inputs = "state+observation" if observation else "state"
+    return network_policy(model, data, nfq_.as_head(q), meta, aset, inputs)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from mpen.data.io import Dataset
+from mpen.deploy.controllers import TableController
 from mpen.deploy.limits import MAX_TABLE_STATES
 from mpen.deploy.policy import Policy, RecallNet
 from mpen.models.checkpoint import MPENModel
@@ -80,8 +81,6 @@ def plan(
         action_labels=None if aset is not None else list(model.action_labels),
         action_set=aset,
         obs_names=list(data.columns.obs),
-        **grid_arrays(grid),
-        table=pi.policy.astype(np.int64),
-        q=pi.q,
+        controller=TableController(**grid_arrays(grid), table=pi.policy.astype(np.int64), q=pi.q),
         meta=meta,
     )
