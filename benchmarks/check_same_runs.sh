@@ -46,5 +46,9 @@ $M fit --data $OUT/ib.csv $I --preset plant --max-epochs 3 --past 5 --future 5 -
 $M evaluate --data $OUT/ib.csv --model $OUT/model-ib --out $OUT/eval-ib.json 2>>$OUT/user.log
 $M plan --data $OUT/ib.csv --model $OUT/model-ib --method mpc --out $OUT/policy-ib-mpc 2>>$OUT/user.log
 $M plan --data $OUT/ib.csv --model $OUT/model-ib --method nfq --iterations 3 --steps 20 --out $OUT/policy-ib-nfq 2>>$OUT/user.log
+# the network controller with the observation, a table on continuous actions, the regulator with distractors
+$M plan --data $OUT/log.csv --model $OUT/model --out $OUT/policy-nfq-obs --method nfq --iterations 3 --steps 20 --with-observation 2>>$OUT/user.log
+$M plan --data $OUT/ib.csv --model $OUT/model-ib --method fixed --bins 3 --out $OUT/policy-ib-table 2>>$OUT/user.log
+$M plan --data $OUT/log-d.csv --model $OUT/model-d --out $OUT/policy-d-lqr --method lqr --regulate x=1,theta=10 2>>$OUT/user.log
 .venv/bin/python benchmarks/check_same.py trace $OUT/trace.npz 2>>$OUT/user.log
 echo done

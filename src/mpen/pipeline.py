@@ -281,28 +281,7 @@ def train_prepared(
     held = [set(r.held_out) for r in results]
     unseen = set.intersection(*[held[i] for i in in_forecast])  # held out by every network of the forecast
     val_ids = [used.episode_ids[i] for i in sorted(unseen)]
-    meta = {
-        "columns": used.columns.to_dict(),
-        "data": {
-            "file": Path(used.path).name if used.path else None,
-            "rows": int(t.n),
-            "episodes": used.n_episodes,
-            "skipped_episodes": setup.skipped_episodes,
-            "terminal_rows": int(t.terminal.sum()),
-            "fingerprint": used.fingerprint,
-        },
-        # held out for early stopping by every network of the forecast (none: early stop on the training loss,
-        # or restarts on folds whose mean forecast has seen every episode)
-        "validation_episodes": val_ids,
-        "training": training.to_dict(),
-        **({"preset": setup.preset} if setup.preset is not None else {}),
-        "seed": seed,
-        "min_episode_length": setup.min_episode_length,
-        "train_loss": result.train_loss,
-        "val_loss": result.val_loss,
-        "best_epoch": result.best_epoch,
-        **({"noise_weights": noise} if noise is not None else {}),
-    }
+    meta = _fit_meta(setup, seed, result, noise, val_ids)
     if setup.restarts > 1:  # which initialization was kept, and how the others did on the same episodes
         meta["restarts"] = {
             "seeds": seeds,
@@ -325,6 +304,34 @@ def train_prepared(
     return MPENModel(cfg, params, norm, used.action_labels, scale, meta, members)
 
 
+def _fit_meta(setup: FitSetup, seed: int, result: Any, noise: Any, val_ids: list) -> dict:
+    """What a fitted model's meta records of its data, settings and training (the restarts aside)."""
+    used, training = setup.data, setup.training
+    t = used.transitions
+    return {
+        "columns": used.columns.to_dict(),
+        "data": {
+            "file": Path(used.path).name if used.path else None,
+            "rows": int(t.n),
+            "episodes": used.n_episodes,
+            "skipped_episodes": setup.skipped_episodes,
+            "terminal_rows": int(t.terminal.sum()),
+            "fingerprint": used.fingerprint,
+        },
+        # held out for early stopping by every network of the forecast (none: early stop on the training loss,
+        # or restarts on folds whose mean forecast has seen every episode)
+        "validation_episodes": val_ids,
+        "training": training.to_dict(),
+        **({"preset": setup.preset} if setup.preset is not None else {}),
+        "seed": seed,
+        "min_episode_length": setup.min_episode_length,
+        "train_loss": result.train_loss,
+        "val_loss": result.val_loss,
+        "best_epoch": result.best_epoch,
+        **({"noise_weights": noise} if noise is not None else {}),
+    }
+
+
 def _finite(result) -> bool:
     return bool(np.all(np.isfinite(result.train_loss))) and all(
         np.all(np.isfinite(v)) for v in jax.tree.leaves(result.params)
@@ -341,6 +348,7 @@ def training_files(model: MPENModel) -> dict[str, bytes]:
     return {METRICS: metrics_csv(*args), LOSS_FIGURE: loss_png(*args)}
 
 
+# size: the library's keyword arguments, one per mpen fit setting
 def fit(
     data: Dataset,
     network: Mapping[str, Any] | None = None,

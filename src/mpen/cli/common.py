@@ -157,6 +157,7 @@ def column_overrides(obs, action, reward, episode, time, terminal, terminal_on_l
     return given | dict(terminal=terminal, terminal_on_last=terminal_on_last)
 
 
+# size: the column options of every command that reads a log with a model, passed through as given
 def read_with_model(
     data: Path, model, obs, action, reward, episode, time, terminal, terminal_on_last, say: bool = True
 ):

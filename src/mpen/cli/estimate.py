@@ -105,6 +105,7 @@ def _estimate_with_progress(policies: list, dataset, cfg, seed: int, features: s
         return estimate(policies, dataset, cfg, seed, features, lambda k, n: bar.update(k))
 
 
+# size: typer reads the command's options from this signature (one parameter per option)
 def evaluate_policy(
     data: DataOpt,
     policy: Annotated[Path, Opt("--policy", help="policy directory written by `mpen plan`")],

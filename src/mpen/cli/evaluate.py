@@ -35,6 +35,7 @@ class Split(StrEnum):
     all = "all"
 
 
+# size: typer reads the command's options from this signature (one parameter per option)
 def evaluate(
     data: DataOpt,
     model: ModelOpt,
@@ -116,6 +117,7 @@ def same_path(a: Path, b: Path) -> bool:
     return same_file(a, b)
 
 
+# size: typer reads the command's options from this signature (one parameter per option)
 def encode(
     data: DataOpt,
     model: ModelOpt,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 from mpen.cli.common import (
     DataOpt,
@@ -47,6 +47,8 @@ class ValSplit(StrEnum):
     folds = "folds"
 
 
+# size: typer reads the command's options from this signature (one parameter per option); generating them from
+# a FitConfig is issue 42's open part
 def fit(
     data: DataOpt,
     obs: Annotated[str, Opt(help="observation columns, comma-separated (any number of numeric columns)")],
@@ -176,7 +178,6 @@ def fit(
     weights.safetensors, metrics.csv, loss.png)."""
 
     def body() -> None:
-        import numpy as np
 
         from mpen.data.io import Columns, read_dataset
 
@@ -205,14 +206,7 @@ def fit(
             weight_average=weight_average,
             noise_window=noise_window,
         )
-        from mpen.deploy.files import check_not_input, check_writable
-        from mpen.models.checkpoint import replace_problem
-
-        check_out_dir(out, replace_problem)
-        check_not_input(out, [data])
-        check_writable(out)
-        if data.resolve().is_relative_to(out.resolve()):
-            raise ValueError(f"--data {data} is inside --out {out}; write the model somewhere else")
+        _check_out(out, data)
         writer_class = _tensorboard_writer() if tensorboard is not None else None
         dataset = read_dataset(data, cols)
         warn_unnamed_failures(dataset)
@@ -239,7 +233,7 @@ def fit(
         from dataclasses import replace
 
         from mpen.models.checkpoint import save_model
-        from mpen.pipeline import prepare_fit, train_prepared, training_files
+        from mpen.pipeline import prepare_fit, training_files
 
         try:
             tcfg = named.train_config(**train_set)
@@ -259,45 +253,9 @@ def fit(
         setup = replace(setup, preset=None if name == "default" else name)
         t = setup.data.transitions
         note(f"{data}: {t.n:,} rows, {setup.data.n_episodes:,} episodes, {int(t.terminal.sum()):,} failures")
-        writer = None if writer_class is None else writer_class(str(tensorboard))
-        try:
-            with Progress("training", tcfg.max_epochs, "epoch") as bar:
-
-                def progress(epoch: int, best, active) -> None:
-                    bar.update(epoch + 1, f"best val loss {float(np.min(best)):.4g}")
-
-                def history(epoch: int, train_loss, val_loss) -> None:
-                    if writer is None:
-                        return
-                    for k in range(setup.restarts):  # NaN once a restart has stopped early
-                        tag = "" if setup.restarts == 1 else f"/restart{k}"
-                        if np.isfinite(train_loss[k]):
-                            writer.add_scalar(f"loss/train{tag}", float(train_loss[k]), epoch + 1)
-                            writer.add_scalar(f"loss/validation{tag}", float(val_loss[k]), epoch + 1)
-
-                model = train_prepared(setup, seed, progress, history)
-        finally:
-            if writer is not None:
-                writer.close()
+        model = _train(setup, seed, None if writer_class is None else writer_class(str(tensorboard)))
         save_model(out, model, training_files(model))
-        m = model.meta
-        # with nothing held out (val_fraction 0, or a single episode) the epoch and the restart of lowest loss
-        # on the training episodes are kept: read from what the fit recorded, not from the settings
-        held = m["validation_episodes"] or any(m.get("restarts", {}).get("validation_episodes", []))
-        which = "validation" if held else "training"
-        note(
-            f"model in {out} (best epoch {m['best_epoch'] + 1} of {len(m['val_loss'])}, "
-            f"{which} loss {m['val_loss'][m['best_epoch']]:.4g} in standardized reward units; "
-            f"{len(m['validation_episodes']):,} validation episodes)"
-        )
-        if "restarts" in m:
-            vals = m["restarts"]["best_val_loss"]
-            losses = ", ".join("diverged" if v is None else f"{v:.4g}" for v in vals)
-            kept = m["restarts"]["chosen"] + 1
-            note(f"kept restart {kept} of {setup.restarts}; {which} losses {losses}")
-        if model.forecast_members is not None:
-            n = model.n_forecast_members
-            note(f"reward forecast: the mean of {n} networks (the state: restart {kept}'s)")
+        _report(out, model, setup.restarts)
 
     run_body(body)
 
@@ -323,3 +281,66 @@ def _head_columns(names: str | None, obs: tuple[str, ...]) -> tuple[int, ...] | 
     if unknown:
         raise ValueError(f"--observation-columns: {unknown[0]!r} is not an --obs column ({', '.join(obs)})")
     return tuple(obs.index(n) for n in given)
+
+
+def _check_out(out: Path, data: Path) -> None:
+    """Refuse an --out that is not a model directory mpen may replace, is the data file or holds it."""
+    from mpen.deploy.files import check_not_input, check_writable
+    from mpen.models.checkpoint import replace_problem
+
+    check_out_dir(out, replace_problem)
+    check_not_input(out, [data])
+    check_writable(out)
+    if data.resolve().is_relative_to(out.resolve()):
+        raise ValueError(f"--data {data} is inside --out {out}; write the model somewhere else")
+
+
+def _train(setup, seed: int, writer) -> Any:
+    """Train the prepared fit with a progress bar, every epoch's losses to ``writer`` (a TensorBoard
+    SummaryWriter, or None), which is closed at the end."""
+    import numpy as np
+
+    from mpen.pipeline import train_prepared
+
+    try:
+        with Progress("training", setup.training.max_epochs, "epoch") as bar:
+
+            def progress(epoch: int, best, active) -> None:
+                bar.update(epoch + 1, f"best val loss {float(np.min(best)):.4g}")
+
+            def history(epoch: int, train_loss, val_loss) -> None:
+                if writer is None:
+                    return
+                for k in range(setup.restarts):  # NaN once a restart has stopped early
+                    tag = "" if setup.restarts == 1 else f"/restart{k}"
+                    if np.isfinite(train_loss[k]):
+                        writer.add_scalar(f"loss/train{tag}", float(train_loss[k]), epoch + 1)
+                        writer.add_scalar(f"loss/validation{tag}", float(val_loss[k]), epoch + 1)
+
+            return train_prepared(setup, seed, progress, history)
+    finally:
+        if writer is not None:
+            writer.close()
+
+
+def _report(out: Path, model, restarts: int) -> None:
+    """The lines that say what was written and which restart was kept."""
+    m = model.meta
+    # with nothing held out (val_fraction 0, or a single episode) the epoch and the restart of lowest loss
+    # on the training episodes are kept: read from what the fit recorded, not from the settings
+    held = m["validation_episodes"] or any(m.get("restarts", {}).get("validation_episodes", []))
+    which = "validation" if held else "training"
+    note(
+        f"model in {out} (best epoch {m['best_epoch'] + 1} of {len(m['val_loss'])}, "
+        f"{which} loss {m['val_loss'][m['best_epoch']]:.4g} in standardized reward units; "
+        f"{len(m['validation_episodes']):,} validation episodes)"
+    )
+    kept = 1
+    if "restarts" in m:
+        vals = m["restarts"]["best_val_loss"]
+        losses = ", ".join("diverged" if v is None else f"{v:.4g}" for v in vals)
+        kept = m["restarts"]["chosen"] + 1
+        note(f"kept restart {kept} of {restarts}; {which} losses {losses}")
+    if model.forecast_members is not None:
+        n = model.n_forecast_members
+        note(f"reward forecast: the mean of {n} networks (the state: restart {kept}'s)")

@@ -19,6 +19,7 @@ class Retrain(StrEnum):
 MAX_ENV_KWARGS_BYTES = 64 * 1024  # --env-kwargs
 
 
+# size: typer reads the command's options from this signature (one parameter per option)
 def learn(
     env: Annotated[
         str, Opt(help="gymnasium environment id (mpen's own: mpen/CartPolePO-v0, mpen/CartPole-v0)")
@@ -76,7 +77,7 @@ def learn(
 
         import gymnasium
 
-        from mpen.deploy.files import absent_or_empty, parse_json
+        from mpen.deploy.files import absent_or_empty
         from mpen.learn import LearnConfig, write_result
         from mpen.learn import learn as run_learn
         from mpen.planners import resolve
@@ -97,11 +98,7 @@ def learn(
             raise ValueError(f"--{next(iter(plan)).replace('_', '-')} is an lqr option; --method is {method}")
         if plan:
             resolve("lqr")[0].settings(**plan)  # its checks, before any plant step
-        if env_kwargs is not None and len(env_kwargs.encode()) > MAX_ENV_KWARGS_BYTES:
-            raise ValueError(f"--env-kwargs is longer than {MAX_ENV_KWARGS_BYTES:,} bytes")
-        kwargs = parse_json(env_kwargs.encode(), "--env-kwargs", ValueError) if env_kwargs else {}
-        if not isinstance(kwargs, dict):
-            raise ValueError("--env-kwargs must be a JSON object")
+        kwargs = _env_kwargs(env_kwargs)
         network = {"hidden_dim": hidden_dim, "state_dim": state_dim, "past": past, "future": future}
         network["observation_weight"] = observation_weight
         cfg = LearnConfig(
@@ -153,3 +150,17 @@ def learn(
         note(f"{len(result.log):,} transitions; policy, model and log in {out}")
 
     run_body(body)
+
+
+def _env_kwargs(text: str | None) -> dict:
+    """--env-kwargs: a JSON object of at most MAX_ENV_KWARGS_BYTES bytes (none: {})."""
+    from mpen.deploy.files import parse_json
+
+    if text is None or not text:
+        return {}
+    if len(text.encode()) > MAX_ENV_KWARGS_BYTES:
+        raise ValueError(f"--env-kwargs is longer than {MAX_ENV_KWARGS_BYTES:,} bytes")
+    kwargs = parse_json(text.encode(), "--env-kwargs", ValueError)
+    if not isinstance(kwargs, dict):
+        raise ValueError("--env-kwargs must be a JSON object")
+    return kwargs

@@ -44,6 +44,8 @@ from mpen.deploy.limits import MAX_FIT_HORIZON
 Method = StrEnum("Method", {m: m for m in planners.cli_methods()})
 
 
+# size: typer reads the command's options from this signature (one parameter per option); generating them from
+# a PlanConfig is issue 42's open part
 def plan(
     data: DataOpt,
     model: ModelOpt,

@@ -21,6 +21,7 @@ class Executor(StrEnum):
     ray = "ray"
 
 
+# size: typer reads the command's options from this signature (one parameter per option)
 def reproduce(
     out: Annotated[Path, typer.Option(help="output directory")] = Path("runs/reproduce"),
     conditions: Annotated[

@@ -15,6 +15,7 @@ class View(StrEnum):
     full = "full"
 
 
+# size: typer reads the command's options from this signature (one parameter per option)
 def simulate(
     out: Annotated[Path, Opt(help="CSV, Parquet or NPZ file to write")],
     episodes: Annotated[

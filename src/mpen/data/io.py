@@ -579,6 +579,34 @@ def read_dataset(
     obs = np.stack([_numeric(s, c, path_s, fmt) for s, c in zip(obs_cols, columns.obs, strict=True)], axis=1)
     reward = _numeric(rew_col, columns.reward, path_s, fmt)
 
+    action, labels = _actions(act_cols, columns, path_s, fmt, continuous, action_labels)
+    order, codes, episode_ids = _episode_order(ep_col, time_col, columns, len(df), path_s, fmt)
+    terminal = _terminals(term_col, columns, codes, order, episode_ids, reward, path_s, fmt)
+    try:
+        trans = Transitions(obs[order], action[order], reward[order], terminal, codes.astype(np.int64))
+    except ValueError as e:  # the checks above should leave nothing for this
+        raise DataError(f"{path_s}: {_one_line(e)}") from None
+    return Dataset(
+        transitions=trans,
+        columns=columns,
+        action_labels=labels,
+        rows=order.astype(np.int64),
+        episode_ids=episode_ids,
+        times=None if time_col is None else time_col.to_numpy()[order],
+        path=path_s if not isinstance(path, pd.DataFrame) or name else "",
+        fingerprint=fingerprint(df),
+    )
+
+
+def _actions(
+    act_cols: list[pd.Series],
+    columns: Columns,
+    path_s: str,
+    fmt: str,
+    continuous: bool | None,
+    action_labels: Sequence | None,
+) -> tuple[np.ndarray, list | None]:
+    """The action rows (continuous vectors, or discrete label indices) and the labels (None: continuous)."""
     if continuous is None:
         one = act_cols[0]
         if columns.action_type == "auto" and len(act_cols) == 1 and pd.api.types.is_float_dtype(one):
@@ -589,20 +617,22 @@ def read_dataset(
         )
     elif not continuous and len(act_cols) != 1:
         raise DataError(f"this model takes one discrete action column, got {len(act_cols)}")
-    labels: list | None
     if continuous:
         action = np.stack(
             [_numeric(s, c, path_s, fmt) for s, c in zip(act_cols, columns.action, strict=True)], 1
         )
-        labels = None
-    else:
-        action, labels = _discrete_actions(act_cols[0], columns.action[0], path_s, fmt, action_labels)
-        if len(labels) < 2 and action_labels is None:
-            raise DataError(
-                f"{path_s}: action column {columns.action[0]!r} holds a single label {labels[0]!r}"
-            )
+        return action, None
+    action, labels = _discrete_actions(act_cols[0], columns.action[0], path_s, fmt, action_labels)
+    if len(labels) < 2 and action_labels is None:
+        raise DataError(f"{path_s}: action column {columns.action[0]!r} holds a single label {labels[0]!r}")
+    return action, labels
 
-    n = len(df)
+
+def _episode_order(
+    ep_col: pd.Series | None, time_col: pd.Series | None, columns: Columns, n: int, path_s: str, fmt: str
+) -> tuple[np.ndarray, np.ndarray, list]:
+    """The rows in episode (and, with a time column, time) order, each row's episode code in that order,
+    and the episodes' ids."""
     if ep_col is not None:
         _no_missing(ep_col, columns.episode, path_s, fmt)
         codes, uniques = pd.factorize(ep_col, sort=False)
@@ -617,7 +647,22 @@ def read_dataset(
     codes = codes[order]
     if times is not None:
         _check_times(times[order], codes, order, episode_ids, columns.time, path_s, fmt)
+    return order, codes, episode_ids
 
+
+def _terminals(
+    term_col: pd.Series | None,
+    columns: Columns,
+    codes: np.ndarray,
+    order: np.ndarray,
+    episode_ids: list,
+    reward: np.ndarray,
+    path_s: str,
+    fmt: str,
+) -> np.ndarray:
+    """The terminal flags in episode order: the named column (only an episode's last row may be true), or
+    with ``terminal_on_last`` an episode's last row when its reward is negative, else none."""
+    n = len(codes)
     starts = np.r_[0, np.flatnonzero(codes[1:] != codes[:-1]) + 1]
     last = np.zeros(n, bool)
     last[np.r_[starts[1:], n] - 1] = True
@@ -634,20 +679,7 @@ def read_dataset(
         terminal = last & (reward[order] < 0)
     else:
         terminal = np.zeros(n, bool)
-    try:
-        trans = Transitions(obs[order], action[order], reward[order], terminal, codes.astype(np.int64))
-    except ValueError as e:  # the checks above should leave nothing for this
-        raise DataError(f"{path_s}: {_one_line(e)}") from None
-    return Dataset(
-        transitions=trans,
-        columns=columns,
-        action_labels=labels,
-        rows=order.astype(np.int64),
-        episode_ids=episode_ids,
-        times=None if time_col is None else time_col.to_numpy()[order],
-        path=path_s if not isinstance(path, pd.DataFrame) or name else "",
-        fingerprint=fingerprint(df),
-    )
+    return terminal
 
 
 def _check_times(

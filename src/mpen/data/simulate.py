@@ -96,6 +96,7 @@ def simulate_episode(
     return np.array(states), np.array(actions, np.int64), np.array(terms, bool)
 
 
+# size: the library's keyword arguments, one per option of mpen simulate
 def simulate_cartpole(
     random_episodes: int,
     behaviour_episodes: int = 0,

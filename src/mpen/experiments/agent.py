@@ -152,6 +152,7 @@ def _advance(spec: AgentSpec, agent: dict, state, buf, action, key, due=None):
     return state, buf, reward, term
 
 
+# size: jitted with the spec static; the loop state is passed apart so that jit can donate it
 @partial(jax.jit, static_argnums=(0, 5, 7))
 def explore(spec: AgentSpec, agent: dict, state, buf, key, n_steps: int, epsilon, cap: int = 0, age=None):
     """``n_steps`` epsilon-greedy steps of every trial (leading axis).

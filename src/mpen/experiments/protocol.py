@@ -122,6 +122,8 @@ def trial_keys(seed: int) -> dict:
     return {name: jax.random.fold_in(base, i) for i, name in enumerate(names)}
 
 
+# size: the one online loop; its parameters are the stages' settings and the runner's callbacks (a settings
+# object for them is issue 42's open part)
 def run_online(
     spec: ag.AgentSpec,
     base_agents: list[dict],
@@ -224,6 +226,7 @@ def run_online(
     return results
 
 
+# size: builds any of the three stages from the settings run_online holds
 def _stage(spec, base_agents, keys, protocol, table, fixed_grids, nfq, reset_q, planner, capacity):
     """The condition's RL stage (:mod:`mpen.experiments.online_stages`): a ``planner`` function's, the Q
     networks' (``spec.controller == "q"``) or the table's."""

@@ -112,6 +112,7 @@ def ensemble_return(
     return ret, ent / horizon
 
 
+# size: jitted and vmapped over trials; the arrays and static sizes are separate arguments
 def train_policies(
     mpen_params: dict,
     start_states: np.ndarray,

@@ -224,6 +224,7 @@ def _keep_best(best, params, improved):
     )
 
 
+# size: the training's public entry: data, settings and optional callbacks, all keyword-defaulted
 def train_mpens(
     datasets: list[Windows],
     cfg: net.MPENConfig,
@@ -269,6 +270,7 @@ def train_mpens(
     )
 
 
+# size: train_mpens's arguments passed through to each thread's batch
 def _train_in_threads(
     datasets, cfg, tcfg, seeds, progress, init, workers, capacity, split_seeds, split_folds
 ) -> list[TrainResult]:
@@ -306,6 +308,7 @@ def _train_in_threads(
     return out  # type: ignore[return-value]
 
 
+# size: train_mpens's arguments, and the one jitted epoch loop with its early stopping, kept in one place
 def _train_batch(
     datasets, cfg, tcfg, seeds, progress, init, history, capacity, split_seeds, split_folds
 ) -> list[TrainResult]:

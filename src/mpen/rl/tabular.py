@@ -51,6 +51,8 @@ def _int_array(value: Any, name: str) -> np.ndarray:
     return arr.astype(np.int64, copy=False)
 
 
+# size: the model's settings as keyword arguments (min_count, failure_prior, rare, rare_reward,
+# optimistic_value)
 def estimate_model(
     s: Any,
     a: Any,
@@ -82,43 +84,11 @@ def estimate_model(
     ``rare_reward`` defaults to the minimum reward in the data. ``min_count=1, failure_prior=0`` gives
     the plain counted (maximum-likelihood) model, with untried pairs still failing.
     """
-    if isinstance(n_states, bool) or not isinstance(n_states, int | np.integer) or n_states < 1:
-        raise ValueError(f"n_states must be a positive integer, got {n_states!r}")
-    if isinstance(n_actions, bool) or not isinstance(n_actions, int | np.integer) or n_actions < 1:
-        raise ValueError(f"n_actions must be a positive integer, got {n_actions!r}")
-    n_states, n_actions = int(n_states), int(n_actions)
-    if isinstance(min_count, bool) or not isinstance(min_count, int | np.integer) or min_count < 1:
-        raise ValueError(f"min_count must be an integer >= 1, got {min_count!r}")
-    if not (np.isfinite(failure_prior) and failure_prior >= 0):
-        raise ValueError(f"failure_prior must be finite and >= 0, got {failure_prior!r}")
-    if rare not in ("fail", "optimistic"):
-        raise ValueError(f"rare must be 'fail' or 'optimistic', got {rare!r}")
-    if not np.isfinite(optimistic_value):
-        raise ValueError("optimistic_value must be finite")
-
-    s = _int_array(s, "s")
-    a = _int_array(a, "a")
-    s_next = _int_array(s_next, "s_next")
-    r = np.asarray(r, dtype=np.float64)
-    terminal = np.asarray(terminal)
+    n_states, n_actions = _check_settings(
+        n_states, n_actions, min_count, failure_prior, rare, optimistic_value
+    )
+    s, a, r, s_next, terminal = _checked_transitions(s, a, r, s_next, terminal, n_states, n_actions)
     n = s.shape[0]
-    for name, arr in (("a", a), ("r", r), ("s_next", s_next), ("terminal", terminal)):
-        if arr.shape != (n,):
-            raise ValueError(f"{name} must have shape ({n},) like s, got {arr.shape}")
-    if terminal.dtype != np.bool_:
-        if n and not np.all((terminal == 0) | (terminal == 1)):
-            raise ValueError("terminal must be boolean (or 0/1)")
-        terminal = terminal.astype(bool)
-    if n:
-        if s.min() < 0 or s.max() >= n_states:
-            raise ValueError(f"s must lie in [0, {n_states})")
-        if a.min() < 0 or a.max() >= n_actions:
-            raise ValueError(f"a must lie in [0, {n_actions})")
-        live_next = s_next[~terminal]
-        if live_next.size and (live_next.min() < 0 or live_next.max() >= n_states):
-            raise ValueError(f"s_next of non-terminal transitions must lie in [0, {n_states})")
-        if not np.all(np.isfinite(r)):
-            raise ValueError("r must be finite")
     if rare_reward is None:
         if n == 0:
             raise ValueError("rare_reward must be given when there are no transitions")
@@ -157,3 +127,53 @@ def estimate_model(
         terminal_prob=terminal_prob.reshape(n_states, n_actions),
         transitions=transitions,
     )
+
+
+def _check_settings(
+    n_states: Any, n_actions: Any, min_count: Any, failure_prior: float, rare: str, optimistic_value: float
+) -> tuple[int, int]:
+    """ValueError for settings :func:`estimate_model` cannot use; the sizes as ints."""
+    if isinstance(n_states, bool) or not isinstance(n_states, int | np.integer) or n_states < 1:
+        raise ValueError(f"n_states must be a positive integer, got {n_states!r}")
+    if isinstance(n_actions, bool) or not isinstance(n_actions, int | np.integer) or n_actions < 1:
+        raise ValueError(f"n_actions must be a positive integer, got {n_actions!r}")
+    if isinstance(min_count, bool) or not isinstance(min_count, int | np.integer) or min_count < 1:
+        raise ValueError(f"min_count must be an integer >= 1, got {min_count!r}")
+    if not (np.isfinite(failure_prior) and failure_prior >= 0):
+        raise ValueError(f"failure_prior must be finite and >= 0, got {failure_prior!r}")
+    if rare not in ("fail", "optimistic"):
+        raise ValueError(f"rare must be 'fail' or 'optimistic', got {rare!r}")
+    if not np.isfinite(optimistic_value):
+        raise ValueError("optimistic_value must be finite")
+    return int(n_states), int(n_actions)
+
+
+def _checked_transitions(
+    s: Any, a: Any, r: Any, s_next: Any, terminal: Any, n_states: int, n_actions: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The transitions as arrays of one length (integer states and actions in range, finite rewards, boolean
+    terminals); ValueError otherwise."""
+    s = _int_array(s, "s")
+    a = _int_array(a, "a")
+    s_next = _int_array(s_next, "s_next")
+    r = np.asarray(r, dtype=np.float64)
+    terminal = np.asarray(terminal)
+    n = s.shape[0]
+    for name, arr in (("a", a), ("r", r), ("s_next", s_next), ("terminal", terminal)):
+        if arr.shape != (n,):
+            raise ValueError(f"{name} must have shape ({n},) like s, got {arr.shape}")
+    if terminal.dtype != np.bool_:
+        if n and not np.all((terminal == 0) | (terminal == 1)):
+            raise ValueError("terminal must be boolean (or 0/1)")
+        terminal = terminal.astype(bool)
+    if n:
+        if s.min() < 0 or s.max() >= n_states:
+            raise ValueError(f"s must lie in [0, {n_states})")
+        if a.min() < 0 or a.max() >= n_actions:
+            raise ValueError(f"a must lie in [0, {n_actions})")
+        live_next = s_next[~terminal]
+        if live_next.size and (live_next.min() < 0 or live_next.max() >= n_states):
+            raise ValueError(f"s_next of non-terminal transitions must lie in [0, {n_states})")
+        if not np.all(np.isfinite(r)):
+            raise ValueError("r must be finite")
+    return s, a, r, s_next, terminal

@@ -106,6 +106,8 @@ def mpc_control(seeds: list[int], mpen, mpc: MPCSettings) -> Control:
     return Control("mpc", "mpc", lambda *_: dict(shared), info)
 
 
+# size: the rounds loop of mpen-rcnn and mpen-mpc; folding it into run_online as a schedule is issue 42's open
+# part
 def run_rounds(
     seeds: list[int],
     protocol: ProtocolConfig,

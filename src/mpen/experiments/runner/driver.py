@@ -21,6 +21,7 @@ def slow_first(task: Task) -> int:
     return 0 if get(task.condition).trains_mpen else 1
 
 
+# size: keyword-only settings of the runner, one per option of mpen reproduce
 def run_many(
     runs: list[tuple[Any, Path]],
     *,
