@@ -173,6 +173,15 @@ def fit(
     tensorboard: Annotated[
         Path | None, Opt(help="also log the losses per epoch here for TensorBoard (needs mpen[tensorboard])")
     ] = None,
+    set_: Annotated[
+        list[str] | None,
+        Opt(
+            "--set",
+            help="set any network or training field, after the options above, e.g. --set "
+            "network.mlp_hidden=32 or --set training.max_epochs=50 (repeatable; mpen reproduce's "
+            "mpen.network.KEY and mpen.training.KEY name the same fields)",
+        ),
+    ] = None,
 ) -> None:
     """Train an MPEN on a file to predict present and future rewards; write a model directory (config.json,
     weights.safetensors, metrics.csv, loss.png)."""
@@ -210,13 +219,10 @@ def fit(
         writer_class = _tensorboard_writer() if tensorboard is not None else None
         dataset = read_dataset(data, cols)
         warn_unnamed_failures(dataset)
-        from mpen.presets import get_preset, preset_for
+        from mpen.dotted import key_values
+        from mpen.presets import fit_overrides, get_preset
 
-        name, chosen = preset.value, ""
-        if name == AUTO:  # said once the settings are known to be valid (an error stays one line)
-            name, why = preset_for(dataset.continuous)
-            other = "default" if name == "plant" else "plant"
-            chosen = f"preset {name} ({why}; --preset {other} for the other settings)"
+        name, chosen = _preset(preset.value, dataset.continuous)
         named = get_preset(name)
         network = named.network_settings(
             past=past,
@@ -237,6 +243,7 @@ def fit(
 
         try:
             tcfg = named.train_config(**train_set)
+            network, tcfg = fit_overrides(network, tcfg, key_values(set_ or []))
             setup = prepare_fit(
                 dataset,
                 network,
@@ -344,3 +351,15 @@ def _report(out: Path, model, restarts: int) -> None:
     if model.forecast_members is not None:
         n = model.n_forecast_members
         note(f"reward forecast: the mean of {n} networks (the state: restart {kept}'s)")
+
+
+def _preset(given: str, continuous: bool) -> tuple[str, str]:
+    """The preset's name, and for --preset auto the line that says which it chose and why (said once the
+    settings are known to be valid, so that an error stays one line; empty when named)."""
+    from mpen.presets import preset_for
+
+    if given != AUTO:
+        return given, ""
+    name, why = preset_for(continuous)
+    other = "default" if name == "plant" else "plant"
+    return name, f"preset {name} ({why}; --preset {other} for the other settings)"

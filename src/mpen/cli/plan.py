@@ -179,6 +179,14 @@ def plan(
     time: TimeOverride = None,
     terminal: TerminalOverride = None,
     terminal_on_last: TerminalOnLastOverride = None,
+    set_: Annotated[
+        list[str] | None,
+        Opt(
+            "--set",
+            help="set any field of the method's settings, after the options above, e.g. --set "
+            "nfq.batch_size=256 (repeatable; KEY or METHOD.KEY, as mpen reproduce names them)",
+        ),
+    ] = None,
 ) -> None:
     """Plan on the recalled states and write a policy directory: a grid with policy iteration (--method
     fixed, uniform, sigma or quantile), neural fitted Q iteration (nfq), a policy trained through the
@@ -192,6 +200,7 @@ def plan(
     def body() -> None:
         from mpen.deploy.files import check_not_input, check_writable
         from mpen.deploy.policy import replace_problem, save_policy
+        from mpen.dotted import key_values
         from mpen.pipeline import plan as plan_policy
         from mpen.planners.common import action_grid
 
@@ -203,6 +212,7 @@ def plan(
         given |= {"action_weight": action_weight, "deadband": deadband, "ridge": ridge}
         given |= {"fit_horizon": fit_horizon}
         planner, settings = _planner_settings(method.value, given, with_observation)
+        settings = _set_settings(planner, settings, key_values(set_ or []))
         check_out_dir(out, replace_problem)
         check_not_input(out, [data], [model] + ([incumbent] if incumbent is not None else []))
         check_writable(out)
@@ -342,3 +352,14 @@ def _written(policy, planner: str, out: Path) -> str:
         )
     used = meta.get("transitions", meta.get("start_states"))
     return f"{planner} policy in {out} (trained on {used:,} rows)"
+
+
+def _set_settings(planner, settings, sets: list[tuple[str, str]]):
+    """``--set KEY=VALUE`` pairs over the planner's settings, in order: KEY, or METHOD.KEY as mpen
+    reproduce names the same settings (e.g. nfq.gamma, table.min_count)."""
+    from mpen.dotted import override
+
+    for key, value in sets:
+        name = key.removeprefix(f"{planner.name}.")
+        settings = override(settings, name, value, f"{planner.name}.")
+    return settings

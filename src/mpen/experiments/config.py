@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from mpen import dotted
 from mpen.experiments.conditions import PAPER_CONDITIONS
 from mpen.experiments.settings import MPCSettings, MPENSettings, ProtocolConfig, RCNNSettings
 from mpen.rl.lqr import LQRConfig
@@ -73,45 +73,16 @@ def reduced(cfg: ExperimentConfig) -> ExperimentConfig:
     )
 
 
-def _parse(value: str, like: Any) -> Any:
-    if isinstance(like, bool):
-        if value.lower() in ("1", "true", "yes", "on"):
-            return True
-        if value.lower() in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"expected true or false, got {value!r}")
-    if isinstance(like, int):
-        return int(value)
-    if isinstance(like, float):
-        return float(value)
-    if isinstance(like, tuple):
-        return tuple(v for v in value.split(",") if v)
-    return value
-
-
-def _show(value: Any) -> str:
-    """A default as ``--set`` takes it."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, tuple):
-        return ",".join(str(v) for v in value)
-    return str(value)
-
-
 def setting_keys(cfg: Any, _prefix: str = "") -> list[tuple[str, str, str]]:
     """(dotted key, type, default as --set takes it) for every leaf setting of a config dataclass tree (not
     the preset's name: --preset chooses it)."""
-    out = []
-    for f in dataclasses.fields(cfg):
-        if f"{_prefix}{f.name}" in ("preset", "condition_sets"):
-            continue
-        value = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(value):
-            out += setting_keys(value, f"{_prefix}{f.name}.")
-        else:
-            kind = "list" if isinstance(value, tuple) else type(value).__name__
-            out.append((f"{_prefix}{f.name}", kind, _show(value)))
-    return out
+    return dotted.setting_keys(cfg, _prefix, RESERVED)
+
+
+RESERVED = {
+    "preset": "the preset is chosen with --preset NAME (mpen reproduce), not --set",
+    "condition_sets": "settings of one condition are given as --set CONDITION:KEY=VALUE",
+}
 
 
 def override(cfg: Any, key: str, value: str, _prefix: str = "") -> Any:
@@ -125,35 +96,7 @@ def override(cfg: Any, key: str, value: str, _prefix: str = "") -> Any:
         if cfg.condition_sets:  # the later setting wins, for every condition
             kept = tuple(s for s in cfg.condition_sets if s[1] != key)
             cfg = dataclasses.replace(cfg, condition_sets=kept)
-    head, _, rest = key.partition(".")
-    full = f"{_prefix}{head}"
-    if full == "preset":
-        raise ValueError("the preset is chosen with --preset NAME (mpen reproduce), not --set")
-    if full == "condition_sets":
-        raise ValueError("settings of one condition are given as --set CONDITION:KEY=VALUE")
-    fields = {f.name for f in dataclasses.fields(cfg)}
-    if head not in fields:
-        keys = [k for k, _, _ in setting_keys(cfg, _prefix)]
-        close = difflib.get_close_matches(f"{_prefix}{key}", keys, n=1, cutoff=0.6)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ValueError(
-            f"unknown setting {_prefix + key!r}{hint}; fields here: {', '.join(sorted(fields))} "
-            "(`mpen config` lists every key)"
-        )
-    current = getattr(cfg, head)
-    if rest:
-        if not dataclasses.is_dataclass(current):
-            raise ValueError(f"setting {full!r} has no sub-fields")
-        return dataclasses.replace(cfg, **{head: override(current, rest, value, f"{full}.")})
-    if dataclasses.is_dataclass(current):
-        example = f"{full}.{dataclasses.fields(current)[0].name}"
-        raise ValueError(f"setting {full!r} is a group; set one of its fields, e.g. {example}")
-    try:
-        parsed = _parse(value, current)
-    except ValueError as e:
-        kind = "true or false" if isinstance(current, bool) else f"a {type(current).__name__}"
-        raise ValueError(f"setting {full!r} expects {kind}, got {value!r}") from e
-    return dataclasses.replace(cfg, **{head: parsed})
+    return dotted.override(cfg, key, value, _prefix, RESERVED, " (`mpen config` lists every key)")
 
 
 def _override_for_condition(cfg: ExperimentConfig, key: str, value: str) -> ExperimentConfig:

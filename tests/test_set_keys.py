@@ -1,0 +1,94 @@
+"""`--set KEY=VALUE` on `mpen fit` and `mpen plan`: the same field as its typed option gives the same model or
+policy bit for bit, mpen reproduce's key names work verbatim, and bad keys or values are refused in one
+line with nothing written."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import MAPPING, SMALL_NET, invoke
+from safetensors.numpy import load_file
+from test_pipeline_cli import assert_refused
+
+from mpen import dotted
+from mpen.data.simulate import simulate_cartpole, write_dataset
+from mpen.models.checkpoint import load_model
+
+
+def same_weights(a, b) -> bool:
+    x, y = load_file(str(a / "weights.safetensors")), load_file(str(b / "weights.safetensors"))
+    return x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x)
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory):
+    base = tmp_path_factory.mktemp("set-keys")
+    write_dataset(base / "log.csv", simulate_cartpole(30, 2, epsilon=0.3, max_steps=80, seed=1))
+    return base
+
+
+def fit(log, out, *extra):
+    res = invoke("fit", "--data", log / "log.csv", *MAPPING, *SMALL_NET, "--out", log / out, *extra)
+    assert res.exit_code == 0, res.stderr
+    return log / out
+
+
+def test_fit_set_is_the_typed_option_and_reproduce_keys_name_the_same_fields(log):
+    flags = fit(log, "flags", "--max-epochs", "2", "--reward-hidden", "8")
+    sets = fit(log, "sets", "--set", "training.max_epochs=2", "--set", "network.reward_hidden=8")
+    keys = fit(log, "keys", "--set", "mpen.training.max_epochs=2", "--set", "mpen.network.reward_hidden=8")
+    assert same_weights(flags, sets) and same_weights(flags, keys)
+    assert load_model(sets).config.reward_hidden == 8 and len(load_model(sets).meta["val_loss"]) == 2
+    # applied after the typed options: the later one wins, as in mpen reproduce
+    late = fit(
+        log, "late", "--max-epochs", "3", "--set", "training.max_epochs=1", "--set", "network.connector=mlp"
+    )
+    assert len(load_model(late).meta["val_loss"]) == 1 and load_model(late).config.connector == "mlp"
+
+
+@pytest.mark.parametrize(
+    ("setting", "match"),
+    [
+        ("network.obs_dim=5", "the data decide it"),
+        ("training.max_epoch=3", "did you mean 'training.max_epochs'"),
+        ("network.past=many", "'network.past' expects an int"),
+        ("network.nope=1", "unknown setting 'network.nope'"),
+        ("weights=1", "mpen fit takes network.KEY and training.KEY"),
+        ("training.max_epochs", "--set expects KEY=VALUE"),
+        ("training.learning_rate=-1", "learning_rate"),
+    ],
+)
+def test_fit_refuses_bad_settings_in_one_line(log, setting, match):
+    out = log / "refused"
+    res = invoke("fit", "--data", log / "log.csv", *MAPPING, *SMALL_NET, "--out", out, "--set", setting)
+    assert_refused(res, match, out)
+
+
+def test_plan_set_is_the_typed_option(log):
+    model = fit(log, "model", "--max-epochs", "2")
+
+    def plan(out, *extra):
+        args = ("plan", "--data", log / "log.csv", "--model", model, "--method", "nfq", "--steps", "5")
+        res = invoke(*args, "--out", log / out, *extra)
+        assert res.exit_code == 0, res.stderr
+        return log / out
+
+    flags = plan("p-flags", "--iterations", "2", "--gamma", "0.9")
+    sets = plan("p-sets", "--set", "iterations=2", "--set", "nfq.gamma=0.9")
+    assert same_weights(flags, sets)
+    batch = plan("p-batch", "--iterations", "2", "--set", "nfq.batch_size=64")  # a field with no option
+    assert not same_weights(flags, batch)
+    for setting, match in (("nfq.gama=0.9", "did you mean 'nfq.gamma'"), ("gamma=high", "expects a float")):
+        res = invoke(
+            "plan", "--data", log / "log.csv", "--model", model, "--method", "nfq", "--out", log / "p-bad",
+            "--set", setting,
+        )  # fmt: skip
+        assert_refused(res, match, log / "p-bad")
+
+
+def test_dotted_values_parse_by_the_current_type():
+    assert dotted.parse_value("3", 1) == 3 and dotted.parse_value("0.5", 1.0) == 0.5
+    assert dotted.parse_value("off", True) is False and dotted.parse_value("a,b", ()) == ("a", "b")
+    with pytest.raises(ValueError, match="true or false"):
+        dotted.parse_value("maybe", False)
+    assert dotted.key_values(["a.b = 1", "c=x=y"]) == [("a.b", "1"), ("c", "x=y")]
