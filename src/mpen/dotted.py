@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -107,3 +108,50 @@ def key_values(items: Iterable[str], flag: str = "--set") -> list[tuple[str, str
 def a_kind(name: str) -> str:
     """'an int', 'a float': a type's name with its article."""
     return f"{'an' if name[:1] in 'aeiou' else 'a'} {name}"
+
+
+# --------------------------------------------------------------------------------------------------------
+# settings added after the first files
+
+ADDED = "added"  # field metadata: (kind of file, format version that first has the field)
+FILE_KINDS = ("model", "run")  # model directories and the network cache; run directories
+
+
+def added(kind: str, since: int = 2, **field_args: Any) -> Any:
+    """A settings field that ``kind`` files (:data:`FILE_KINDS`) of format versions below ``since`` lack:
+    recorded only away from its default, so that the older files still load, their cache keys stay and
+    their runs resume. ``field_args``: those of :func:`dataclasses.field` (``default``,
+    ``default_factory``)."""
+    if kind not in FILE_KINDS:
+        raise ValueError(f"kind must be one of {', '.join(FILE_KINDS)}, got {kind!r}")
+    return dataclasses.field(metadata={ADDED: (kind, since)}, **field_args)
+
+
+def _default(f: dataclasses.Field) -> Any:
+    return f.default_factory() if f.default is dataclasses.MISSING else f.default  # type: ignore[misc]
+
+
+def added_fields(cls: Any, kind: str) -> dict[str, Any]:
+    """The fields of the dataclass ``cls`` added for ``kind`` files: name -> default."""
+    return {f.name: _default(f) for f in dataclasses.fields(cls) if f.metadata.get(ADDED, ("",))[0] == kind}
+
+
+def added_keys(cfg: Any, kind: str, prefix: str = "") -> dict[str, Any]:
+    """Every field added for ``kind`` files in the settings tree ``cfg`` (an instance, walked through its
+    nested settings): dotted key -> default as JSON writes it (a whole section when the section was
+    added)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        if f.metadata.get(ADDED, ("",))[0] == kind:
+            value = _default(f)
+            plain = dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value
+            out[f"{prefix}{f.name}"] = json.loads(json.dumps(plain))
+        elif dataclasses.is_dataclass(getattr(cfg, f.name)):
+            out |= added_keys(getattr(cfg, f.name), kind, f"{prefix}{f.name}.")
+    return out
+
+
+def without_added_defaults(config: Any, kind: str) -> dict[str, Any]:
+    """``asdict(config)`` less the fields added for ``kind`` files that are at their default."""
+    later = added_fields(type(config), kind)
+    return {k: v for k, v in dataclasses.asdict(config).items() if not (k in later and v == later[k])}

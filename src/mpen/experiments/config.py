@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from mpen import dotted
+from mpen.dotted import added
 from mpen.experiments.conditions import PAPER_CONDITIONS
 from mpen.experiments.settings import MPCSettings, MPENSettings, ProtocolConfig, RCNNSettings
 from mpen.rl.lqr import LQRConfig
@@ -38,13 +39,15 @@ class ExperimentConfig:
     mpen: MPENSettings = field(default_factory=MPENSettings)
     nfq: NFQConfig = field(default_factory=NFQConfig)  # the RL stage of the *-nfq conditions
     rcnn: RCNNSettings = field(default_factory=RCNNSettings)  # policy training and data rounds of mpen-rcnn
-    mpc: MPCSettings = field(default_factory=MPCSettings)  # candidate plans and data rounds of mpen-mpc
-    lqr: LQRConfig = field(default_factory=LQRConfig)  # the regulator of full-lqr and observed-lqr
+    # candidate plans and data rounds of mpen-mpc
+    mpc: MPCSettings = added("run", default_factory=MPCSettings)
+    lqr: LQRConfig = added("run", default_factory=LQRConfig)  # the regulator of full-lqr and observed-lqr
     fqe: FQEConfig = field(default_factory=FQEConfig)  # off-policy evaluation for protocol.deploy=fqe
     preset: str = "paper"  # the named settings this configuration started from (mpen reproduce --preset)
     axis: str = "transitions"  # the summary's and figure's count: "transitions" (online, the paper's) or
     # "transitions_total" (every plant transition, the networks' own training data included)
-    condition_sets: tuple[tuple[str, str, str], ...] = ()  # (condition, key, value): settings of one
+    # (condition, key, value): settings of one
+    condition_sets: tuple[tuple[str, str, str], ...] = added("run", default=())
     # condition only (--set CONDITION:KEY=VALUE), applied over the others when that condition runs
 
     def __post_init__(self) -> None:

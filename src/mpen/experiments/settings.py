@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mpen.deploy.mpc import candidate_plans, check_candidates
+from mpen.dotted import added
 from mpen.models.settings import ControlConfig, MPENConfig, TrainConfig
 
 INITIAL_DATA = ("random", "persistent", "behaviour")  # what the MPEN first trains on (mpen.initial)
@@ -41,14 +42,18 @@ class ProtocolConfig:
     # "deployed" one
     start_spread: float = 0.0  # > 0: exploration and the networks' data start with the cart uniform in
     # +-start_spread (a change of the plant; evaluation runs start as in the task, +-0.05)
-    vote: int = 1  # the table conditions: act on the majority action of the last this many plans on the same
+    # the table conditions: act on the majority action of the last this many plans on the same
+    vote: int = added("run", default=1)
     # grid (ties: the newest); 1 = the newest plan alone (the paper)
-    q_snapshots: int = 1  # the Q conditions: act on the ensemble members of the last this many fits together
+    # the Q conditions: act on the ensemble members of the last this many fits together
+    q_snapshots: int = added("run", default=1)
     # (their lower confidence bound with nfq.pessimism); 1 = the newest fit alone
-    explore_cap: int = 0  # > 0: an exploration episode that has run this many steps without failing is cut
+    # > 0: an exploration episode that has run this many steps without failing is cut
+    explore_cap: int = added("run", default=0)
     # off and a fresh one starts (more starts per block; the cut-off row is left out of planning); 0 =
     # episodes run until they fail (the paper)
-    prior: str = "none"  # "random": every condition begins with the same mpen.transitions random-action
+    # "random": every condition begins with the same mpen.transitions random-action
+    prior: str = added("run", default="none")
     # transitions per trial (the networks' training data; the conditions without a network seed their
     # table, Q networks or model with the same rows), counted in transitions_total; "none": only the
     # network conditions have them (the paper)

@@ -8,22 +8,14 @@ from dataclasses import asdict, dataclass
 from typing import Literal
 
 from mpen.deploy.limits import MAX_LAGS, MAX_PARAMETERS
+from mpen.dotted import added, added_fields, without_added_defaults
 from mpen.models.noise_weights import check_noise_window
 
-# written to config.json only when not at these defaults
-MPEN_LATER_FIELDS = {
-    "target": "reward",
-    "linear_skip": False,
-    "input_clip": 0.0,
-    "observation_weight": 0.0,
-    "observation_columns": (),
-}
 
-
-def fields_without_later_defaults(config, later: dict) -> dict:
-    """``asdict(config)`` less the fields added later (``later``: name -> default) that are at their default,
+def fields_without_later_defaults(config) -> dict:
+    """``asdict(config)`` less the fields added later (marked ``added("model")``) that are at their default,
     so the settings recorded in model files and the cache keys of earlier trainings stay as they were."""
-    return {k: v for k, v in asdict(config).items() if not (k in later and v == later[k])}
+    return without_added_defaults(config, "model")
 
 
 @dataclass(frozen=True)
@@ -42,20 +34,21 @@ class MPENConfig:
     # "reward": the MPEN (eq. 5-6); "observation": the observation-predicting baseline of eq. 3 (the
     # dynamically consistent RNN of the paper's refs [2, 4]): same past/future structure, but the output
     # g(u_k, a_k) predicts the normalized observation z_{t+k} (all obs_dim of them) at k = 0..F
-    target: Literal["reward", "observation"] = "reward"
-    linear_skip: bool = False  # a bias-free linear map of its input added to every connector and the output
+    target: Literal["reward", "observation"] = added("model", default="reward")
+    # a bias-free linear map of its input added to every connector and the output
+    linear_skip: bool = added("model", default=False)
     # > 0: the normalized observations entering the past network are clipped at +-input_clip (in sd of the
     # training data), the same in training and in every recall (JAX, NumPy, policy files); 0 = off
-    input_clip: float = 0.0
+    input_clip: float = added("model", default=0.0)
     # > 0 (with target="reward"): a second output head predicts the normalized observations z_{t+k} at
     # k = 0..F from the same states, and its mean squared error, times this weight, joins the reward loss:
     # an auxiliary task that makes the state keep what the observations show even where rewards are rare
     # (it also pulls irrelevant observables into the state); 0 = the paper's reward-only MPEN
-    observation_weight: float = 0.0
+    observation_weight: float = added("model", default=0.0)
     # with observation_weight: the observables (indices into the observation columns) whose error counts in
     # the auxiliary loss, so that the state keeps those (e.g. the ones a regulator keeps at a set-point)
     # and not every irrelevant observable beside them; () = all of them
-    observation_columns: tuple[int, ...] = ()
+    observation_columns: tuple[int, ...] = added("model", default=())
 
     def __post_init__(self) -> None:
         for name in (
@@ -143,8 +136,8 @@ class MPENConfig:
         return self.hidden_dim or self.state_dim
 
     def to_dict(self) -> dict:
-        """Every field; those added later (``MPEN_LATER_FIELDS``) only when they are not at their default."""
-        return fields_without_later_defaults(self, MPEN_LATER_FIELDS)
+        """Every field; those added later (``added("model")``) only when they are not at their default."""
+        return fields_without_later_defaults(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> MPENConfig:
@@ -168,23 +161,26 @@ class TrainConfig:
     optimizer: str = "adam"  # "adam" or "sgd"
     # "constant", or "cosine": the step size decays along a half cosine from learning_rate to
     # learning_rate * final_lr over max_epochs (early stopping may end training before)
-    lr_schedule: str = "constant"
-    final_lr: float = 0.01  # with lr_schedule="cosine": the last step size as a share of learning_rate
+    lr_schedule: str = added("model", default="constant")
+    # with lr_schedule="cosine": the last step size as a share of learning_rate
+    final_lr: float = added("model", default=0.01)
     # weight of the error at horizon k (k = 0..F) in the loss: horizon_decay ** k (1: all horizons alike,
     # as in the paper; below 1 puts the present and the near future first). Training and validation loss.
-    horizon_decay: float = 1.0
-    weight_decay: float = 0.0  # decoupled weight decay per step (AdamW; with sgd added to the gradient)
-    input_noise: float = 0.0  # sd of Gaussian noise added to the normalized past observations (training only)
+    horizon_decay: float = added("model", default=1.0)
+    # decoupled weight decay per step (AdamW; with sgd added to the gradient)
+    weight_decay: float = added("model", default=0.0)
+    # sd of Gaussian noise added to the normalized past observations (training only)
+    input_noise: float = added("model", default=0.0)
     # the validation episodes of a fit with restarts: "shared" (every restart holds out the same ones, so
     # their validation losses compare) or "folds" (restart k holds out the k-th block of episodes, so the
     # restarts together train on every episode; see mpen.pipeline.fit)
-    val_split: str = "shared"
+    val_split: str = added("model", default="shared")
     # > 0: validate (and keep) an exponential moving average of the weights over the minibatch updates,
     # this decay per update (0.999: about the last 1,000 updates); training goes on from the raw weights
-    weight_average: float = 0.0
+    weight_average: float = added("model", default=0.0)
     # > 0: weigh each reward target by the inverse of its noise variance, estimated from a horizon-0 ridge
     # regression's squared residuals over this many rows around it (mpen.models.noise_weights); 0: alike
-    noise_window: int = 0
+    noise_window: int = added("model", default=0)
 
     def __post_init__(self) -> None:
         check_noise_window(self.noise_window)
@@ -196,8 +192,8 @@ class TrainConfig:
             raise ValueError(f"training setting weight_average must be in [0, 1), got {avg!r}")
 
     def to_dict(self) -> dict:
-        """Every field; those added later (``TRAIN_LATER_FIELDS``) only when not at their default."""
-        return fields_without_later_defaults(self, TRAIN_LATER_FIELDS)
+        """Every field; those added later (``added("model")``) only when not at their default."""
+        return fields_without_later_defaults(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
@@ -205,19 +201,6 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown training settings: {sorted(unknown)}")
         return cls(**d)
-
-
-# fields added after the first model files: recorded only when not at these defaults
-TRAIN_LATER_FIELDS = {
-    "lr_schedule": "constant",
-    "final_lr": 0.01,
-    "horizon_decay": 1.0,
-    "weight_decay": 0.0,
-    "input_noise": 0.0,
-    "val_split": "shared",
-    "weight_average": 0.0,
-    "noise_window": 0,
-}
 
 
 @dataclass(frozen=True)
@@ -239,3 +222,8 @@ class ControlConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+# the fields added after the first model files (by their ``added("model")`` mark): name -> default
+MPEN_LATER_FIELDS = added_fields(MPENConfig, "model")
+TRAIN_LATER_FIELDS = added_fields(TrainConfig, "model")

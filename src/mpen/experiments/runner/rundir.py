@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from mpen.deploy.files import write_atomically
+from mpen.dotted import added_keys
+from mpen.experiments.config import ExperimentConfig
 from mpen.provenance import provenance
 
 RUN_FORMAT = "mpen-run"
@@ -34,34 +36,9 @@ VERSION = 1
 DEFAULT_CHUNK = 5
 SELECTION = ("conditions", "trials", "seed")  # which trials to run; everything else defines a trial
 PRESENTATION = ("preset", "axis")  # how the settings were named and the results are shown (not a trial's)
-# settings added later, by dotted key: at these values (as JSON has them) the same as not recorded, so run
-# directories from before they existed resume
-LATER_DEFAULTS: dict[str, Any] = {
-    "condition_sets": [],
-    "protocol.vote": 1,
-    "protocol.explore_cap": 0,
-    "protocol.q_snapshots": 1,
-    "protocol.prior": "none",
-    # the settings of mpen-mpc, a whole section (MPCSettings at its defaults)
-    "mpc": {
-        "candidates": "nudge",
-        "horizon": 0,
-        "gamma": 1.0,
-        "rest_action": 1,
-        "rounds": 0,
-        "round_transitions": 2500,
-        "epsilon": 0.1,
-    },
-    # the regulator of the model-based floor (full-lqr, observed-lqr), a whole section at its defaults
-    "lqr": {
-        "state_weights": [1.0, 1.0, 10.0, 1.0],
-        "observation_weights": [1.0, 1.0, 10.0],
-        "action_weight": 0.01,
-        "deadband": 0.5,
-        "ridge": 1e-6,
-        "fit_horizon": 1,
-    },
-}
+# settings added later (marked ``added("run")``), by dotted key: at these values (as JSON has them) the
+# same as not recorded, so run directories from before they existed resume
+LATER_DEFAULTS: dict[str, Any] = added_keys(ExperimentConfig(), "run")
 OUTPUTS = ("results.json", "curves.csv", "summary.json", "figure.png", "state_r2.png")
 
 
