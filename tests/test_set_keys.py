@@ -92,3 +92,30 @@ def test_dotted_values_parse_by_the_current_type():
     with pytest.raises(ValueError, match="true or false"):
         dotted.parse_value("maybe", False)
     assert dotted.key_values(["a.b = 1", "c=x=y"]) == [("a.b", "1"), ("c", "x=y")]
+
+
+def test_a_setting_without_a_value_parses_by_its_declared_type(log):
+    from mpen.planners.lqr import Settings as LQRSettings
+
+    assert dotted.override(LQRSettings(), "deadband", "0.25").deadband == 0.25  # declared float | None
+    assert dotted.override(LQRSettings(), "regulate", "x=1").regulate == "x=1"  # declared str | mapping
+    with pytest.raises(ValueError, match=r"'lqr\.deadband' expects a float"):
+        dotted.override(LQRSettings(), "deadband", "wide", "lqr.")
+    model = fit(log, "model-lqr", "--max-epochs", "2")
+    res = invoke(
+        "plan", "--data", log / "log.csv", "--model", model, "--method", "lqr", "--set", "deadband=0.25",
+        "--out", log / "p-lqr",
+    )  # fmt: skip
+    assert res.exit_code == 0, res.stderr
+    assert float(load_file(str(log / "p-lqr" / "weights.safetensors"))["lqr.deadband"][0]) > 0
+
+
+@pytest.mark.parametrize(
+    ("setting", "match"),
+    [("gamma=0", "gamma must be in \\(0, 1\\]"), ("hidden=0", "hidden must be an integer >= 1")],
+)
+def test_recurrent_control_settings_check_themselves(setting, match):
+    from mpen.models.settings import ControlConfig
+
+    with pytest.raises(ValueError, match=match):
+        dotted.override(ControlConfig(), *setting.split("="))

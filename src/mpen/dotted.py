@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
+import types
+import typing
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -86,12 +88,31 @@ def override(
     if dataclasses.is_dataclass(current):
         example = f"{full}.{dataclasses.fields(current)[0].name}"
         raise ValueError(f"setting {full!r} is a group; set one of its fields, e.g. {example}")
+    like = current if current is not None else declared_like(type(cfg), head)
     try:
-        parsed = parse_value(value, current)
+        parsed = parse_value(value, like)
     except ValueError as e:
-        kind = "true or false" if isinstance(current, bool) else a_kind(type(current).__name__)
+        kind = "true or false" if isinstance(like, bool) else a_kind(type(like).__name__)
         raise ValueError(f"setting {full!r} expects {kind}, got {value!r}") from e
     return dataclasses.replace(cfg, **{head: parsed})
+
+
+def declared_like(cls: Any, name: str) -> Any:
+    """A value of the type a field declares, for parsing a setting whose current value is None (``float |
+    None`` -> 0.0); a string where the declaration allows one or names no plain type."""
+    try:
+        hint = typing.get_type_hints(cls)[name]
+    except Exception:  # an annotation that does not resolve: parse as text
+        return ""
+    options = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+    options = [o for o in options if o is not type(None)]
+    if str in options or not options:
+        return ""
+    first = typing.get_origin(options[0]) or options[0]
+    for kind, sample in ((bool, False), (int, 0), (float, 0.0), (tuple, ())):
+        if first is kind:
+            return sample
+    return ""
 
 
 def key_values(items: Iterable[str], flag: str = "--set") -> list[tuple[str, str]]:

@@ -184,7 +184,8 @@ def plan(
         Opt(
             "--set",
             help="set any field of the method's settings, after the options above, e.g. --set "
-            "nfq.batch_size=256 (repeatable; KEY or METHOD.KEY, as mpen reproduce names them)",
+            "nfq.batch_size=256 (repeatable; KEY or METHOD.KEY; table.* and nfq.* are the fields of mpen "
+            "reproduce's keys of the same name)",
         ),
     ] = None,
 ) -> None:

@@ -220,6 +220,24 @@ class ControlConfig:
     members: bool = False
     pessimism: float = 0.0
 
+    def __post_init__(self) -> None:
+        for name in ("hidden", "steps", "batch_size"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"control setting {name} must be an integer >= 1, got {value!r}")
+        h = self.horizon
+        if isinstance(h, bool) or not isinstance(h, int) or not 0 <= h <= MAX_LAGS + 1:
+            raise ValueError(f"control setting horizon must be in [0, {MAX_LAGS + 1:,}] (0: F+1), got {h!r}")
+        checks = (
+            ("gamma", 0 < self.gamma <= 1, "in (0, 1]"),
+            ("learning_rate", 0 < self.learning_rate < float("inf"), "finite and > 0"),
+            ("entropy", 0 <= self.entropy < float("inf"), "finite and >= 0"),
+            ("pessimism", 0 <= self.pessimism < float("inf"), "finite and >= 0"),
+        )
+        for name, ok, rule in checks:
+            if not ok:
+                raise ValueError(f"control setting {name} must be {rule}, got {getattr(self, name)!r}")
+
     def to_dict(self) -> dict:
         return asdict(self)
 
