@@ -119,3 +119,11 @@ def test_recurrent_control_settings_check_themselves(setting, match):
 
     with pytest.raises(ValueError, match=match):
         dotted.override(ControlConfig(), *setting.split("="))
+
+
+def test_mpen_rcnn_refuses_the_restart_settings_it_would_ignore(tmp_path):
+    res = invoke(
+        "reproduce", "--conditions", "mpen-rcnn", "--trials", "1", "--budget", "1000",
+        "--set", "rcnn.control.pessimism=1", "--out", tmp_path / "run",
+    )  # fmt: skip
+    assert_refused(res, "mpen-rcnn trains one network per trial", tmp_path / "run")

@@ -212,6 +212,11 @@ class RCNNSettings:
             raise ValueError("rcnn.rounds must be >= 0, rcnn.round_transitions and start_states >= 1")
         if not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"rcnn.epsilon must be in [0, 1], got {self.epsilon}")
+        if self.control.members or self.control.pessimism:
+            raise ValueError(
+                "rcnn.control.members and rcnn.control.pessimism are for a model fitted with restarts "
+                "(mpen plan --method rcnn); mpen-rcnn trains one network per trial and would ignore them"
+            )
 
 
 @dataclass(frozen=True)
