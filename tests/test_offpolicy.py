@@ -112,11 +112,11 @@ def test_the_incumbent_is_kept_unless_the_candidate_is_better_beyond_doubt():
     cfg = FQEConfig(gamma=0.95, bootstrap=2, steps=5)
     good, bad = QUALITIES["controller"], QUALITIES["always left"]
     kept, record = choose(bad, good, log, cfg)
-    assert record["kept"] == "candidate" and kept.head is good.head
+    assert record["kept"] == "candidate" and kept.controller is good.controller
     assert record["candidate"]["ci_low"] > record["incumbent"]["value"]
     assert kept.meta["deployment"] == record
     kept, record = choose(good, bad, log, cfg)
-    assert record["kept"] == "incumbent" and kept.head is good.head
+    assert record["kept"] == "incumbent" and kept.controller is good.controller
 
 
 def test_evaluate_policy_writes_the_estimate(fitted, table_policy, tmp_path):

@@ -106,7 +106,7 @@ def test_round_trip_and_act_on_the_recalled_state(tmp_path):
     assert back.kind == doc["controller"] == "lqr"
     np.testing.assert_array_equal(back.controller.gain, reg.gain)
     np.testing.assert_array_equal(back.controller.forces, reg.forces)
-    assert (back.lqr.bias, back.lqr.deadband) == (reg.bias, reg.deadband)
+    assert (back.controller.bias, back.controller.deadband) == (reg.bias, reg.deadband)
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(60, 3)) * [0.3, 0.4, 0.08]
     acts = rng.choice(["left", "none", "right"], size=60)
@@ -255,9 +255,9 @@ def test_the_scale_of_the_action_values_does_not_change_the_regulator(cart_pole)
         assert res.exit_code == 0, (res.stdout, res.stderr, res.exception)
         policies.append(mpen.load_policy(out))
     unit, newton = policies
-    np.testing.assert_allclose(newton.lqr.gain, 10 * unit.lqr.gain, rtol=1e-9)
-    np.testing.assert_array_equal(newton.lqr.forces, [-10.0, 0.0, 10.0])
-    assert newton.lqr.deadband == pytest.approx(10 * unit.lqr.deadband) == pytest.approx(0.5)
+    np.testing.assert_allclose(newton.controller.gain, 10 * unit.controller.gain, rtol=1e-9)
+    np.testing.assert_array_equal(newton.controller.forces, [-10.0, 0.0, 10.0])
+    assert newton.controller.deadband == pytest.approx(10 * unit.controller.deadband) == pytest.approx(0.5)
     df = pd.read_csv(cart_pole["csv"])
     starts = df["episode"].ne(df["episode"].shift()).to_numpy()
     choices = [p.logged_choices(df[list(OBS)].to_numpy(), df["action"].to_numpy(), starts) for p in policies]

@@ -155,7 +155,8 @@ def test_grid_on_the_leading_principal_axes(tmp_path):
     loaded = load_policy(tmp_path / "k")
     states = rng.normal(size=(200, 5)) @ rng.normal(size=(5, 5))
     want = bin_index(states, two.edges, two.center, two.rotation)
-    np.testing.assert_array_equal(bin_index(states, loaded.edges, loaded.center, loaded.rotation), want)
+    c = loaded.controller
+    np.testing.assert_array_equal(bin_index(states, c.edges, c.center, c.rotation), want)
     assert [loaded.action_for_state(s) for s in states] == [int(table[i]) for i in want]
 
 

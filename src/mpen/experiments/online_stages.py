@@ -187,3 +187,25 @@ class PlannerStage(_Grids):
 
     def replan(self, done: int, point: int, data: list[dict]) -> None:
         self.controls = self.planner(done, [planning_rows(joined_rows(d)) for d in data])
+
+
+class RoundsStage:
+    """The stage of the rounds conditions (``mpen-rcnn``, ``mpen-mpc``): the controller's arrays, batched
+    over trials, rebuilt at every point by ``build(point)`` from the condition's current networks (nothing
+    per trial beside them, no grid)."""
+
+    def __init__(self, build: Callable[[int], dict]):
+        self.build = build
+        self.current: dict = {}
+
+    def arrays(self, i: int) -> dict:
+        return {}
+
+    def batched(self) -> dict:
+        return self.current
+
+    def replan(self, done: int, point: int, data: list[dict]) -> None:
+        self.current = self.build(point)
+
+    def refreshed(self, done: int, grids) -> None:
+        """Nothing to do: ``build`` reads the retrained networks."""

@@ -25,6 +25,7 @@ import dataclasses
 import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -141,6 +142,8 @@ def run_online(
     reset_q: bool = True,
     finish: Callable[[int, list[dict]], None] | None = None,
     planner: Callable[[int, list[dict]], list[dict]] | None = None,
+    rounds: int | None = None,
+    stage: Any = None,
 ) -> list[TrialResult]:
     """Run the online protocol for all trials of one condition in lockstep.
 
@@ -165,8 +168,13 @@ def run_online(
     its arrays replace those of the same name in the trial's agent (``base_agents`` holds the first ones).
     The deployed policy keeps its own feature arrays across a refresh (a policy stays what it was);
     ``protocol.deploy=fqe`` rates it on its own features of the records.
+    rounds: the schedule of the rounds conditions (``mpen-rcnn``, ``mpen-mpc``) instead of the protocol's:
+    this many blocks of ``protocol.replan_every`` transitions after the first point, each from fresh
+    episodes, and every point counts all plant transitions (``offline`` included) and says its round.
+    stage: the RL stage (:mod:`mpen.experiments.online_stages`) when the condition brings its own (default:
+    the table, the Q networks or ``planner``'s, from the settings).
     """
-    if not protocol.random_steps and prior_data is None:
+    if not protocol.random_steps and prior_data is None and rounds is None:
         raise ValueError(
             "protocol.random_steps=0 needs a condition that plans on prior data first (mpen-lqr)"
         )
@@ -177,19 +185,21 @@ def run_online(
     if spec.controller == "q" and nfq is None:
         nfq = nfq_.NFQConfig()
     capacity = protocol.budget + (len(prior_data[0]["x"]) if prior_data is not None else 0)
-    stage = _stage(spec, base_agents, keys, protocol, table, fixed_grids, nfq, reset_q, planner, capacity)
+    if stage is None:
+        stage = _stage(spec, base_agents, keys, protocol, table, fixed_grids, nfq, reset_q, planner, capacity)
+    budget = protocol.budget if rounds is None else rounds * protocol.replan_every
 
     def agents_now() -> dict:
         stacked = stack_agents([{**base_agents[i], **stage.arrays(i)} for i in range(t)])
         return stacked | stage.batched()
 
     agents = agents_now()
-    plant = _Exploration(spec, protocol, keys, agents, prior_data)
+    plant = (_Exploration if rounds is None else _FreshEpisodes)(spec, protocol, keys, agents, prior_data)
     results = [TrialResult(seed=s) for s in seeds]
     if fqe is None:
         fqe = fqe_.FQEConfig(gamma=nfq.gamma if spec.controller == "q" else table.gamma)
     deployer = Deployment(protocol, spec, fqe, capacity)
-    curve = Curve(spec, protocol, results, offline, progress)
+    curve = Curve(spec, protocol, results, offline, progress, counted_in_all=rounds is not None)
     try:
         if protocol.random_steps:
             plant.collect(agents, protocol.random_steps, 1.0)
@@ -210,9 +220,9 @@ def run_online(
             )
             curve.add(deployed, eval_keys, done, notes)
             point += 1
-            if done >= protocol.budget:
+            if done >= budget:
                 break
-            n = min(protocol.replan_every, protocol.budget - done)
+            n = min(protocol.replan_every, budget - done)
             failures = plant.collect(agents, n, protocol.epsilon)
             curve.explored(failures)  # how the newest policy did on the plant while it explored
             deployer.explored(agents, failures)
@@ -292,6 +302,29 @@ class _Exploration:
             self.data[i] = {k: [v] for k, v in d.items()}
 
 
+class _FreshEpisodes(_Exploration):
+    """The rounds conditions' plant: every block of ``collect`` starts fresh episodes (keys of the stream
+    ``explore`` + 1), and a block's last row is never continued."""
+
+    def __init__(self, spec, protocol: ProtocolConfig, keys: list[dict], agents: dict, prior_data):
+        t = len(keys)
+        self.spec, self.cap = spec, 0
+        self.keys = jnp.stack([jax.random.fold_in(k["explore"], 1) for k in keys])
+        self.data = [{} for _ in range(t)]
+        self.fresh = np.ones(t, dtype=bool)
+        self.age = np.zeros(t, np.int32)
+
+    def collect(self, agents: dict, n_steps: int, epsilon: float) -> np.ndarray:
+        self.keys, start_keys = jax.vmap(jax.random.split, out_axes=1)(self.keys)
+        self.state, self.buf = ag.start_batch(self.spec, agents, start_keys)
+        self.fresh[:] = True
+        return super().collect(agents, n_steps, epsilon)
+
+    def refreshed(self, agents: dict, joined: list[dict]) -> None:
+        for i, d in enumerate(joined):  # no row continues: the next block starts fresh episodes
+            self.data[i] = {k: [v] for k, v in d.items()}
+
+
 OVERLAP_EVALUATION = True  # False: every evaluation runs at its point, in the calling thread (profiling)
 
 
@@ -306,11 +339,22 @@ class Curve:
     point_summary)`` for each); ``finish`` waits for the rest. A point's record is its summary, then
     ``transitions_total`` and the deployment notes, then ``explore_failures`` (all points but the last)."""
 
-    def __init__(self, spec, protocol: ProtocolConfig, results: list[TrialResult], offline: int, progress):
+    def __init__(
+        self,
+        spec,
+        protocol: ProtocolConfig,
+        results: list[TrialResult],
+        offline: int,
+        progress,
+        counted_in_all: bool = False,
+    ):
         from concurrent.futures import ThreadPoolExecutor
 
         self.spec, self.protocol, self.results = spec, protocol, results
         self.offline, self.progress = offline, progress
+        # the rounds' points: "transitions" counts every plant transition, the point says its round, and
+        # exploration failures are not recorded
+        self.counted_in_all = counted_in_all
         self.pool = ThreadPoolExecutor(1, thread_name_prefix="mpen-eval") if OVERLAP_EVALUATION else None
         self.points: list[dict] = []  # in order: done, notes, the evaluation's future, failures
         self.recorded = 0
@@ -336,9 +380,13 @@ class Curve:
                 return
             steps = np.asarray(point["future"].result())
             done, total = point["done"], {"transitions_total": point["done"] + self.offline}
+            if self.counted_in_all:
+                done = total["transitions_total"]
             for i, res in enumerate(self.results):
                 entry = summarize(steps[i], cap, done) | total | point["notes"][i]
-                if point["failures"] is not None:
+                if self.counted_in_all:
+                    entry["round"] = self.recorded
+                elif point["failures"] is not None:
                     entry["explore_failures"] = int(point["failures"][i])
                 res.curve.append(entry)
                 if res.solved_at is None and steps[i].min() >= cap:

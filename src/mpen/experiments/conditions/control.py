@@ -12,12 +12,11 @@ total number of plant transitions used so far (random data included).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from mpen.data.transitions import Transitions
@@ -34,17 +33,12 @@ from mpen.experiments.conditions.mpen_state import (
     with_plant_inputs,
     with_training_info,
 )
-from mpen.experiments.protocol import (
-    ProtocolConfig,
-    TrialResult,
-    point_summary,
-    stack_agents,
-    summarize,
-    trial_keys,
-)
+from mpen.experiments.online_stages import RoundsStage
+from mpen.experiments.protocol import ProtocolConfig, TrialResult, run_online, stack_agents
 from mpen.experiments.settings import MPCSettings, RCNNSettings
 from mpen.models.rcnn import train_policies
 from mpen.models.recall import encode_windows
+from mpen.rl.table import TableConfig
 
 if TYPE_CHECKING:
     from mpen.experiments.config import ExperimentConfig
@@ -73,18 +67,6 @@ def _start_states(params_list, windows, n: int, seeds: list[int]) -> np.ndarray:
     return np.stack(out)
 
 
-def _as_transitions(rec: dict, i: int, fresh: bool) -> Transitions:
-    term = np.asarray(rec["terminal"][i], bool)
-    first = np.r_[fresh, term[:-1]]
-    return Transitions(
-        obs=np.asarray(rec["obs"][i], np.float64),
-        action=np.asarray(rec["action"][i], np.int64),
-        reward=np.asarray(rec["reward"][i], np.float64),
-        terminal=term,
-        episode=np.cumsum(first) - 1,
-    )
-
-
 def rcnn_control(seeds: list[int], mpen, rcnn: RCNNSettings) -> Control:
     """``mpen-rcnn``'s controller: per round a policy network per trial, trained through its MPEN."""
 
@@ -106,8 +88,8 @@ def mpc_control(seeds: list[int], mpen, mpc: MPCSettings) -> Control:
     return Control("mpc", "mpc", lambda *_: dict(shared), info)
 
 
-# size: the rounds loop of mpen-rcnn and mpen-mpc; folding it into run_online as a schedule is issue 42's open
-# part
+# size: the rounds conditions' setup for run_online (the retraining, the controller's rebuild and the state
+# diagnostics as the loop's refresh and stage), kept together because they share the trials' networks
 def run_rounds(
     seeds: list[int],
     protocol: ProtocolConfig,
@@ -126,10 +108,12 @@ def run_rounds(
     retrain the MPEN on everything so far (the closed loop's
     :class:`mpen.experiments.closed_loop.Retrainer`), rebuild and evaluate; ``log`` records the state
     diagnostics after each retraining, on the data collected so far. Each trial's results carry
-    ``extra[control.key]`` (the rounds, all transitions, the retrainings and ``control.info``)."""
+    ``extra[control.key]`` (the rounds, all transitions, the retrainings and ``control.info``).
+
+    The loop is the protocol's (:func:`mpen.experiments.protocol.run_online`) with the rounds' schedule:
+    blocks of fresh episodes, the MPEN retrained after each, the controller rebuilt at every point."""
     data, norms, windows, trained = trained_setup[:4]
     cfg = mpen.network
-    t = len(seeds)
     params = [r.params for r in trained]
     spec = ag.AgentSpec(
         "partial",
@@ -155,54 +139,64 @@ def run_rounds(
         # makes sense here, and mpen-rcnn trains one unless mpen.network.target is set otherwise)
         target="reward",
     )
-    keys = [trial_keys(s) for s in seeds]
-    collect_keys = jnp.stack([jax.random.fold_in(k["explore"], 1) for k in keys])
-    collected: list[list[Transitions]] = [[] for _ in range(t)]
-    truth: list[list[np.ndarray]] = [[] for _ in range(t)]
-    results = [TrialResult(seed=s) for s in seeds]
-    used = mpen.transitions
-    for rnd in range(rounds.rounds + 1):
-        stacked_mpen = stack_agents(params)
-        agents = stack_agents([{"mean": n.mean, "std": n.std} for n in norms])
-        agents["mpen"] = stacked_mpen
-        agents |= control.build(params, windows, stacked_mpen, rnd)
-        eval_keys = jnp.stack(
-            [jax.random.split(jax.random.fold_in(k["eval"], rnd), protocol.eval_runs) for k in keys]
-        )
-        steps = np.asarray(ag.evaluate(spec, agents, eval_keys, protocol.eval_cap))
-        for i in range(t):
-            point = summarize(steps[i], protocol.eval_cap, used) | {"transitions_total": used}
-            results[i].curve.append({**point, "round": rnd})
-            if results[i].solved_at is None and steps[i].min() >= protocol.eval_cap:
-                results[i].solved_at = used
-        if point_cb is not None:
-            point_cb(used, point_summary(steps, protocol.eval_cap))
-        if rnd == rounds.rounds:
-            break
-        # closed loop: fresh episodes with the current policy, then retrain the MPEN on everything so far
-        collect_keys, start_keys = jax.vmap(jax.random.split, out_axes=1)(collect_keys)
-        state, buf = ag.start_batch(spec, agents, start_keys)
-        _, _, collect_keys, rec = ag.explore(
-            spec, agents, state, buf, collect_keys, rounds.round_transitions, rounds.epsilon
-        )
-        rec = jax.tree.map(np.asarray, rec)
-        for i in range(t):
-            collected[i].append(_as_transitions(rec, i, True))
-            truth[i].append(np.asarray(rec["state"][i], np.float64))
-        used += rounds.round_transitions
-        own = [Transitions.concatenate(c) for c in collected]
-        windows = retrainer.retrain(own, used - mpen.transitions)
-        params = retrainer.params
+    current = {"params": params, "windows": windows}
+
+    def base_agents() -> list[dict]:
+        return [
+            {"mean": n.mean, "std": n.std, "mpen": p} for n, p in zip(norms, current["params"], strict=True)
+        ]
+
+    def build(point: int) -> dict:
+        params = current["params"]
+        return control.build(params, current["windows"], stack_agents(params), point)
+
+    def refresh(done: int, joined: list[dict]) -> tuple[list[dict], None, list[dict]]:
+        """After a round: retrain every trial's MPEN on all it collected, record the state diagnostics."""
+        own = [_joined_transitions(d) for d in joined]
+        current["windows"] = retrainer.retrain(own, done)
+        current["params"] = retrainer.params
         if log is not None:
-            for i, (w, p) in enumerate(zip(windows, params, strict=True)):
+            for i, (w, p) in enumerate(zip(current["windows"], current["params"], strict=True)):
                 mine = w.take(np.arange(len(data[i].obs), len(w)))
                 x = encode_windows(p, mine.obs, mine.prev_action, mine.valid)
-                log.record(i, own[i].n, x, np.concatenate(truth[i]), own[i].position == 0, p, mine)
+                truth = np.asarray(joined[i]["state"], np.float64)
+                log.record(i, own[i].n, x, truth, own[i].position == 0, p, mine)
+        return base_agents(), None, joined
+
+    n = rounds.round_transitions
+    schedule = dataclasses.replace(
+        protocol, random_steps=0, replan_every=n, epsilon=rounds.epsilon, deploy="latest", explore_cap=0
+    )
+    results = run_online(
+        spec,
+        base_agents(),
+        seeds,
+        schedule,
+        TableConfig(),
+        progress=point_cb,
+        refresh=refresh,
+        refresh_at=tuple(n * k for k in range(1, rounds.rounds + 1)),
+        offline=mpen.transitions,
+        rounds=rounds.rounds,
+        stage=RoundsStage(build),
+    )
+    used = mpen.transitions + rounds.rounds * n
     for i, res in enumerate(results):
         res.extra[control.key] = {"rounds": rounds.rounds, "transitions_total": used} | control.info
         if rounds.rounds:
             res.extra[control.key]["retraining"] = retrainer.log[i]
     return results
+
+
+def _joined_transitions(rows: dict) -> Transitions:
+    """A trial's collected records (joined blocks, "first" marking episode starts) as transitions."""
+    return Transitions(
+        obs=np.asarray(rows["obs"], np.float64),
+        action=np.asarray(rows["action"], np.int64),
+        reward=np.asarray(rows["reward"], np.float64),
+        terminal=np.asarray(rows["terminal"], bool),
+        episode=np.cumsum(rows["first"]) - 1,
+    )
 
 
 def run_mpen_rcnn(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
