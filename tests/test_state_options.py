@@ -275,3 +275,22 @@ def test_cli_refuses_an_unknown_preset(tmp_path):
     assert res.exit_code == 0 and "--preset recommended: nfq.gamma=0.99" in res.stdout
     assert res.stdout.splitlines()[-1].startswith("conditions: ") and "\npreset " not in res.stdout
     assert all(isinstance(v, str) for p in PRESETS.values() for v in p.values()), "--set strings only"
+
+
+def test_the_table_planner_counts_the_cells_of_the_grid_it_fits():
+    """An 8-D state at 8 bins is 16.8 million cells (refused), but its grid on the 2 leading principal axes
+    (table.components) is 64 cells: planned."""
+    from mpen.data.io import Columns, read_dataset
+    from mpen.data.simulate import simulate_cartpole
+    from mpen.pipeline import plan
+
+    cfg = MPENConfig(obs_dim=3, action_dim=3, past=2, future=3, state_dim=8)
+    df = simulate_cartpole(20, 0, epsilon=1.0, max_steps=60, seed=3)
+    cols = Columns(["x", "x_dot", "theta"], ["action"], "reward", episode="episode", terminal="terminal")
+    data = read_dataset(df, cols)
+    model = MPENModel(cfg, init_params(jax.random.PRNGKey(1), cfg), Normalizer.fit(data.transitions.obs))
+    model = dataclasses.replace(model, action_labels=list(data.action_labels))
+    with pytest.raises(ValueError, match="16,777,216 table states"):
+        plan(model, data, "fixed", TableConfig(bins=8))
+    policy = plan(model, data, "fixed", TableConfig(bins=8, components=2, rotate="pca"))
+    assert policy.n_states == 64

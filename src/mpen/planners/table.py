@@ -20,7 +20,7 @@ from mpen.planners.common import (
     recalled_states,
     transition_records,
 )
-from mpen.rl.table import TableConfig, fit_grid, grid_arrays, plan_table
+from mpen.rl.table import TableConfig, fit_grid, grid_arrays, grid_dims, plan_table
 
 Settings = TableConfig
 DEFAULT_BINS = 8  # per state dimension when TableConfig.bins is 0 (8**4 = 4,096 cells for a 4-D state)
@@ -32,7 +32,8 @@ def memory(
 ) -> int:
     """Estimated bytes of the counted model and policy iteration: about ten float64 arrays per (cell,
     action) pair, and the records of every row (cells beyond the table limit are refused anyway)."""
-    cells = min((table.bins or DEFAULT_BINS) ** model.config.state_dim, MAX_TABLE_STATES + 1)
+    dims = min(grid_dims(table, model.config.state_dim), 64)  # beyond the limit either way
+    cells = min((table.bins or DEFAULT_BINS) ** dims, MAX_TABLE_STATES + 1)
     return 8 * 10 * cells * n_actions + 8 * 8 * n_rows
 
 
@@ -55,11 +56,12 @@ def plan(
     """
     action, aset = planning_actions(model, data, action_set)
     bins = table.bins or DEFAULT_BINS
-    n_states = bins**model.config.state_dim
+    dims = grid_dims(table, model.config.state_dim)  # table.components, or every dimension
+    n_states = bins**dims
     if n_states > MAX_TABLE_STATES:
         raise ValueError(
-            f"{bins} bins per dimension of a {model.config.state_dim}-D state make {n_states:,} table "
-            f"states; use fewer bins (at most {MAX_TABLE_STATES:,} states)"
+            f"{bins} bins per dimension of a {dims}-D grid make {n_states:,} table states; use fewer bins "
+            f"(at most {MAX_TABLE_STATES:,} states)"
         )
     states = recalled_states(model, data)
     grid = fit_grid(states, bins, table)
