@@ -127,3 +127,43 @@ def test_mpen_rcnn_refuses_the_restart_settings_it_would_ignore(tmp_path):
         "--set", "rcnn.control.pessimism=1", "--out", tmp_path / "run",
     )  # fmt: skip
     assert_refused(res, "mpen-rcnn trains one network per trial", tmp_path / "run")
+
+
+def test_options_are_generated_from_the_fields_help():
+    """A documented settings field becomes a typed option: its flag, type, choices and help come from it."""
+    import inspect
+    from dataclasses import dataclass
+
+    import typer
+    from typer.testing import CliRunner
+
+    from mpen.cli.common import given_values, setting_options
+    from mpen.models.settings import MPENConfig
+
+    @dataclass(frozen=True)
+    class Demo:
+        width: int = dotted.documented("layer width (default 3)", default=3)
+        skip: bool = dotted.documented("a linear path (default off)", default=False)
+        mode: str = dotted.added("model", help="how to go", choices=("fast", "slow"), default="fast")
+
+    seen = {}
+
+    def command(**options):
+        seen.update(given_values(options, ("width", "skip", "mode")))
+
+    command.__signature__ = inspect.Signature(setting_options(Demo, ("width", "skip", "mode")))
+    app = typer.Typer()
+    app.command()(command)
+    app.command("other")(lambda: None)
+    res = CliRunner().invoke(app, ["command", "--width", "5", "--no-skip", "--mode", "slow"])
+    assert res.exit_code == 0, res.output
+    assert seen == {"width": 5, "skip": False, "mode": "slow"}
+    res = CliRunner().invoke(app, ["command"])
+    assert seen == {"width": None, "skip": None, "mode": None}  # not given: the preset or default decides
+    res = CliRunner().invoke(app, ["command", "--mode", "medium"])
+    assert res.exit_code == 2
+    help_text = CliRunner().invoke(app, ["command", "--help"]).output
+    assert "layer width" in help_text and "how to go" in help_text
+    # mpen fit's network options carry MPENConfig's own help
+    (past,) = setting_options(MPENConfig, ("past",))
+    assert "past lags P" in past.annotation.__metadata__[0].help

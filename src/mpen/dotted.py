@@ -138,14 +138,30 @@ ADDED = "added"  # field metadata: (kind of file, format version that first has 
 FILE_KINDS = ("model", "run")  # model directories and the network cache; run directories
 
 
-def added(kind: str, since: int = 2, **field_args: Any) -> Any:
+HELP = "help"  # field metadata: the command-line help of a setting that a command offers as an option
+CHOICES = "choices"  # field metadata: the values a text setting takes (an option's choices)
+
+
+def added(
+    kind: str, since: int = 2, help: str | None = None, choices: tuple[str, ...] = (), **field_args: Any
+) -> Any:
     """A settings field that ``kind`` files (:data:`FILE_KINDS`) of format versions below ``since`` lack:
     recorded only away from its default, so that the older files still load, their cache keys stay and
-    their runs resume. ``field_args``: those of :func:`dataclasses.field` (``default``,
-    ``default_factory``)."""
+    their runs resume. ``help``, ``choices``: as :func:`documented`. ``field_args``: those of
+    :func:`dataclasses.field` (``default``, ``default_factory``)."""
     if kind not in FILE_KINDS:
         raise ValueError(f"kind must be one of {', '.join(FILE_KINDS)}, got {kind!r}")
-    return dataclasses.field(metadata={ADDED: (kind, since)}, **field_args)
+    return dataclasses.field(metadata=_meta(help, choices) | {ADDED: (kind, since)}, **field_args)
+
+
+def documented(help: str, choices: tuple[str, ...] = (), **field_args: Any) -> Any:
+    """A settings field with its command-line ``help`` (a command that offers it as an option reads it from
+    here) and, for a text setting, its ``choices``."""
+    return dataclasses.field(metadata=_meta(help, choices), **field_args)
+
+
+def _meta(help: str | None, choices: tuple[str, ...]) -> dict:
+    return ({HELP: help} if help is not None else {}) | ({CHOICES: tuple(choices)} if choices else {})
 
 
 def _default(f: dataclasses.Field) -> Any:

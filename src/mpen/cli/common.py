@@ -223,3 +223,40 @@ TerminalOnLastOverride = Annotated[
         help="a negative reward on a last row is a failure (default: as the model was fit)",
     ),
 ]
+
+
+def setting_options(cls: type, names: typing.Sequence[str]) -> list:
+    """Command-line options for the fields ``names`` of the settings dataclass ``cls``, from each field's
+    metadata (:func:`mpen.dotted.documented`: its help, and for text its choices): ``--field-name`` flags
+    (``--x/--no-x`` for booleans), each defaulting to None (not given), as :class:`inspect.Parameter`
+    objects of a command's signature."""
+    import dataclasses
+    import inspect
+    from enum import StrEnum
+
+    from mpen.dotted import CHOICES, HELP
+
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    out = []
+    for name in names:
+        meta, kind = fields[name].metadata, hints[name]
+        flag = "--" + name.replace("_", "-")
+        if CHOICES in meta:
+            title = "".join(part.title() for part in name.split("_"))
+            kind, decls = StrEnum(title, {c: c for c in meta[CHOICES]}), ()
+        elif kind is bool:
+            decls = (f"{flag}/--no-{flag[2:]}",)
+        else:
+            decls = ()
+        annotation = Annotated[kind | None, Opt(*decls, help=meta[HELP])]
+        keyword = inspect.Parameter.KEYWORD_ONLY
+        out.append(inspect.Parameter(name, keyword, default=None, annotation=annotation))
+    return out
+
+
+def given_values(options: dict, names: typing.Sequence[str]) -> dict:
+    """The values of the options ``names`` as the settings take them (a choice's text for an enum)."""
+    from enum import Enum
+
+    return {k: options[k].value if isinstance(options[k], Enum) else options[k] for k in names}

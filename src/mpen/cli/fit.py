@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import inspect
 from enum import StrEnum
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Annotated, Any
 
 from mpen.cli.common import (
@@ -15,8 +17,10 @@ from mpen.cli.common import (
     TimeOpt,
     check_out_dir,
     column_list,
+    given_values,
     note,
     run_body,
+    setting_options,
     warn,
     warn_unnamed_failures,
 )
@@ -29,27 +33,11 @@ class ActionType(StrEnum):
     continuous = "continuous"
 
 
-class Connector(StrEnum):
-    linear = "linear"
-    mlp = "mlp"
-
-
 PresetName = StrEnum("PresetName", {n: n for n in (AUTO, *PRESETS)})
 
 
-class LRSchedule(StrEnum):
-    constant = "constant"
-    cosine = "cosine"
-
-
-class ValSplit(StrEnum):
-    shared = "shared"
-    folds = "folds"
-
-
-# size: typer reads the command's options from this signature (one parameter per option); generating them from
-# a FitConfig is issue 42's open part
-def fit(
+# size: the options that are not network or training fields, one parameter each (typer reads the signature)
+def _fit_options(
     data: DataOpt,
     obs: Annotated[str, Opt(help="observation columns, comma-separated (any number of numeric columns)")],
     action: Annotated[
@@ -72,80 +60,12 @@ def fit(
         PresetName,
         Opt(help=f"named settings, which the options below override. {presets_help()}"),
     ] = PresetName.auto,
-    past: Annotated[int | None, Opt(help="past lags P (default 10, at most 1,000)")] = None,
-    future: Annotated[int | None, Opt(help="future reward steps F (default 25, at most 1,000)")] = None,
-    state_dim: Annotated[int | None, Opt(help="size of the extracted state (default 4)")] = None,
-    hidden_dim: Annotated[
-        int | None, Opt(help="width of past/future networks; 0 = state_dim (default 0)")
-    ] = None,
-    connector: Annotated[Connector | None, Opt(help="transition connectors (default linear)")] = None,
-    linear_skip: Annotated[
-        bool | None,
-        Opt(
-            "--linear-skip/--no-linear-skip",
-            help="a linear path beside every tanh layer of the network (default off)",
-        ),
-    ] = None,
-    reward_hidden: Annotated[int | None, Opt(help="hidden width of the reward output (default 16)")] = None,
-    observation_weight: Annotated[
-        float | None,
-        Opt(
-            help="> 0: a second head also predicts the observations, its error times this weight added to "
-            "the reward loss (keeps more of them in the state, irrelevant ones too; default 0 = off)"
-        ),
-    ] = None,
     observation_columns: Annotated[
         str | None,
         Opt(
             help="with --observation-weight: the observation columns whose forecast error counts, comma-"
             "separated (the ones to keep in the state, e.g. those a regulator keeps at a set-point; "
             "default: every --obs column)"
-        ),
-    ] = None,
-    max_epochs: Annotated[int | None, Opt(help="epoch cap (default 300)")] = None,
-    patience: Annotated[int | None, Opt(help="early-stopping patience in epochs (default 20)")] = None,
-    batch_size: Annotated[int | None, Opt(help="minibatch size (default 128)")] = None,
-    learning_rate: Annotated[float | None, Opt(help="Adam step size (default 3e-3)")] = None,
-    val_fraction: Annotated[float | None, Opt(help="share of episodes held out (default 0.2)")] = None,
-    lr_schedule: Annotated[
-        LRSchedule | None,
-        Opt(help="constant, or cosine: decay to 1 % of --learning-rate over --max-epochs (default constant)"),
-    ] = None,
-    horizon_decay: Annotated[
-        float | None,
-        Opt(help="loss weight of horizon k is this ** k, in (0, 1]; 1 = all horizons alike (default 1)"),
-    ] = None,
-    weight_decay: Annotated[
-        float | None, Opt(help="decoupled weight decay per step (AdamW), >= 0 (default 0)")
-    ] = None,
-    input_noise: Annotated[
-        float | None,
-        Opt(
-            help="sd of Gaussian noise added to the standardized past observations in training, >= 0 "
-            "(a regularizer; default 0)"
-        ),
-    ] = None,
-    weight_average: Annotated[
-        float | None,
-        Opt(
-            help="in [0, 1): > 0 validates and keeps a moving average of the weights over the updates, "
-            "this decay per update (e.g. 0.999; default 0 = the weights themselves)"
-        ),
-    ] = None,
-    noise_window: Annotated[
-        int | None,
-        Opt(
-            help="> 0: weigh each reward target by 1 / its noise variance, estimated from a linear "
-            "regression's squared errors over this many rows around it (noisy rows count less; default 0 "
-            "= all alike)"
-        ),
-    ] = None,
-    val_split: Annotated[
-        ValSplit | None,
-        Opt(
-            help="validation episodes of the restarts: shared (the same for all, the lowest validation loss "
-            "kept) or folds (restart k holds out the k-th block of episodes, so together they train on all; "
-            "the first restart is kept for the state) (default: the preset's; shared)"
         ),
     ] = None,
     min_episode_length: Annotated[
@@ -183,57 +103,67 @@ def fit(
         ),
     ] = None,
 ) -> None:
+    """The options of mpen fit (its signature only; :func:`fit` runs the command)."""
+
+
+NETWORK_OPTIONS = (
+    "past",
+    "future",
+    "state_dim",
+    "hidden_dim",
+    "connector",
+    "linear_skip",
+    "reward_hidden",
+    "observation_weight",
+)  # MPENConfig fields offered as options, before --observation-columns
+TRAINING_OPTIONS = (
+    "max_epochs",
+    "patience",
+    "batch_size",
+    "learning_rate",
+    "val_fraction",
+    "lr_schedule",
+    "horizon_decay",
+    "weight_decay",
+    "input_noise",
+    "weight_average",
+    "noise_window",
+    "val_split",
+)  # TrainConfig fields offered as options, after it
+
+
+def fit(**options: Any) -> None:
     """Train an MPEN on a file to predict present and future rewards; write a model directory (config.json,
     weights.safetensors, metrics.csv, loss.png)."""
+    o = SimpleNamespace(**options)
 
     def body() -> None:
-
         from mpen.data.io import Columns, read_dataset
 
         cols = Columns(
-            obs=column_list(obs),
-            action=column_list(action),
-            reward=reward,
-            episode=episode,
-            time=time,
-            terminal=terminal,
-            terminal_on_last=terminal_on_last,
-            sort_by_time=sort_by_time,
-            action_type=action_type.value,
+            obs=column_list(o.obs),
+            action=column_list(o.action),
+            reward=o.reward,
+            episode=o.episode,
+            time=o.time,
+            terminal=o.terminal,
+            terminal_on_last=o.terminal_on_last,
+            sort_by_time=o.sort_by_time,
+            action_type=o.action_type.value,
         )
-        train_set = dict(
-            max_epochs=max_epochs,
-            patience=patience,
-            batch_size=batch_size,
-            learning_rate=learning_rate,
-            val_fraction=val_fraction,
-            lr_schedule=None if lr_schedule is None else lr_schedule.value,
-            horizon_decay=horizon_decay,
-            weight_decay=weight_decay,
-            val_split=None if val_split is None else val_split.value,
-            input_noise=input_noise,
-            weight_average=weight_average,
-            noise_window=noise_window,
-        )
-        _check_out(out, data)
-        writer_class = _tensorboard_writer() if tensorboard is not None else None
-        dataset = read_dataset(data, cols)
+        train_set = given_values(options, TRAINING_OPTIONS)
+        _check_out(o.out, o.data)
+        writer_class = _tensorboard_writer() if o.tensorboard is not None else None
+        dataset = read_dataset(o.data, cols)
         warn_unnamed_failures(dataset)
         from mpen.dotted import key_values
         from mpen.presets import fit_overrides, get_preset
 
-        name, chosen = _preset(preset.value, dataset.continuous)
+        name, chosen = _preset(o.preset.value, dataset.continuous)
         named = get_preset(name)
         network = named.network_settings(
-            past=past,
-            future=future,
-            state_dim=state_dim,
-            hidden_dim=hidden_dim,
-            connector=None if connector is None else connector.value,
-            linear_skip=linear_skip,
-            reward_hidden=reward_hidden,
-            observation_weight=observation_weight,
-            observation_columns=_head_columns(observation_columns, dataset.columns.obs),
+            **given_values(options, NETWORK_OPTIONS),
+            observation_columns=_head_columns(o.observation_columns, dataset.columns.obs),
         )
 
         from dataclasses import replace
@@ -243,15 +173,15 @@ def fit(
 
         try:
             tcfg = named.train_config(**train_set)
-            network, tcfg = fit_overrides(network, tcfg, key_values(set_ or []))
+            network, tcfg = fit_overrides(network, tcfg, key_values(o.set_ or []))
             setup = prepare_fit(
                 dataset,
                 network,
                 tcfg,
-                min_episode_length,
+                o.min_episode_length,
                 warn=warn,
-                restarts=named.restarts_given(restarts),
-                forecast=named.forecast_given(forecast),
+                restarts=named.restarts_given(o.restarts),
+                forecast=named.forecast_given(o.forecast),
             )
         except ValueError as e:
             raise ValueError(f"{e} (with the {chosen})" if chosen else str(e)) from None
@@ -259,10 +189,12 @@ def fit(
             note(f"mpen: {chosen}")
         setup = replace(setup, preset=None if name == "default" else name)
         t = setup.data.transitions
-        note(f"{data}: {t.n:,} rows, {setup.data.n_episodes:,} episodes, {int(t.terminal.sum()):,} failures")
-        model = _train(setup, seed, None if writer_class is None else writer_class(str(tensorboard)))
-        save_model(out, model, training_files(model))
-        _report(out, model, setup.restarts)
+        note(
+            f"{o.data}: {t.n:,} rows, {setup.data.n_episodes:,} episodes, {int(t.terminal.sum()):,} failures"
+        )
+        model = _train(setup, o.seed, None if writer_class is None else writer_class(str(o.tensorboard)))
+        save_model(o.out, model, training_files(model))
+        _report(o.out, model, setup.restarts)
 
     run_body(body)
 
@@ -363,3 +295,22 @@ def _preset(given: str, continuous: bool) -> tuple[str, str]:
     name, why = preset_for(continuous)
     other = "default" if name == "plant" else "plant"
     return name, f"preset {name} ({why}; --preset {other} for the other settings)"
+
+
+def _signature() -> inspect.Signature:
+    """mpen fit's options: those of :func:`_fit_options`, with the network and training settings offered as
+    options (generated from their fields' help) after --preset and after --observation-columns."""
+    from mpen.models.settings import MPENConfig, TrainConfig
+
+    keyword = inspect.Parameter.KEYWORD_ONLY
+    out = []
+    for p in inspect.signature(_fit_options, eval_str=True).parameters.values():
+        out.append(p.replace(kind=keyword))
+        if p.name == "preset":
+            out += setting_options(MPENConfig, NETWORK_OPTIONS)
+        elif p.name == "observation_columns":
+            out += setting_options(TrainConfig, TRAINING_OPTIONS)
+    return inspect.Signature(out)
+
+
+fit.__signature__ = _signature()  # type: ignore[attr-defined]

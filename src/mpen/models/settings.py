@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass
 from typing import Literal
 
 from mpen.deploy.limits import MAX_LAGS, MAX_PARAMETERS
-from mpen.dotted import added, added_fields, without_added_defaults
+from mpen.dotted import added, added_fields, documented, without_added_defaults
 from mpen.models.noise_weights import check_noise_window
 
 
@@ -24,19 +24,28 @@ class MPENConfig:
 
     obs_dim: int
     action_dim: int  # one-hot width for discrete actions, number of columns for continuous ones
-    past: int = 10  # past lags: observations z_{-P}..z_0 feed the past network
-    future: int = 25  # future lags: rewards r_0..r_F are the targets
-    state_dim: int = 4  # size of the extracted state s_0
-    hidden_dim: int = 0  # width of the past and future networks; 0 = state_dim (clusters merged)
-    connector: Literal["linear", "mlp"] = "linear"  # transition connectors: matrix + tanh, or small MLP
+    # past lags: observations z_{-P}..z_0 feed the past network
+    past: int = documented("past lags P (default 10, at most 1,000)", default=10)
+    # future lags: rewards r_0..r_F are the targets
+    future: int = documented("future reward steps F (default 25, at most 1,000)", default=25)
+    state_dim: int = documented("size of the extracted state (default 4)", default=4)  # s_0
+    # width of the past and future networks; 0 = state_dim (clusters merged)
+    hidden_dim: int = documented("width of past/future networks; 0 = state_dim (default 0)", default=0)
+    # transition connectors: matrix + tanh, or small MLP
+    connector: Literal["linear", "mlp"] = documented(
+        "transition connectors (default linear)", ("linear", "mlp"), default="linear"
+    )
     mlp_hidden: int = 16  # hidden width of "mlp" connectors
-    reward_hidden: int = 16  # hidden width of the reward output g(s, a)
+    # hidden width of the reward output g(s, a)
+    reward_hidden: int = documented("hidden width of the reward output (default 16)", default=16)
     # "reward": the MPEN (eq. 5-6); "observation": the observation-predicting baseline of eq. 3 (the
     # dynamically consistent RNN of the paper's refs [2, 4]): same past/future structure, but the output
     # g(u_k, a_k) predicts the normalized observation z_{t+k} (all obs_dim of them) at k = 0..F
     target: Literal["reward", "observation"] = added("model", default="reward")
     # a bias-free linear map of its input added to every connector and the output
-    linear_skip: bool = added("model", default=False)
+    linear_skip: bool = added(
+        "model", help="a linear path beside every tanh layer of the network (default off)", default=False
+    )
     # > 0: the normalized observations entering the past network are clipped at +-input_clip (in sd of the
     # training data), the same in training and in every recall (JAX, NumPy, policy files); 0 = off
     input_clip: float = added("model", default=0.0)
@@ -44,7 +53,12 @@ class MPENConfig:
     # k = 0..F from the same states, and its mean squared error, times this weight, joins the reward loss:
     # an auxiliary task that makes the state keep what the observations show even where rewards are rare
     # (it also pulls irrelevant observables into the state); 0 = the paper's reward-only MPEN
-    observation_weight: float = added("model", default=0.0)
+    observation_weight: float = added(
+        "model",
+        help="> 0: a second head also predicts the observations, its error times this weight added to the "
+        "reward loss (keeps more of them in the state, irrelevant ones too; default 0 = off)",
+        default=0.0,
+    )
     # with observation_weight: the observables (indices into the observation columns) whose error counts in
     # the auxiliary loss, so that the state keeps those (e.g. the ones a regulator keeps at a set-point)
     # and not every irrelevant observable beside them; () = all of them
@@ -152,35 +166,72 @@ class MPENConfig:
 class TrainConfig:
     """Optimization settings (stored with the model)."""
 
-    learning_rate: float = 3e-3  # Adam step size
-    batch_size: int = 128  # windows per minibatch
-    max_epochs: int = 300  # hard cap on passes over the training windows
-    patience: int = 20  # stop after this many epochs without a better validation loss
+    learning_rate: float = documented("Adam step size (default 3e-3)", default=3e-3)
+    batch_size: int = documented("minibatch size (default 128)", default=128)  # windows
+    # hard cap on passes over the training windows
+    max_epochs: int = documented("epoch cap (default 300)", default=300)
+    # stop after this many epochs without a better validation loss
+    patience: int = documented("early-stopping patience in epochs (default 20)", default=20)
     grad_clip: float = 1.0  # global gradient-norm clip
-    val_fraction: float = 0.2  # share of episodes held out for early stopping
+    # share of episodes held out for early stopping
+    val_fraction: float = documented("share of episodes held out (default 0.2)", default=0.2)
     optimizer: str = "adam"  # "adam" or "sgd"
     # "constant", or "cosine": the step size decays along a half cosine from learning_rate to
     # learning_rate * final_lr over max_epochs (early stopping may end training before)
-    lr_schedule: str = added("model", default="constant")
+    lr_schedule: str = added(
+        "model",
+        help="constant, or cosine: decay to 1 % of --learning-rate over --max-epochs (default constant)",
+        choices=("constant", "cosine"),
+        default="constant",
+    )
     # with lr_schedule="cosine": the last step size as a share of learning_rate
     final_lr: float = added("model", default=0.01)
     # weight of the error at horizon k (k = 0..F) in the loss: horizon_decay ** k (1: all horizons alike,
     # as in the paper; below 1 puts the present and the near future first). Training and validation loss.
-    horizon_decay: float = added("model", default=1.0)
+    horizon_decay: float = added(
+        "model",
+        help="loss weight of horizon k is this ** k, in (0, 1]; 1 = all horizons alike (default 1)",
+        default=1.0,
+    )
     # decoupled weight decay per step (AdamW; with sgd added to the gradient)
-    weight_decay: float = added("model", default=0.0)
+    weight_decay: float = added(
+        "model", help="decoupled weight decay per step (AdamW), >= 0 (default 0)", default=0.0
+    )
     # sd of Gaussian noise added to the normalized past observations (training only)
-    input_noise: float = added("model", default=0.0)
+    input_noise: float = added(
+        "model",
+        help="sd of Gaussian noise added to the standardized past observations in training, >= 0 "
+        "(a regularizer; default 0)",
+        default=0.0,
+    )
     # the validation episodes of a fit with restarts: "shared" (every restart holds out the same ones, so
     # their validation losses compare) or "folds" (restart k holds out the k-th block of episodes, so the
     # restarts together train on every episode; see mpen.pipeline.fit)
-    val_split: str = added("model", default="shared")
+    val_split: str = added(
+        "model",
+        help="validation episodes of the restarts: shared (the same for all, the lowest validation loss "
+        "kept) or folds (restart k holds out the k-th block of episodes, so together they train on all; "
+        "the first restart is kept for the state) (default: the preset's; shared)",
+        choices=("shared", "folds"),
+        default="shared",
+    )
     # > 0: validate (and keep) an exponential moving average of the weights over the minibatch updates,
     # this decay per update (0.999: about the last 1,000 updates); training goes on from the raw weights
-    weight_average: float = added("model", default=0.0)
+    weight_average: float = added(
+        "model",
+        help="in [0, 1): > 0 validates and keeps a moving average of the weights over the updates, "
+        "this decay per update (e.g. 0.999; default 0 = the weights themselves)",
+        default=0.0,
+    )
     # > 0: weigh each reward target by the inverse of its noise variance, estimated from a horizon-0 ridge
     # regression's squared residuals over this many rows around it (mpen.models.noise_weights); 0: alike
-    noise_window: int = added("model", default=0)
+    noise_window: int = added(
+        "model",
+        help="> 0: weigh each reward target by 1 / its noise variance, estimated from a linear "
+        "regression's squared errors over this many rows around it (noisy rows count less; default 0 "
+        "= all alike)",
+        default=0,
+    )
 
     def __post_init__(self) -> None:
         check_noise_window(self.noise_window)
