@@ -261,6 +261,8 @@ class _Exploration:
     records (the prior data first, then one block per call of ``collect``; "first" marks episode starts,
     "truncated" the rows where ``protocol.explore_cap`` cut an exploration episode off)."""
 
+    continues = True  # the next block goes on from the plant's current episodes
+
     def __init__(self, spec, protocol: ProtocolConfig, keys: list[dict], agents: dict, prior_data):
         t = len(keys)
         self.spec, self.cap = spec, protocol.explore_cap
@@ -294,17 +296,20 @@ class _Exploration:
         return np.array([int(np.sum(d["terminal"][-1])) for d in self.data])
 
     def refreshed(self, agents: dict, joined: list[dict]) -> None:
-        """The records with the retrained features (``joined``, one array per key); the last row's next
-        state is the new features' of the plant's current history."""
-        last = np.asarray(ag.features_batch(self.spec, agents, self.buf))
+        """The records with the retrained features (``joined``, one array per key); where the next block
+        goes on, the last row's next state is the new features' of the plant's current history."""
+        last = np.asarray(ag.features_batch(self.spec, agents, self.buf)) if self.continues else None
         for i, d in enumerate(joined):
-            d["x_next"][-1] = last[i]
+            if last is not None:
+                d["x_next"][-1] = last[i]
             self.data[i] = {k: [v] for k, v in d.items()}
 
 
 class _FreshEpisodes(_Exploration):
     """The rounds conditions' plant: every block of ``collect`` starts fresh episodes (keys of the stream
     ``explore`` + 1), and a block's last row is never continued."""
+
+    continues = False  # no row continues: the next block starts fresh episodes
 
     def __init__(self, spec, protocol: ProtocolConfig, keys: list[dict], agents: dict, prior_data):
         t = len(keys)
@@ -319,10 +324,6 @@ class _FreshEpisodes(_Exploration):
         self.state, self.buf = ag.start_batch(self.spec, agents, start_keys)
         self.fresh[:] = True
         return super().collect(agents, n_steps, epsilon)
-
-    def refreshed(self, agents: dict, joined: list[dict]) -> None:
-        for i, d in enumerate(joined):  # no row continues: the next block starts fresh episodes
-            self.data[i] = {k: [v] for k, v in d.items()}
 
 
 OVERLAP_EVALUATION = True  # False: every evaluation runs at its point, in the calling thread (profiling)

@@ -19,10 +19,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mpen.data.transitions import Transitions
 from mpen.envs.cartpole import N_ACTIONS
 from mpen.experiments import agent as ag
-from mpen.experiments.closed_loop import Retrainer, StateLog
+from mpen.experiments.closed_loop import Retrainer, StateLog, online_transitions
 from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
 from mpen.experiments.conditions.mpen_state import (
@@ -139,24 +138,23 @@ def run_rounds(
         # makes sense here, and mpen-rcnn trains one unless mpen.network.target is set otherwise)
         target="reward",
     )
-    current = {"params": params, "windows": windows}
+    current = {"windows": windows}  # the networks' training windows; their weights are retrainer.params
 
     def base_agents() -> list[dict]:
         return [
-            {"mean": n.mean, "std": n.std, "mpen": p} for n, p in zip(norms, current["params"], strict=True)
+            {"mean": n.mean, "std": n.std, "mpen": p} for n, p in zip(norms, retrainer.params, strict=True)
         ]
 
     def build(point: int) -> dict:
-        params = current["params"]
+        params = retrainer.params
         return control.build(params, current["windows"], stack_agents(params), point)
 
     def refresh(done: int, joined: list[dict]) -> tuple[list[dict], None, list[dict]]:
         """After a round: retrain every trial's MPEN on all it collected, record the state diagnostics."""
-        own = [_joined_transitions(d) for d in joined]
+        own = online_transitions(joined)
         current["windows"] = retrainer.retrain(own, done)
-        current["params"] = retrainer.params
         if log is not None:
-            for i, (w, p) in enumerate(zip(current["windows"], current["params"], strict=True)):
+            for i, (w, p) in enumerate(zip(current["windows"], retrainer.params, strict=True)):
                 mine = w.take(np.arange(len(data[i].obs), len(w)))
                 x = encode_windows(p, mine.obs, mine.prev_action, mine.valid)
                 truth = np.asarray(joined[i]["state"], np.float64)
@@ -186,17 +184,6 @@ def run_rounds(
         if rounds.rounds:
             res.extra[control.key]["retraining"] = retrainer.log[i]
     return results
-
-
-def _joined_transitions(rows: dict) -> Transitions:
-    """A trial's collected records (joined blocks, "first" marking episode starts) as transitions."""
-    return Transitions(
-        obs=np.asarray(rows["obs"], np.float64),
-        action=np.asarray(rows["action"], np.int64),
-        reward=np.asarray(rows["reward"], np.float64),
-        terminal=np.asarray(rows["terminal"], bool),
-        episode=np.cumsum(rows["first"]) - 1,
-    )
 
 
 def run_mpen_rcnn(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
