@@ -89,12 +89,16 @@ def override(
         example = f"{full}.{dataclasses.fields(current)[0].name}"
         raise ValueError(f"setting {full!r} is a group; set one of its fields, e.g. {example}")
     like = current if current is not None else declared_like(type(cfg), head)
+    return dataclasses.replace(cfg, **{head: parse_setting(full, value, like)})
+
+
+def parse_setting(key: str, value: str, like: Any) -> Any:
+    """:func:`parse_value`, with a ValueError naming the setting ``key`` and the type it expects."""
     try:
-        parsed = parse_value(value, like)
+        return parse_value(value, like)
     except ValueError as e:
         kind = "true or false" if isinstance(like, bool) else a_kind(type(like).__name__)
-        raise ValueError(f"setting {full!r} expects {kind}, got {value!r}") from e
-    return dataclasses.replace(cfg, **{head: parsed})
+        raise ValueError(f"setting {key!r} expects {kind}, got {value!r}") from e
 
 
 def declared_like(cls: Any, name: str) -> Any:
@@ -132,12 +136,10 @@ def a_kind(name: str) -> str:
 
 
 # --------------------------------------------------------------------------------------------------------
-# settings added after the first files
+# field metadata: settings added after the first files, and a setting's command-line help
 
 ADDED = "added"  # field metadata: (kind of file, format version that first has the field)
 FILE_KINDS = ("model", "run")  # model directories and the network cache; run directories
-
-
 HELP = "help"  # field metadata: the command-line help of a setting that a command offers as an option
 CHOICES = "choices"  # field metadata: the values a text setting takes (an option's choices)
 

@@ -180,11 +180,7 @@ def fit_overrides(
         elif group == "network" and name in fields:
             f = fields[name]
             like = network.get(name, f.default if f.default is not dataclasses.MISSING else "")
-            try:
-                network[name] = dotted.parse_value(value, like)
-            except ValueError:
-                kind = "true or false" if isinstance(like, bool) else dotted.a_kind(type(like).__name__)
-                raise ValueError(f"setting 'network.{name}' expects {kind}, got {value!r}") from None
+            network[name] = dotted.parse_setting(f"network.{name}", value, like)
         elif group == "network" and name in FIXED_BY_DATA:
             raise ValueError(f"setting 'network.{name}' is not set with --set: the data decide it")
         elif group == "network":

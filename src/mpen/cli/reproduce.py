@@ -104,6 +104,7 @@ def reproduce(
     ] = None,
 ) -> None:
     """The paper's experiment (Fig. 2): policy iteration on the full state, raw observation, MPEN state."""
+    from mpen.dotted import key_values
     from mpen.experiments.config import ExperimentConfig, override
     from mpen.experiments.presets import apply_preset
     from mpen.experiments.presets import quick as make_quick
@@ -126,11 +127,8 @@ def reproduce(
             cfg = override(cfg, "protocol.distractors", str(distractors))
         if eval_runs is not None:
             cfg = override(cfg, "protocol.eval_runs", str(eval_runs))
-        for item in set_ or []:
-            key, eq, value = item.partition("=")
-            if not eq:
-                raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
-            cfg = override(cfg, key.strip(), value.strip())
+        for key, value in key_values(set_ or []):
+            cfg = override(cfg, key, value)
         from mpen.experiments import runner
 
         points = None
