@@ -48,6 +48,39 @@ def as_float64(tree: dict) -> dict:
     }
 
 
+def read_connector(
+    t: dict, prefix: str, n_in: int, n_out: int, connector: str, skip: bool, members: tuple[int, ...] = ()
+) -> dict:
+    """One MPEN connector stored under ``prefix`` ("recall.past", "mpc.members.future", ...): a linear skip
+    where ``skip``, a hidden layer of any width where ``connector`` is "mlp", and the output layer, every
+    shape checked for ``n_in`` -> ``n_out`` with the leading ``members`` axes (none, or (M,) for several
+    networks stored together). KeyError / ValueError on any mismatch."""
+    lead = tuple(members)
+    out: dict = {}
+    if skip:
+        out["lin"] = {"w": checked_tensor(t, f"{prefix}.lin.w", (*lead, n_in, n_out))}
+    if connector == "mlp":
+        hid_b = t.get(f"{prefix}.hid.b")
+        if (
+            hid_b is None
+            or hid_b.ndim != 1 + len(lead)
+            or hid_b.shape[: len(lead)] != lead
+            or hid_b.shape[-1] < 1
+        ):
+            raise KeyError(f"weights lack a valid {prefix + '.hid.b'!r}")
+        width = hid_b.shape[-1]
+        out["hid"] = {
+            "w": checked_tensor(t, f"{prefix}.hid.w", (*lead, n_in, width)),
+            "b": checked_tensor(t, f"{prefix}.hid.b", (*lead, width)),
+        }
+        n_in = width
+    out["out"] = {
+        "w": checked_tensor(t, f"{prefix}.out.w", (*lead, n_in, n_out)),
+        "b": checked_tensor(t, f"{prefix}.out.b", (*lead, n_out)),
+    }
+    return out
+
+
 def no_extra(t: dict, prefix: str, expected: set[str], what: str) -> None:
     """ValueError when ``t`` holds a tensor under ``prefix`` that is not in ``expected``."""
     extra = {k for k in t if k.startswith(prefix)} - expected

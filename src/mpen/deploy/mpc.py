@@ -15,12 +15,12 @@ stored with a leading member axis on every weight (M, ...), as ``forecast_member
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
 from mpen.deploy.connectors import connector as _connector
-from mpen.deploy.controllers import Controller, Layout, as_float64, checked_tensor, no_extra
+from mpen.deploy.controllers import Controller, Layout, as_float64, checked_tensor, no_extra, read_connector
 from mpen.deploy.files import flatten_tree
 from mpen.deploy.limits import MAX_LAGS, MAX_MEMBERS
 
@@ -214,25 +214,7 @@ def _member_tree(t: dict[str, np.ndarray], prefix: str, layout: Layout) -> dict:
     n = first.shape[0]
 
     def conn(name: str, n_in: int, n_out: int) -> dict:
-        p = f"{prefix}{name}."
-        out: dict[str, Any] = {}
-        if layout.skip:
-            out["lin"] = {"w": checked_tensor(t, p + "lin.w", (n, n_in, n_out))}
-        if layout.connector == "mlp":
-            hid_b = t.get(p + "hid.b")
-            if hid_b is None or hid_b.ndim != 2 or hid_b.shape[0] != n or hid_b.shape[1] < 1:
-                raise KeyError(f"weights lack a valid {p + 'hid.b'!r}")
-            width = hid_b.shape[1]
-            out["hid"] = {
-                "w": checked_tensor(t, p + "hid.w", (n, n_in, width)),
-                "b": checked_tensor(t, p + "hid.b", (n, width)),
-            }
-            n_in = width
-        out["out"] = {
-            "w": checked_tensor(t, p + "out.w", (n, n_in, n_out)),
-            "b": checked_tensor(t, p + "out.b", (n, n_out)),
-        }
-        return out
+        return read_connector(t, f"{prefix}{name}", n_in, n_out, layout.connector, layout.skip, (n,))
 
     tree = {
         "past": conn("past", h + z + a + 1, h),

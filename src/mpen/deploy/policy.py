@@ -53,8 +53,8 @@ from mpen.deploy.controllers import (
     PolicyInputError,
     TableController,
     as_float64,
-    checked_tensor,
     no_extra,
+    read_connector,
 )
 from mpen.deploy.controllers import head_outputs as head_outputs  # re-exported: part of this module's API
 from mpen.deploy.files import (
@@ -695,24 +695,7 @@ def _read_recall(rc: dict, norm: dict, t: dict[str, np.ndarray]) -> tuple[Recall
         raise ValueError("a bridge is present exactly when the width differs from state_dim")
 
     def conn(prefix: str, n_in: int, n_out: int) -> dict:
-        out = {}
-        if skip:
-            out["lin"] = {"w": checked_tensor(t, f"{prefix}.lin.w", (n_in, n_out))}
-        if connector == "mlp":
-            hid_b = t.get(f"{prefix}.hid.b")
-            if hid_b is None or hid_b.ndim != 1 or len(hid_b) < 1:
-                raise KeyError(f"weights lack a valid {prefix + '.hid.b'!r}")
-            m = len(hid_b)
-            out["hid"] = {
-                "w": checked_tensor(t, f"{prefix}.hid.w", (n_in, m)),
-                "b": checked_tensor(t, f"{prefix}.hid.b", (m,)),
-            }
-            n_in = m
-        out["out"] = {
-            "w": checked_tensor(t, f"{prefix}.out.w", (n_in, n_out)),
-            "b": checked_tensor(t, f"{prefix}.out.b", (n_out,)),
-        }
-        return out
+        return read_connector(t, prefix, n_in, n_out, connector, skip)
 
     params = {"past": conn("recall.past", h + z + a + 1, h)}
     if bridge:
