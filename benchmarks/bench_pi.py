@@ -23,6 +23,7 @@ import scipy
 
 from mpen.rl.policy_iteration import policy_iteration
 from mpen.rl.tabular import estimate_model
+from mpen.stages.table import online
 
 BINS, DIMS, ACTIONS = 8, 4, 3
 
@@ -75,7 +76,7 @@ def cartpole_transitions(n: int, seed: int) -> dict[str, np.ndarray]:
     pr.plan_table = spy
     try:
         cfg = dataclasses.replace(pr.ProtocolConfig(), budget=n, eval_runs=1, eval_cap=1_000)
-        pr.run_online(ag.AgentSpec("full", 0, False), pr.raw_agents(4, 1), [seed], cfg, TableConfig())
+        pr.run_online(ag.AgentSpec("full", 0, False), pr.raw_agents(4, 1), [seed], cfg, online(TableConfig()))
     finally:
         pr.plan_table = real_plan
     d, grid = captured["data"], captured["grid"]

@@ -15,6 +15,7 @@ from mpen.experiments.protocol import ProtocolConfig, raw_agents, run_online
 from mpen.models import mpen as net
 from mpen.models.rcnn import ControlConfig, greedy_action, policy_logits, predicted_return, train_policies
 from mpen.rl.table import TableConfig
+from mpen.stages import table as table_stage
 
 
 def test_linear_r2_recovers_linear_and_rejects_unrelated():
@@ -137,7 +138,7 @@ def test_refresh_hook_gets_all_records_with_episode_starts():
         raw_agents(4, 2),
         [0, 1],
         pc,
-        TableConfig(),
+        table_stage.online(TableConfig()),
         fixed_grids=[grid, grid],
         refresh=refresh_with_grid,
         refresh_at=(400,),

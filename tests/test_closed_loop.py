@@ -12,7 +12,6 @@ import pytest
 from conftest import TINY
 
 from mpen.data.windows import Normalizer
-from mpen.experiments import online_stages
 from mpen.experiments.closed_loop import StateLog, padded_rows, retrain_schedule
 from mpen.experiments.conditions import mpen_state, run_condition
 from mpen.experiments.conditions.mpen_state import MPENSettings
@@ -21,6 +20,7 @@ from mpen.models.recall import OnlineFilter
 from mpen.models.settings import MPEN_LATER_FIELDS, TRAIN_LATER_FIELDS
 from mpen.models.training import TrainConfig
 from mpen.rl.table import TableConfig, fit_grid
+from mpen.stages import table as table_stage
 
 # the shapes of the other condition tests (compiled programs are shared), with the closed loop on:
 # retraining at 200 and 400 online transitions (800 is past the budget)
@@ -72,14 +72,14 @@ def table_loop():
 
         return spy
 
-    plan = online_stages.plan_table
+    plan = table_stage.plan_table
 
     def spying_plan(d, grid, table, n_actions):
         seen["plans"].append((len(d["x"]), grid))
         return plan(d, grid, table, n_actions)
 
     mp.setattr(mpen_state, "make_retrainer", spying_make)
-    mp.setattr(online_stages, "plan_table", spying_plan)
+    mp.setattr(table_stage, "plan_table", spying_plan)
     try:
         res = run("mpen")
     finally:
@@ -367,11 +367,12 @@ def test_the_cache_misses_when_the_training_code_changes(tmp_path, monkeypatch):
 def test_mpen_lqr_refits_its_regulator_on_the_retrained_states():
     """mpen-lqr with the closed loop: after each retraining the regulator is fitted on the records as the
     new network re-encoded them, the network's 600 transitions first (its records are seeded)."""
-    from mpen.experiments.conditions import floor
+    from mpen.stages import lqr as lqr_stage
+    from mpen.stages.online import joined_rows, planning_rows
 
     mp = pytest.MonkeyPatch()
     seen: dict = {"refresh": [], "plans": []}
-    make, call = mpen_state.make_retrainer, floor.Regulators.__call__
+    make, replan = mpen_state.make_retrainer, lqr_stage.Online.replan
 
     def spying_make(*args, **kwargs):
         refresh = make(*args, **kwargs)
@@ -383,12 +384,12 @@ def test_mpen_lqr_refits_its_regulator_on_the_retrained_states():
 
         return spy
 
-    def spying_call(self, done, rows):
-        seen["plans"].append((done, [np.array(r["x"]) for r in rows]))
-        return call(self, done, rows)
+    def spying_replan(self, done, point, data):
+        seen["plans"].append((done, [np.array(planning_rows(joined_rows(d))["x"]) for d in data]))
+        return replan(self, done, point, data)
 
     mp.setattr(mpen_state, "make_retrainer", spying_make)
-    mp.setattr(floor.Regulators, "__call__", spying_call)
+    mp.setattr(lqr_stage.Online, "replan", spying_replan)
     try:
         (res,) = run("mpen-lqr", protocol=dataclasses.replace(CFG.protocol, random_steps=0))
     finally:

@@ -30,7 +30,7 @@ def test_every_condition_has_a_run_function_and_a_known_category():
 
 
 def test_table_conditions_are_the_papers_and_the_baselines():
-    tables = {n for n, c in reg.REGISTRY.items() if c.uses_table}
+    tables = {n for n, c in reg.REGISTRY.items() if c.stage == "table"}
     assert tables == {"full", "observed", "mpen", "dcrnn", "stack"}  # the run functions that plan a table
     assert tables == set(reg.names("paper") + reg.names("baseline"))
     assert not tables & set(reg.names("nfq") + reg.names("control"))
@@ -84,7 +84,7 @@ def test_a_condition_can_be_given_as_a_function():
         seen.update(seeds=seeds, budget=cfg.protocol.budget, ctx=ctx)
         return []
 
-    c = Condition("probe", "raw", "control", "a test probe", False, run)
+    c = Condition("probe", "raw", "control", "rcnn", "a test probe", False, run)
     assert c.function() is run
     c.function()([3], ExperimentConfig(), RunContext())
     assert seen["seeds"] == [3] and seen["budget"] == ExperimentConfig().protocol.budget
@@ -133,3 +133,56 @@ def test_trains_mpen_says_whether_a_network_is_trained(name, monkeypatch):
     with pytest.raises(Trained if reg.get(name).trains_mpen else Online):
         reg.run_condition(name, [0], cfg)
     assert slow_first(Task(name, (0,))) == (0 if reg.get(name).trains_mpen else 1)
+
+
+class Captured(Exception):
+    pass
+
+
+@pytest.mark.parametrize("name", reg.CONDITIONS)
+def test_a_conditions_registered_stage_is_the_one_it_runs(name, monkeypatch):
+    """The registry's ``stage`` of every condition is the stage its run function acts by (the agent's
+    controller) and, where it hands run_online a stage, the one whose ``Online`` that builds."""
+    import jax
+
+    from mpen.envs.cartpole import TASK_RANGES
+    from mpen.stages import STAGES
+    from mpen.stages.online import Setup
+
+    seen: dict = {}
+
+    def online(spec, agents, seeds, protocol, stage, **kwargs):
+        seen["controller"], seen["builder"] = spec.controller, stage
+        raise Captured
+
+    def on_state(seeds, cfg, ctx, mpen, controller):
+        seen["controller"] = controller
+        raise Captured
+
+    def recording(make):
+        def made(*args):
+            out = make(*args)
+            seen["controller"] = out.controller
+            return out
+
+        return made
+
+    def trains(*args, **kwargs):
+        raise Captured
+
+    for module in (raw, stacking, floor, prior):
+        if hasattr(module, "run_online"):
+            monkeypatch.setattr(module, "run_online", online)
+    for module in (mpen_state, observation):
+        monkeypatch.setattr(module, "run_on_state", on_state)
+    monkeypatch.setattr(control, "train_condition_mpens", trains)
+    monkeypatch.setattr(control, "rcnn_control", recording(control.rcnn_control))
+    monkeypatch.setattr(control, "mpc_control", recording(control.mpc_control))
+    cfg = override(ExperimentConfig(), "mpen.transitions", "50")
+    with pytest.raises(Captured):
+        reg.run_condition(name, [0], cfg)
+    stage = STAGES[reg.get(name).stage]
+    assert seen["controller"] == stage.controller
+    if "builder" in seen:
+        setup = Setup(1, 4, 3, jax.random.split(jax.random.PRNGKey(0), 1), 10, None, TASK_RANGES["full"], 8)
+        assert isinstance(seen["builder"](setup), stage.load().Online)

@@ -33,11 +33,11 @@ from mpen.models.checkpoint import save_model
 from mpen.models.rcnn import ControlConfig
 from mpen.models.training import TrainConfig
 from mpen.pipeline import fit, plan
-from mpen.planners.common import action_grid, nearest_action, recalled_states
-from mpen.planners.mpc import Settings as MPCSettings
-from mpen.planners.rcnn import _lead
 from mpen.rl.nfq import NFQConfig
 from mpen.rl.table import TableConfig
+from mpen.stages.common import action_grid, nearest_action, recalled_states
+from mpen.stages.mpc import Settings as MPCSettings
+from mpen.stages.rcnn import _lead
 
 OBS = ("p", "v", "g", "h", "f", "c")
 ACT = ("delta_v", "delta_g", "delta_h")

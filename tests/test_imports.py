@@ -71,12 +71,13 @@ def _offenders(sources: tuple[str, ...], forbidden: tuple[str, ...]) -> dict[str
 
 def test_the_graph_was_read():
     assert "mpen.experiments.conditions.base" in GRAPH["mpen.experiments.conditions.raw"]
-    assert "mpen.rl.table" in GRAPH["mpen.planners.table"]
+    assert "mpen.rl.table" in GRAPH["mpen.stages.table"]
+    assert "mpen.stages" in GRAPH["mpen.experiments.agent"]
     assert "mpen.models.checkpoint" in GRAPH["mpen.models.recall"]
     assert "mpen.experiments.config" not in GRAPH["mpen.experiments.conditions.raw"]  # type checking only
 
 
-USER_PATH = ("mpen.pipeline", "mpen.planners", "mpen.deploy", "mpen.wrappers")
+USER_PATH = ("mpen.pipeline", "mpen.planners", "mpen.stages", "mpen.deploy", "mpen.wrappers")
 BELOW = ("mpen.rl", "mpen.models", "mpen.data", "mpen.envs", "mpen.registration")
 
 
@@ -84,12 +85,21 @@ BELOW = ("mpen.rl", "mpen.models", "mpen.data", "mpen.envs", "mpen.registration"
     ("sources", "forbidden"),
     [
         (USER_PATH + BELOW, ("mpen.experiments", "mpen.cli")),
-        (("mpen.rl",), ("mpen.models", "mpen.envs", "mpen.data", "mpen.pipeline", "mpen.planners")),
-        (("mpen.models",), ("mpen.envs", "mpen.pipeline", "mpen.planners", "mpen.deploy.policy")),
-        (("mpen.data",), ("mpen.models", "mpen.pipeline", "mpen.planners", "mpen.deploy.policy")),
+        (
+            ("mpen.rl",),
+            ("mpen.models", "mpen.envs", "mpen.data", "mpen.pipeline", "mpen.planners", "mpen.stages"),
+        ),
+        (
+            ("mpen.models",),
+            ("mpen.envs", "mpen.pipeline", "mpen.planners", "mpen.stages", "mpen.deploy.policy"),
+        ),
+        (
+            ("mpen.data",),
+            ("mpen.models", "mpen.pipeline", "mpen.planners", "mpen.stages", "mpen.deploy.policy"),
+        ),
         (
             ("mpen.deploy",),
-            ("mpen.models", "mpen.data", "mpen.envs", "mpen.pipeline", "mpen.planners"),
+            ("mpen.models", "mpen.data", "mpen.envs", "mpen.pipeline", "mpen.planners", "mpen.stages"),
         ),
     ],
     ids=["user-path-not-experiments", "rl", "models", "data", "deployable-policy"],

@@ -22,6 +22,7 @@ from mpen.experiments.presets import apply_preset
 from mpen.experiments.protocol import ProtocolConfig, random_rollouts, raw_agents, stack_agents
 from mpen.experiments.runner.rundir import LATER_DEFAULTS, trial_settings
 from mpen.rl import lqr
+from mpen.stages import lqr as lqr_stage
 
 
 def test_fit_linear_model_recovers_a_linear_plant():
@@ -59,7 +60,9 @@ def test_action_rule_numpy_and_jax_agree():
     gain = rng.normal(size=4)
     for x in rng.normal(size=(200, 4)) * 0.3:
         want = lqr.action(gain, x, FORCES, 0.5)
-        got = ag.linear_action(jnp.asarray(gain), jnp.asarray(FORCES), jnp.float32(0.5), jnp.asarray(x))
+        got = lqr_stage.linear_action(
+            jnp.asarray(gain), jnp.asarray(FORCES), jnp.float32(0.5), jnp.asarray(x)
+        )
         assert int(got) == want
     assert lqr.action(gain, np.zeros(4), FORCES, 0.5) == 1  # no force inside the dead band
 
@@ -172,7 +175,7 @@ def test_bias_of_the_action_rule_numpy_and_jax():
     gain = rng.normal(size=4)
     for x, bias in zip(rng.normal(size=(100, 4)) * 0.3, rng.normal(size=100), strict=True):
         want = lqr.action(gain, x, FORCES, 0.5, bias)
-        got = ag.linear_action(
+        got = lqr_stage.linear_action(
             jnp.asarray(gain), jnp.asarray(FORCES), jnp.float32(0.5), jnp.asarray(x), jnp.float32(bias)
         )
         assert int(got) == want

@@ -29,7 +29,7 @@ from mpen.models import mpen as net
 from mpen.models.checkpoint import MPENModel
 from mpen.offpolicy import policy_log
 from mpen.pipeline import plan
-from mpen.planners.mpc import Settings
+from mpen.stages.mpc import Settings
 
 __all__ = ["csv_data"]  # the fixture, shared with test_policy
 
@@ -250,7 +250,7 @@ def test_the_default_rest_action_of_numeric_labels_is_the_middle_one():
     action without force, as lqr centres numeric labels); labels without one still need it named."""
     from types import SimpleNamespace
 
-    from mpen.planners.mpc import rest_index
+    from mpen.stages.mpc import rest_index
 
     for labels, want in (([0, 1, 2], 1), ([-1, 0, 1], 1), ([2, 0, 1], 2), ([0.0, 5.0, 7.0, 20.0], None)):
         model = SimpleNamespace(action_labels=labels)

@@ -30,9 +30,9 @@ from mpen.deploy.policy import (
     load_policy,
     save_policy,
 )
-from mpen.experiments import agent as ag
 from mpen.models.checkpoint import MPENModel, save_model
 from mpen.models.mpen import MPENConfig, init_params
+from mpen.stages import lqr as lqr_stage
 
 OBS = ("x", "x_dot", "theta")
 CART_POLE_COST = "x=1,x_dot=1,theta=10"  # the experiments' lqr.observation_weights
@@ -62,7 +62,9 @@ def lqr_policy(model: MPENModel, controller: LinearController) -> Policy:
     )  # fmt: skip
 
 
-RULE = jax.jit(jax.vmap(ag.linear_action, in_axes=(None, None, None, 0, None)))  # the agent's, per state
+RULE = jax.jit(
+    jax.vmap(lqr_stage.linear_action, in_axes=(None, None, None, 0, None))
+)  # the agent's, per state
 
 
 @pytest.mark.parametrize("forces", [(-10.0, 0.0, 10.0), (3.0, -1.0, 0.0, 0.5), (-0.5, 0.5)])
@@ -322,7 +324,7 @@ def test_continuous_models_are_refused(tmp_path):
 
 
 def test_regulated_columns_weights_and_setpoints():
-    from mpen.planners.lqr import Settings, regulated
+    from mpen.stages.lqr import Settings, regulated
 
     cols = ["x", "x_dot", "theta"]
     idx, w, target = regulated(Settings(regulate="theta=10,x=1", setpoint="x=0.5"), cols)

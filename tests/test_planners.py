@@ -10,10 +10,10 @@ import pytest
 
 from mpen import planners
 from mpen.models.rcnn import ControlConfig
-from mpen.planners.lqr import Settings as LQRSettings
-from mpen.planners.mpc import Settings as MPCSettings
 from mpen.rl.nfq import NFQConfig
 from mpen.rl.table import GRID_METHODS, TableConfig
+from mpen.stages.lqr import Settings as LQRSettings
+from mpen.stages.mpc import Settings as MPCSettings
 
 
 def test_the_table_lists_every_planner_and_its_settings():
@@ -50,6 +50,6 @@ def test_plan_checks_the_settings_before_any_work():
 
 def test_the_table_loads_no_planner():
     code = "import sys, mpen.planners as p; p.methods(); "
-    code += "print('jax' in sys.modules, 'mpen.planners.nfq' in sys.modules)"
+    code += "print('jax' in sys.modules, 'mpen.stages.nfq' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["False", "False"]

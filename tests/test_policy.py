@@ -35,8 +35,8 @@ from mpen.models.checkpoint import MPENModel, save_model
 from mpen.models.mpen import MPENConfig, init_params
 from mpen.models.recall import encode_transitions, encode_windows
 from mpen.pipeline import plan
-from mpen.planners.common import transition_records
 from mpen.rl.discretize import Discretizer, bin_index
+from mpen.stages.common import transition_records
 from mpen.wrappers import MPENStateWrapper
 
 LABELS = ["left", "none", "right"]

@@ -27,9 +27,12 @@ from mpen.experiments.protocol import (
 )
 from mpen.rl.discretize import Discretizer
 from mpen.rl.table import TableConfig, grid_arrays
+from mpen.stages import nfq as nfq_stage
+from mpen.stages import table as table_stage
 
 FULL = ag.AgentSpec("full", 0, False)
 PC = ProtocolConfig(budget=500, random_steps=200, replan_every=200, eval_runs=3, eval_cap=500)
+TABLE = table_stage.online(TableConfig())  # the paper's stage with its defaults
 SEEDS = [0, 1]
 
 
@@ -39,7 +42,7 @@ def curve_key(results):
 
 @pytest.fixture(scope="module")
 def online():
-    return run_online(FULL, raw_agents(4, 2), SEEDS, PC, TableConfig())
+    return run_online(FULL, raw_agents(4, 2), SEEDS, PC, TABLE)
 
 
 @pytest.mark.slow
@@ -81,7 +84,7 @@ def test_solved_at_with_a_reachable_cap(online):
     cap at the best minimum trial 0 reached, solved_at is the first point whose every run reached it."""
     cap = max(p["balanced_min"] for p in online[0].curve)
     pc = ProtocolConfig(budget=500, random_steps=200, replan_every=200, eval_runs=3, eval_cap=cap)
-    res = run_online(FULL, raw_agents(4, 2), SEEDS, pc, TableConfig())
+    res = run_online(FULL, raw_agents(4, 2), SEEDS, pc, TABLE)
     _check_solved_at(res, cap)
     assert res[0].solved_at is not None
     for r, ref in zip(res, online, strict=True):
@@ -93,7 +96,7 @@ def test_solved_at_with_a_reachable_cap(online):
 
 
 def test_same_seeds_identical_results(online):
-    again = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TableConfig())
+    again = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TABLE)
     assert curve_key(again) == curve_key(online)
 
 
@@ -109,29 +112,29 @@ def test_evaluation_beside_learning_equals_evaluation_at_each_point(online, monk
         seen.append(done)
 
     monkeypatch.setattr(protocol, "OVERLAP_EVALUATION", False)
-    serial = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TableConfig(), progress=progress)
+    serial = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TABLE, progress=progress)
     assert [json.dumps(r.to_dict()) for r in serial] == [json.dumps(r.to_dict()) for r in online]
     assert seen == [200, 400, 500]
     monkeypatch.setattr(protocol, "OVERLAP_EVALUATION", True)
     seen.clear()
-    overlapped = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TableConfig(), progress=progress)
+    overlapped = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TABLE, progress=progress)
     assert [json.dumps(r.to_dict()) for r in overlapped] == [json.dumps(r.to_dict()) for r in online]
     assert seen == [200, 400, 500]
 
 
 def test_other_seeds_other_results(online):
-    other = run_online(FULL, raw_agents(4, 2), [5, 6], PC, TableConfig())
+    other = run_online(FULL, raw_agents(4, 2), [5, 6], PC, TABLE)
     assert [r.curve for r in other] != [r.curve for r in online]
 
 
 def test_vote_acts_on_the_majority_of_the_last_plans(monkeypatch, online):
     """protocol.vote=3: every evaluated (and explored) policy is the majority of the last three plans, ties to
     the newest; vote=1 is the protocol as before."""
-    from mpen.experiments import online_stages
     from mpen.rl.table import majority_policy
+    from mpen.stages import table as table_stage
 
     planned, acted = [], []
-    plan = online_stages.plan_table
+    plan = table_stage.plan_table
 
     def spying_plan(*args, **kwargs):
         out = plan(*args, **kwargs)
@@ -144,9 +147,9 @@ def test_vote_acts_on_the_majority_of_the_last_plans(monkeypatch, online):
         acted.append(np.asarray(agents["policy"]))
         return evaluate(spec, agents, *args)
 
-    monkeypatch.setattr(online_stages, "plan_table", spying_plan)
+    monkeypatch.setattr(table_stage, "plan_table", spying_plan)
     monkeypatch.setattr(ag, "evaluate", spying_evaluate)
-    voted = run_online(FULL, raw_agents(4, 2), SEEDS, dataclasses.replace(PC, vote=3), TableConfig())
+    voted = run_online(FULL, raw_agents(4, 2), SEEDS, PC, table_stage.online(TableConfig(), vote=3))
     per_trial = [planned[i::2] for i in range(2)]  # the protocol plans trial 0, then trial 1, per point
     assert len(acted) == len(per_trial[0]) == len(voted[0].curve) >= 3
     for point, policies in enumerate(acted):
@@ -158,12 +161,12 @@ def test_vote_acts_on_the_majority_of_the_last_plans(monkeypatch, online):
     assert any(differs), "the vote never changed the newest plan"
     assert curve_key(voted)[0]["curve"][:1] == curve_key(online)[0]["curve"][:1]  # the first plan alone
     monkeypatch.undo()
-    assert curve_key(run_online(FULL, raw_agents(4, 2), SEEDS, PC, TableConfig())) == curve_key(online)
+    assert curve_key(run_online(FULL, raw_agents(4, 2), SEEDS, PC, TABLE)) == curve_key(online)
 
 
 @pytest.mark.slow
 def test_trial_independent_of_other_trials(online):
-    alone = run_online(FULL, raw_agents(4, 1), [1], PC, TableConfig())
+    alone = run_online(FULL, raw_agents(4, 1), [1], PC, TABLE)
     assert curve_key(alone) == curve_key(online[1:])
 
 
@@ -475,10 +478,8 @@ def test_q_snapshots_act_on_the_last_fits_together():
         gamma=0.95, hidden=(8,), iterations=2, steps=10, scaling="whiten", ensemble=2, pessimism=1
     )
     protocol = dataclasses.replace(Q_PC, budget=800, deploy="trial")
-    one = run_online(Q_SPEC, raw_agents(4, 2), SEEDS, protocol, TableConfig(), nfq=cfg)
-    two = run_online(
-        Q_SPEC, raw_agents(4, 2), SEEDS, dataclasses.replace(protocol, q_snapshots=2), TableConfig(), nfq=cfg
-    )
+    one = run_online(Q_SPEC, raw_agents(4, 2), SEEDS, protocol, nfq_stage.online(cfg))
+    two = run_online(Q_SPEC, raw_agents(4, 2), SEEDS, protocol, nfq_stage.online(cfg, snapshots=2))
     # before a second fit the first one stands in for it: the same members' mean and spread, the same policy
     assert [r.curve[0] for r in one] == [r.curve[0] for r in two]
     assert [r.curve for r in one] != [r.curve for r in two]  # then two fits act together
@@ -487,9 +488,8 @@ def test_q_snapshots_act_on_the_last_fits_together():
             Q_SPEC,
             raw_agents(4, 2),
             SEEDS,
-            dataclasses.replace(protocol, q_snapshots=2),
-            TableConfig(),
-            nfq=dataclasses.replace(cfg, ensemble=1, pessimism=0),
+            protocol,
+            nfq_stage.online(dataclasses.replace(cfg, ensemble=1, pessimism=0), snapshots=2),
         )
 
 
@@ -526,8 +526,7 @@ def _records_at_end(protocol, nfq_cfg):
         raw_agents(4, len(SEEDS)),
         SEEDS,
         protocol,
-        TableConfig(),
-        nfq=nfq_cfg,
+        nfq_stage.online(nfq_cfg),
         refresh=refresh,
         refresh_at=(protocol.budget,),
     )
@@ -607,8 +606,7 @@ def test_fqe_rule_runs_and_reports_both_values():
         raw_agents(4, 1),
         [3],
         pc,
-        TableConfig(),
-        nfq=NFQConfig(gamma=0.9, hidden=(8,), iterations=2, steps=10),
+        nfq_stage.online(NFQConfig(gamma=0.9, hidden=(8,), iterations=2, steps=10)),
         fqe=FQEConfig(gamma=0.9, hidden=(8,), iterations=3, steps=5),
     )
     notes = [p["deployed"] for p in res[0].curve]

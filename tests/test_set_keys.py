@@ -95,7 +95,7 @@ def test_dotted_values_parse_by_the_current_type():
 
 
 def test_a_setting_without_a_value_parses_by_its_declared_type(log):
-    from mpen.planners.lqr import Settings as LQRSettings
+    from mpen.stages.lqr import Settings as LQRSettings
 
     assert dotted.override(LQRSettings(), "deadband", "0.25").deadband == 0.25  # declared float | None
     assert dotted.override(LQRSettings(), "regulate", "x=1").regulate == "x=1"  # declared str | mapping

@@ -138,8 +138,8 @@ def test_majority_policy_matches_a_count_per_cell_with_ties_to_the_newest():
 
 
 def test_the_protocol_votes_over_plans_on_one_grid_and_restarts_on_a_new_one():
-    from mpen.experiments.online_stages import Voter
     from mpen.experiments.protocol import ProtocolConfig
+    from mpen.stages.table import Voter
 
     grid = Discretizer.from_ranges(-np.ones(2), np.ones(2), 3)
     other = Discretizer.from_ranges(-2 * np.ones(2), 2 * np.ones(2), 3)

@@ -193,7 +193,7 @@ def planner_settings(cfg: LearnConfig, obs_names: list[str], n_actions: int | No
     planner, fixed = resolve(cfg.method)
     settings = planner.settings(**{**fixed, **cfg.plan})
     if planner.name == "lqr":
-        from mpen.planners.lqr import check
+        from mpen.stages.lqr import check
 
         labels = list(range(n_actions or 0))
         check(SimpleNamespace(discrete=n_actions is not None, action_labels=labels), settings, obs_names)

@@ -34,8 +34,8 @@ from mpen.models.checkpoint import MPENModel
 from mpen.models.mpen import MPENConfig, predict, windows_for
 from mpen.models.noise_weights import inverse_variance_weights, local_noise_variance, weigh_targets
 from mpen.models.training import LR_SCHEDULES, VAL_SPLITS, TrainConfig, train_mpens
-from mpen.planners.common import Steps, recalled_states
 from mpen.presets import FORECASTS, get_preset
+from mpen.stages.common import Steps, recalled_states
 
 Progress = Callable[[int, np.ndarray, np.ndarray], None]
 History = Callable[[int, np.ndarray, np.ndarray], None]

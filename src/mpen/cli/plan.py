@@ -203,7 +203,7 @@ def plan(
         from mpen.deploy.policy import replace_problem, save_policy
         from mpen.dotted import key_values
         from mpen.pipeline import plan as plan_policy
-        from mpen.planners.common import action_grid
+        from mpen.stages.common import action_grid
 
         given = {"gamma": gamma, "bins": bins, "min_count": min_count, "failure_prior": failure_prior}
         given |= {"iterations": iterations, "horizon": horizon, "steps": steps}

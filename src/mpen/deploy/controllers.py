@@ -340,7 +340,7 @@ class LinearController(Controller):
     """A linear regulator on the recalled state (``mpen plan --method lqr``): the force
     ``u = -gain @ s + bias``; the action of the largest of ``forces`` where u > 0, of the smallest where
     u <= 0, and the action of the smallest |force| where ``|u| < deadband`` (the rule of the experiments'
-    agent, :func:`mpen.experiments.agent.linear_action`). ``forces`` (A,): each action's input value."""
+    agent, :func:`mpen.stages.lqr.linear_action`). ``forces`` (A,): each action's input value."""
 
     gain: np.ndarray  # (S,)
     bias: float

@@ -1,5 +1,6 @@
-"""A batched table agent in JAX: feature extraction (raw observation or MPEN recall), discretization and
-table lookup, with the exploration and greedy-evaluation loops of the paper's online protocol.
+"""The batched online agent in JAX: feature extraction (raw observation or MPEN recall) and the action of
+its RL stage's controller (``act`` of :mod:`mpen.stages`), with the exploration and greedy-evaluation loops
+of the paper's online protocol.
 
 Everything here is a pure function of one trial's ``agent`` arrays (a dict pytree) and is vmapped over trials
 (and over evaluation runs), so all trials of a condition step together as one jitted program.
@@ -22,14 +23,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mpen import stages
 from mpen.envs import cartpole
 from mpen.envs.plant import CartPolePlant
 from mpen.models.mpen import clip_inputs, encode
-from mpen.models.planning import plan_action
-from mpen.models.rcnn import greedy_action
 from mpen.models.recall import FilterBuffer, filter_push, filter_reset
-from mpen.rl import nfq
-from mpen.rl.discretize import bin_index
 
 
 @dataclass(frozen=True)
@@ -40,10 +38,9 @@ class AgentSpec:
     past: int  # past slots the agent remembers besides the current observation (MPEN lags)
     use_mpen: bool  # features = MPEN state (else the raw observation)
     n_actions: int = cartpole.N_ACTIONS
-    controller: str = "table"  # "table": policy table on the grid; "network": policy net on the MPEN state;
-    # "q": argmax of a fitted Q network on the continuous features (neural fitted Q iteration); "mpc": the
-    # first action of the candidate plan whose rewards the MPEN forecasts best (model-predictive control);
-    # "linear": the sign of a linear controller's force on the features (mpen.rl.lqr)
+    controller: str = "table"  # which stage acts (mpen.stages.STAGES' controller names): "table" (a policy
+    # table on the grid), "q" (fitted Q networks), "network" (a policy net on the MPEN state), "mpc"
+    # (candidate plans scored by the MPEN) or "linear" (a linear regulator)
 
     distractors: int = 0  # extra observables from mpen.envs.distractors appended to the view (0 = none)
     stack: int = 0  # features = the last ``stack`` observations and actions, projected (the stack baseline)
@@ -95,33 +92,10 @@ def features(spec: AgentSpec, agent: dict, buf: FilterBuffer) -> jax.Array:
     return obs
 
 
-def state_index(agent: dict, x: jax.Array) -> jax.Array:
-    return bin_index(x, agent["edges"], agent["center"], agent["rotation"])
-
-
 def greedy(spec: AgentSpec, agent: dict, x: jax.Array) -> jax.Array:
-    """The current policy's action for features x: table lookup, or the policy network (recurrent control)."""
-    if spec.controller == "network":
-        return greedy_action(agent["mpen"], agent["pi"], x)
-    if spec.controller == "q":
-        return nfq.greedy_action(agent["q"], x)
-    if spec.controller == "mpc":
-        return plan_action(agent["mpen"], x, agent["plans"], agent["plan_inputs"], agent["plan_weights"])
-    if spec.controller == "linear":
-        return linear_action(agent["gain"], agent["forces"], agent["deadband"], x, agent.get("bias"))
-    return agent["policy"][state_index(agent, x)]
-
-
-def linear_action(
-    gain: jax.Array, forces: jax.Array, deadband: jax.Array, x: jax.Array, bias: jax.Array | None = None
-) -> jax.Array:
-    """The action of a linear controller (:mod:`mpen.rl.lqr`): force u = -gain @ x (+ bias); the strongest
-    push in u's direction, or the action without force where |u| < deadband."""
-    u = -jnp.dot(gain, x)
-    if bias is not None:
-        u = u + bias
-    push = jnp.where(u > 0, jnp.argmax(forces), jnp.argmin(forces))
-    return jnp.where(jnp.abs(u) < deadband, jnp.argmin(jnp.abs(forces)), push)
+    """The current policy's action for features x: the ``act`` of the stage whose controller the spec names
+    (:mod:`mpen.stages`)."""
+    return stages.by_controller(spec.controller).act(agent, x)
 
 
 def start(

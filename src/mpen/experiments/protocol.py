@@ -25,26 +25,20 @@ import dataclasses
 import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from mpen.data.transitions import Transitions
+from mpen.envs.cartpole import TASK_RANGES
 from mpen.experiments import agent as ag
-from mpen.experiments.online_stages import (
-    PlannerStage,
-    QStage,
-    TableStage,
-    joined_rows,
-    planning_rows,
-)
 from mpen.experiments.settings import InitialData, ProtocolConfig
 from mpen.rl import fqe as fqe_
 from mpen.rl import nfq as nfq_
 from mpen.rl.discretize import Discretizer
-from mpen.rl.table import TableConfig, grid_arrays, grid_dims
+from mpen.rl.table import grid_arrays
+from mpen.stages.online import Builder, Setup, joined_rows, planning_rows
 
 
 @dataclass
@@ -123,56 +117,45 @@ def trial_keys(seed: int) -> dict:
     return {name: jax.random.fold_in(base, i) for i, name in enumerate(names)}
 
 
-# size: the one online loop; its parameters are the stages' settings and the runner's callbacks (a settings
-# object for them is issue 42's open part)
+# size: the one online loop; its parameters are the condition's stage and data, the schedule and the
+# runner's callbacks
 def run_online(
     spec: ag.AgentSpec,
     base_agents: list[dict],
     seeds: list[int],
     protocol: ProtocolConfig,
-    table: TableConfig,
+    stage: Builder,
     fixed_grids: list[Discretizer] | None = None,
     prior_data: list[dict] | None = None,
     progress: Callable[..., None] | None = None,
     refresh: Callable[[int, list[dict]], tuple[list[dict], list[Discretizer], list[dict]]] | None = None,
     refresh_at: tuple[int, ...] = (),
-    nfq: nfq_.NFQConfig | None = None,
     fqe: fqe_.FQEConfig | None = None,
     offline: int = 0,
-    reset_q: bool = True,
     finish: Callable[[int, list[dict]], None] | None = None,
-    planner: Callable[[int, list[dict]], list[dict]] | None = None,
     rounds: int | None = None,
-    stage: Any = None,
 ) -> list[TrialResult]:
     """Run the online protocol for all trials of one condition in lockstep.
 
-    base_agents: per trial the feature arrays ("mean", "std", "mpen"). fixed_grids: per trial a grid that
-    stays fixed (the MPEN condition fits it on the network's training states); else grids follow ``table``.
-    prior_data: per trial transitions (same record keys plus "first", true at episode starts) that seed the
-    table before the online data.
+    base_agents: per trial the feature arrays ("mean", "std", "mpen"). stage: the condition's RL stage with
+    its settings (``online(...)`` of a :mod:`mpen.stages` module, e.g. ``stages.table.online(cfg.table)``),
+    built here with the trials' :class:`mpen.stages.online.Setup`; it re-plans the controller that
+    ``spec.controller`` acts by. fixed_grids: per trial a grid that stays fixed (the MPEN condition fits it
+    on the network's training states); else a table stage fits its own. prior_data: per trial transitions
+    (same record keys plus "first", true at episode starts) that seed the planner before the online data.
     refresh(done, data) -> (base_agents, grids, data): called before planning when ``done`` (transitions so
     far) is in ``refresh_at``, with every trial's records so far (prior first; "first" marks episode starts);
     it may retrain the feature extractor and must return the records with "x" and "x_next" recomputed.
-    nfq: with ``spec.controller == "q"``, every re-plan is a warm-started neural fitted Q iteration on the
-    continuous features of all transitions so far (no grid), with these settings.
-    fqe: the off-policy evaluation of ``protocol.deploy == "fqe"`` (default: FQEConfig at the planner's
+    fqe: the off-policy evaluation of ``protocol.deploy == "fqe"`` (default: FQEConfig at the stage's
     discount).
     offline: plant transitions spent before the protocol (a network's training data): every curve point
     carries ``transitions_total`` = ``transitions`` + offline, and + the transitions any refresh reports.
-    reset_q: after a refresh (the features changed meaning) the Q networks start afresh, their input scaling
-    refitted (else they are warm-started from the old ones).
     finish(done, data): called once at the end with every trial's records.
-    planner(done, data) -> per trial the controller's arrays: with a controller that is neither the table nor
-    Q networks (``spec.controller``, e.g. "linear"), every re-plan calls it with every trial's planning rows;
-    its arrays replace those of the same name in the trial's agent (``base_agents`` holds the first ones).
     The deployed policy keeps its own feature arrays across a refresh (a policy stays what it was);
     ``protocol.deploy=fqe`` rates it on its own features of the records.
     rounds: the schedule of the rounds conditions (``mpen-rcnn``, ``mpen-mpc``) instead of the protocol's:
     this many blocks of ``protocol.replan_every`` transitions after the first point, each from fresh
     episodes, and every point counts all plant transitions (``offline`` included) and says its round.
-    stage: the RL stage (:mod:`mpen.experiments.online_stages`) when the condition brings its own (default:
-    the table, the Q networks or ``planner``'s, from the settings).
     """
     if not protocol.random_steps and prior_data is None and rounds is None:
         raise ValueError(
@@ -182,11 +165,8 @@ def run_online(
         spec = dataclasses.replace(spec, start_spread=protocol.start_spread)
     t = len(seeds)
     keys = [trial_keys(s) for s in seeds]
-    if spec.controller == "q" and nfq is None:
-        nfq = nfq_.NFQConfig()
     capacity = protocol.budget + (len(prior_data[0]["x"]) if prior_data is not None else 0)
-    if stage is None:
-        stage = _stage(spec, base_agents, keys, protocol, table, fixed_grids, nfq, reset_q, planner, capacity)
+    stage = stage(_setup(spec, base_agents, keys, fixed_grids, capacity))
     budget = protocol.budget if rounds is None else rounds * protocol.replan_every
 
     def agents_now() -> dict:
@@ -197,7 +177,7 @@ def run_online(
     plant = (_Exploration if rounds is None else _FreshEpisodes)(spec, protocol, keys, agents, prior_data)
     results = [TrialResult(seed=s) for s in seeds]
     if fqe is None:
-        fqe = fqe_.FQEConfig(gamma=nfq.gamma if spec.controller == "q" else table.gamma)
+        fqe = fqe_.FQEConfig() if stage.gamma is None else fqe_.FQEConfig(gamma=stage.gamma)
     deployer = Deployment(protocol, spec, fqe, capacity)
     curve = Curve(spec, protocol, results, offline, progress, counted_in_all=rounds is not None)
     try:
@@ -236,24 +216,21 @@ def run_online(
     return results
 
 
-# size: builds any of the three stages from the settings run_online holds
-def _stage(spec, base_agents, keys, protocol, table, fixed_grids, nfq, reset_q, planner, capacity):
-    """The condition's RL stage (:mod:`mpen.experiments.online_stages`): a ``planner`` function's, the Q
-    networks' (``spec.controller == "q"``) or the table's."""
-    t = len(keys)
-    bins = table.bins or (16 if spec.obs_dim == 3 and not (spec.use_mpen or spec.stack) else 8)
-    dims = feature_dim(spec, base_agents[0])
-    task_ranges = fixed_grids is None and not spec.use_mpen and table.method == "fixed"  # not fitted
-    tabular = spec.controller == "table" and planner is None
-    grid_k = dims if task_ranges or not tabular else grid_dims(table, dims)
-    n_states = bins**grid_k if tabular else 1  # a Q network or another controller needs no policy table
-    grid = dict(trials=t, fixed_grids=fixed_grids, bins=bins, grid_k=grid_k, dims=dims, n_states=n_states)
-    if planner is not None:
-        return PlannerStage(planner, **grid)
-    if spec.controller == "q":
-        q_keys = jnp.stack([k["nfq"] for k in keys])
-        return QStage(spec, nfq, q_keys, protocol.q_snapshots, reset_q, capacity, **grid)
-    return TableStage(spec, table, protocol.vote, **grid)
+def _setup(
+    spec: ag.AgentSpec, base_agents: list[dict], keys: list[dict], fixed_grids, capacity: int
+) -> Setup:
+    """What the stage is told of the trials: their features' width, their keys, the task's ranges."""
+    raw = not (spec.use_mpen or spec.stack)
+    return Setup(
+        trials=len(keys),
+        dims=feature_dim(spec, base_agents[0]),
+        n_actions=spec.n_actions,
+        keys=jnp.stack([k["nfq"] for k in keys]),
+        capacity=capacity,
+        fixed_grids=fixed_grids,
+        ranges=None if spec.use_mpen else TASK_RANGES[spec.view],
+        default_bins=16 if spec.obs_dim == 3 and raw else 8,
+    )
 
 
 class _Exploration:

@@ -223,7 +223,7 @@ class RCNNSettings:
 class MPCSettings:
     """Model-predictive control on the MPEN (``mpen-mpc``): the candidate plans and the closed-loop rounds.
 
-    The plans are those of ``mpen plan --method mpc`` (:func:`mpen.planners.mpc.candidate_plans`): "nudge"
+    The plans are those of ``mpen plan --method mpc`` (:func:`mpen.stages.mpc.candidate_plans`): "nudge"
     (each action once, then ``rest_action``), "held" (each action throughout) or "both"."""
 
     candidates: str = "nudge"

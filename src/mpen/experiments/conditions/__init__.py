@@ -34,36 +34,38 @@ def index(conditions: Iterable[Condition]) -> dict[str, Condition]:
 
 # fmt: off
 REGISTRY: dict[str, Condition] = index([
-    # name, family (module), category, description, trains a network, run function ("module:function")
-    Condition("full", "raw", "paper", "the true 4-D state, 8 bins per dimension", False, "raw:run_full"),
-    Condition("observed", "raw", "paper", "the raw observation (x, x_dot, angle), 16 bins per dimension",
-              False, "raw:run_observed"),
-    Condition("mpen", "mpen_state", "paper", "the 4-D MPEN state recalled from the partial observation, "
-              "8 bins per dimension", True, "mpen_state:run_mpen"),
-    Condition("dcrnn", "observation", "baseline", "a network predicting all observables instead of the "
-              "rewards, its 4-D state into the table", True, "observation:run_dcrnn"),
-    Condition("stack", "stacking", "baseline", "the last mpen.stack observations and actions, PCA to the "
-              "state size, into the table", False, "stacking:run_stack"),
-    Condition("full-nfq", "raw", "nfq", "the true state into fitted Q iteration", False, "raw:run_full_nfq"),
-    Condition("observed-nfq", "raw", "nfq", "the raw observation into fitted Q iteration", False,
-              "raw:run_observed_nfq"),
-    Condition("stack-nfq", "stacking", "nfq", "the last mpen.stack observations and actions, unreduced, "
-              "into fitted Q iteration", False, "stacking:run_stack_nfq"),
-    Condition("mpen-nfq", "mpen_state", "nfq", "the continuous MPEN state (mpen.features=state+obs: and the "
-              "observation) into fitted Q iteration", True, "mpen_state:run_mpen_nfq"),
-    Condition("dcrnn-nfq", "observation", "nfq", "the observation-predicting network's state into fitted Q "
-              "iteration", True, "observation:run_dcrnn_nfq"),
-    Condition("mpen-rcnn", "control", "control", "a policy network trained through the frozen MPEN "
+    # name, family (module), category, RL stage (mpen.stages), description, trains a network, run function
+    Condition("full", "raw", "paper", "table", "the true 4-D state, 8 bins per dimension",
+              False, "raw:run_full"),
+    Condition("observed", "raw", "paper", "table", "the raw observation (x, x_dot, angle), 16 bins per "
+              "dimension", False, "raw:run_observed"),
+    Condition("mpen", "mpen_state", "paper", "table", "the 4-D MPEN state recalled from the partial "
+              "observation, 8 bins per dimension", True, "mpen_state:run_mpen"),
+    Condition("dcrnn", "observation", "baseline", "table", "a network predicting all observables instead of "
+              "the rewards, its 4-D state into the table", True, "observation:run_dcrnn"),
+    Condition("stack", "stacking", "baseline", "table", "the last mpen.stack observations and actions, PCA "
+              "to the state size, into the table", False, "stacking:run_stack"),
+    Condition("full-nfq", "raw", "nfq", "nfq", "the true state into fitted Q iteration",
+              False, "raw:run_full_nfq"),
+    Condition("observed-nfq", "raw", "nfq", "nfq", "the raw observation into fitted Q iteration",
+              False, "raw:run_observed_nfq"),
+    Condition("stack-nfq", "stacking", "nfq", "nfq", "the last mpen.stack observations and actions, "
+              "unreduced, into fitted Q iteration", False, "stacking:run_stack_nfq"),
+    Condition("mpen-nfq", "mpen_state", "nfq", "nfq", "the continuous MPEN state (mpen.features=state+obs: "
+              "and the observation) into fitted Q iteration", True, "mpen_state:run_mpen_nfq"),
+    Condition("dcrnn-nfq", "observation", "nfq", "nfq", "the observation-predicting network's state into "
+              "fitted Q iteration", True, "observation:run_dcrnn_nfq"),
+    Condition("mpen-rcnn", "control", "control", "rcnn", "a policy network trained through the frozen MPEN "
               "(recurrent control; rcnn.rounds: closed loop)", True, "control:run_mpen_rcnn"),
-    Condition("mpen-mpc", "control", "control", "model-predictive control: the first action of the plan "
-              "whose rewards the MPEN forecasts best (mpc.rounds: closed loop)", True,
-              "control:run_mpen_mpc"),
-    Condition("full-lqr", "floor", "model", "the model-based floor: a linear model of the true state, "
+    Condition("mpen-mpc", "control", "control", "mpc", "model-predictive control: the first action of the "
+              "plan whose rewards the MPEN forecasts best (mpc.rounds: closed loop)",
+              True, "control:run_mpen_mpc"),
+    Condition("full-lqr", "floor", "model", "lqr", "the model-based floor: a linear model of the true state, "
               "refitted at every re-plan, and its LQR", False, "floor:run_full_lqr"),
-    Condition("observed-lqr", "floor", "model", "the floor on the partial observation, the angle's velocity "
-              "from its last two values", False, "floor:run_observed_lqr"),
-    Condition("mpen-lqr", "mpen_state", "model", "the MPEN state, an affine model of it refitted at every "
-              "re-plan, and its LQR on the observables it reads out", True, "mpen_state:run_mpen_lqr"),
+    Condition("observed-lqr", "floor", "model", "lqr", "the floor on the partial observation, the angle's "
+              "velocity from its last two values", False, "floor:run_observed_lqr"),
+    Condition("mpen-lqr", "mpen_state", "model", "lqr", "the MPEN state, an affine model of it refitted at "
+              "every re-plan, and its LQR on the observables it reads out", True, "mpen_state:run_mpen_lqr"),
 ])
 # fmt: on
 
@@ -92,11 +94,11 @@ def get(name: str) -> Condition:
         raise ValueError(f"unknown condition {name!r}; choose from {', '.join(CONDITIONS)}") from None
 
 
-# protocol settings that act on one kind of planner only: (key, the Condition property of those that use it,
-# what it acts on, what a condition without it lacks)
+# protocol settings that act on one RL stage only: (key, the stage of the conditions that use it, what it acts
+# on, what a condition without it lacks)
 PLANNER_SETTINGS = (
-    ("vote", "uses_table", "table policies", "a table"),
-    ("q_snapshots", "uses_q", "Q networks", "Q networks"),
+    ("vote", "table", "table policies", "a table"),
+    ("q_snapshots", "nfq", "Q networks", "Q networks"),
 )
 
 
@@ -133,10 +135,10 @@ def check_settings(cfg: ExperimentConfig) -> None:
                 "the conditions that plan on their network's data first, e.g. --set "
                 "mpen-lqr:protocol.random_steps=0"
             )
-        for key, uses, what, lacks in PLANNER_SETTINGS:
-            if getattr(protocol, key) > 1 and not getattr(get(name), uses):
-                fits = next((c for c in cfg.conditions if getattr(get(c), uses)), None)
-                fits = fits or next(c for c in CONDITIONS if getattr(get(c), uses))
+        for key, stage, what, lacks in PLANNER_SETTINGS:
+            if getattr(protocol, key) > 1 and get(name).stage != stage:
+                fits = next((c for c in cfg.conditions if get(c).stage == stage), None)
+                fits = fits or next(c for c in CONDITIONS if get(c).stage == stage)
                 raise ValueError(
                     f"protocol.{key} acts on {what} and {name!r} plans without {lacks}; give it to the "
                     f"conditions that use them alone, e.g. --set {fits}:protocol.{key}=K"

@@ -9,6 +9,8 @@ from importlib import import_module
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from mpen.stages import STAGES
+
 if TYPE_CHECKING:
     from mpen.experiments.config import ExperimentConfig
     from mpen.experiments.protocol import TrialResult
@@ -60,6 +62,7 @@ class Condition:
     family: str  # the module that holds it: raw, mpen_state, stacking, observation, control
     category: str  # paper (Fig. 2), baseline (what the paper argues against), nfq, control, model (the
     # model-based floor: a fitted model of the plant and a regulator through it)
+    stage: str  # its RL stage, a name of mpen.stages.STAGES (the module that plans and acts)
     description: str  # one line for the CLI help and the docs
     trains_mpen: bool  # trains a network per trial (slow; shares the --cache of trained networks)
     run: str | RunFn
@@ -67,19 +70,10 @@ class Condition:
     def __post_init__(self) -> None:
         if self.category not in CATEGORIES:
             raise ValueError(f"condition {self.name!r}: category must be one of {CATEGORIES}")
+        if self.stage not in STAGES:
+            raise ValueError(f"condition {self.name!r}: stage must be one of {tuple(STAGES)}")
         if isinstance(self.run, str) and self.run.count(":") != 1:
             raise ValueError(f"condition {self.name!r}: run must be a function or 'module:function'")
-
-    @property
-    def uses_table(self) -> bool:
-        """Whether the condition plans with the table (policy iteration on a grid): the paper's conditions and
-        the baselines; the ``nfq`` ones use Q networks and the ``control`` ones a recurrent controller."""
-        return self.category in ("paper", "baseline")
-
-    @property
-    def uses_q(self) -> bool:
-        """Whether the condition plans with Q networks (fitted Q iteration): the ``nfq`` category."""
-        return self.category == "nfq"
 
     def function(self) -> RunFn:
         """The run function (imported on first use when given by name)."""

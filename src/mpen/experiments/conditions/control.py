@@ -32,12 +32,11 @@ from mpen.experiments.conditions.mpen_state import (
     with_plant_inputs,
     with_training_info,
 )
-from mpen.experiments.online_stages import RoundsStage
 from mpen.experiments.protocol import ProtocolConfig, TrialResult, run_online, stack_agents
 from mpen.experiments.settings import MPCSettings, RCNNSettings
 from mpen.models.rcnn import train_policies
 from mpen.models.recall import encode_windows
-from mpen.rl.table import TableConfig
+from mpen.stages.online import RoundsStage
 
 if TYPE_CHECKING:
     from mpen.experiments.config import ExperimentConfig
@@ -170,13 +169,12 @@ def run_rounds(
         base_agents(),
         seeds,
         schedule,
-        TableConfig(),
+        lambda setup: RoundsStage(build),
         progress=point_cb,
         refresh=refresh,
         refresh_at=tuple(n * k for k in range(1, rounds.rounds + 1)),
         offline=mpen.transitions,
         rounds=rounds.rounds,
-        stage=RoundsStage(build),
     )
     used = mpen.transitions + rounds.rounds * n
     for i, res in enumerate(results):

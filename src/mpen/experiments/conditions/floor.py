@@ -9,8 +9,8 @@ it (:mod:`mpen.rl.lqr`), on the same online protocol and counting as every other
 
 Both ignore ``protocol.distractors`` (the regulator acts on the four cart-pole features); under
 ``protocol.prior=random`` both fit their first model on the shared random transitions (:mod:`.prior`).
-The same regulator on the MPEN's state (``mpen-lqr``, :mod:`.mpen_state`) uses :class:`Regulators` with a
-latent state.
+The regulator is the lqr stage's (:mod:`mpen.stages.lqr`); on the MPEN's state (``mpen-lqr``,
+:mod:`.mpen_state`) it runs on a latent state.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from mpen.experiments import agent as ag
 from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
 from mpen.experiments.protocol import TrialResult, raw_agents
-from mpen.rl import lqr as lqr_
+from mpen.stages import lqr as lqr_stage
 
 if TYPE_CHECKING:
     from mpen.experiments.config import ExperimentConfig
@@ -45,38 +45,6 @@ def velocity_projection() -> tuple[np.ndarray, np.ndarray]:
     return np.zeros(2 * z + 2 * a), proj
 
 
-class Regulators:
-    """Per trial the regulator's latest stabilizing gain, refitted on all of the trial's rows at every re-plan
-    (the ``planner`` of :func:`run_online`); a trial keeps its last gain while no fit gives a stabilizing one
-    (none at first: the action without force). ``latent``: the features are a learned state without a
-    set-point of their own (:func:`mpen.rl.lqr.plan_latent`: the cost on the observables, a force bias)."""
-
-    def __init__(self, trials: int, dims: int, regulator: lqr_.LQRConfig, latent: bool = False) -> None:
-        self.regulator, self.latent = regulator, latent
-        self.gains = [np.zeros(dims) for _ in range(trials)]
-        self.biases = [0.0] * trials
-
-    def controls(self) -> list[dict]:
-        """Per trial the controller's arrays of the agent."""
-        fixed = {"forces": FORCES.astype(np.float32), "deadband": np.float32(self.regulator.deadband)}
-        out = [fixed | {"gain": g.astype(np.float32)} for g in self.gains]
-        if self.latent:
-            out = [c | {"bias": np.float32(b)} for c, b in zip(out, self.biases, strict=True)]
-        return out
-
-    def __call__(self, done: int, rows: list[dict]) -> list[dict]:
-        for i, r in enumerate(rows):
-            if self.latent:
-                fit = lqr_.plan_latent(r, self.regulator, FORCES)
-                if fit is not None:
-                    self.gains[i], self.biases[i] = fit
-            else:
-                gain = lqr_.plan(r, self.regulator, FORCES)
-                if gain is not None:
-                    self.gains[i] = gain
-        return self.controls()
-
-
 def run_lqr(view: str, seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
     """The linear model and the LQR of the true state or the partial view, refitted at every re-plan."""
     regulator = cfg.lqr
@@ -84,13 +52,12 @@ def run_lqr(view: str, seeds: list[int], cfg: ExperimentConfig, ctx: RunContext)
     if stack:  # the previous force is a feature of its own, not a cost
         regulator = dataclasses.replace(regulator, state_weights=(*regulator.state_weights, 0.0))
     spec = ag.AgentSpec(view, stack - 1 if stack else 0, False, controller="linear", stack=stack)
-    planner = Regulators(len(seeds), len(regulator.state_weights), regulator)
     agents = raw_agents(spec.obs_dim, len(seeds))
-    for agent, control in zip(agents, planner.controls(), strict=True):
-        agent |= control
-        if stack:
+    if stack:
+        for agent in agents:
             agent["stack_mean"], agent["stack_proj"] = velocity_projection()
-    return prior_.run_online_shared(spec, agents, seeds, cfg, ctx, planner=planner)
+    stage = lqr_stage.online(regulator, FORCES)
+    return prior_.run_online_shared(spec, agents, seeds, cfg, ctx, stage)
 
 
 def run_full_lqr(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:

@@ -29,7 +29,7 @@ from mpen.experiments import agent as ag
 from mpen.experiments.closed_loop import Retrainer, StateLog, online_transitions
 from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
-from mpen.experiments.conditions.floor import Regulators
+from mpen.experiments.conditions.floor import FORCES
 from mpen.experiments.protocol import (
     ProtocolConfig,
     TrialResult,
@@ -46,9 +46,13 @@ from mpen.models.mpen import MPENConfig, windows_for
 from mpen.models.recall import encode_windows
 from mpen.models.training import TrainResult, train_mpens
 from mpen.rl.table import TableConfig, fit_grid
+from mpen.stages import lqr as lqr_stage
+from mpen.stages import nfq as nfq_stage
+from mpen.stages import table as table_stage
 
 if TYPE_CHECKING:
     from mpen.experiments.config import ExperimentConfig
+    from mpen.stages.online import Builder
 
 
 def with_plant_inputs(mpen: MPENSettings, protocol: ProtocolConfig) -> MPENSettings:
@@ -167,7 +171,7 @@ def run_on_state(
     """A trained network's state into the online protocol: ``controller`` "table" (grid and policy
     iteration; ``mpen.grid``), "q" (fitted Q iteration on the continuous state; with
     ``mpen.features=state+obs`` also the current observation) or "linear" (an affine model of the state and
-    its LQR, :class:`.floor.Regulators`), with the closed loop when a retraining
+    its LQR, :mod:`mpen.stages.lqr`), with the closed loop when a retraining
     schedule is set (:meth:`MPENSettings.schedule`) and the state diagnostics of :class:`StateLog`. ``mpen``
     may differ from ``cfg.mpen`` (the observation-predicting conditions change the network's target)."""
     protocol, table = cfg.protocol, cfg.table
@@ -200,10 +204,6 @@ def run_on_state(
         input_clip=cfg_net.input_clip,
     )
     n_prior = mpen.transitions if seeded else 0  # seeded: the records begin with the network's data
-    planner = None
-    if controller == "linear":
-        planner = Regulators(len(seeds), cfg_net.state_dim, cfg.lqr, latent=True)
-        agents = [a | c for a, c in zip(agents, planner.controls(), strict=True)]
     retrainer = refresh = None
     if schedule:
         retrainer = Retrainer(
@@ -224,21 +224,27 @@ def run_on_state(
         agents,
         seeds,
         protocol,
-        table,
+        _stage(controller, cfg, mpen),
         fixed_grids=grids if mpen.grid == "training" else None,
         prior_data=prior if seeded else None,
         progress=ctx.point_cb,
         refresh=refresh,
         refresh_at=schedule,
-        nfq=cfg.nfq,
         fqe=cfg.fqe,
         offline=mpen.transitions,
-        reset_q=mpen.retrain_q == "reset",
         finish=final_diagnostics(cfg_net, nets.norms, log, n_prior, retrainer or [r.params for r in trained]),
-        planner=planner,
     )
     results = with_training_info(results, trained, log, retrainer)
     return prior_.annotate(results, prior_entries(nets, cfg, seeded))
+
+
+def _stage(controller: str, cfg: ExperimentConfig, mpen: MPENSettings) -> Builder:
+    """The RL stage of a network condition whose agent acts by ``controller`` (:mod:`mpen.stages`)."""
+    if controller == "q":
+        return nfq_stage.online(cfg.nfq, cfg.protocol.q_snapshots, reset_q=mpen.retrain_q == "reset")
+    if controller == "linear":
+        return lqr_stage.online(cfg.lqr, FORCES, latent=True)
+    return table_stage.online(cfg.table, cfg.protocol.vote)
 
 
 def prior_entries(nets: TrainedNetworks, cfg: ExperimentConfig, planner: bool) -> list[dict]:

@@ -17,6 +17,7 @@ from mpen.experiments.protocol import TrialResult, prior_digest, run_online, sha
 if TYPE_CHECKING:
     from mpen.experiments.conditions.base import RunContext
     from mpen.experiments.config import ExperimentConfig
+    from mpen.stages.online import Builder
 
 
 class Prior(NamedTuple):
@@ -40,24 +41,29 @@ def shared(spec: ag.AgentSpec, agents: list[dict], seeds: list[int], cfg: Experi
     return Prior(records, n, [entry("random", r, planner=True) for r in records])
 
 
+# size: the condition's agent and stage beside what every condition passes (seeds, cfg, ctx)
 def run_online_shared(
-    spec: ag.AgentSpec, agents: list[dict], seeds: list[int], cfg: ExperimentConfig, ctx: RunContext, **kw
+    spec: ag.AgentSpec,
+    agents: list[dict],
+    seeds: list[int],
+    cfg: ExperimentConfig,
+    ctx: RunContext,
+    stage: Builder,
 ) -> list[TrialResult]:
-    """The online protocol of a condition without a network (:func:`run_online`; ``kw``: its planner
-    options, e.g. ``nfq`` or ``planner``), its records beginning with the shared random rows under
-    ``protocol.prior=random`` (:func:`shared`), and every trial's ``prior`` entry."""
+    """The online protocol of a condition without a network (:func:`run_online` with its ``stage``), its
+    records beginning with the shared random rows under ``protocol.prior=random`` (:func:`shared`), and
+    every trial's ``prior`` entry."""
     prior = shared(spec, agents, seeds, cfg)
     results = run_online(
         spec,
         agents,
         seeds,
         cfg.protocol,
-        cfg.table,
+        stage,
         prior_data=prior.records,
         progress=ctx.point_cb,
         fqe=cfg.fqe,
         offline=prior.offline,
-        **kw,
     )
     return annotate(results, prior.entries)
 

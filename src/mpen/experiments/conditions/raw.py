@@ -14,6 +14,8 @@ from mpen.experiments import agent as ag
 from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
 from mpen.experiments.protocol import TrialResult, raw_agents
+from mpen.stages import nfq as nfq_stage
+from mpen.stages import table as table_stage
 
 if TYPE_CHECKING:
     from mpen.experiments.config import ExperimentConfig
@@ -23,14 +25,16 @@ def run_table(view: str, seeds: list[int], cfg: ExperimentConfig, ctx: RunContex
     """The raw view into the grid and policy iteration (16 bins per dimension for the 3-D observation)."""
     spec = ag.AgentSpec(view, 0, False)
     agents = raw_agents(spec.obs_dim, len(seeds))
-    return prior_.run_online_shared(spec, agents, seeds, cfg, ctx)
+    stage = table_stage.online(cfg.table, cfg.protocol.vote)
+    return prior_.run_online_shared(spec, agents, seeds, cfg, ctx, stage)
 
 
 def run_nfq(view: str, seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:
     """The raw view (and any distractors) into fitted Q iteration."""
     spec = ag.AgentSpec(view, 0, False, controller="q", distractors=cfg.protocol.distractors)
     agents = raw_agents(spec.obs_dim, len(seeds))
-    return prior_.run_online_shared(spec, agents, seeds, cfg, ctx, nfq=cfg.nfq)
+    stage = nfq_stage.online(cfg.nfq, cfg.protocol.q_snapshots)
+    return prior_.run_online_shared(spec, agents, seeds, cfg, ctx, stage)
 
 
 def run_full(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[TrialResult]:

@@ -28,6 +28,8 @@ from mpen.experiments.protocol import (
     seed_records,
 )
 from mpen.rl.table import fit_grid
+from mpen.stages import nfq as nfq_stage
+from mpen.stages import table as table_stage
 
 if TYPE_CHECKING:
     from mpen.experiments.config import ExperimentConfig
@@ -86,7 +88,7 @@ def run_stack(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[
         agents,
         seeds,
         protocol,
-        table,
+        table_stage.online(table, protocol.vote),
         fixed_grids=grids,
         prior_data=prior if seeded else None,
         progress=ctx.point_cb,
@@ -116,4 +118,5 @@ def run_stack_nfq(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> l
         {**a, "stack_mean": np.zeros(width), "stack_proj": np.eye(width)}
         for a in raw_agents(spec.obs_dim, len(seeds))
     ]
-    return prior_.run_online_shared(spec, agents, seeds, cfg, ctx, nfq=cfg.nfq)
+    stage = nfq_stage.online(cfg.nfq, protocol.q_snapshots)
+    return prior_.run_online_shared(spec, agents, seeds, cfg, ctx, stage)

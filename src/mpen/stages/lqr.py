@@ -22,6 +22,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from mpen.data.io import Dataset
@@ -30,14 +32,15 @@ from mpen.deploy.files import label_key
 from mpen.deploy.limits import MAX_FIT_HORIZON
 from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
-from mpen.planners.common import (
+from mpen.rl import lqr as lqr_
+from mpen.stages.common import (
     Steps,
     centred_label_values,
     model_policy,
     model_summary,
     recalled_states,
 )
-from mpen.rl import lqr as lqr_
+from mpen.stages.online import Builder, Grids, Setup, joined_rows, planning_rows
 
 MEMORY_HINT = "use a smaller --fit-horizon or fewer --regulate columns"
 REFINE_ROWS = 2_000  # start rows of the refinement (refine_output_error's default)
@@ -271,3 +274,61 @@ def plan(
         "model": model_summary(model),
     }
     return model_policy(model, data, meta, controller)
+
+
+def act(agent: dict, x: jax.Array) -> jax.Array:
+    """The online agent's action for features x: its linear controller's (:func:`linear_action`)."""
+    return linear_action(agent["gain"], agent["forces"], agent["deadband"], x, agent.get("bias"))
+
+
+def linear_action(
+    gain: jax.Array, forces: jax.Array, deadband: jax.Array, x: jax.Array, bias: jax.Array | None = None
+) -> jax.Array:
+    """The action of a linear controller (:mod:`mpen.rl.lqr`): force u = -gain @ x (+ bias); the strongest
+    push in u's direction, or the action without force where |u| < deadband."""
+    u = -jnp.dot(gain, x)
+    if bias is not None:
+        u = u + bias
+    push = jnp.where(u > 0, jnp.argmax(forces), jnp.argmin(forces))
+    return jnp.where(jnp.abs(u) < deadband, jnp.argmin(jnp.abs(forces)), push)
+
+
+def online(regulator: lqr_.LQRConfig, forces: np.ndarray, latent: bool = False) -> Builder:
+    """The regulator stage of ``run_online`` with these settings: ``forces`` (A,) each action's force;
+    ``latent``: the features are a learned state (:func:`mpen.rl.lqr.plan_latent`)."""
+    return lambda setup: Online(setup, regulator, forces, latent)
+
+
+class Online(Grids):
+    """Online, per trial the regulator's latest stabilizing gain, refitted on all of the trial's planning rows
+    at every re-plan; a trial keeps its last gain while no fit gives a stabilizing one (none at first: the
+    action without force). ``latent``: the features are a learned state without a set-point of their own
+    (:func:`mpen.rl.lqr.plan_latent`: the cost on the observables, a force bias)."""
+
+    def __init__(self, setup: Setup, regulator: lqr_.LQRConfig, forces: np.ndarray, latent: bool = False):
+        super().__init__(**setup.grid())
+        self.regulator, self.forces, self.latent = regulator, np.asarray(forces, np.float64), latent
+        self.gains = [np.zeros(setup.dims) for _ in range(setup.trials)]
+        self.biases = [0.0] * setup.trials
+
+    def arrays(self, i: int) -> dict:
+        control = {
+            "forces": self.forces.astype(np.float32),
+            "deadband": np.float32(self.regulator.deadband),
+            "gain": self.gains[i].astype(np.float32),
+        }
+        if self.latent:
+            control["bias"] = np.float32(self.biases[i])
+        return super().arrays(i) | control
+
+    def replan(self, done: int, point: int, data: list[dict]) -> None:
+        for i, d in enumerate(data):
+            rows = planning_rows(joined_rows(d))
+            if self.latent:
+                fit = lqr_.plan_latent(rows, self.regulator, self.forces)
+                if fit is not None:
+                    self.gains[i], self.biases[i] = fit
+            else:
+                gain = lqr_.plan(rows, self.regulator, self.forces)
+                if gain is not None:
+                    self.gains[i] = gain

@@ -8,10 +8,8 @@
     policy = plan(model, data, "lqr")                    # a linear regulator on the recalled state
 
 :data:`PLANNERS` is the table `mpen plan --method` reads: one :class:`Planner` line per planner, each
-pointing at its module, which defines ``Settings`` (a dataclass) and ``plan(model, data, settings, seed)``.
-The RL algorithms themselves live in :mod:`mpen.rl` (and :mod:`mpen.models.rcnn`); a planner module only
-turns a file into their inputs and their result into a policy. The table imports no planner module (and
-so no JAX) until one plans.
+pointing at its RL stage's module (:mod:`mpen.stages`), which defines ``Settings`` (a dataclass) and
+``plan(model, data, settings, seed)``. The table imports no stage module (and so no JAX) until one plans.
 """
 
 from __future__ import annotations
@@ -35,7 +33,7 @@ class Planner:
     """One planner: its name for ``--method``, its module, and the settings `mpen plan` may set."""
 
     name: str
-    module: str  # a module of this package: Settings and plan(model, data, settings, seed, progress[,
+    module: str  # its stage (mpen.stages.<module>): Settings and plan(model, data, settings, seed, progress[,
     # action_set])
     description: str
     options: tuple[str, ...]  # Settings fields that `mpen plan` takes as options (--gamma, --bins, ...)
@@ -47,7 +45,7 @@ class Planner:
     needs_rewards: bool = False
 
     def load(self) -> ModuleType:
-        return import_module(f"mpen.planners.{self.module}")
+        return import_module(f"mpen.stages.{self.module}")
 
     def settings(self, **given: Any) -> Any:
         """Its Settings: the defaults of this table, then ``given``."""

@@ -20,7 +20,8 @@ from mpen.deploy.files import label_key
 from mpen.deploy.mpc import PARTS, MPCController, candidate_plans, check_candidates
 from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
-from mpen.planners.common import (
+from mpen.models.planning import plan_action
+from mpen.stages.common import (
     Steps,
     centred_label_values,
     check_through_model,
@@ -143,3 +144,10 @@ def plan(
         "model": model_summary(model),
     }
     return model_policy(model, data, meta, controller, aset)
+
+
+def act(agent: dict, x: jax.Array) -> jax.Array:
+    """The online agent's action for state x: the first action of the candidate plan (``agent["plans"]``,
+    their inputs and forecast weights) whose rewards the MPEN (``agent["mpen"]``) forecasts best. Online, the
+    rounds conditions rebuild its arrays (:class:`mpen.stages.online.RoundsStage`)."""
+    return plan_action(agent["mpen"], x, agent["plans"], agent["plan_inputs"], agent["plan_weights"])

@@ -11,8 +11,8 @@ from mpen.data.io import Dataset
 from mpen.deploy.files import flatten_tree
 from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
-from mpen.models.rcnn import ControlConfig, train_policies
-from mpen.planners.common import (
+from mpen.models.rcnn import ControlConfig, greedy_action, train_policies
+from mpen.stages.common import (
     Steps,
     check_through_model,
     model_summary,
@@ -91,3 +91,10 @@ def plan(
         "model": model_summary(model),
     }
     return network_policy(model, data, head, meta, aset)
+
+
+def act(agent: dict, x: jax.Array) -> jax.Array:
+    """The online agent's action for state x: its policy network's (``agent["pi"]``, through the MPEN's
+    networks ``agent["mpen"]``). Online, the rounds conditions rebuild its arrays
+    (:class:`mpen.stages.online.RoundsStage`)."""
+    return greedy_action(agent["mpen"], agent["pi"], x)
