@@ -206,3 +206,65 @@ def test_plan_with_an_incumbent_keeps_it_or_replaces_it(fitted, table_policy, tm
     assert doc["controller"] == "network" and doc["meta"]["deployment"]["kept"] == "candidate"
     res = invoke(*base, "--out", tmp_path / "x", "--incumbent", tmp_path / "nowhere")
     assert_refused(res, r"not found", tmp_path / "x")
+
+
+@pytest.fixture(scope="module")
+def logged_choices_log(fitted, table_policy, tmp_path_factory):
+    """The fitted log, its episodes' rows interleaved (sorted by time step: read back episode by episode),
+    with a column "other" that holds the table policy's action at every row: another policy given only by
+    its logged choices."""
+    import pandas as pd
+
+    policy = load_policy(table_policy)
+    df = fitted["df"].sort_values(["t", "episode"], kind="stable").reset_index(drop=True)
+    data = read_dataset(
+        df, Columns(("x", "x_dot", "theta"), ("action",), "reward", "episode", "t", "terminal")
+    )
+    starts = np.zeros(data.transitions.n, bool)
+    starts[data.transitions.episode_starts] = True
+    labels = [data.action_labels[a] for a in data.transitions.action]
+    states = policy.recall(data.transitions.obs, labels, starts)
+    chosen = policy.logged_choices(data.transitions.obs, labels, starts, states=states)
+    other = np.empty(len(df), object)
+    other[data.rows] = [policy.action_labels[i] for i in chosen]
+    df["other"] = pd.Series(other).astype(df["action"].dtype)
+    path = tmp_path_factory.mktemp("logged") / "log.csv"
+    df.to_csv(path, index=False)
+    return path
+
+
+def test_logged_choices_are_evaluated_as_the_policy_that_made_them(
+    fitted, table_policy, logged_choices_log, tmp_path
+):
+    """--choices: the table policy's own actions in a column of the (shuffled) log, on the model's recall,
+    give the estimate of the policy directory itself, to the last digit (same states, same actions)."""
+    common = ["evaluate-policy", "--data", logged_choices_log, "--gamma", "0.9", *TINY]
+    res = invoke(*common, "--policy", table_policy, "--out", tmp_path / "policy.json")
+    assert res.exit_code == 0, res.stderr
+    res = invoke(*common, "--model", fitted["model"], "--choices", "other", "--out", tmp_path / "logged.json")
+    assert res.exit_code == 0, res.stderr
+    by_policy = json.loads((tmp_path / "policy.json").read_text())
+    logged = json.loads((tmp_path / "logged.json").read_text())
+    assert logged["choices"] == "other" and "policy" not in logged
+    for key in ("value", "ci_low", "ci_high", "episodes", "transitions"):
+        assert logged[key] == by_policy[key], key
+
+
+@pytest.mark.parametrize(
+    "extra, match",
+    [
+        (["--choices", "other"], r"--choices needs --model"),
+        (["--choices", "other", "--model", "MODEL", "--method", "model"], r"--method fqe"),
+        (["--choices", "nothing", "--model", "MODEL"], r"no column 'nothing'"),
+        (["--choices", "theta", "--model", "MODEL"], r"a column the model reads"),
+        (["--choices", "reward", "--model", "MODEL"], r"row \d+ holds .*not an action of the log"),
+        (["--choices", "other", "--model", "MODEL", "--policy", "POLICY"], r"give --policy, or --choices"),
+        ([], r"give --policy, or --choices"),
+        (["--policy", "POLICY", "--model", "MODEL"], r"--model is for --choices"),
+    ],
+)
+def test_logged_choices_refuse_bad_input(fitted, table_policy, logged_choices_log, tmp_path, extra, match):
+    swap = {"MODEL": str(fitted["model"]), "POLICY": str(table_policy)}
+    args = ["evaluate-policy", "--data", logged_choices_log, "--gamma", "0.9", "--out", tmp_path / "j.json"]
+    res = invoke(*args, *[swap.get(a, a) for a in extra], *TINY)
+    assert_refused(res, match, tmp_path / "j.json")

@@ -12,6 +12,9 @@ log instead and rolls every policy out through them.
     policy = load_policy("policy/")
     data = read_dataset("log.csv", columns, policy.action_labels)
     (result,) = evaluate_policies([policy], data, FQEConfig(gamma=0.99, bootstrap=50))
+
+A policy that is not mpen's (another library's, a plant's own controller) is evaluated from its choices at
+the log's rows (:func:`logged_policy`: a column of the log), on the recalled states of a trained MPEN.
 """
 
 from __future__ import annotations
@@ -19,19 +22,24 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from itertools import pairwise
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import pandas as pd
 
 from mpen.data.io import Columns, DataError, Dataset, read_dataset
+from mpen.deploy.controllers import Controller
 from mpen.deploy.files import label_key
 from mpen.deploy.limits import check_memory
-from mpen.deploy.policy import Policy
+from mpen.deploy.policy import Policy, RecallNet
 from mpen.rl import fqe as fqe_
 from mpen.rl import model_ope
+
+if TYPE_CHECKING:
+    from mpen.models.checkpoint import MPENModel
 
 FEATURES = ("state", "state+obs", "state+stack")
 
@@ -66,6 +74,58 @@ def read_for_policy(path: str | Path | pd.DataFrame, policy: Policy, **overrides
             f"got {len(cols.obs)} ({', '.join(cols.obs)})"
         )
     return read_dataset(path, cols, policy.action_labels, continuous=False)
+
+
+@dataclass(frozen=True)
+class LoggedController(Controller):
+    """The choices of a policy that is not mpen's at the rows of one log (``choices`` (N,): the action index
+    it takes at each transition row, in the log's row order): for off-policy evaluation by FQE, which needs
+    the policy's action at every logged state and nothing else. It cannot act on a new state, nor be saved."""
+
+    kind: ClassVar[str] = "logged"
+    choices: np.ndarray
+
+    def choose_states(self, states: np.ndarray, observations: np.ndarray | None = None) -> np.ndarray:
+        if len(states) != len(self.choices):
+            raise ValueError(
+                f"a logged policy knows its actions at the {len(self.choices):,} rows of its log only, "
+                f"not at {len(states):,} other states"
+            )
+        return self.choices
+
+    def check(self, state_dim: int, action_dim: int, n_actions: int) -> None:
+        if len(self.choices) and not 0 <= int(self.choices.min()) <= int(self.choices.max()) < n_actions:
+            raise ValueError(f"logged choices must be action indices below {n_actions}")
+
+    def tensors(self) -> dict[str, np.ndarray]:
+        raise ValueError("a logged policy (its choices at a log's rows) cannot be saved")
+
+
+def logged_policy(model: MPENModel, data: Dataset, choices: Sequence, name: str = "choices") -> Policy:
+    """Another policy, given by its action at every row of the file ``data`` was read from (``choices``:
+    one action label per file row, in the file's order, as labels of the log's action column), as a
+    :class:`Policy` on ``model``'s recall that FQE can evaluate (:func:`evaluate_policies`). DataError for a
+    missing value or a label the model does not know (``name``: the column, for messages)."""
+    if not model.discrete:
+        raise DataError("evaluating logged choices needs discrete actions; the model has continuous ones")
+    values = list(choices)
+    index = {label_key(v): i for i, v in enumerate(model.action_labels)}
+    out = np.empty(len(data.rows), np.int64)
+    for k, row in enumerate(data.rows):
+        value = values[int(row)]
+        i = None if pd.isna(value) else index.get(label_key(value), index.get(str(value)))
+        if i is None:
+            known = ", ".join(repr(v) for v in model.action_labels)
+            raise DataError(f"{name}: row {int(row)} holds {value!r}, not an action of the log ({known})")
+        out[k] = i
+    meta = {"method": "logged", "choices": name, "model": {"columns": model.meta.get("columns")}}
+    return Policy(
+        net=RecallNet.from_model(model),
+        action_labels=list(model.action_labels),
+        obs_names=list(data.columns.obs),
+        controller=LoggedController(out),
+        meta=meta,
+    )
 
 
 def check_evaluable(policy: Policy) -> None:

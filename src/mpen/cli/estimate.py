@@ -98,6 +98,36 @@ def estimate_bar(cfg) -> Progress:
     return Progress("one-step models of the log", cfg.steps, "step")
 
 
+def _policy_and_log(
+    data: Path, policy: Path | None, choices: str | None, model: Path | None, given: dict
+) -> tuple:
+    """The policy to evaluate, the log read for it, and its columns described: a policy directory, or the
+    logged ``choices`` column on ``model``'s recall."""
+    if policy is not None:
+        from mpen.deploy.policy import load_policy
+        from mpen.offpolicy import policy_columns, read_for_policy
+
+        p = load_policy(policy)
+        return p, read_for_policy(data, p, **given), policy_columns(p, **given).describe()
+    from mpen.data.io import DataError, read_table
+    from mpen.models.checkpoint import load_model
+    from mpen.offpolicy import logged_policy
+    from mpen.pipeline import columns_for_model, read_for_model
+
+    m = load_model(model)
+    dataset = read_for_model(data, m, **given)
+    table = read_table(data)
+    if choices not in table.columns:
+        raise DataError(f"{data}: no column {choices!r} (--choices)")
+    if choices in (*dataset.columns.obs, *dataset.columns.action):
+        raise ValueError(f"--choices {choices!r} is a column the model reads, not another policy's actions")
+    return (
+        logged_policy(m, dataset, table[choices], choices),
+        dataset,
+        columns_for_model(m, **given).describe(),
+    )
+
+
 def _estimate_with_progress(policies: list, dataset, cfg, seed: int, features: str = "state") -> list[dict]:
     from mpen.offpolicy import estimate
 
@@ -108,9 +138,21 @@ def _estimate_with_progress(policies: list, dataset, cfg, seed: int, features: s
 # size: typer reads the command's options from this signature (one parameter per option)
 def evaluate_policy(
     data: DataOpt,
-    policy: Annotated[Path, Opt("--policy", help="policy directory written by `mpen plan`")],
     gamma: Annotated[float, Opt(help="discount of the value estimated, in (0, 1)")],
     out: Annotated[Path, Opt(help="JSON file to write: gamma, value, ci_low, ci_high, episodes, method")],
+    policy: Annotated[
+        Path | None, Opt("--policy", help="policy directory written by `mpen plan` (or --choices)")
+    ] = None,
+    choices: Annotated[
+        str | None,
+        Opt(
+            help="instead of --policy, a policy that is not mpen's: a column of the log with its action at "
+            "every row (labels of the action column); needs --model, whose recall gives FQE its states"
+        ),
+    ] = None,
+    model: Annotated[
+        Path | None, Opt("--model", help="--choices: model directory written by `mpen fit` on such a log")
+    ] = None,
     bootstrap: BootstrapOpt = 20,
     seed: Annotated[int, Opt(help="random seed of the fits and the resampling (same seed, same result)")] = 0,
     fqe_iterations: FQEIterationsOpt = 0,
@@ -143,12 +185,13 @@ def evaluate_policy(
 ) -> None:
     """Off-policy evaluation: the expected discounted return of a policy from the first rows of a log's
     episodes, estimated by fitted Q evaluation on the logged transitions (the policy's own recall encodes
-    the log), with a bootstrap interval over episodes. No plant needed; see docs/off-policy-evaluation.md."""
+    the log), with a bootstrap interval over episodes. Another library's policy is given by its action at
+    every row (--choices, a column of the log) and evaluated on --model's recall. No plant needed; see
+    docs/your-own-data.md."""
 
     def body() -> None:
         from mpen.deploy.files import check_not_input, check_output, write_atomically
-        from mpen.deploy.policy import load_policy
-        from mpen.offpolicy import FEATURES, policy_columns, read_for_policy
+        from mpen.offpolicy import FEATURES
 
         cfg = estimate_settings(
             method, gamma, bootstrap, fqe_iterations, fqe_steps, level, model_lags, model_steps
@@ -157,15 +200,25 @@ def evaluate_policy(
             raise ValueError(f"--features must be one of {', '.join(FEATURES)}, got {features!r}")
         if out.suffix.lower() != ".json":
             raise ValueError(f"--out {out}: use a .json file")
-        check_not_input(out, [data], [policy])
+        if (policy is None) == (choices is None):
+            raise ValueError("give --policy, or --choices with --model (another policy's logged actions)")
+        if choices is not None and (model is None or method != "fqe"):
+            raise ValueError(
+                "--choices needs --model and --method fqe (logged choices cannot act on simulated states)"
+                if method != "fqe"
+                else "--choices needs --model (its recall gives the states to evaluate on)"
+            )
+        if policy is not None and model is not None:
+            raise ValueError("--model is for --choices; a policy directory carries its own recall")
+        check_not_input(out, [data], [d for d in (policy, model) if d is not None])
         check_output(out, "--out", overwrite)
-        p = load_policy(policy)
         given = column_overrides(obs, action, reward, episode, time, terminal, terminal_on_last)
-        dataset = read_for_policy(data, p, **given)
-        note(f"mpen: columns: {policy_columns(p, **given).describe()}")
+        p, dataset, described = _policy_and_log(data, policy, choices, model, given)
+        note(f"mpen: columns: {described}")
         warn_unnamed_failures(dataset)
         (result,) = _estimate_with_progress([p], dataset, cfg, seed, features)
-        doc = result | {"data": str(data), "policy": str(policy)}
+        source = {"policy": str(policy)} if policy is not None else {"choices": choices, "model": str(model)}
+        doc = result | {"data": str(data)} | source
         doc_text = json.dumps(doc, indent=1, allow_nan=False) + "\n"
         write_atomically(out, doc_text, inputs=[data], overwrite=overwrite)
         said = (
