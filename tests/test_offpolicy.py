@@ -268,3 +268,27 @@ def test_logged_choices_refuse_bad_input(fitted, table_policy, logged_choices_lo
     args = ["evaluate-policy", "--data", logged_choices_log, "--gamma", "0.9", "--out", tmp_path / "j.json"]
     res = invoke(*args, *[swap.get(a, a) for a in extra], *TINY)
     assert_refused(res, match, tmp_path / "j.json")
+
+
+def test_evaluate_policy_sets_any_field_of_the_method(fitted, table_policy, tmp_path):
+    """--set KEY=VALUE (or METHOD.KEY) over FQEConfig / ModelEvalConfig, after the options; bad keys and
+    values refused in one line with nothing written."""
+    args = ["evaluate-policy", "--data", fitted["csv"], "--policy", table_policy, "--gamma", "0.9", *TINY]
+    res = invoke(*args, "--out", tmp_path / "a.json", "--set", "fqe.hidden=8", "--set", "learning_rate=0.002")
+    assert res.exit_code == 0, res.stderr
+    doc = json.loads((tmp_path / "a.json").read_text())
+    assert doc["settings"]["hidden"] == [8] and doc["settings"]["learning_rate"] == 0.002
+    res = invoke(*args, "--out", tmp_path / "b.json", "--set", "bootstrap=2")  # after --bootstrap 3
+    assert res.exit_code == 0 and json.loads((tmp_path / "b.json").read_text())["replicates"] == 2
+    for bad, match in [
+        ("fqe.hiden=8", r"unknown setting 'fqe.hiden'; did you mean 'fqe.hidden'"),
+        ("hidden=0", r"fqe.hidden must be positive"),
+        ("model.lags=2", r"unknown setting 'fqe.model.lags'"),
+    ]:
+        res = invoke(*args, "--out", tmp_path / "c.json", "--set", bad)
+        assert_refused(res, match, tmp_path / "c.json")
+    model = ["--method", "model", "--model-steps", "20", "--set", "model.lags=0", "--set", "hidden=8"]
+    res = invoke(*args, *model, "--out", tmp_path / "m.json")
+    assert res.exit_code == 0, res.stderr
+    settings = json.loads((tmp_path / "m.json").read_text())["settings"]
+    assert settings["lags"] == 0 and settings["hidden"] == [8]  # the model method's own fields

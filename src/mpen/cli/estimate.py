@@ -91,6 +91,16 @@ def estimate_settings(
     return ModelEvalConfig(gamma=gamma, bootstrap=bootstrap, level=level, lags=lags, steps=model_steps)
 
 
+def set_estimate(cfg, method: str, sets: list[tuple[str, str]]):
+    """``--set KEY=VALUE`` pairs over the off-policy method's settings, in order: KEY, or METHOD.KEY (e.g.
+    fqe.hidden, model.lags); each value is checked as the settings check their fields."""
+    from mpen.dotted import override
+
+    for key, value in sets:
+        cfg = override(cfg, key.removeprefix(f"{method}."), value, f"{method}.")
+    return cfg
+
+
 def estimate_bar(cfg) -> Progress:
     """The progress bar of an off-policy estimate: FQE's iterations or the one-step models' steps."""
     if hasattr(cfg, "n_iterations"):
@@ -182,6 +192,14 @@ def evaluate_policy(
     terminal: TerminalOverride = None,
     terminal_on_last: TerminalOnLastOverride = None,
     overwrite: OverwriteOpt = False,
+    set_: Annotated[
+        list[str] | None,
+        Opt(
+            "--set",
+            help="set any field of the method's settings, after the options above (repeatable; KEY or "
+            "METHOD.KEY), e.g. --set fqe.hidden=64,64 or --set model.hidden=64 with --method model",
+        ),
+    ] = None,
 ) -> None:
     """Off-policy evaluation: the expected discounted return of a policy from the first rows of a log's
     episodes, estimated by fitted Q evaluation on the logged transitions (the policy's own recall encodes
@@ -191,11 +209,13 @@ def evaluate_policy(
 
     def body() -> None:
         from mpen.deploy.files import check_not_input, check_output, write_atomically
+        from mpen.dotted import key_values
         from mpen.offpolicy import FEATURES
 
         cfg = estimate_settings(
             method, gamma, bootstrap, fqe_iterations, fqe_steps, level, model_lags, model_steps
         )
+        cfg = set_estimate(cfg, method, key_values(set_ or []))
         if features not in FEATURES:
             raise ValueError(f"--features must be one of {', '.join(FEATURES)}, got {features!r}")
         if out.suffix.lower() != ".json":
