@@ -148,6 +148,10 @@ SETTINGS = (
     "mpen.experiments.settings",
     "mpen.models.settings",
     "mpen.rl.settings",
+    "mpen.stages",
+    "mpen.stages.settings",
+    "mpen.planners",
+    "mpen.cli",
 )
 
 

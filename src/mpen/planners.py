@@ -7,20 +7,18 @@
     policy = plan(model, data, "mpc")                    # plans scored through the MPEN at every step
     policy = plan(model, data, "lqr")                    # a linear regulator on the recalled state
 
-:data:`PLANNERS` is the table `mpen plan --method` reads: one :class:`Planner` line per planner, each
-pointing at its RL stage's module (:mod:`mpen.stages`), which defines ``Settings`` (a dataclass) and
-``plan(model, data, settings, seed)``. The table imports no stage module (and so no JAX) until one plans.
+:data:`PLANNERS` is the table `mpen plan --method` reads: the registry of the RL stages
+(:data:`mpen.stages.STAGES`), whose modules define ``Settings`` (a dataclass) and ``plan(model, data,
+settings, seed)``. The table imports no stage module (and so no JAX) until one plans.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field
-from importlib import import_module
-from types import ModuleType
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from mpen.deploy.limits import check_memory
+from mpen.stages import STAGES, Stage, index
 
 if TYPE_CHECKING:
     from mpen.data.io import Dataset
@@ -28,58 +26,8 @@ if TYPE_CHECKING:
     from mpen.models.checkpoint import MPENModel
 
 
-@dataclass(frozen=True)
-class Planner:
-    """One planner: its name for ``--method``, its module, and the settings `mpen plan` may set."""
-
-    name: str
-    module: str  # its stage (mpen.stages.<module>): Settings and plan(model, data, settings, seed, progress[,
-    # action_set])
-    description: str
-    options: tuple[str, ...]  # Settings fields that `mpen plan` takes as options (--gamma, --bins, ...)
-    defaults: Mapping[str, Any] = field(default_factory=dict)  # Settings fields set unless given
-    variants: tuple[str, ...] = ()  # other --method names that select it, each setting Settings.method
-    work: tuple[str, str] | None = None  # (Settings field, unit) that progress(done, total) counts
-    # it learns from the rewards of the log's transitions, so a log whose planning rows carry one reward and
-    # no failure is refused before it plans (mpen.data.failures.check_reward_signal)
-    needs_rewards: bool = False
-
-    def load(self) -> ModuleType:
-        return import_module(f"mpen.stages.{self.module}")
-
-    def settings(self, **given: Any) -> Any:
-        """Its Settings: the defaults of this table, then ``given``."""
-        return self.load().Settings(**{**self.defaults, **given})
-
-
-def index(planners: Iterable[Planner]) -> dict[str, Planner]:
-    """Planners by name; names and variants must be unique."""
-    out: dict[str, Planner] = {}
-    for p in planners:
-        for name in (p.name, *p.variants):
-            if name in out or any(name in q.variants for q in out.values()):
-                raise ValueError(f"two planners are called {name!r}")
-        out[p.name] = p
-    return out
-
-
-# fmt: off
-PLANNERS: dict[str, Planner] = index([
-    Planner("table", "table", "grid on the recalled states, counted model, policy iteration",
-            ("gamma", "bins", "min_count", "failure_prior"),
-            variants=("fixed", "uniform", "sigma", "quantile"),  # the grid's rule (TableConfig.method)
-            needs_rewards=True),
-    Planner("nfq", "nfq", "neural fitted Q iteration on the continuous recalled states",
-            ("gamma", "iterations", "steps", "ensemble", "pessimism"), {"iterations": 100},
-            work=("iterations", "iteration"), needs_rewards=True),
-    Planner("rcnn", "rcnn", "a policy network trained through the MPEN's future network (recurrent control)",
-            ("gamma", "horizon", "steps", "pessimism", "members"), work=("steps", "step")),
-    Planner("mpc", "mpc", "model-predictive control: candidate plans scored by the MPEN at every step",
-            ("gamma", "horizon", "pessimism", "members", "candidates", "rest_action")),
-    Planner("lqr", "lqr", "a linear regulator: affine model of the recalled state, LQR on chosen observables",
-            ("regulate", "setpoint", "action_values", "action_weight", "deadband", "ridge", "fit_horizon")),
-])
-# fmt: on
+Planner = Stage  # a stage as `mpen plan` sees it: its name, settings and options
+PLANNERS: dict[str, Stage] = STAGES  # the stages of mpen.stages, one per --method (and its variants)
 
 
 def methods() -> tuple[str, ...]:

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import inspect
 import math
+import typing
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 from mpen import planners
 from mpen.cli.common import (
@@ -38,14 +40,13 @@ from mpen.cli.estimate import (
     estimate_bar,
     estimate_settings,
 )
-from mpen.deploy.limits import MAX_FIT_HORIZON
 
 # plan --method: the planner table's choices (a grid rule of the table planner, nfq, rcnn)
 Method = StrEnum("Method", {m: m for m in planners.cli_methods()})
 
 
-# size: typer reads the command's options from this signature (one parameter per option); generating them from
-# a PlanConfig is issue 42's open part
+# size: typer reads the command's options from this signature (one parameter per option; the planners'
+# settings options, ``settings``, are generated from their fields: _signature)
 def plan(
     data: DataOpt,
     model: ModelOpt,
@@ -59,92 +60,9 @@ def plan(
             "or lqr (a linear regulator on the state that keeps chosen observables at a set-point)"
         ),
     ] = Method.fixed,
-    gamma: Annotated[float | None, Opt(help="discount (default 0.9; rcnn, mpc: 1.0)")] = None,
-    bins: Annotated[int | None, Opt(help="grid: bins per state dimension (default 8, at least 2)")] = None,
-    min_count: Annotated[
-        int | None, Opt(help="grid: pairs tried fewer times count as failure (default 5)")
-    ] = None,
-    failure_prior: Annotated[
-        float | None, Opt(help="grid: failure pseudo-counts per pair (default 0.02)")
-    ] = None,
-    iterations: Annotated[int | None, Opt(help="nfq: fitted Q iterations (default 100)")] = None,
-    horizon: Annotated[
-        int | None, Opt(help="rcnn, mpc: steps through the future network (default F+1, at most 1,000)")
-    ] = None,
-    steps: Annotated[
-        int | None, Opt(help="nfq: optimizer steps per iteration (default 100); rcnn: policy steps (1,500)")
-    ] = None,
-    ensemble: Annotated[int | None, Opt(help="nfq: Q networks fitted side by side (default 1)")] = None,
-    pessimism: Annotated[
-        float | None,
-        Opt(
-            help="nfq with --ensemble: act on the members' mean Q less this many standard deviations; rcnn "
-            "and mpc with --members: maximize the networks' mean predicted reward less this many deviations"
-        ),
-    ] = None,
-    members: Annotated[
-        bool,
-        Opt(
-            help="rcnn: train through every network of a model fitted with restarts and --forecast mean "
-            "(--preset plant), acting on the kept one's state; mpc: score plans by all those networks"
-        ),
-    ] = False,
-    candidates: Annotated[
-        str | None,
-        Opt(
-            help="mpc: the plans scored at every step: nudge (each action once, then the rest action; the "
-            "default), held (each action throughout) or both"
-        ),
-    ] = None,
-    rest_action: Annotated[
-        str | None,
-        Opt(
-            help="mpc nudge: the action after the first step, a label or comma-separated numbers (default: "
-            "the zero action of a continuous action set, or the numeric label in the middle of the labels' "
-            "range, 1 of 0,1,2)"
-        ),
-    ] = None,
     with_observation: Annotated[
         bool, Opt(help="nfq: the Q network sees the current observation beside the recalled state")
     ] = False,
-    regulate: Annotated[
-        str | None,
-        Opt(
-            help="lqr: the observation columns to keep at their set-point and the cost weight of each, "
-            "COLUMN=WEIGHT,... (weights per squared unit of the column; default: every column, weight 1)"
-        ),
-    ] = None,
-    setpoint: Annotated[
-        str | None, Opt(help="lqr: target values of regulated columns, COLUMN=VALUE,... (default 0)")
-    ] = None,
-    action_values: Annotated[
-        str | None,
-        Opt(
-            help="lqr: each action label's input value, LABEL=VALUE,... with 0 the action without force, "
-            "e.g. left=-10,none=0,right=10 (default: numeric labels centred on their range, 0,1,2 -> -1,0,1)"
-        ),
-    ] = None,
-    action_weight: Annotated[
-        float | None,
-        Opt(help="lqr: cost of a force of one gap between action values, beside the weights (default 1)"),
-    ] = None,
-    deadband: Annotated[
-        float | None,
-        Opt(
-            help="lqr: the action of value 0 where the regulator's force is below this many gaps between "
-            "action values (default 0.05; 0 without an action of value 0)"
-        ),
-    ] = None,
-    ridge: Annotated[
-        float | None, Opt(help="lqr: ridge term of the least-squares fits, relative (default 1e-6)")
-    ] = None,
-    fit_horizon: Annotated[
-        int | None,
-        Opt(
-            help="lqr: steps ahead the state's model is refined to predict the regulated observables "
-            f"(default 10, at most {MAX_FIT_HORIZON}; 1: one-step fits)"
-        ),
-    ] = None,
     seed: Annotated[int, Opt(help="random seed of the nfq / rcnn network (same seed, same policy)")] = 0,
     incumbent: Annotated[
         Path | None,
@@ -188,6 +106,7 @@ def plan(
             "reproduce's keys of the same name)",
         ),
     ] = None,
+    **settings: Any,
 ) -> None:
     """Plan on the recalled states and write a policy directory: a grid with policy iteration (--method
     fixed, uniform, sigma or quantile), neural fitted Q iteration (nfq), a policy trained through the
@@ -205,15 +124,9 @@ def plan(
         from mpen.pipeline import plan as plan_policy
         from mpen.stages.common import action_grid
 
-        given = {"gamma": gamma, "bins": bins, "min_count": min_count, "failure_prior": failure_prior}
-        given |= {"iterations": iterations, "horizon": horizon, "steps": steps}
-        given |= {"ensemble": ensemble, "pessimism": pessimism, "members": True if members else None}
-        given |= {"candidates": candidates, "rest_action": rest_action}
-        given |= {"regulate": regulate, "setpoint": setpoint, "action_values": action_values}
-        given |= {"action_weight": action_weight, "deadband": deadband, "ridge": ridge}
-        given |= {"fit_horizon": fit_horizon}
-        planner, settings = _planner_settings(method.value, given, with_observation)
-        settings = _set_settings(planner, settings, key_values(set_ or []))
+        given = {name: settings.get(name) for name in SETTING_OPTIONS}
+        planner, chosen = _planner_settings(method.value, given, with_observation)
+        chosen = _set_settings(planner, chosen, key_values(set_ or []))
         check_out_dir(out, replace_problem)
         check_not_input(out, [data], [model] + ([incumbent] if incumbent is not None else []))
         check_writable(out)
@@ -233,7 +146,7 @@ def plan(
             action_set = action_grid(parse_levels(action_levels), m.config.action_dim)
         if not m.discrete and incumbent is not None:
             raise ValueError("--incumbent compares policies of discrete actions; this model's are continuous")
-        _check_against_model(planner, m, settings, obs)
+        _check_against_model(planner, m, chosen, obs)
         _, dataset, _ = read_with_model(
             data, m, obs, action, reward, episode, time, terminal, terminal_on_last
         )
@@ -246,12 +159,12 @@ def plan(
             from mpen.offpolicy import check_comparable
 
             check_comparable(old, dataset.columns.obs, m.action_labels)
-        args = (m, dataset, method.value, settings, seed)
+        args = (m, dataset, method.value, chosen, seed)
         if planner.work is None:
             policy = plan_policy(*args, None, action_set, with_observation)
         else:
             field, unit = planner.work
-            with Progress(planner.name, getattr(settings, field), unit) as bar:
+            with Progress(planner.name, getattr(chosen, field), unit) as bar:
                 policy = plan_policy(*args, lambda k, n: bar.update(k), action_set, with_observation)
         if old is not None:
             policy, kept_incumbent = _keep_better(old, policy, dataset, fqe_cfg, seed, eval_gamma)
@@ -364,3 +277,76 @@ def _set_settings(planner, settings, sets: list[tuple[str, str]]):
         name = key.removeprefix(f"{planner.name}.")
         settings = override(settings, name, value, f"{planner.name}.")
     return settings
+
+
+SETTING_OPTIONS = tuple(dict.fromkeys(o for p in planners.PLANNERS.values() for o in p.options))
+# the fields of the planners' Settings that `mpen plan` offers as options, in the order of the planner table
+
+
+def _cli_type(hint: Any) -> type:
+    """The command-line type of a settings field's type: bool, int, float, or text for anything else (a
+    text setting, or NAME=VALUE pairs that the settings parse)."""
+    import types
+
+    kinds = set(typing.get_args(hint)) - {type(None)} if isinstance(hint, types.UnionType) else {hint}
+    for kind in (bool, int, float):
+        if kinds == {kind}:
+            return kind
+    return str
+
+
+def _shown(value: Any) -> str:
+    """`` (default VALUE)`` of a help text, or nothing for a default that the help says in words."""
+    if value is None or isinstance(value, bool):
+        return ""
+    if isinstance(value, int):
+        return f" (default {value:,})"
+    return f" (default {value:g})" if isinstance(value, float) else f" (default {value})"
+
+
+def setting_option_parameters() -> list[inspect.Parameter]:
+    """mpen plan's options for the planners' settings fields (each planner's ``options``), generated from
+    the fields: one ``--field-name`` per name, its type the field's, its help each planner's own (from the
+    field's metadata, with the planner's default), planners with the same help and default together."""
+    import dataclasses
+
+    from mpen.dotted import HELP
+
+    uses: dict[str, list[tuple[str, str, Any]]] = {name: [] for name in SETTING_OPTIONS}
+    for p in planners.PLANNERS.values():
+        cls = p.settings_class()
+        hints = typing.get_type_hints(cls)
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        for name in p.options:
+            default = p.defaults.get(name, fields[name].default)
+            uses[name].append((p.name, fields[name].metadata[HELP] + _shown(default), hints[name]))
+    out = []
+    for name, per_planner in uses.items():
+        kind = _cli_type(per_planner[0][2])
+        groups: dict[str, list[str]] = {}
+        for planner, text, _ in per_planner:
+            groups.setdefault(text, []).append(planner)
+        text = "; ".join(f"{', '.join(ps)}: {t}" for t, ps in groups.items())
+        flag = "--" + name.replace("_", "-")
+        decls = (f"{flag}/--no-{flag[2:]}",) if kind is bool else ()
+        annotation = Annotated[kind | None, Opt(*decls, help=text)]
+        out.append(
+            inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=annotation)
+        )
+    return out
+
+
+def _signature() -> inspect.Signature:
+    """mpen plan's options: its own (:func:`plan`'s parameters), with the settings options after --method."""
+    keyword = inspect.Parameter.KEYWORD_ONLY
+    out = []
+    for p in inspect.signature(plan, eval_str=True).parameters.values():
+        if p.kind is inspect.Parameter.VAR_KEYWORD:
+            continue
+        out.append(p.replace(kind=keyword))
+        if p.name == "method":
+            out += setting_option_parameters()
+    return inspect.Signature(out)
+
+
+plan.__signature__ = _signature()  # type: ignore[attr-defined]

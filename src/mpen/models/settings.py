@@ -259,17 +259,23 @@ class ControlConfig:
     """Policy network and its training through the frozen MPEN."""
 
     hidden: int = 32  # policy MLP hidden width (tanh)
-    horizon: int = 0  # steps through the future network; 0 = the MPEN's own future lags + 1
-    gamma: float = 1.0  # discount of the predicted rewards
-    steps: int = 1_500  # gradient steps
+    horizon: int = documented(f"steps through the future network (0: F+1; at most {MAX_LAGS:,})", default=0)
+    gamma: float = documented("discount of the predicted rewards", default=1.0)
+    steps: int = documented("policy training steps", default=1_500)
     batch_size: int = 256  # start states per step
     learning_rate: float = 3e-3
     entropy: float = 0.01  # entropy bonus at the start, fading linearly to 0 at the end
     # train through every network of a model fitted with restarts (``mpen fit --forecast mean``): the policy
     # reads the kept network's state, every network predicts the rewards of its actions, and the objective is
     # their mean less ``pessimism`` times their standard deviation per step
-    members: bool = False
-    pessimism: float = 0.0
+    members: bool = documented(
+        "train through every network of a model fitted with restarts and --forecast mean (--preset plant), "
+        "acting on the kept one's state",
+        default=False,
+    )
+    pessimism: float = documented(
+        "with --members: maximize the networks' mean predicted reward less this many deviations", default=0.0
+    )
 
     def __post_init__(self) -> None:
         for name in ("hidden", "steps", "batch_size"):

@@ -10,72 +10,12 @@ ranges for the grid is passed in.
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass
-
 import numpy as np
 
 from mpen.rl.discretize import Discretizer
 from mpen.rl.policy_iteration import PIResult, policy_iteration
+from mpen.rl.settings import TableConfig
 from mpen.rl.tabular import TabularModel, estimate_model
-
-GRID_METHODS = ("fixed", "uniform", "sigma", "quantile")
-ROTATIONS = ("none", "pca", "whiten")
-
-
-@dataclass(frozen=True)
-class TableConfig:
-    """Discretization, tabular model and policy iteration."""
-
-    gamma: float = 0.9  # the paper's discount
-    bins: int = 0  # bins per dimension; 0 = per use (8 for 4-D states, 16 for the 3-D observation)
-    method: str = "fixed"  # "fixed" ranges, "uniform" (robust range), "sigma" (mean +- k sd), "quantile"
-    clip: float = 0.01  # robust range for "uniform": [quantile(clip), quantile(1 - clip)]
-    sigma: float = 4.0  # half-width in standard deviations for "sigma"
-    rotate: str = "none"  # "none", "pca" or "whiten" before binning
-    refit: bool = True  # refit fitted edges on all transitions at every re-plan (else on the first data)
-    min_count: int = 5  # pairs tried fewer times count as certain failure
-    failure_prior: float = 0.02  # pseudo-counts of failure for every tried pair
-    components: int = 0  # > 0: the grid on this many leading principal axes only (PCA unless "whiten"); last,
-    # so that the field order of older results files stays
-
-    def __post_init__(self) -> None:
-        checks = [
-            (0.0 <= self.gamma < 1.0, f"gamma must be in [0, 1), got {self.gamma}"),
-            (
-                _is_int(self.bins) and (self.bins == 0 or self.bins >= 2),
-                f"bins must be 0 or >= 2, got {self.bins}",
-            ),
-            (
-                self.method in GRID_METHODS,
-                f"method must be one of {', '.join(GRID_METHODS)}, got {self.method!r}",
-            ),
-            (0.0 <= self.clip < 0.5, f"clip must be in [0, 0.5), got {self.clip}"),
-            (self.sigma > 0 and math.isfinite(self.sigma), f"sigma must be positive, got {self.sigma}"),
-            (self.rotate in ROTATIONS, f"rotate must be one of {', '.join(ROTATIONS)}, got {self.rotate!r}"),
-            (
-                _is_int(self.components) and self.components >= 0,
-                f"components must be an integer >= 0, got {self.components}",
-            ),
-            (
-                _is_int(self.min_count) and self.min_count >= 1,
-                f"min_count must be >= 1, got {self.min_count}",
-            ),
-            (
-                math.isfinite(self.failure_prior) and self.failure_prior >= 0,
-                f"failure_prior must be finite and >= 0, got {self.failure_prior}",
-            ),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise ValueError(f"table.{message}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-def _is_int(v) -> bool:
-    return isinstance(v, int | np.integer) and not isinstance(v, bool)
 
 
 def fit_grid(

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +27,6 @@ import numpy as np
 from mpen.data.io import Dataset
 from mpen.deploy.controllers import LinearController
 from mpen.deploy.files import label_key
-from mpen.deploy.limits import MAX_FIT_HORIZON
 from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
 from mpen.rl import lqr as lqr_
@@ -41,48 +38,12 @@ from mpen.stages.common import (
     recalled_states,
 )
 from mpen.stages.online import Builder, Grids, Setup, joined_rows, planning_rows
+from mpen.stages.settings import LQRPlanSettings as Settings
+from mpen.stages.settings import Pairs
 
 MEMORY_HINT = "use a smaller --fit-horizon or fewer --regulate columns"
 REFINE_ROWS = 2_000  # start rows of the refinement (refine_output_error's default)
 DEFAULT_DEADBAND = 0.05  # gaps between action values: 0.5 N at the cart-pole's 10 N steps
-
-Pairs = str | Mapping[str, Any] | None  # "NAME=VALUE,..." or {name: value}
-
-
-@dataclass(frozen=True)
-class Settings:
-    """What the regulator keeps at its set-point, how much force costs, and the model fit."""
-
-    regulate: Pairs = None  # observation column -> weight (default: every column, weight 1)
-    setpoint: Pairs = None  # observation column -> target value (default 0)
-    action_values: Pairs = None  # action label -> input value (default: numeric labels, centred)
-    action_weight: float = 1.0  # cost of a force of one gap between action values (r)
-    deadband: float | None = None  # gaps; default DEFAULT_DEADBAND where an action has value 0, else 0
-    ridge: float = 1e-6  # Tikhonov term of the least-squares fits (relative to the data's scale)
-    fit_horizon: int = 10  # steps ahead the model and read-out are refined to predict (1: one-step fits)
-
-    def __post_init__(self) -> None:
-        for name in ("action_weight", "ridge"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf:
-                raise ValueError(
-                    f"lqr {name} (--{name.replace('_', '-')}) must be a positive number, got {value}"
-                )
-        if self.deadband is not None and not 0 <= self.deadband < math.inf:
-            raise ValueError(f"lqr deadband (--deadband) must be a number >= 0, got {self.deadband}")
-        if isinstance(self.fit_horizon, bool) or not isinstance(self.fit_horizon, int):
-            raise ValueError(f"lqr fit_horizon (--fit-horizon) must be an integer, got {self.fit_horizon!r}")
-        if not 1 <= self.fit_horizon <= MAX_FIT_HORIZON:
-            raise ValueError(
-                f"lqr fit_horizon (--fit-horizon) must be in [1, {MAX_FIT_HORIZON}], got {self.fit_horizon:,}"
-            )
-
-    def to_dict(self) -> dict:
-        out = asdict(self)
-        for k in ("regulate", "setpoint", "action_values"):
-            if isinstance(out[k], Mapping):
-                out[k] = {str(n): v for n, v in out[k].items()}
-        return out
 
 
 def pairs(value: Pairs, what: str) -> list[tuple[str, float]]:

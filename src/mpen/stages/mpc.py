@@ -10,8 +10,6 @@ labels' range (1 of 0, 1, 2: the action without force, as the lqr planner centre
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import jax
 import numpy as np
 
@@ -30,6 +28,7 @@ from mpen.stages.common import (
     n_actions,
     planning_actions,
 )
+from mpen.stages.settings import MPCPlanSettings as Settings
 
 MEMORY_HINT = "use a smaller --horizon"
 
@@ -43,23 +42,6 @@ def memory(
     plans = 2 * n_actions * horizon
     nets = model.n_forecast_members if settings.members and model.forecast_members is not None else 1
     return 8 * plans + 8 * 2 * nets * model.config.n_params
-
-
-@dataclass(frozen=True)
-class Settings:
-    """What the mpc controller plans over and how it scores a plan."""
-
-    candidates: str = "nudge"
-    horizon: int = 0  # steps of a plan; 0 = the MPEN's own future lags + 1
-    gamma: float = 1.0  # weight gamma^h of the forecast reward h steps ahead
-    members: bool = False  # score by every network of a model fitted with --forecast mean (mean less ...)
-    pessimism: float = 0.0  # ... this many standard deviations of their sums)
-    rest_action: str | None = (
-        None  # the rest action of "nudge" (default: the zero action, or the middle numeric label)
-    )
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def _middle_label(keys: list[str]) -> int | None:

@@ -1,0 +1,101 @@
+"""The settings of the planners whose settings are their own (mpc, lqr), free of JAX, so that `mpen plan`
+lists its options without loading a stage (the others' are in :mod:`mpen.rl.settings` and
+:mod:`mpen.models.settings`). Each validates its own fields."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from mpen.deploy.limits import MAX_FIT_HORIZON, MAX_LAGS
+from mpen.dotted import documented
+
+Pairs = str | Mapping[str, Any] | None  # "NAME=VALUE,..." or {name: value}
+
+
+@dataclass(frozen=True)
+class LQRPlanSettings:
+    """What the regulator keeps at its set-point, how much force costs, and the model fit."""
+
+    regulate: Pairs = documented(  # observation column -> weight
+        "the observation columns to keep at their set-point and the cost weight of each, "
+        "COLUMN=WEIGHT,... (weights per squared unit of the column; default: every column, weight 1)",
+        default=None,
+    )
+    setpoint: Pairs = documented(  # observation column -> target value
+        "target values of regulated columns, COLUMN=VALUE,... (default 0)", default=None
+    )
+    action_values: Pairs = documented(  # action label -> input value
+        "each action label's input value, LABEL=VALUE,... with 0 the action without force, e.g. "
+        "left=-10,none=0,right=10 (default: numeric labels centred on their range, 0,1,2 -> -1,0,1)",
+        default=None,
+    )
+    action_weight: float = documented(  # r
+        "cost of a force of one gap between action values, beside the weights", default=1.0
+    )
+    deadband: float | None = documented(  # gaps; None: DEFAULT_DEADBAND where an action has value 0, else 0
+        "the action of value 0 where the regulator's force is below this many gaps between action values "
+        "(default 0.05; 0 without an action of value 0)",
+        default=None,
+    )
+    ridge: float = documented(  # Tikhonov term (relative to the data's scale)
+        "ridge term of the least-squares fits, relative", default=1e-6
+    )
+    fit_horizon: int = documented(  # steps ahead the model and read-out are refined to predict
+        "steps ahead the state's model is refined to predict the regulated observables (at most "
+        f"{MAX_FIT_HORIZON}; 1: one-step fits)",
+        default=10,
+    )
+
+    def __post_init__(self) -> None:
+        for name in ("action_weight", "ridge"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf:
+                raise ValueError(
+                    f"lqr {name} (--{name.replace('_', '-')}) must be a positive number, got {value}"
+                )
+        if self.deadband is not None and not 0 <= self.deadband < math.inf:
+            raise ValueError(f"lqr deadband (--deadband) must be a number >= 0, got {self.deadband}")
+        if isinstance(self.fit_horizon, bool) or not isinstance(self.fit_horizon, int):
+            raise ValueError(f"lqr fit_horizon (--fit-horizon) must be an integer, got {self.fit_horizon!r}")
+        if not 1 <= self.fit_horizon <= MAX_FIT_HORIZON:
+            raise ValueError(
+                f"lqr fit_horizon (--fit-horizon) must be in [1, {MAX_FIT_HORIZON}], got {self.fit_horizon:,}"
+            )
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        for k in ("regulate", "setpoint", "action_values"):
+            if isinstance(out[k], Mapping):
+                out[k] = {str(n): v for n, v in out[k].items()}
+        return out
+
+
+@dataclass(frozen=True)
+class MPCPlanSettings:
+    """What the mpc controller plans over and how it scores a plan."""
+
+    candidates: str = documented(
+        "the plans scored at every step: nudge (each action once, then the rest action), held (each action "
+        "throughout) or both",
+        default="nudge",
+    )
+    horizon: int = documented(f"steps of a plan (0: F+1; at most {MAX_LAGS:,})", default=0)  # F: future lags
+    gamma: float = documented("weight gamma^h of the forecast reward h steps ahead", default=1.0)
+    members: bool = documented(  # their mean less pessimism standard deviations of their sums
+        "score plans by every network of a model fitted with restarts and --forecast mean", default=False
+    )
+    pessimism: float = documented(
+        "with --members: maximize the networks' mean predicted reward less this many deviations", default=0.0
+    )
+    rest_action: str | None = documented(
+        "nudge: the action after the first step, a label or comma-separated numbers (default: the zero "
+        "action of a continuous action set, or the numeric label in the middle of the labels' range, 1 of "
+        "0,1,2)",
+        default=None,
+    )
+
+    def to_dict(self) -> dict:
+        return asdict(self)
