@@ -224,3 +224,47 @@ def test_cli_learn_refuses_a_non_empty_out(tmp_path):
     res = CliRunner().invoke(app, ["learn", "--env", ENV, "--out", str(tmp_path), *SMALL_CLI])
     assert res.exit_code == 2 and "not an empty directory" in res.output
     assert [p.name for p in tmp_path.iterdir()] == ["keep.txt"]
+
+
+def test_cli_learn_sets_the_planners_and_the_networks_fields(tmp_path):
+    """--set plan.KEY / METHOD.KEY / network.KEY: recorded in learn.json and used (the model's config)."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from mpen.cli import app
+    from mpen.models.checkpoint import load_model
+
+    out = tmp_path / "run"
+    args = ["learn", "--env", ENV, "--out", str(out), "--method", "fixed", "--random", "200", "--budget", "0"]
+    args += [*SMALL_CLI, "--set", "plan.min_count=3", "--set", "fixed.failure_prior=0.1"]
+    args += ["--set", "network.mlp_hidden=6", "--set", "network.past=2"]  # after --past 3
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    settings = json.loads((out / "learn.json").read_text())["settings"]
+    assert settings["plan"] == {"min_count": 3, "failure_prior": 0.1}
+    assert settings["network"]["mlp_hidden"] == 6 and settings["network"]["past"] == 2
+    assert load_model(out / "model").config.past == 2
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--set", "gamma=0.9"], "use plan.KEY"),
+        (["--set", "plan.min_cont=3"], "did you mean 'plan.min_count'"),
+        (["--set", "plan.min_count=0"], "min_count must be >= 1"),
+        (["--set", "network.obs_dim=3"], "the plant sets the network's sizes"),
+        (["--set", "network.past=x"], "setting 'network.past' expects an int"),
+    ],
+)
+def test_cli_learn_refuses_bad_settings_in_one_line(tmp_path, extra, message):
+    from typer.testing import CliRunner
+
+    from mpen.cli import app
+
+    out = tmp_path / "run"
+    args = ["learn", "--env", ENV, "--out", str(out), "--method", "fixed", *extra, *SMALL_CLI]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 2, res.output
+    assert message in res.output and len(res.output.strip().splitlines()) == 1, res.output
+    assert not out.exists() and list(tmp_path.iterdir()) == []

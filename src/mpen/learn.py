@@ -126,7 +126,7 @@ class PlantLog:
         return [(np.array(r[2 : 2 + z]), np.array(r[2 + z : -2])) for r in rows]
 
 
-def _spaces(env: Any) -> tuple[list[str], list[str], int | None]:
+def plant_spaces(env: Any) -> tuple[list[str], list[str], int | None]:
     """Observation column names, action column names and the number of discrete actions (None: continuous)."""
     import gymnasium
 
@@ -217,7 +217,7 @@ def learn(
     cfg = cfg or LearnConfig()
     if cfg.eval_runs and eval_env is None:
         raise ValueError("eval_runs > 0 needs eval_env, a second instance of the plant")
-    obs_names, action_names, n_actions = _spaces(env)
+    obs_names, action_names, n_actions = plant_spaces(env)
     rng = np.random.default_rng(cfg.seed)
     env.action_space.seed(int(rng.integers(2**31 - 1)))
     log = PlantLog(obs_names, action_names, n_actions is not None)
@@ -357,7 +357,10 @@ def history_png(history: list[dict]) -> bytes:
         ax.plot(*zip(*tested, strict=True), marker=".", label="greedy test runs, median")
     ax.set(xlabel="plant transitions in all", ylabel="steps", yscale="log")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if acting or tested:
+        ax.legend(fontsize=8)
+    else:  # no block has acted yet (budget 0) and none was tested
+        ax.text(0.5, 0.5, "no plan has acted yet", transform=ax.transAxes, ha="center")
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)

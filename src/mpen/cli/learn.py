@@ -66,6 +66,14 @@ def learn(
     ] = 0,
     eval_cap: Annotated[int, Opt(help="steps of a test run at most")] = 10_000,
     seed: Annotated[int, Opt(help="random seed (same seed, same run)")] = 0,
+    set_: Annotated[
+        list[str] | None,
+        Opt(
+            "--set",
+            help="set a field of --method's settings (plan.KEY, e.g. plan.min_count=3) or of the network "
+            "(network.KEY, e.g. network.mlp_hidden=32), after the options above (repeatable)",
+        ),
+    ] = None,
 ) -> None:
     """The closed loop on a plant: random-action data, an MPEN fitted to it, then blocks of a policy planned
     on all data so far (--method) acting on the plant, the network refitted as data grows; every transition
@@ -78,6 +86,7 @@ def learn(
         import gymnasium
 
         from mpen.deploy.files import absent_or_empty
+        from mpen.dotted import key_values
         from mpen.learn import LearnConfig, write_result
         from mpen.learn import learn as run_learn
         from mpen.planners import resolve
@@ -96,8 +105,9 @@ def learn(
         plan = {k: v for k, v in lqr_given.items() if v is not None}
         if plan and method != "lqr":
             raise ValueError(f"--{next(iter(plan)).replace('_', '-')} is an lqr option; --method is {method}")
-        if plan:
-            resolve("lqr")[0].settings(**plan)  # its checks, before any plant step
+        plan_sets, network_sets = _learn_sets(key_values(set_ or []), method)
+        planner, fixed = resolve(method)
+        plan |= _set_fields(planner.settings(**plan, **fixed), plan_sets, "plan.")  # checked before any step
         kwargs = _env_kwargs(env_kwargs)
         network = {"hidden_dim": hidden_dim, "state_dim": state_dim, "past": past, "future": future}
         network["observation_weight"] = observation_weight
@@ -121,6 +131,8 @@ def learn(
             tester = gymnasium.make(env, **kwargs) if eval_runs else None
         except (gymnasium.error.Error, TypeError, ValueError) as e:
             raise ValueError(f"--env {env}: {one_line(e)}") from None
+        if network_sets:  # checked on the plant's sizes, before any plant step
+            cfg = dataclasses.replace(cfg, network=network | _network_fields(network, network_sets, plant))
         start = wall.perf_counter()
         with Progress("learning", budget, "online transitions") as bar:
 
@@ -150,6 +162,49 @@ def learn(
         note(f"{len(result.log):,} transitions; policy, model and log in {out}")
 
     run_body(body)
+
+
+def _learn_sets(sets: list[tuple[str, str]], method: str) -> tuple[list, list]:
+    """``--set`` pairs split into the planner's (``plan.KEY``, or ``METHOD.KEY``) and the network's
+    (``network.KEY``), each without its prefix."""
+    plan, network = [], []
+    for key, value in sets:
+        head, dot, rest = key.partition(".")
+        if dot and head in ("plan", method):
+            plan.append((rest, value))
+        elif dot and head == "network":
+            network.append((rest, value))
+        else:
+            raise ValueError(
+                f"--set {key}: use plan.KEY (a field of --method {method}'s settings) or network.KEY (a "
+                "field of the network); the options set the rest"
+            )
+    return plan, network
+
+
+def _set_fields(settings, pairs: list[tuple[str, str]], prefix: str, reserved: dict | None = None) -> dict:
+    """The fields that ``pairs`` set on the settings dataclass ``settings``, each parsed and checked as the
+    settings check their fields (one line naming the key, with the closest known one)."""
+    from mpen.dotted import override
+
+    out = {}
+    for key, value in pairs:
+        settings = override(settings, key, value, prefix, reserved)
+        name = key.partition(".")[0]
+        out[name] = getattr(settings, name)
+    return out
+
+
+def _network_fields(network: dict, pairs: list[tuple[str, str]], plant) -> dict:
+    """The network fields that ``pairs`` set, checked on an MPENConfig of the plant's sizes."""
+    from mpen.learn import plant_spaces
+    from mpen.models.settings import MPENConfig
+
+    obs_names, action_names, n_actions = plant_spaces(plant)
+    action_dim = n_actions if n_actions is not None else len(action_names)
+    base = MPENConfig(obs_dim=len(obs_names), action_dim=action_dim, **network)
+    sized = "the plant sets the network's sizes"
+    return _set_fields(base, pairs, "network.", {"network.obs_dim": sized, "network.action_dim": sized})
 
 
 def _env_kwargs(text: str | None) -> dict:
