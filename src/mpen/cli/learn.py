@@ -89,25 +89,14 @@ def learn(
         from mpen.dotted import key_values
         from mpen.learn import LearnConfig, write_result
         from mpen.learn import learn as run_learn
-        from mpen.planners import resolve
         from mpen.provenance import provenance
         from mpen.registration import register_envs
 
         if absent_or_empty(out):
             raise ValueError(f"--out {out} exists and is not an empty directory; not replacing it")
-        resolve(method)
-        lqr_given = {
-            "regulate": regulate,
-            "setpoint": setpoint,
-            "action_values": action_values,
-            "fit_horizon": fit_horizon,
-        }
-        plan = {k: v for k, v in lqr_given.items() if v is not None}
-        if plan and method != "lqr":
-            raise ValueError(f"--{next(iter(plan)).replace('_', '-')} is an lqr option; --method is {method}")
+        lqr_given = {"regulate": regulate, "setpoint": setpoint, "action_values": action_values}
         plan_sets, network_sets = _learn_sets(key_values(set_ or []), method)
-        planner, fixed = resolve(method)
-        plan |= _set_fields(planner.settings(**plan, **fixed), plan_sets, "plan.")  # checked before any step
+        plan = _plan_fields(method, lqr_given | {"fit_horizon": fit_horizon}, plan_sets)
         kwargs = _env_kwargs(env_kwargs)
         network = {"hidden_dim": hidden_dim, "state_dim": state_dim, "past": past, "future": future}
         network["observation_weight"] = observation_weight
@@ -162,6 +151,18 @@ def learn(
         note(f"{len(result.log):,} transitions; policy, model and log in {out}")
 
     run_body(body)
+
+
+def _plan_fields(method: str, lqr_given: dict, plan_sets: list[tuple[str, str]]) -> dict:
+    """The planner's settings fields of the options (the lqr ones, None: not given) and ``--set``, checked
+    by the planner's settings before any plant step."""
+    from mpen.planners import resolve
+
+    planner, fixed = resolve(method)
+    plan = {k: v for k, v in lqr_given.items() if v is not None}
+    if plan and method != "lqr":
+        raise ValueError(f"--{next(iter(plan)).replace('_', '-')} is an lqr option; --method is {method}")
+    return plan | _set_fields(planner.settings(**plan, **fixed), plan_sets, "plan.")
 
 
 def _learn_sets(sets: list[tuple[str, str]], method: str) -> tuple[list, list]:
