@@ -618,3 +618,9 @@ def test_fqe_rule_runs_and_reports_both_values():
 def test_unknown_deploy_rule_is_refused():
     with pytest.raises(ValueError, match=r"protocol\.deploy"):
         ProtocolConfig(deploy="best")
+
+
+def test_a_stage_of_another_controller_is_refused():
+    """The agent acts by spec.controller and the stage re-plans its arrays: a mismatch is refused at once."""
+    with pytest.raises(ValueError, match="re-plans a 'table' controller; the agent acts by 'q'"):
+        run_online(Q_SPEC, raw_agents(4, 1), [0], Q_PC, TABLE)

@@ -167,6 +167,10 @@ def run_online(
     keys = [trial_keys(s) for s in seeds]
     capacity = protocol.budget + (len(prior_data[0]["x"]) if prior_data is not None else 0)
     stage = stage(_setup(spec, base_agents, keys, fixed_grids, capacity))
+    if stage.controller != spec.controller:
+        raise ValueError(
+            f"the stage re-plans a {stage.controller!r} controller; the agent acts by {spec.controller!r}"
+        )
     budget = protocol.budget if rounds is None else rounds * protocol.replan_every
 
     def agents_now() -> dict:

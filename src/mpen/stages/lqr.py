@@ -266,6 +266,8 @@ class Online(Grids):
     action without force). ``latent``: the features are a learned state without a set-point of their own
     (:func:`mpen.rl.lqr.plan_latent`: the cost on the observables, a force bias)."""
 
+    controller = "linear"
+
     def __init__(self, setup: Setup, regulator: lqr_.LQRConfig, forces: np.ndarray, latent: bool = False):
         super().__init__(**setup.grid())
         self.regulator, self.forces, self.latent = regulator, np.asarray(forces, np.float64), latent

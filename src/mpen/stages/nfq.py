@@ -114,6 +114,8 @@ class Online(Grids):
     trial's Q networks on all planning rows; with ``snapshots`` k > 1 the agent acts on the ensemble
     members of the last k fits together. After a refresh with ``reset_q`` the networks start afresh."""
 
+    controller = "q"
+
     def __init__(self, setup: Setup, nfq: NFQConfig, snapshots: int, reset_q: bool):
         super().__init__(**setup.grid())
         self.nfq, self.q_keys, self.n_actions, self.gamma = nfq, setup.keys, setup.n_actions, nfq.gamma

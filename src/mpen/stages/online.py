@@ -10,7 +10,8 @@ Every stage's ``Online`` has one interface, so that the protocol's loop is the s
   ``point`` counts the re-plans);
 - ``refreshed(done, grids)``: the features were retrained (their meaning changed); ``grids`` are the new
   per-trial grids of a condition whose grid is fixed (else None);
-- ``gamma``: the discount its plans are made for (the default of the loop's off-policy rating), or None.
+- ``gamma``: the discount its plans are made for (the default of the loop's off-policy rating), or None;
+- ``controller``: the name of the agent's controller that acts on its arrays (``AgentSpec.controller``).
 
 A stage module's ``online(settings...)`` returns a :data:`Builder`: ``run_online`` calls it with the
 :class:`Setup` of the trials, so that a condition chooses its stage and its settings, and the loop supplies
@@ -61,6 +62,7 @@ class OnlineStage(Protocol):
     """The interface of every stage's ``Online`` (the module docstring)."""
 
     gamma: float | None
+    controller: str
 
     def arrays(self, i: int) -> dict: ...
     def batched(self) -> dict: ...
@@ -112,14 +114,14 @@ class Grids:
 
 
 class RoundsStage:
-    """The stage of the rounds conditions (``mpen-rcnn``, ``mpen-mpc``): the controller's arrays, batched
-    over trials, rebuilt at every point by ``build(point)`` from the condition's current networks (nothing
-    per trial beside them, no grid)."""
+    """The stage of the rounds conditions (``mpen-rcnn``, ``mpen-mpc``): the arrays of ``controller``
+    ("network" or "mpc"), batched over trials, rebuilt at every point by ``build(point)`` from the
+    condition's current networks (nothing per trial beside them, no grid)."""
 
     gamma: float | None = None
 
-    def __init__(self, build: Callable[[int], dict]):
-        self.build = build
+    def __init__(self, build: Callable[[int], dict], controller: str):
+        self.build, self.controller = build, controller
         self.current: dict = {}
 
     def arrays(self, i: int) -> dict:

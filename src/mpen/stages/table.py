@@ -141,6 +141,8 @@ class Online(Grids):
     features with ``table.method`` "fixed", the task's ranges), its policy table, and with ``vote`` k > 1
     the majority of the last k tables."""
 
+    controller = "table"
+
     def __init__(self, setup: Setup, table: TableConfig, vote: int):
         task_ranges = setup.fixed_grids is None and setup.ranges is not None and table.method == "fixed"
         grid_k = setup.dims if task_ranges else grid_dims(table, setup.dims)  # the cells the table counts

@@ -169,7 +169,7 @@ def run_rounds(
         base_agents(),
         seeds,
         schedule,
-        lambda setup: RoundsStage(build),
+        lambda setup: RoundsStage(build, control.controller),
         progress=point_cb,
         refresh=refresh,
         refresh_at=tuple(n * k for k in range(1, rounds.rounds + 1)),
