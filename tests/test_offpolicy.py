@@ -292,3 +292,20 @@ def test_evaluate_policy_sets_any_field_of_the_method(fitted, table_policy, tmp_
     assert res.exit_code == 0, res.stderr
     settings = json.loads((tmp_path / "m.json").read_text())["settings"]
     assert settings["lags"] == 0 and settings["hidden"] == [8]  # the model method's own fields
+
+
+def test_a_logged_policy_is_refused_by_the_model_method_before_any_fit(fitted, logged_choices_log):
+    """Logged choices exist at the log's rows only: rolling them out through a model is refused at once
+    (from Python as from the command line), never run on the wrong states."""
+    from mpen.models.checkpoint import load_model
+    from mpen.offpolicy import estimate, logged_policy
+    from mpen.pipeline import read_for_model
+    from mpen.rl.model_ope import ModelEvalConfig
+
+    model = load_model(fitted["model"])
+    data = read_for_model(logged_choices_log, model)
+    import pandas as pd
+
+    policy = logged_policy(model, data, pd.read_csv(logged_choices_log)["other"], "other")
+    with pytest.raises(ValueError, match="cannot act on the model's simulated states"):
+        estimate([policy], data, ModelEvalConfig(steps=1))

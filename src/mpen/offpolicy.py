@@ -309,6 +309,11 @@ def evaluate_with_model(
     start = time.monotonic()
     for p in policies:
         check_reads(p, data)
+        if isinstance(p.controller, LoggedController):
+            raise ValueError(
+                "a logged policy (its choices at the log's rows) cannot act on the model's simulated states; "
+                "evaluate it by fitted Q evaluation"
+            )
     to_log = [policy_to_log_actions(p, data) for p in policies]
     log = model_log(data, len(data.action_labels))
     if not log.scored.any():
