@@ -238,6 +238,7 @@ def evaluate_policies(
     resamples of the episodes (the value itself without a bootstrap); every number lies in the range the
     log's rewards allow (``value_range``). Same seed, same result."""
     cfg = settings or fqe_.FQEConfig()
+    _check_estimate_memory(policies, data, cfg)
     start = time.monotonic()
     items = [policy_log(p, data, features) for p in policies]
     n_actions = {len(p.action_labels) for p in policies}
@@ -306,6 +307,7 @@ def evaluate_with_model(
     :func:`evaluate_policies` (``method`` "model"; ``outside`` is FQE's and None here). Same seed, same
     result."""
     cfg = settings or model_ope.ModelEvalConfig()
+    _check_estimate_memory(policies, data, cfg)
     start = time.monotonic()
     for p in policies:
         check_reads(p, data)
@@ -360,6 +362,13 @@ def estimate(
     """The off-policy estimates of every policy on one log by the method ``settings`` name: fitted Q
     evaluation (an :class:`~mpen.rl.fqe.FQEConfig`, the default; ``features`` its inputs) or rollouts
     through one-step models of the log (a :class:`~mpen.rl.model_ope.ModelEvalConfig`)."""
+    if isinstance(settings, model_ope.ModelEvalConfig):
+        return evaluate_with_model(policies, data, settings, seed, progress)
+    return evaluate_policies(policies, data, settings, seed, features, progress)
+
+
+def _check_estimate_memory(policies: Sequence[Policy], data: Dataset, settings: Settings | None) -> None:
+    """Refuse an estimate whose peak memory (:func:`estimate_memory`) exceeds the limit, before any work."""
     check_memory(
         estimate_memory(policies, data, settings),
         f"estimating {len(policies)} {'policy' if len(policies) == 1 else 'policies'} on "
@@ -368,9 +377,6 @@ def estimate(
         if isinstance(settings, model_ope.ModelEvalConfig)
         else "use a smaller --bootstrap, or fewer rows",
     )
-    if isinstance(settings, model_ope.ModelEvalConfig):
-        return evaluate_with_model(policies, data, settings, seed, progress)
-    return evaluate_policies(policies, data, settings, seed, features, progress)
 
 
 def _mlp_params(sizes: Sequence[int]) -> int:

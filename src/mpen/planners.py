@@ -65,8 +65,8 @@ def plan(
     :data:`PLANNERS`) with its ``settings`` (default: the planner's table defaults); ``seed`` fixes the
     networks of nfq and rcnn (same seed, same policy); ``progress(done, total)`` follows their work.
     ``action_set`` (K, A): for a model trained on continuous actions, the actions to choose among (default
-    {-1, 0, 1}^A); every planner takes it. ``observation`` (nfq only): the Q network sees the
-    current observation beside the recalled state."""
+    {-1, 0, 1}^A); every planner but lqr (discrete actions only) takes it. ``observation`` (nfq only): the
+    Q network sees the current observation beside the recalled state."""
     planner, fixed = resolve(method)
     module = planner.load()
     if settings is None:
