@@ -227,18 +227,18 @@ def model_columns() -> Columns:
 def test_planner_refusals(csv_data):
     plain = make_model("merged-linear")
     members = two_member_model("merged-linear")
-    cases = [
-        (plain, Settings(), "need the rest action among the labels"),
-        (plain, Settings(rest_action="up"), "not one of the model's labels"),
-        (plain, Settings(candidates="held", members=True), "mpc.members needs a model fitted with restarts"),
-        (members, Settings(candidates="held", pessimism=1.0), "mpc.pessimism needs members"),
-        (members, Settings(candidates="many"), "candidates must be one of"),
-        (members, Settings(candidates="held", gamma=0.0), r"gamma must be in \(0, 1\]"),
-        (members, Settings(candidates="held", horizon=-1), "horizon must be in"),
+    cases = [  # the settings refuse their own bad values, the planner what does not fit the model
+        (plain, {}, "need the rest action among the labels"),
+        (plain, {"rest_action": "up"}, "not one of the model's labels"),
+        (plain, {"candidates": "held", "members": True}, "mpc.members needs a model fitted with restarts"),
+        (members, {"candidates": "held", "pessimism": 1.0}, "mpc.pessimism needs members"),
+        (members, {"candidates": "many"}, "candidates must be one of"),
+        (members, {"candidates": "held", "gamma": 0.0}, r"gamma must be in \(0, 1\]"),
+        (members, {"candidates": "held", "horizon": -1}, "horizon must be in"),
     ]
-    for model, settings, match in cases:
+    for model, given, match in cases:
         with pytest.raises(ValueError, match=match):
-            plan(model, csv_data, "mpc", settings)
+            plan(model, csv_data, "mpc", Settings(**given))
     with pytest.raises(ValueError, match="plans must hold action indices"):
         MPCController(members.forecast_members, np.array([[3]]), np.ones(1), np.eye(3))
     with pytest.raises(ValueError, match="network steps a decision"):

@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from mpen.deploy.limits import MAX_FIT_HORIZON, MAX_LAGS
+from mpen.deploy.mpc import check_candidates
 from mpen.dotted import documented
 
 Pairs = str | Mapping[str, Any] | None  # "NAME=VALUE,..." or {name: value}
@@ -96,6 +97,22 @@ class MPCPlanSettings:
         "0,1,2)",
         default=None,
     )
+
+    def __post_init__(self) -> None:
+        check_candidates(self.candidates)
+        h = self.horizon
+        if isinstance(h, bool) or not isinstance(h, int) or not 0 <= h <= MAX_LAGS:
+            raise ValueError(f"mpc.horizon must be in [1, {MAX_LAGS:,}] (0: F+1), got {h!r}")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"mpc.gamma must be in (0, 1], got {self.gamma}")
+        if not 0.0 <= self.pessimism < math.inf:
+            raise ValueError(f"mpc.pessimism must be finite and >= 0, got {self.pessimism}")
+        if self.pessimism and not self.members:
+            raise ValueError("mpc.pessimism needs members (through every network of the model)")
+        if self.rest_action is not None and not isinstance(self.rest_action, str):
+            raise ValueError(
+                f"mpc.rest_action must be a label or comma-separated numbers, got {self.rest_action!r}"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)
