@@ -67,3 +67,17 @@ def test_the_study_runs_end_to_end_on_a_tiny_log(tmp_path):
         assert r["runs"] == 3 and len(r["steps"]) == 3 and all(0 <= s <= 300 for s in r["steps"])
     assert "| behaviour |" in (tmp_path / "table.md").read_text()
     assert run.main([str(a) for a in args]) == 0, "a finished run resumes with nothing left to do"
+    # the estimates of the same run: the mpen policy's truth from its plant runs, `mpen evaluate-policy`'s
+    # estimate beside it, and the summary (without d3rlpy, which needs its own environment)
+    estimates = load_script("studies/offline_peer/estimates.py")
+    more = ["--run", tmp_path, "--cap", "300", "--runs", "3", "--gamma", "0.95"]
+    more += ["--fit-extra", "--max-epochs 3 --past 3 --future 4 --batch-size 64"]
+    assert estimates.main([str(a) for a in more]) == 0
+    doc = json.loads((tmp_path / "estimates.json").read_text())
+    (row,) = doc["rows"]
+    (cell,) = [r for r in rows if r["method"] == "mpen table"]
+    assert row["method"] == "mpen table" and row["gamma"] == 0.95
+    assert row["truth"] == np.mean([-(0.95 ** s) if s < 300 else 0.0 for s in cell["steps"]])
+    assert -1 <= row["ci_low"] <= row["estimate"] <= row["ci_high"] <= 0 and row["d3rlpy_fqe"] is None
+    assert doc["all"]["policies"] == 1 and doc["all"]["coverage"] in (0.0, 1.0)
+    assert "| all | 1 |" in (tmp_path / "estimates.md").read_text()

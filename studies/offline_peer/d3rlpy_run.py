@@ -1,5 +1,7 @@
 """One d3rlpy algorithm on one cart-pole log with k stacked frames, trained offline and measured on the
-plant (run by ``run.py`` in the virtual environment of ``venv.sh``; mpen is installed there too).
+plant (run by ``run.py`` in the virtual environment of ``venv.sh``; mpen is installed there too). With
+``--choices`` and ``--fqe-steps`` also what ``estimates.py`` needs: the policy's action at every logged
+row, and d3rlpy's own fitted Q evaluation of it.
 
     .venv-offline/bin/python studies/offline_peer/d3rlpy_run.py --data log.csv --obs x,x_dot,theta \\
         --algo DiscreteCQL --stack 2 --steps 20000 --runs 20 --cap 100000 --seed 5000 --out cell.json
@@ -38,6 +40,29 @@ def make(name: str, seed: int, scaler: str):
     return config.create(device="cpu:0")
 
 
+def estimates(algo, dataset, log: pd.DataFrame, x: np.ndarray, first: np.ndarray, args) -> dict:
+    """For the off-policy estimates (``estimates.py``): the policy's action at every row of the log, written
+    as the log's column "choice" (``--choices``), and d3rlpy's fitted Q evaluation of it (``--fqe-steps``):
+    its value Q(s0, pi(s0)) averaged over the log's episode starts."""
+    out: dict = {}
+    if args.choices is not None:
+        log.assign(choice=algo.predict(x)).to_csv(args.choices, index=False)
+        out["choices"] = str(args.choices)
+    if args.fqe_steps:
+        fqe = d3rlpy.ope.DiscreteFQE(algo=algo, config=d3rlpy.ope.FQEConfig(gamma=args.gamma), device="cpu:0")
+        fqe.fit(
+            dataset,
+            n_steps=args.fqe_steps,
+            n_steps_per_epoch=min(args.fqe_steps, 10_000),
+            logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
+            show_progress=False,
+        )
+        starts = x[first]
+        value = float(np.mean(fqe.predict_value(starts, fqe.predict(starts))))
+        out["fqe"] = {"gamma": args.gamma, "steps": args.fqe_steps, "value": value}
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, required=True)
@@ -52,6 +77,9 @@ def main() -> None:
     p.add_argument("--eval-seed", type=int, default=0)
     p.add_argument("--distractors", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--choices", type=Path, help="also write the log with the policy's action at every row")
+    p.add_argument("--fqe-steps", type=int, default=0, help="> 0: d3rlpy's own FQE of the policy, this long")
+    p.add_argument("--gamma", type=float, default=0.99, help="the discount of the FQE value")
     args = p.parse_args()
     torch.set_num_threads(1)
     log = pd.read_csv(args.data)
@@ -88,7 +116,7 @@ def main() -> None:
         seed=args.eval_seed,
         distractors=args.distractors,
     )
-    out = {
+    out = estimates(algo, dataset, log, x, first, args) | {
         "algo": args.algo,
         "stack": args.stack,
         "steps_trained": args.steps,

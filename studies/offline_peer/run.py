@@ -129,12 +129,17 @@ def mpen(cmd: list[str], log: Path) -> None:
         subprocess.run([sys.executable, "-m", "mpen", *cmd], check=True, stdout=f, stderr=f, cwd=ROOT)
 
 
+def policy_dir(name: str) -> str:
+    """The policy directory of the mpen variant ``name`` in a log's cells."""
+    return "policy-" + name.replace(" ", "-").replace("(", "").replace(")", "")
+
+
 def run_mpen(name: str, data: Path, kind: str, work: Path, args) -> dict:
     fit_opts, plan_opts = MPEN_VARIANTS[name]
     fit_opts = fit_opts + args.fit_extra.split()
     tag = "-".join(fit_opts).replace("--", "") or "default"  # variants with the same fit share the model
     model = work / f"model-{tag}"
-    policy = work / ("policy-" + name.replace(" ", "-").replace("(", "").replace(")", ""))
+    policy = work / policy_dir(name)
     t0 = time.time()
     if not (model / "config.json").exists():
         fit = ["fit", "--data", data, "--obs", ",".join(obs_columns(kind)), *COLUMNS, *fit_opts]

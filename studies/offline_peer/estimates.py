@@ -1,0 +1,241 @@
+"""What a policy is worth, estimated from the log alone, against its truth on the plant (issue 39's second
+table): `mpen evaluate-policy` with its defaults beside d3rlpy's own FQE, on the logs of a `run.py` run.
+
+    python studies/offline_peer/estimates.py --run runs/offline-dev --model-of "mpen lqr (head 3 regulated)"
+    python studies/offline_peer/estimates.py --run runs/offline-dev --d3rlpy DQN,DiscreteCQL --stacks 1,2
+    python studies/offline_peer/estimates.py --run runs/offline-dev --report    # estimates.json, .md
+
+For every log of the run (``RUN/logs``, ``RUN/cells``), each a resumable cell ``RUN/estimates/LOG/NAME.json``:
+
+- every mpen cell of the run: the truth is the mean discounted return of its plant runs (the reward -1 on
+  failure, :func:`mpen.data.simulate.discounted_return`), the estimate `mpen evaluate-policy` on the log
+  with its defaults (fitted Q evaluation on the policy's own recall, a bootstrap interval);
+- every d3rlpy algorithm and frame stack of ``--d3rlpy`` / ``--stacks``: ``d3rlpy_run.py`` again with the
+  run's settings and seed, which also writes the policy's action at every logged row and d3rlpy's own FQE
+  value; its plant runs give the truth, and `mpen evaluate-policy --choices` its estimate on the recall of
+  the log's model of ``--model-of`` (an mpen variant of the run).
+
+The report: per policy the truth, the estimate and its interval, d3rlpy's FQE value where there is one; in
+all and per log kind the share of truths inside the intervals, their median width, the Spearman rank
+correlation of estimates and truths, and every pair in which a policy whose plant runs fail within 100 steps
+(median) is rated above one that balances 1,000.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+from logs import KINDS, obs_columns
+from run import COLUMNS, D3RLPY_ALGOS, EVAL_SEED_OFFSET, HERE, MPEN_VARIANTS, ROOT, mpen, policy_dir
+
+from mpen.data.simulate import discounted_return
+
+FAILS, BALANCES = 100, 1_000  # "fails within 100 steps", "balances 1,000" (median balanced steps)
+
+
+def truth(steps: list[int], gamma: float, cap: int) -> float:
+    """The expected discounted return of a policy from fresh starts: the mean over its plant runs (a run at
+    the cap returns 0; the rest is at most gamma^cap)."""
+    return float(np.mean(discounted_return(np.asarray(steps), gamma, cap)))
+
+
+def mpen_estimate(log: Path, out: Path, gamma: float, policy: Path | None = None, **choices) -> dict:
+    """`mpen evaluate-policy` with its defaults: of a policy directory, or of ``choices`` (``model``, the
+    log with the column ``choice``)."""
+    source = (
+        ["--policy", policy] if policy is not None else ["--choices", "choice", "--model", choices["model"]]
+    )
+    data = log if policy is not None else choices["data"]
+    cmd = ["evaluate-policy", "--data", data, *source, *COLUMNS, "--gamma", gamma, "--out", out]
+    mpen([str(c) for c in cmd], out.with_suffix(".log"))
+    return json.loads(out.read_text())
+
+
+def d3rlpy_cell(algo: str, stack: int, log: Path, kind: str, seed: int, work: Path, args) -> dict:
+    """``d3rlpy_run.py`` as ``run.py`` runs it, with the choices at every row and d3rlpy's FQE."""
+    import subprocess
+
+    python = subprocess.run([HERE / "venv.sh"], capture_output=True, text=True, check=True).stdout.strip()
+    raw, choices = work / f"d3rlpy_{algo}_k{stack}-raw.json", work / f"d3rlpy_{algo}_k{stack}-choices.csv"
+    cmd = [
+        python,
+        HERE / "d3rlpy_run.py",
+        "--data",
+        log,
+        "--obs",
+        ",".join(obs_columns(kind)),
+        "--algo",
+        algo,
+    ]
+    cmd += ["--stack", stack, "--steps", args.d3rlpy_steps, "--runs", args.runs, "--cap", args.cap]
+    cmd += ["--seed", seed, "--eval-seed", seed + EVAL_SEED_OFFSET, "--distractors", KINDS[kind].distractors]
+    cmd += ["--out", raw, "--choices", choices, "--fqe-steps", args.fqe_steps, "--gamma", args.gamma]
+    with open(raw.with_suffix(".log"), "w") as f:
+        subprocess.run([str(c) for c in cmd], check=True, stdout=f, stderr=f, cwd=ROOT)
+    return json.loads(raw.read_text()) | {"choices": choices}
+
+
+def model_dir(cells: Path, variant: str, fit_extra: str) -> Path:
+    """The model directory ``run.py`` fitted for the mpen variant ``variant`` in a log's cells."""
+    fit_opts = MPEN_VARIANTS[variant][0] + fit_extra.split()
+    return cells / ("model-" + ("-".join(fit_opts).replace("--", "") or "default"))
+
+
+def _write(path: Path, doc: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def estimate_log(log: Path, args) -> None:
+    """Every estimate cell of one log (skipped where written)."""
+    name = log.stem
+    cells, work = args.run / "cells" / name, args.run / "estimates" / name
+    work.mkdir(parents=True, exist_ok=True)
+    kind, seed = name.rsplit("-", 1)[0], int(name.rsplit("-", 1)[1])
+    for path in sorted(cells.glob("*.json")):
+        cell = json.loads(path.read_text())
+        out = work / path.name
+        if "-raw" in path.name or cell.get("method") not in MPEN_VARIANTS or out.exists():
+            continue
+        print(f"estimates: {name}: {cell['method']}", file=sys.stderr, flush=True)
+        est = mpen_estimate(
+            log, out.with_suffix(".mpen.json"), args.gamma, cells / policy_dir(cell["method"])
+        )
+        _write(out, _row(cell, est, None, args))
+    for algo in args.d3rlpy:
+        for k in args.stacks:
+            out = work / f"d3rlpy_{algo}_k{k}.json"
+            if out.exists():
+                continue
+            print(f"estimates: {name}: d3rlpy {algo} k={k}", file=sys.stderr, flush=True)
+            cell = d3rlpy_cell(algo, k, log, kind, seed, work, args)
+            model = model_dir(cells, args.model_of, args.fit_extra)
+            est = mpen_estimate(
+                log, out.with_suffix(".mpen.json"), args.gamma, data=cell["choices"], model=model
+            )
+            cell |= {"method": f"d3rlpy {algo} k={k}", "log": name, "kind": kind, "seed": seed}
+            _write(out, _row(cell, est, cell.get("fqe"), args))
+
+
+def _row(cell: dict, est: dict, fqe: dict | None, args) -> dict:
+    return {
+        "log": cell["log"],
+        "kind": cell["kind"],
+        "method": cell["method"],
+        "median_steps": cell["median"],
+        "truth": truth(cell["steps"], args.gamma, args.cap),
+        "estimate": est["value"],
+        "ci_low": est["ci_low"],
+        "ci_high": est["ci_high"],
+        "d3rlpy_fqe": None if fqe is None else fqe["value"],
+        "gamma": args.gamma,
+    }
+
+
+def summary(rows: list[dict]) -> dict:
+    """Coverage, median interval width, Spearman correlation and the misorderings of ``rows``."""
+    from scipy.stats import spearmanr
+
+    inside = [r["ci_low"] <= r["truth"] <= r["ci_high"] for r in rows]
+    widths = [r["ci_high"] - r["ci_low"] for r in rows]
+    rho = (
+        float(spearmanr([r["estimate"] for r in rows], [r["truth"] for r in rows])[0])
+        if len(rows) > 2
+        else None
+    )
+    wrong = [
+        (a["method"], b["method"], a["log"])
+        for a in rows
+        for b in rows
+        if a["log"] == b["log"]
+        and a["median_steps"] < FAILS <= BALANCES <= b["median_steps"]
+        and a["estimate"] > b["estimate"]
+    ]
+    return {
+        "policies": len(rows),
+        "coverage": float(np.mean(inside)) if rows else None,
+        "median_width": float(statistics.median(widths)) if rows else None,
+        "spearman": rho,
+        "misordered": wrong,
+    }
+
+
+def report(run: Path) -> str:
+    rows = [
+        json.loads(p.read_text())
+        for p in sorted((run / "estimates").glob("*/*.json"))
+        if ".mpen" not in p.name and "-raw" not in p.name
+    ]
+    kinds = sorted({r["kind"] for r in rows})
+    doc = {
+        "rows": rows,
+        "all": summary(rows),
+        "kinds": {k: summary([r for r in rows if r["kind"] == k]) for k in kinds},
+    }
+    (run / "estimates.json").write_text(json.dumps(doc, indent=1) + "\n")
+    lines = [
+        "| log | policy | median steps | truth | mpen estimate [interval] | d3rlpy FQE |",
+        "|---" * 6 + "|",
+    ]
+    for r in rows:
+        fqe = "" if r["d3rlpy_fqe"] is None else f"{r['d3rlpy_fqe']:.3f}"
+        lines.append(
+            f"| {r['log']} | {r['method']} | {r['median_steps']:,.0f} | {r['truth']:.3f} | "
+            f"{r['estimate']:.3f} [{r['ci_low']:.3f}, {r['ci_high']:.3f}] | {fqe} |"
+        )
+    lines += [
+        "",
+        "| kinds | policies | truths inside | median width | Spearman | misordered |",
+        "|---" * 6 + "|",
+    ]
+    for name, s in [("all", doc["all"]), *doc["kinds"].items()]:
+        cov = "" if s["coverage"] is None else f"{100 * s['coverage']:.0f} %"
+        width = "" if s["median_width"] is None else f"{s['median_width']:.3f}"
+        rho = "" if s["spearman"] is None else f"{s['spearman']:.2f}"
+        lines.append(f"| {name} | {s['policies']} | {cov} | {width} | {rho} | {len(s['misordered'])} |")
+    table = "\n".join(lines) + "\n"
+    (run / "estimates.md").write_text(table)
+    return table
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run", type=Path, required=True, help="a run.py output directory")
+    p.add_argument("--gamma", type=float, default=0.99)
+    p.add_argument("--d3rlpy", default="", help="d3rlpy algorithms to estimate ('' for none)")
+    p.add_argument("--stacks", default="2", help="their frame stacks k")
+    p.add_argument(
+        "--model-of",
+        default="mpen lqr (head 3 regulated)",
+        help="the mpen variant whose model recalls the states on which the d3rlpy policies are estimated",
+    )
+    p.add_argument("--d3rlpy-steps", type=int, default=20_000)
+    p.add_argument("--fqe-steps", type=int, default=20_000, help="d3rlpy FQE gradient steps")
+    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--cap", type=int, default=100_000)
+    p.add_argument("--fit-extra", default="", help="as given to run.py (it names the model directories)")
+    p.add_argument("--report", action="store_true", help="only write estimates.json and estimates.md")
+    args = p.parse_args(argv)
+    if not args.report:
+        args.d3rlpy = [a for a in args.d3rlpy.split(",") if a]
+        args.stacks = [int(k) for k in args.stacks.split(",") if k]
+        unknown = [a for a in args.d3rlpy if a not in D3RLPY_ALGOS] + (
+            [] if args.model_of in MPEN_VARIANTS else [args.model_of]
+        )
+        if unknown:
+            p.error(f"unknown {', '.join(unknown)}")
+        for log in sorted((args.run / "logs").glob("*.csv")):
+            estimate_log(log, args)
+    print(report(args.run), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
