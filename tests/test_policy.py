@@ -289,8 +289,8 @@ def _corrupt(kind: str, path: Path) -> None:
         cfg.write_text("[1, 2]")
     elif kind == "other-format":
         cfg.write_text(json.dumps({**doc, "format": "mpen-model"}))
-    elif kind == "version-3":
-        cfg.write_text(json.dumps({**doc, "format_version": 3}))
+    elif kind == "version-4":
+        cfg.write_text(json.dumps({**doc, "format_version": 4}))
     elif kind == "planted-pickle":
         (path / WEIGHTS).write_bytes(pickle.dumps(Planted()))
     elif kind == "truncated":
@@ -304,7 +304,11 @@ def _corrupt(kind: str, path: Path) -> None:
         cfg.write_text(json.dumps({**doc, "obs_names": ["x"]}))
     elif kind == "no-recall":
         cfg.write_text(json.dumps({k: v for k, v in doc.items() if k != "recall"}))
-    elif kind in ("table-range", "wrong-shape", "nan-weights", "missing-tensor"):
+    elif kind == "recall-key":  # a feature of a later version that this one would ignore
+        cfg.write_text(json.dumps({**doc, "recall": {**doc["recall"], "future_feature": True}}))
+    elif kind == "v1-network":
+        cfg.write_text(json.dumps({**doc, "format_version": 1, "controller": "network"}))
+    elif kind in ("table-range", "wrong-shape", "nan-weights", "missing-tensor", "unread", "grid-extra"):
         from safetensors.numpy import load_file, save_file
 
         t = load_file(str(path / WEIGHTS))
@@ -314,6 +318,10 @@ def _corrupt(kind: str, path: Path) -> None:
             t["recall.past.out.w"] = t["recall.past.out.w"][:-1]
         elif kind == "nan-weights":
             t["recall.past.out.b"] = np.full_like(t["recall.past.out.b"], np.nan)
+        elif kind == "unread":
+            t["head.layers.l0.w"] = np.zeros((2, 2))  # a network's tensor in a table policy
+        elif kind == "grid-extra":
+            t["grid.scale"] = np.ones(2)
         else:
             del t["grid.center"]
         save_file(t, str(path / WEIGHTS))
@@ -325,7 +333,7 @@ CORRUPTIONS = {
     "bad-json": "is not valid JSON",
     "json-list": "does not hold a JSON object",
     "other-format": "is not an mpen-policy file",
-    "version-3": "has format version 3; this mpen reads versions 1, 2",
+    "version-4": "has format version 4; this mpen reads versions 1, 2, 3",
     "planted-pickle": "are corrupt or not safetensors",
     "truncated": "are corrupt or not safetensors",
     "no-weights": "policy weights .* not found",
@@ -336,7 +344,25 @@ CORRUPTIONS = {
     "wrong-shape": "recall.past.out.w has shape",
     "nan-weights": "holds NaN or inf",
     "missing-tensor": "weights lack 'grid.center'",
+    "recall-key": "recall has keys this mpen does not read: 'future_feature'",
+    "v1-network": "a version 1 policy is a table",
+    "unread": "weights this table policy does not read: head.layers.l0.w",
+    "grid-extra": r"unexpected grid weights \['grid.scale'\]",
 }
+
+
+def test_a_version_2_directory_with_an_unread_tensor_still_loads(tmp_path, planned):
+    """Version 2 files were written while the reader ignored what it did not know: they load as they did."""
+    from safetensors.numpy import load_file, save_file
+
+    _, policy = planned
+    path = tmp_path / "v2"
+    save_policy(path, policy)
+    doc = json.loads((path / CONFIG).read_text())
+    (path / CONFIG).write_text(json.dumps({**doc, "format_version": 2}))
+    t = load_file(str(path / WEIGHTS))
+    save_file({**t, "zzz.unread": np.zeros(1)}, str(path / WEIGHTS))
+    assert load_policy(path).kind == "table"
 
 
 @pytest.mark.parametrize("kind", list(CORRUPTIONS))

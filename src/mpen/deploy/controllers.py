@@ -112,6 +112,7 @@ class Controller:
     """The interface every controller has (see the module docstring)."""
 
     kind: ClassVar[str]
+    prefixes: ClassVar[tuple[str, ...]]  # the names of its tensors begin with these (no other tensor is read)
     reads_window: ClassVar[bool] = False  # True: chooses from the recall window, not from the state
 
     @property
@@ -152,6 +153,7 @@ class TableController(Controller):
     q: np.ndarray | None = None
 
     kind: ClassVar[str] = "table"
+    prefixes: ClassVar[tuple[str, ...]] = ("grid.", "table.")
 
     @property
     def n_states(self) -> int:
@@ -193,6 +195,8 @@ class TableController(Controller):
         if not np.issubdtype(table.dtype, np.integer) or table.min() < 0 or table.max() >= n_out:
             raise ValueError(f"table.policy must hold action indices in [0, {n_out})")
         q = checked_tensor(t, "table.q", (n_states, n_out)) if "table.q" in t else None
+        no_extra(t, "grid.", {"grid.edges", "grid.center", "grid.rotation"}, "grid")
+        no_extra(t, "table.", {"table.policy", "table.q"}, "table")
         return cls(
             edges=edges.astype(np.float64),
             center=checked_tensor(t, "grid.center", (s,)).astype(np.float64),
@@ -241,6 +245,7 @@ class NetworkController(Controller):
     inputs: str = "state"
 
     kind: ClassVar[str] = "network"
+    prefixes: ClassVar[tuple[str, ...]] = ("head.",)
 
     def __post_init__(self) -> None:
         if self.inputs not in CONTROLLER_INPUTS:
@@ -348,6 +353,7 @@ class LinearController(Controller):
     deadband: float
 
     kind: ClassVar[str] = "lqr"
+    prefixes: ClassVar[tuple[str, ...]] = ("lqr.",)
 
     def __post_init__(self) -> None:
         gain, forces = np.asarray(self.gain, np.float64), np.asarray(self.forces, np.float64)

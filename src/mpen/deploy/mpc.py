@@ -55,6 +55,7 @@ class MPCController(Controller):
     reward_scale: tuple[float, float] = (0.0, 1.0)
 
     kind: ClassVar[str] = "mpc"
+    prefixes: ClassVar[tuple[str, ...]] = ("mpc.",)
     reads_window: ClassVar[bool] = True
 
     def __post_init__(self) -> None:

@@ -13,12 +13,14 @@ from the recall window at every step; or a linear regulator on the recalled stat
     label = policy.act(observation)         # one row of the observation columns, in training order
     label = policy.act(observation, last_action=applied)   # when the plant applied another action
 
-A policy directory holds ``policy.json`` (format "mpen-policy", version 2: the recall network's architecture,
+A policy directory holds ``policy.json`` (format "mpen-policy", version 3: the recall network's architecture,
 the observation normalization, column names, action labels, the controller kind, planning settings and the
 provenance of :mod:`mpen.provenance`, which loading ignores) and ``weights.safetensors`` (past-network
 weights; grid, policy and Q tables, the controller network, the mpc controller's networks and plans, or the
 linear regulator's gain, bias, action values and dead band).
-Version 1 directories (always a table) still load. Loading reads JSON and safetensors only (no pickle, no
+Version 1 (always a table) and 2 directories still load; version 3 files hold only recall keys and tensors
+that this version reads, and anything else is refused (a version 2 reader would have ignored a newer
+feature and computed a wrong state without a word). Loading reads JSON and safetensors only (no pickle, no
 code), and refuses a directory that is corrupt, incomplete or of another format version. A policy directory
 is untrusted input: its files are read only if they are regular files below a size limit, every size in
 policy.json is bounded (:mod:`mpen.deploy.limits`) and must agree with the weight shapes, and weights must be
@@ -77,8 +79,10 @@ from mpen.deploy.mpc import MPCController
 from mpen.provenance import provenance
 
 FORMAT = "mpen-policy"
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION = 3  # 3: every key and tensor must be one that this version reads (2 ignored unknown ones)
+READABLE_VERSIONS = (1, 2, 3)
+RECALL_KEYS = ("obs_dim", "action_dim", "past", "state_dim", "width", "connector", "bridge")
+RECALL_OPTIONAL = ("linear_skip", "input_clip")  # written only where used
 CONTROLLER_TYPES: dict[str, type[Controller]] = {
     c.kind: c for c in (TableController, NetworkController, MPCController, LinearController)
 }
@@ -646,7 +650,9 @@ def _recall_sizes(rc: dict) -> tuple[int, int, int, int, int]:
 
 
 def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
-    net, (connector, skip, bridge) = _read_recall(doc["recall"], doc["obs_normalizer"], t)
+    net, (connector, skip, bridge) = _read_recall(
+        doc["recall"], doc["obs_normalizer"], t, doc["format_version"]
+    )
     z, a = net.obs_dim, net.action_dim
     labels, action_set, n_out = _read_actions(doc, a)
     names = doc["obs_names"]
@@ -656,6 +662,13 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
     kind = doc.get("controller", "table")
     if kind not in CONTROLLER_TYPES:
         raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {kind!r}")
+    if doc["format_version"] == 1 and kind != "table":
+        raise ValueError(f"a version 1 policy is a table, not {kind!r}")
+    if doc["format_version"] >= 3:  # version 2 files may hold tensors that nothing reads
+        own = ("recall.", *CONTROLLER_TYPES[kind].prefixes)
+        unread = sorted(k for k in t if not k.startswith(own))
+        if unread:
+            raise ValueError(f"weights this {kind} policy does not read: {', '.join(unread[:5])}")
     seen = doc.get("controller_input", "state")
     if seen not in CONTROLLER_INPUTS or (kind == "table" and seen != "state"):
         raise ValueError(f"controller_input must be one of {', '.join(CONTROLLER_INPUTS)} (tables: state)")
@@ -682,10 +695,15 @@ def _build(doc: dict, t: dict[str, np.ndarray]) -> Policy:
     )
 
 
-def _read_recall(rc: dict, norm: dict, t: dict[str, np.ndarray]) -> tuple[RecallNet, tuple[str, bool, bool]]:
+def _read_recall(
+    rc: dict, norm: dict, t: dict[str, np.ndarray], version: int
+) -> tuple[RecallNet, tuple[str, bool, bool]]:
     """The recall network of policy.json's "recall" and "obs_normalizer" and the tensors "recall.*", and its
     connector (kind, linear skip, bridge)."""
     z, a, p, s, h = _recall_sizes(rc)
+    unknown = sorted(set(rc) - set(RECALL_KEYS) - set(RECALL_OPTIONAL))
+    if unknown and version >= 3:
+        raise ValueError(f"recall has keys this mpen does not read: {', '.join(map(repr, unknown))}")
     connector, bridge, skip = rc["connector"], rc["bridge"], rc.get("linear_skip", False)
     if connector not in ("linear", "mlp") or not isinstance(bridge, bool) or not isinstance(skip, bool):
         raise ValueError(
