@@ -390,13 +390,16 @@ def test_a_planted_pickle_beside_the_policy_is_never_read(tmp_path, monkeypatch,
 
 
 def test_deployment_needs_no_jax(tmp_path, planned):
-    """In a fresh interpreter: import mpen, load the policy and act; JAX (and SciPy, pandas) never load."""
+    """In a fresh interpreter: import mpen, load the policy, act and save it again; JAX (and SciPy, pandas)
+    never load."""
     _, policy = planned
     save_policy(tmp_path / "p", policy)
     code = (
         "import sys, mpen\n"
+        "from mpen.deploy.policy import save_policy\n"
         f"p = mpen.load_policy({str(tmp_path / 'p')!r})\n"
         "p.reset(); a = p.act([0.01, -0.02, 0.03]); b = p.act([0.02, -0.01, 0.02])\n"
+        f"save_policy({str(tmp_path / 'again')!r}, p)\n"
         "mods = ('jax', 'jaxlib', 'scipy', 'pandas', 'torch', 'optax')\n"
         "heavy = sorted(m for m in mods if m in sys.modules)\n"
         "print(a, b, heavy)\n"

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -569,7 +570,9 @@ def save_policy(path: str | Path, policy: Policy) -> None:
         "controller": policy.kind,
         **policy.controller.settings(),
         "meta": policy.meta,
-        "provenance": provenance(),  # never read back (mpen.provenance)
+        # never read back (mpen.provenance); the devices only where JAX runs already (a NumPy-only caller
+        # saving a policy does not start it)
+        "provenance": provenance(jax="jax" in sys.modules),
     }
 
     def write(tmp: Path) -> None:
