@@ -12,7 +12,8 @@ import shlex
 from pathlib import Path
 
 import pytest
-from test_docs_library import BLOCK, dotted_name, mpen_names, resolve
+import test_docs_library as library
+from test_docs_library import dotted_name, resolve
 
 DOCS = Path(__file__).parents[1] / "docs"
 PAGE = DOCS / "deployment.md"
@@ -20,17 +21,11 @@ BASH = re.compile(r"^```bash\n(.*?)^```", flags=re.S | re.M)
 
 
 def blocks() -> list[str]:
-    return BLOCK.findall(PAGE.read_text())
+    return library.blocks(PAGE)
 
 
 def session(n: int) -> tuple[ast.Module, dict[str, str], set[str]]:
-    """Block ``n`` parsed, the mpen names bound up to and in it, and the mpen names it uses."""
-    before: dict[str, str] = {}
-    for source in blocks()[:n]:
-        before, _ = mpen_names(ast.parse(source), before)
-    tree = ast.parse(blocks()[n])  # SyntaxError names the line
-    bound, used = mpen_names(tree, before)
-    return tree, bound, used
+    return library.session(n, PAGE)
 
 
 def test_the_page_has_python_and_bash_blocks():

@@ -18,8 +18,9 @@ PAGE = Path(__file__).parents[1] / "docs" / "library.md"
 BLOCK = re.compile(r"^```python\n(.*?)^```", flags=re.S | re.M)
 
 
-def blocks() -> list[str]:
-    return BLOCK.findall(PAGE.read_text())
+def blocks(page: Path = PAGE) -> list[str]:
+    """The ```python blocks of a manual page."""
+    return BLOCK.findall(page.read_text())
 
 
 def resolve(dotted: str) -> object:
@@ -69,12 +70,13 @@ def mpen_names(tree: ast.Module, before: dict[str, str] | None = None) -> tuple[
     return bound, used
 
 
-def session(n: int) -> tuple[ast.Module, dict[str, str], set[str]]:
-    """Block ``n`` parsed, the mpen names bound up to and in it, and the mpen names it uses."""
+def session(n: int, page: Path = PAGE) -> tuple[ast.Module, dict[str, str], set[str]]:
+    """Block ``n`` of ``page`` parsed, the mpen names bound up to and in it, and the mpen names it uses (the
+    page reads as one session: names imported in a block stay bound in the later ones)."""
     before: dict[str, str] = {}
-    for source in blocks()[:n]:
+    for source in blocks(page)[:n]:
         before, _ = mpen_names(ast.parse(source), before)
-    tree = ast.parse(blocks()[n])  # SyntaxError names the line
+    tree = ast.parse(blocks(page)[n])  # SyntaxError names the line
     bound, used = mpen_names(tree, before)
     return tree, bound, used
 

@@ -31,8 +31,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from logs import KINDS, obs_columns
-from run import COLUMNS, D3RLPY_ALGOS, EVAL_SEED_OFFSET, HERE, MPEN_VARIANTS, ROOT, mpen, policy_dir
+from run import COLUMNS, D3RLPY_ALGOS, MPEN_VARIANTS, mpen, policy_dir, run_d3rlpy
 
 from mpen.data.simulate import discounted_return
 
@@ -52,33 +51,28 @@ def mpen_estimate(log: Path, out: Path, gamma: float, policy: Path | None = None
         ["--policy", policy] if policy is not None else ["--choices", "choice", "--model", choices["model"]]
     )
     data = log if policy is not None else choices["data"]
-    cmd = ["evaluate-policy", "--data", data, *source, *COLUMNS, "--gamma", gamma, "--out", out]
+    cmd = [
+        "evaluate-policy",
+        "--data",
+        data,
+        *source,
+        *COLUMNS,
+        "--gamma",
+        gamma,
+        "--out",
+        out,
+        "--overwrite",
+    ]
     mpen([str(c) for c in cmd], out.with_suffix(".log"))
     return json.loads(out.read_text())
 
 
 def d3rlpy_cell(algo: str, stack: int, log: Path, kind: str, seed: int, work: Path, args) -> dict:
     """``d3rlpy_run.py`` as ``run.py`` runs it, with the choices at every row and d3rlpy's FQE."""
-    import subprocess
-
-    python = subprocess.run([HERE / "venv.sh"], capture_output=True, text=True, check=True).stdout.strip()
     raw, choices = work / f"d3rlpy_{algo}_k{stack}-raw.json", work / f"d3rlpy_{algo}_k{stack}-choices.csv"
-    cmd = [
-        python,
-        HERE / "d3rlpy_run.py",
-        "--data",
-        log,
-        "--obs",
-        ",".join(obs_columns(kind)),
-        "--algo",
-        algo,
-    ]
-    cmd += ["--stack", stack, "--steps", args.d3rlpy_steps, "--runs", args.runs, "--cap", args.cap]
-    cmd += ["--seed", seed, "--eval-seed", seed + EVAL_SEED_OFFSET, "--distractors", KINDS[kind].distractors]
-    cmd += ["--out", raw, "--choices", choices, "--fqe-steps", args.fqe_steps, "--gamma", args.gamma]
-    with open(raw.with_suffix(".log"), "w") as f:
-        subprocess.run([str(c) for c in cmd], check=True, stdout=f, stderr=f, cwd=ROOT)
-    return json.loads(raw.read_text()) | {"choices": choices}
+    args.log_seed = seed
+    extra = ("--choices", choices, "--fqe-steps", args.fqe_steps, "--gamma", args.gamma)
+    return run_d3rlpy(algo, stack, log, kind, raw, args, extra) | {"choices": choices}
 
 
 def model_dir(cells: Path, variant: str, fit_extra: str) -> Path:

@@ -162,7 +162,8 @@ def evaluate(policy, kind: str, args) -> np.ndarray:
     )
 
 
-def run_d3rlpy(algo: str, stack: int, data: Path, kind: str, out: Path, args) -> dict:
+def run_d3rlpy(algo: str, stack: int, data: Path, kind: str, out: Path, args, extra: tuple = ()) -> dict:
+    """``d3rlpy_run.py`` on one log in its own environment (``extra``: more of its options); its JSON."""
     python = subprocess.run([HERE / "venv.sh"], capture_output=True, text=True, check=True).stdout.strip()
     cmd = [
         python,
@@ -176,7 +177,7 @@ def run_d3rlpy(algo: str, stack: int, data: Path, kind: str, out: Path, args) ->
     ]
     cmd += ["--stack", stack, "--steps", args.d3rlpy_steps, "--runs", args.runs, "--cap", args.cap]
     cmd += ["--seed", args.log_seed, "--eval-seed", args.log_seed + EVAL_SEED_OFFSET]
-    cmd += ["--distractors", KINDS[kind].distractors, "--out", out]
+    cmd += ["--distractors", KINDS[kind].distractors, "--out", out, *extra]
     with open(out.with_suffix(".log"), "w") as f:
         subprocess.run([str(c) for c in cmd], check=True, stdout=f, stderr=f, cwd=ROOT)
     return json.loads(out.read_text())
