@@ -126,3 +126,16 @@ def test_the_network_data_seed_the_records_of_their_own_stage_only(name, own, ot
     assert untouched[0]["curve"] == plain[0]["curve"]
     assert seeded[0]["curve"] != plain[0]["curve"]
     assert [c["transitions_total"] for c in seeded[0]["curve"]] == [800, 1000, 1200]  # counted once
+
+
+def test_both_control_conditions_share_one_rounds_group():
+    """rcnn.* and mpc.* take the closed-loop rounds from one settings group, each refusing in its own name."""
+    from mpen.experiments.settings import MPCSettings, RCNNSettings, Rounds
+
+    for cls, key in ((RCNNSettings, "rcnn"), (MPCSettings, "mpc")):
+        assert issubclass(cls, Rounds)
+        assert {"rounds", "round_transitions", "epsilon"} <= set(cls.__dataclass_fields__)
+        with pytest.raises(ValueError, match=rf"{key}\.rounds must be >= 0"):
+            cls(rounds=-1)
+        with pytest.raises(ValueError, match=rf"{key}\.epsilon must be in \[0, 1\]"):
+            cls(epsilon=2.0)

@@ -6,6 +6,7 @@ Each validates its own fields; what needs the plant or the networks is imported 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -198,20 +199,39 @@ class MPENSettings:
 
 
 @dataclass(frozen=True)
-class RCNNSettings:
+class Rounds:
+    """The closed-loop rounds of a control condition (``mpen-rcnn``, ``mpen-mpc``): after the first
+    controller, ``rounds`` rounds of ``round_transitions`` plant transitions collected with the current one
+    (``epsilon``-greedy), the MPEN retrained on everything after each (0 rounds: the network of the random
+    data only)."""
+
+    prefix: ClassVar[str] = "rounds"  # the settings group's key, for messages
+
+    rounds: int = 0  # closed-loop rounds after the first controller
+    round_transitions: int = 2_500  # plant transitions collected with the current controller per round
+    epsilon: float = 0.1  # random-action probability while collecting
+
+    def __post_init__(self) -> None:
+        p = self.prefix
+        if self.rounds < 0 or self.round_transitions < 1:
+            raise ValueError(f"{p}.rounds must be >= 0 and {p}.round_transitions >= 1")
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"{p}.epsilon must be in [0, 1], got {self.epsilon}")
+
+
+@dataclass(frozen=True)
+class RCNNSettings(Rounds):
     """Recurrent control on the MPEN state: the policy's training and the closed-loop data rounds."""
 
+    prefix: ClassVar[str] = "rcnn"
+
     control: ControlConfig = field(default_factory=ControlConfig)
-    rounds: int = 0  # closed-loop rounds after the first policy (0 = pure batch RL on the random data)
-    round_transitions: int = 2_500  # plant transitions collected with the current policy per round
-    epsilon: float = 0.1  # random-action probability while collecting
     start_states: int = 8_192  # start states per trial for policy training (sampled from the recalled states)
 
     def __post_init__(self) -> None:
-        if self.rounds < 0 or self.round_transitions < 1 or self.start_states < 1:
-            raise ValueError("rcnn.rounds must be >= 0, rcnn.round_transitions and start_states >= 1")
-        if not 0.0 <= self.epsilon <= 1.0:
-            raise ValueError(f"rcnn.epsilon must be in [0, 1], got {self.epsilon}")
+        super().__post_init__()
+        if self.start_states < 1:
+            raise ValueError("rcnn.start_states must be >= 1")
         if self.control.members or self.control.pessimism:
             raise ValueError(
                 "rcnn.control.members and rcnn.control.pessimism are for a model fitted with restarts "
@@ -220,28 +240,26 @@ class RCNNSettings:
 
 
 @dataclass(frozen=True)
-class MPCSettings:
+class MPCSettings(Rounds):
     """Model-predictive control on the MPEN (``mpen-mpc``): the candidate plans and the closed-loop rounds.
 
     The plans are those of ``mpen plan --method mpc`` (:func:`mpen.stages.mpc.candidate_plans`): "nudge"
     (each action once, then ``rest_action``), "held" (each action throughout) or "both"."""
 
+    prefix: ClassVar[str] = "mpc"
+
     candidates: str = "nudge"
     horizon: int = 0  # steps of a plan; 0 = the MPEN's future lags + 1
     gamma: float = 1.0  # weight gamma^h of the forecast reward h steps ahead
     rest_action: int = 1  # the action index of resting (the cart-pole's 1: no push)
-    rounds: int = 0  # closed-loop rounds after the first controller (0 = the MPEN of the random data only)
-    round_transitions: int = 2_500  # plant transitions collected with the current controller per round
-    epsilon: float = 0.1  # random-action probability while collecting
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         check_candidates(self.candidates)
-        if self.horizon < 0 or self.rounds < 0 or self.round_transitions < 1:
-            raise ValueError("mpc.horizon and mpc.rounds must be >= 0, mpc.round_transitions >= 1")
+        if self.horizon < 0:
+            raise ValueError("mpc.horizon must be >= 0")
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"mpc.gamma must be in (0, 1], got {self.gamma}")
-        if not 0.0 <= self.epsilon <= 1.0:
-            raise ValueError(f"mpc.epsilon must be in [0, 1], got {self.epsilon}")
 
     def plans(self, n_actions: int, future: int) -> np.ndarray:
         """The candidate plans (C, H) of action indices for an MPEN with ``future`` future lags."""

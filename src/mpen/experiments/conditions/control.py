@@ -33,7 +33,7 @@ from mpen.experiments.conditions.mpen_state import (
     with_training_info,
 )
 from mpen.experiments.protocol import ProtocolConfig, TrialResult, run_online, stack_agents
-from mpen.experiments.settings import MPCSettings, RCNNSettings
+from mpen.experiments.settings import MPCSettings, RCNNSettings, Rounds
 from mpen.models.rcnn import train_policies
 from mpen.models.recall import encode_windows
 from mpen.stages.online import RoundsStage
@@ -92,7 +92,7 @@ def run_rounds(
     seeds: list[int],
     protocol: ProtocolConfig,
     mpen,
-    rounds: RCNNSettings | MPCSettings,
+    rounds: Rounds,
     control: Control,
     trained_setup: TrainedNetworks,
     epoch_cb: Callable | None = None,
