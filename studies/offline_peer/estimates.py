@@ -44,26 +44,17 @@ def truth(steps: list[int], gamma: float, cap: int) -> float:
     return float(np.mean(discounted_return(np.asarray(steps), gamma, cap)))
 
 
-def mpen_estimate(log: Path, out: Path, gamma: float, policy: Path | None = None, **choices) -> dict:
-    """`mpen evaluate-policy` with its defaults: of a policy directory, or of ``choices`` (``model``, the
-    log with the column ``choice``)."""
+def mpen_estimate(
+    log: Path, out: Path, gamma: float, extra: list[str], policy: Path | None = None, **choices
+) -> dict:
+    """`mpen evaluate-policy` with its defaults (and the options ``extra``): of a policy directory, or of
+    ``choices`` (``model``, the log with the column ``choice``)."""
     source = (
         ["--policy", policy] if policy is not None else ["--choices", "choice", "--model", choices["model"]]
     )
     data = log if policy is not None else choices["data"]
-    cmd = [
-        "evaluate-policy",
-        "--data",
-        data,
-        *source,
-        *COLUMNS,
-        "--gamma",
-        gamma,
-        "--out",
-        out,
-        "--overwrite",
-    ]
-    mpen([str(c) for c in cmd], out.with_suffix(".log"))
+    cmd = ["evaluate-policy", "--data", data, *source, *COLUMNS, "--gamma", gamma, *extra]
+    mpen([str(c) for c in [*cmd, "--out", out, "--overwrite"]], out.with_suffix(".log"))
     return json.loads(out.read_text())
 
 
@@ -90,7 +81,7 @@ def _write(path: Path, doc: dict) -> None:
 def estimate_log(log: Path, args) -> None:
     """Every estimate cell of one log (skipped where written)."""
     name = log.stem
-    cells, work = args.run / "cells" / name, args.run / "estimates" / name
+    cells, work = args.run / "cells" / name, args.run / args.name / name
     work.mkdir(parents=True, exist_ok=True)
     kind, seed = name.rsplit("-", 1)[0], int(name.rsplit("-", 1)[1])
     for path in sorted(cells.glob("*.json")):
@@ -99,9 +90,8 @@ def estimate_log(log: Path, args) -> None:
         if "-raw" in path.name or cell.get("method") not in MPEN_VARIANTS or out.exists():
             continue
         print(f"estimates: {name}: {cell['method']}", file=sys.stderr, flush=True)
-        est = mpen_estimate(
-            log, out.with_suffix(".mpen.json"), args.gamma, cells / policy_dir(cell["method"])
-        )
+        policy = cells / policy_dir(cell["method"])
+        est = mpen_estimate(log, out.with_suffix(".mpen.json"), args.gamma, args.extra, policy)
         _write(out, _row(cell, est, None, args))
     for algo in args.d3rlpy:
         for k in args.stacks:
@@ -111,9 +101,8 @@ def estimate_log(log: Path, args) -> None:
             print(f"estimates: {name}: d3rlpy {algo} k={k}", file=sys.stderr, flush=True)
             cell = d3rlpy_cell(algo, k, log, kind, seed, work, args)
             model = model_dir(cells, args.model_of, args.fit_extra)
-            est = mpen_estimate(
-                log, out.with_suffix(".mpen.json"), args.gamma, data=cell["choices"], model=model
-            )
+            mpen_out = out.with_suffix(".mpen.json")
+            est = mpen_estimate(log, mpen_out, args.gamma, args.extra, data=cell["choices"], model=model)
             cell |= {"method": f"d3rlpy {algo} k={k}", "log": name, "kind": kind, "seed": seed}
             _write(out, _row(cell, est, cell.get("fqe"), args))
 
@@ -161,10 +150,10 @@ def summary(rows: list[dict]) -> dict:
     }
 
 
-def report(run: Path) -> str:
+def report(run: Path, name: str = "estimates") -> str:
     rows = [
         json.loads(p.read_text())
-        for p in sorted((run / "estimates").glob("*/*.json"))
+        for p in sorted((run / name).glob("*/*.json"))
         if ".mpen" not in p.name and "-raw" not in p.name
     ]
     kinds = sorted({r["kind"] for r in rows})
@@ -173,7 +162,7 @@ def report(run: Path) -> str:
         "all": summary(rows),
         "kinds": {k: summary([r for r in rows if r["kind"] == k]) for k in kinds},
     }
-    (run / "estimates.json").write_text(json.dumps(doc, indent=1) + "\n")
+    (run / f"{name}.json").write_text(json.dumps(doc, indent=1) + "\n")
     lines = [
         "| log | policy | median steps | truth | mpen estimate [interval] | d3rlpy FQE |",
         "|---" * 6 + "|",
@@ -189,13 +178,13 @@ def report(run: Path) -> str:
         "| kinds | policies | truths inside | median width | Spearman | misordered |",
         "|---" * 6 + "|",
     ]
-    for name, s in [("all", doc["all"]), *doc["kinds"].items()]:
+    for group, s in [("all", doc["all"]), *doc["kinds"].items()]:
         cov = "" if s["coverage"] is None else f"{100 * s['coverage']:.0f} %"
         width = "" if s["median_width"] is None else f"{s['median_width']:.3f}"
         rho = "" if s["spearman"] is None else f"{s['spearman']:.2f}"
-        lines.append(f"| {name} | {s['policies']} | {cov} | {width} | {rho} | {len(s['misordered'])} |")
+        lines.append(f"| {group} | {s['policies']} | {cov} | {width} | {rho} | {len(s['misordered'])} |")
     table = "\n".join(lines) + "\n"
-    (run / "estimates.md").write_text(table)
+    (run / f"{name}.md").write_text(table)
     return table
 
 
@@ -215,7 +204,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--cap", type=int, default=100_000)
     p.add_argument("--fit-extra", default="", help="as given to run.py (it names the model directories)")
-    p.add_argument("--report", action="store_true", help="only write estimates.json and estimates.md")
+    p.add_argument("--evaluate", default="", help="more mpen evaluate-policy options, e.g. '--method model'")
+    p.add_argument("--name", default="estimates", help="the cells' folder and the report's file names")
+    p.add_argument("--logs", default="", help="only these logs (comma-separated names, e.g. pd-5000)")
+    p.add_argument("--report", action="store_true", help="only write NAME.json and NAME.md")
     args = p.parse_args(argv)
     if not args.report:
         args.d3rlpy = [a for a in args.d3rlpy.split(",") if a]
@@ -225,9 +217,12 @@ def main(argv: list[str] | None = None) -> int:
         )
         if unknown:
             p.error(f"unknown {', '.join(unknown)}")
+        args.extra = args.evaluate.split()
+        chosen = [n for n in args.logs.split(",") if n]
         for log in sorted((args.run / "logs").glob("*.csv")):
-            estimate_log(log, args)
-    print(report(args.run), end="")
+            if not chosen or log.stem in chosen:
+                estimate_log(log, args)
+    print(report(args.run, args.name), end="")
     return 0
 
 
