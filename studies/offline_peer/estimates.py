@@ -78,12 +78,41 @@ def _write(path: Path, doc: dict) -> None:
     os.replace(tmp, path)
 
 
+def model_method_together(log: Path, cells: Path, work: Path, args) -> None:
+    """``--model-together``: the model method with `mpen evaluate-policy --method model`'s settings for
+    every mpen policy of the log at once (:func:`mpen.offpolicy.estimate`): one set of one-step models of the
+    log serves them all, as it does for one policy at a time."""
+    from mpen.cli.estimate import estimate_settings
+    from mpen.deploy.policy import load_policy
+    from mpen.offpolicy import estimate, read_for_policy
+
+    todo = []
+    for path in sorted(cells.glob("*.json")):
+        cell = json.loads(path.read_text())
+        if (
+            "-raw" not in path.name
+            and cell.get("method") in MPEN_VARIANTS
+            and not (work / path.name).exists()
+        ):
+            todo.append((path.name, cell))
+    if not todo:
+        return
+    print(f"estimates: {log.stem}: the model method for {len(todo)} policies", file=sys.stderr, flush=True)
+    policies = [load_policy(cells / policy_dir(cell["method"])) for _, cell in todo]
+    data = read_for_policy(log, policies[0])
+    cfg = estimate_settings("model", args.gamma, 20, 0, 20, 0.9, 1, 60_000)  # the command's defaults
+    for (file, cell), est in zip(todo, estimate(policies, data, cfg), strict=True):
+        _write(work / file, _row(cell, est, None, args))
+
+
 def estimate_log(log: Path, args) -> None:
     """Every estimate cell of one log (skipped where written)."""
     name = log.stem
     cells, work = args.run / "cells" / name, args.run / args.name / name
     work.mkdir(parents=True, exist_ok=True)
     kind, seed = name.rsplit("-", 1)[0], int(name.rsplit("-", 1)[1])
+    if args.model_together:
+        model_method_together(log, cells, work, args)
     for path in sorted(cells.glob("*.json")):
         cell = json.loads(path.read_text())
         out = work / path.name
@@ -206,6 +235,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fit-extra", default="", help="as given to run.py (it names the model directories)")
     p.add_argument("--evaluate", default="", help="more mpen evaluate-policy options, e.g. '--method model'")
     p.add_argument("--name", default="estimates", help="the cells' folder and the report's file names")
+    p.add_argument(
+        "--model-together",
+        action="store_true",
+        help="the mpen policies by the model method, all of a log on one set of model fits",
+    )
     p.add_argument("--logs", default="", help="only these logs (comma-separated names, e.g. pd-5000)")
     p.add_argument("--report", action="store_true", help="only write NAME.json and NAME.md")
     args = p.parse_args(argv)
