@@ -6,14 +6,12 @@ generated from the commands). Nothing is run."""
 from __future__ import annotations
 
 import ast
-import inspect
 import re
 import shlex
 from pathlib import Path
 
 import pytest
 import test_docs_library as library
-from test_docs_library import dotted_name, resolve
 
 DOCS = Path(__file__).parents[1] / "docs"
 PAGE = DOCS / "deployment.md"
@@ -36,27 +34,9 @@ def test_the_page_has_python_and_bash_blocks():
 @pytest.mark.parametrize("n", range(len(blocks())))
 def test_block_mpen_names_exist_and_calls_bind(n):
     tree, bound, used = session(n)
-    missing = []
-    for name in sorted(used):
-        try:
-            resolve(name)
-        except (AttributeError, ImportError):
-            missing.append(name)
+    missing = library.missing_names(used)
     assert not missing, f"block {n} uses names that do not exist: {missing}"
-    bad = []
-    for node in ast.walk(tree):
-        parts = dotted_name(node.func) if isinstance(node, ast.Call) else None
-        if not parts or parts[0] not in bound:
-            continue
-        if any(isinstance(a, ast.Starred) for a in node.args) or any(k.arg is None for k in node.keywords):
-            continue
-        target = resolve(".".join([bound[parts[0]], *parts[1:]]))
-        if not callable(target) or inspect.ismodule(target):
-            continue
-        try:
-            inspect.signature(target).bind(*node.args, **{k.arg: k.value for k in node.keywords})
-        except TypeError as e:
-            bad.append(f"line {node.lineno}: {ast.unparse(node)} ({e})")
+    bad = library.unfit_calls(tree, bound)
     assert not bad, f"block {n}: calls that do not fit: {bad}"
 
 

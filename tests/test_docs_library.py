@@ -85,22 +85,19 @@ def test_the_page_has_python_blocks():
     assert len(blocks()) >= 8
 
 
-@pytest.mark.parametrize("n", range(len(blocks())))
-def test_block_parses_and_its_mpen_names_exist(n):
-    _, _, used = session(n)
+def missing_names(used: set[str]) -> list[str]:
+    """The mpen names of ``used`` that do not exist."""
     missing = []
     for name in sorted(used):
         try:
             resolve(name)
         except (AttributeError, ImportError):
             missing.append(name)
-    assert not missing, f"block {n} uses names that do not exist: {missing}"
+    return missing
 
 
-@pytest.mark.parametrize("n", range(len(blocks())))
-def test_block_calls_match_signatures(n):
-    """A call of an mpen callable passes arguments its signature takes (no invented keywords)."""
-    tree, bound, _ = session(n)
+def unfit_calls(tree: ast.Module, bound: dict[str, str]) -> list[str]:
+    """The calls of mpen callables in ``tree`` whose arguments their signature does not take."""
     bad = []
     for node in ast.walk(tree):
         if not isinstance(node, ast.Call):
@@ -112,7 +109,7 @@ def test_block_calls_match_signatures(n):
             continue
         try:
             target = resolve(".".join([bound[parts[0]], *parts[1:]]))
-        except (AttributeError, ImportError):  # reported by test_block_parses_and_its_mpen_names_exist
+        except (AttributeError, ImportError):  # reported by missing_names
             continue
         if not callable(target) or inspect.ismodule(target):
             continue
@@ -124,6 +121,21 @@ def test_block_calls_match_signatures(n):
             signature.bind(*node.args, **{k.arg: k.value for k in node.keywords})
         except TypeError as e:
             bad.append(f"line {node.lineno}: {ast.unparse(node)} ({e})")
+    return bad
+
+
+@pytest.mark.parametrize("n", range(len(blocks())))
+def test_block_parses_and_its_mpen_names_exist(n):
+    _, _, used = session(n)
+    missing = missing_names(used)
+    assert not missing, f"block {n} uses names that do not exist: {missing}"
+
+
+@pytest.mark.parametrize("n", range(len(blocks())))
+def test_block_calls_match_signatures(n):
+    """A call of an mpen callable passes arguments its signature takes (no invented keywords)."""
+    tree, bound, _ = session(n)
+    bad = unfit_calls(tree, bound)
     assert not bad, f"block {n}: calls that do not fit: {bad}"
 
 
