@@ -40,6 +40,18 @@ def make(name: str, seed: int, scaler: str):
     return config.create(device="cpu:0")
 
 
+def fit(learner, dataset, steps: int) -> None:
+    """d3rlpy's offline training of ``learner`` (an algorithm or an FQE) for ``steps`` gradient steps, without
+    its logs and progress bar."""
+    learner.fit(
+        dataset,
+        n_steps=steps,
+        n_steps_per_epoch=min(steps, 10_000),
+        logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
+        show_progress=False,
+    )
+
+
 def estimates(algo, dataset, log: pd.DataFrame, x: np.ndarray, first: np.ndarray, args) -> dict:
     """For the off-policy estimates (``estimates.py``): the policy's action at every row of the log, written
     as the log's column "choice" (``--choices``), and d3rlpy's fitted Q evaluation of it (``--fqe-steps``):
@@ -50,13 +62,7 @@ def estimates(algo, dataset, log: pd.DataFrame, x: np.ndarray, first: np.ndarray
         out["choices"] = str(args.choices)
     if args.fqe_steps:
         fqe = d3rlpy.ope.DiscreteFQE(algo=algo, config=d3rlpy.ope.FQEConfig(gamma=args.gamma), device="cpu:0")
-        fqe.fit(
-            dataset,
-            n_steps=args.fqe_steps,
-            n_steps_per_epoch=min(args.fqe_steps, 10_000),
-            logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
-            show_progress=False,
-        )
+        fit(fqe, dataset, args.fqe_steps)
         starts = x[first]
         value = float(np.mean(fqe.predict_value(starts, fqe.predict(starts))))
         out["fqe"] = {"gamma": args.gamma, "steps": args.fqe_steps, "value": value}
@@ -101,13 +107,7 @@ def main() -> None:
     )
     algo = make(args.algo, args.seed, args.scaler)
     t0 = time.time()
-    algo.fit(
-        dataset,
-        n_steps=args.steps,
-        n_steps_per_epoch=min(args.steps, 10_000),
-        logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
-        show_progress=False,
-    )
+    fit(algo, dataset, args.steps)
     t1 = time.time()
     steps = balanced_steps(
         Stacked(algo, args.stack, len(cols)),  # the plant shows the view, then the distractors, as the log
