@@ -92,6 +92,14 @@ def override(
     return dataclasses.replace(cfg, **{head: parse_setting(full, value, like)})
 
 
+def override_group(cfg: Any, pairs: Iterable[tuple[str, str]], group: str) -> Any:
+    """``cfg`` with ``--set`` (key, value) ``pairs`` applied in order, each key a field of the settings
+    group ``group`` named as ``KEY`` or ``GROUP.KEY`` (messages name it ``GROUP.KEY``)."""
+    for key, value in pairs:
+        cfg = override(cfg, key.removeprefix(f"{group}."), value, f"{group}.")
+    return cfg
+
+
 def parse_setting(key: str, value: str, like: Any) -> Any:
     """:func:`parse_value`, with a ValueError naming the setting ``key`` and the type it expects."""
     try:

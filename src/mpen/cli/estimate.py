@@ -91,16 +91,6 @@ def estimate_settings(
     return ModelEvalConfig(gamma=gamma, bootstrap=bootstrap, level=level, lags=lags, steps=model_steps)
 
 
-def set_estimate(cfg, method: str, sets: list[tuple[str, str]]):
-    """``--set KEY=VALUE`` pairs over the off-policy method's settings, in order: KEY, or METHOD.KEY (e.g.
-    fqe.hidden, model.lags); each value is checked as the settings check their fields."""
-    from mpen.dotted import override
-
-    for key, value in sets:
-        cfg = override(cfg, key.removeprefix(f"{method}."), value, f"{method}.")
-    return cfg
-
-
 def estimate_bar(cfg) -> Progress:
     """The progress bar of an off-policy estimate: FQE's iterations or the one-step models' steps."""
     if hasattr(cfg, "n_iterations"):
@@ -125,8 +115,8 @@ def _policy_and_log(
     from mpen.pipeline import columns_for_model, read_for_model
 
     m = load_model(model)
-    dataset = read_for_model(data, m, **given)
-    table = read_table(data)
+    table = read_table(data)  # read once: the log for the model, and the choices beside it
+    dataset = read_for_model(table, m, name=str(data), **given)
     if choices not in table.columns:
         raise DataError(f"{data}: no column {choices!r} (--choices)")
     if choices in (*dataset.columns.obs, *dataset.columns.action):
@@ -209,13 +199,13 @@ def evaluate_policy(
 
     def body() -> None:
         from mpen.deploy.files import check_not_input, check_output, write_atomically
-        from mpen.dotted import key_values
+        from mpen.dotted import key_values, override_group
         from mpen.offpolicy import FEATURES
 
         cfg = estimate_settings(
             method, gamma, bootstrap, fqe_iterations, fqe_steps, level, model_lags, model_steps
         )
-        cfg = set_estimate(cfg, method, key_values(set_ or []))
+        cfg = override_group(cfg, key_values(set_ or []), method)  # KEY or METHOD.KEY
         if features not in FEATURES:
             raise ValueError(f"--features must be one of {', '.join(FEATURES)}, got {features!r}")
         if out.suffix.lower() != ".json":

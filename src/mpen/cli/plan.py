@@ -120,13 +120,13 @@ def plan(
     def body() -> None:
         from mpen.deploy.files import check_not_input, check_writable
         from mpen.deploy.policy import replace_problem, save_policy
-        from mpen.dotted import key_values
+        from mpen.dotted import key_values, override_group
         from mpen.pipeline import plan as plan_policy
         from mpen.stages.common import action_grid
 
         given = {name: settings.get(name) for name in SETTING_OPTIONS}
         planner, chosen = _planner_settings(method.value, given, with_observation)
-        chosen = _set_settings(planner, chosen, key_values(set_ or []))
+        chosen = override_group(chosen, key_values(set_ or []), planner.name)  # KEY or METHOD.KEY
         check_out_dir(out, replace_problem)
         check_not_input(out, [data], [model] + ([incumbent] if incumbent is not None else []))
         check_writable(out)
@@ -266,17 +266,6 @@ def _written(policy, planner: str, out: Path) -> str:
         )
     used = meta.get("transitions", meta.get("start_states"))
     return f"{planner} policy in {out} (trained on {used:,} rows)"
-
-
-def _set_settings(planner, settings, sets: list[tuple[str, str]]):
-    """``--set KEY=VALUE`` pairs over the planner's settings, in order: KEY, or METHOD.KEY as mpen
-    reproduce names the same settings (e.g. nfq.gamma, table.min_count)."""
-    from mpen.dotted import override
-
-    for key, value in sets:
-        name = key.removeprefix(f"{planner.name}.")
-        settings = override(settings, name, value, f"{planner.name}.")
-    return settings
 
 
 SETTING_OPTIONS = tuple(dict.fromkeys(o for p in planners.PLANNERS.values() for o in p.options))
