@@ -78,15 +78,9 @@ def _write(path: Path, doc: dict) -> None:
     os.replace(tmp, path)
 
 
-def model_method_together(log: Path, cells: Path, work: Path, args) -> None:
-    """``--model-together``: the model method with `mpen evaluate-policy --method model`'s settings for
-    every mpen policy of the log at once (:func:`mpen.offpolicy.estimate`): one set of one-step models of the
-    log serves them all, as it does for one policy at a time."""
-    from mpen.cli.estimate import estimate_settings
-    from mpen.deploy.policy import load_policy
-    from mpen.offpolicy import estimate, read_for_policy
-
-    todo = []
+def pending_mpen_cells(cells: Path, work: Path) -> list[tuple[Path, dict]]:
+    """(estimate file, run.py cell) of every mpen cell of a log whose estimate is not written yet."""
+    out = []
     for path in sorted(cells.glob("*.json")):
         cell = json.loads(path.read_text())
         if (
@@ -94,15 +88,31 @@ def model_method_together(log: Path, cells: Path, work: Path, args) -> None:
             and cell.get("method") in MPEN_VARIANTS
             and not (work / path.name).exists()
         ):
-            todo.append((path.name, cell))
+            out.append((work / path.name, cell))
+    return out
+
+
+def model_method_together(log: Path, cells: Path, work: Path, args) -> None:
+    """``--model-together``: the model method with `mpen evaluate-policy --method model`'s settings for
+    every mpen policy of the log at once (:func:`mpen.offpolicy.estimate`): one set of one-step models of the
+    log serves them all, as it does for one policy at a time."""
+    import inspect
+
+    from mpen.cli.estimate import estimate_settings, evaluate_policy
+    from mpen.deploy.policy import load_policy
+    from mpen.offpolicy import estimate, read_for_policy
+
+    todo = pending_mpen_cells(cells, work)
     if not todo:
         return
     print(f"estimates: {log.stem}: the model method for {len(todo)} policies", file=sys.stderr, flush=True)
     policies = [load_policy(cells / policy_dir(cell["method"])) for _, cell in todo]
     data = read_for_policy(log, policies[0])
-    cfg = estimate_settings("model", args.gamma, 20, 0, 20, 0.9, 1, 60_000)  # the command's defaults
-    for (file, cell), est in zip(todo, estimate(policies, data, cfg), strict=True):
-        _write(work / file, _row(cell, est, None, args))
+    d = {k: v.default for k, v in inspect.signature(evaluate_policy).parameters.items()}  # its defaults
+    keys = ("bootstrap", "fqe_iterations", "fqe_steps", "level", "model_lags", "model_steps")
+    cfg = estimate_settings("model", args.gamma, *(d[k] for k in keys))
+    for (out, cell), est in zip(todo, estimate(policies, data, cfg), strict=True):
+        _write(out, _row(cell, est, None, args))
 
 
 def estimate_log(log: Path, args) -> None:
@@ -113,11 +123,7 @@ def estimate_log(log: Path, args) -> None:
     kind, seed = name.rsplit("-", 1)[0], int(name.rsplit("-", 1)[1])
     if args.model_together:
         model_method_together(log, cells, work, args)
-    for path in sorted(cells.glob("*.json")):
-        cell = json.loads(path.read_text())
-        out = work / path.name
-        if "-raw" in path.name or cell.get("method") not in MPEN_VARIANTS or out.exists():
-            continue
+    for out, cell in pending_mpen_cells(cells, work):
         print(f"estimates: {name}: {cell['method']}", file=sys.stderr, flush=True)
         policy = cells / policy_dir(cell["method"])
         est = mpen_estimate(log, out.with_suffix(".mpen.json"), args.gamma, args.extra, policy)
