@@ -139,3 +139,29 @@ def test_both_control_conditions_share_one_rounds_group():
             cls(rounds=-1)
         with pytest.raises(ValueError, match=rf"{key}\.epsilon must be in \[0, 1\]"):
             cls(epsilon=2.0)
+
+
+def test_the_online_and_the_plan_mpc_settings_share_one_plans_group():
+    """mpc.candidates, mpc.horizon and mpc.gamma are defined and checked once (stages.settings.MPCPlans), for
+    `mpen plan --method mpc` and the online mpen-mpc alike; each keeps its own rest action (a label there, an
+    index here) and the online one its rounds."""
+    from mpen.experiments.settings import MPCSettings, Rounds
+    from mpen.stages.settings import MPCPlans, MPCPlanSettings
+
+    for cls in (MPCSettings, MPCPlanSettings):
+        assert issubclass(cls, MPCPlans)
+        for name in ("candidates", "horizon", "gamma"):
+            assert cls.__dataclass_fields__[name] is MPCPlans.__dataclass_fields__[name]
+        with pytest.raises(ValueError, match=r"mpc\.horizon must be in \[1, "):
+            cls(horizon=-1)
+        with pytest.raises(ValueError, match=r"mpc\.gamma must be in \(0, 1\]"):
+            cls(gamma=0.0)
+        with pytest.raises(ValueError, match="candidates must be one of"):
+            cls(candidates="all")
+    with pytest.raises(ValueError, match=r"mpc\.rounds must be >= 0"):  # the rounds group checks its own
+        MPCSettings(rounds=-1)
+    assert issubclass(MPCSettings, Rounds) and not issubclass(MPCPlanSettings, Rounds)
+    # the dotted keys keep their order (run digests hash the settings as written)
+    assert [f.name for f in dataclasses.fields(MPCSettings)] == [
+        "rounds", "round_transitions", "epsilon", "candidates", "horizon", "gamma", "rest_action",
+    ]  # fmt: skip

@@ -77,7 +77,7 @@ def test_the_study_runs_end_to_end_on_a_tiny_log(tmp_path):
     (row,) = doc["rows"]
     (cell,) = [r for r in rows if r["method"] == "mpen table"]
     assert row["method"] == "mpen table" and row["gamma"] == 0.95
-    assert row["truth"] == np.mean([-(0.95 ** s) if s < 300 else 0.0 for s in cell["steps"]])
+    assert row["truth"] == np.mean([-(0.95**s) if s < 300 else 0.0 for s in cell["steps"]])
     assert -1 <= row["ci_low"] <= row["estimate"] <= row["ci_high"] <= 0 and row["d3rlpy_fqe"] is None
     assert doc["all"]["policies"] == 1 and doc["all"]["coverage"] in (0.0, 1.0)
     assert "| all | 1 |" in (tmp_path / "estimates.md").read_text()

@@ -10,9 +10,10 @@ from typing import ClassVar
 
 import numpy as np
 
-from mpen.deploy.mpc import candidate_plans, check_candidates
+from mpen.deploy.mpc import candidate_plans
 from mpen.dotted import added
 from mpen.models.settings import ControlConfig, MPENConfig, TrainConfig
+from mpen.stages.settings import MPCPlans
 
 INITIAL_DATA = ("random", "persistent", "behaviour")  # what the MPEN first trains on (mpen.initial)
 
@@ -240,26 +241,14 @@ class RCNNSettings(Rounds):
 
 
 @dataclass(frozen=True)
-class MPCSettings(Rounds):
-    """Model-predictive control on the MPEN (``mpen-mpc``): the candidate plans and the closed-loop rounds.
-
-    The plans are those of ``mpen plan --method mpc`` (:func:`mpen.stages.mpc.candidate_plans`): "nudge"
-    (each action once, then ``rest_action``), "held" (each action throughout) or "both"."""
+class MPCSettings(MPCPlans, Rounds):
+    """Model-predictive control on the MPEN (``mpen-mpc``): the candidate plans of ``mpen plan --method mpc``
+    (:class:`mpen.stages.settings.MPCPlans`: "nudge", each action once, then ``rest_action``; "held", each
+    action throughout; or "both") and the closed-loop rounds."""
 
     prefix: ClassVar[str] = "mpc"
 
-    candidates: str = "nudge"
-    horizon: int = 0  # steps of a plan; 0 = the MPEN's future lags + 1
-    gamma: float = 1.0  # weight gamma^h of the forecast reward h steps ahead
     rest_action: int = 1  # the action index of resting (the cart-pole's 1: no push)
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        check_candidates(self.candidates)
-        if self.horizon < 0:
-            raise ValueError("mpc.horizon must be >= 0")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"mpc.gamma must be in (0, 1], got {self.gamma}")
 
     def plans(self, n_actions: int, future: int) -> np.ndarray:
         """The candidate plans (C, H) of action indices for an MPEN with ``future`` future lags."""

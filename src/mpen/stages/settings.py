@@ -1,13 +1,14 @@
 """The settings of the planners whose settings are their own (mpc, lqr), free of JAX, so that `mpen plan`
 lists its options without loading a stage (the others' are in :mod:`mpen.rl.settings` and
-:mod:`mpen.models.settings`). Each validates its own fields."""
+:mod:`mpen.models.settings`), and the mpc group that the online condition shares (:class:`MPCPlans`). Each
+validates its own fields."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from mpen.deploy.limits import MAX_FIT_HORIZON, MAX_LAGS
 from mpen.deploy.mpc import check_candidates
@@ -75,8 +76,12 @@ class LQRPlanSettings:
 
 
 @dataclass(frozen=True)
-class MPCPlanSettings:
-    """What the mpc controller plans over and how it scores a plan."""
+class MPCPlans:
+    """The candidate plans of model-predictive control and how a plan is scored: the group that `mpen plan
+    --method mpc` (:class:`MPCPlanSettings`) and the online condition ``mpen-mpc``
+    (:class:`mpen.experiments.settings.MPCSettings`) share. Each extends it by its own rest action."""
+
+    prefix: ClassVar[str] = "mpc"  # the settings group's key, for messages
 
     candidates: str = documented(
         "the plans scored at every step: nudge (each action once, then the rest action), held (each action "
@@ -85,6 +90,24 @@ class MPCPlanSettings:
     )
     horizon: int = documented(f"steps of a plan (0: F+1; at most {MAX_LAGS:,})", default=0)  # F: future lags
     gamma: float = documented("weight gamma^h of the forecast reward h steps ahead", default=1.0)
+
+    def __post_init__(self) -> None:
+        parent = getattr(super(), "__post_init__", None)  # a group beside this one (Rounds) checks its own
+        if parent is not None:
+            parent()
+        p = self.prefix
+        check_candidates(self.candidates)
+        h = self.horizon
+        if isinstance(h, bool) or not isinstance(h, int) or not 0 <= h <= MAX_LAGS:
+            raise ValueError(f"{p}.horizon must be in [1, {MAX_LAGS:,}] (0: F+1), got {h!r}")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"{p}.gamma must be in (0, 1], got {self.gamma}")
+
+
+@dataclass(frozen=True)
+class MPCPlanSettings(MPCPlans):
+    """What the mpc controller of `mpen plan` plans over and how it scores a plan."""
+
     members: bool = documented(  # their mean less pessimism standard deviations of their sums
         "score plans by every network of a model fitted with restarts and --forecast mean", default=False
     )
@@ -99,12 +122,7 @@ class MPCPlanSettings:
     )
 
     def __post_init__(self) -> None:
-        check_candidates(self.candidates)
-        h = self.horizon
-        if isinstance(h, bool) or not isinstance(h, int) or not 0 <= h <= MAX_LAGS:
-            raise ValueError(f"mpc.horizon must be in [1, {MAX_LAGS:,}] (0: F+1), got {h!r}")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"mpc.gamma must be in (0, 1], got {self.gamma}")
+        super().__post_init__()
         if not 0.0 <= self.pessimism < math.inf:
             raise ValueError(f"mpc.pessimism must be finite and >= 0, got {self.pessimism}")
         if self.pessimism and not self.members:
