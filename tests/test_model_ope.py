@@ -138,10 +138,16 @@ def test_evaluate_policy_by_a_model_of_the_log(fitted, table_policy, tmp_path):
     again = tmp_path / "k.json"
     invoke(*args, "--out", again)
     assert json.loads(again.read_text())["value"] == doc["value"]  # same seed, same estimate
+    halted = tmp_path / "h.json"  # a tight support: the rollouts halt, the estimate can only fall
+    assert invoke(*args, "--set", "model.halt=0.01", "--out", halted).exit_code == 0
+    h = json.loads(halted.read_text())
+    assert h["settings"]["halt"] == 0.01 and doc["settings"]["halt"] == 0.0
+    assert h["value"] <= doc["value"] and h["value"] == pytest.approx(-1.0, abs=0.05)  # halted at once
     for change, match in (
         (["--method", "mc"], r"must be one of fqe, model"),
         (["--model-steps", "0"], r"--model-steps must be at least 1"),
         (["--model-lags", "-1"], r"--model-lags must be at least 0"),
+        (["--set", "model.halt=-1"], r"model\.halt must be a finite number >= 0"),
     ):
         res = invoke(*args, *change, "--out", tmp_path / "x.json")
         assert_refused(res, match, tmp_path / "x.json")
@@ -154,3 +160,59 @@ def test_plan_with_an_incumbent_by_a_model_of_the_log(fitted, table_policy, tmp_
     assert res.exit_code == 0, res.stderr
     record = json.loads((tmp_path / "same" / "policy.json").read_text())["meta"]["deployment"]
     assert record["kept"] == "incumbent" and record["candidate"]["method"] == "model"
+
+
+def test_a_rollout_that_leaves_the_log_halts_at_the_lowest_value():
+    """model.halt: the halted rollouts against the policy stepped by hand with a brute-force nearest logged
+    row of the action taken (the support radius: the 99th percentile of the logged rows' distances to their
+    nearest same-action neighbour); the rows a policy never leaves keep the plain rollout's value."""
+    rng = np.random.default_rng(2)
+    zdim = 4
+    a_now = 0.08 * rng.normal(size=(zdim, zdim))
+    a_prev = np.zeros((zdim, zdim))
+    b = 0.3 * rng.normal(size=(zdim, 3))
+    c = rng.normal(size=zdim)
+    starts = rng.normal(scale=0.5, size=(3, zdim))
+    n = 300  # the log: rows near the starts, every action, so the rollouts start inside and drift out
+    log_obs = starts[rng.integers(0, 3, n)] + 0.3 * rng.normal(size=(n, zdim))
+    first = np.r_[True, np.zeros(n - 1, bool)]
+    log = mo.Log(log_obs, rng.integers(0, 3, n), np.zeros(n), np.zeros(n, bool), first, 3)
+    policy = QUALITIES["weak angular velocity gain"]
+    to_model = np.array([2, 0, 1])
+    survive = 1.0 - 1.0 / (1.0 + np.exp(3.0))
+    low = -1.5
+    counts = []  # per halt, the halting step of every rollout
+    for halt in (0.5, 2.0, 16.0):
+        cfg = mo.ModelEvalConfig(gamma=0.9, lags=1, horizon=40, halt=halt)
+        fitted = exact_model(cfg, a_now, a_prev, b, c)
+        sup = mo.support(fitted, log, low)
+        for a in range(3):
+            rows = log_obs[log.action == a]
+            d = np.linalg.norm(rows[:, None] - rows[None], axis=2) + np.diag(np.full(len(rows), np.inf))
+            assert sup.radius[a] == pytest.approx(np.quantile(d.min(1), mo.SUPPORT_QUANTILE))
+        got = mo.rollout_values(fitted, starts, policy, to_model, sup)
+        halted = []
+        for e, s0 in enumerate(starts):
+            policy.reset()
+            z, last, value = s0.astype(np.float64), None, 0.0
+            for t in range(cfg.horizon):
+                action = policy.act(z, last)
+                j = to_model[policy.action_index(action)]
+                nearest = np.linalg.norm(log_obs[log.action == j] - z, axis=1).min()
+                if nearest > halt * sup.radius[j]:
+                    value += cfg.gamma**t * survive**t * low
+                    halted.append(t)
+                    break
+                value += cfg.gamma**t * survive**t * float(c @ z)
+                z, last = z + a_now @ z + b[:, j], action
+            assert got[0, e] == pytest.approx(value, rel=1e-4, abs=1e-4), (halt, e)
+        counts.append(halted)
+    steps = np.array(counts)  # (halts, starts): the step at which each rollout halted
+    assert steps.shape == (3, 3) and (steps[0] >= 1).all(), "the starts lie inside the log's support"
+    assert (np.diff(steps, axis=0) >= 0).all() and steps[-1].min() > steps[0].max(), "wider, later"
+    far = mo.ModelEvalConfig(gamma=0.9, lags=1, horizon=40, halt=1e9)
+    fitted = exact_model(far, a_now, a_prev, b, c)
+    np.testing.assert_array_equal(
+        mo.rollout_values(fitted, starts, policy, to_model, mo.support(fitted, log, low)),
+        mo.rollout_values(fitted, starts, policy, to_model),
+    )

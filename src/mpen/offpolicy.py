@@ -323,9 +323,10 @@ def evaluate_with_model(
     fitted = model_ope.fit(cfg, log, seed, progress)
     bounds = fqe_.value_range(log.reward[log.scored], log.terminal[log.scored], cfg.gamma)
     starts = data.transitions.obs[data.transitions.episode_starts]
+    sup = model_ope.support(fitted, log, bounds[0]) if cfg.halt > 0 else None
     out = []
     for p, actions in zip(policies, to_log, strict=True):
-        values = model_ope.rollout_values(fitted, starts, p, actions)
+        values = model_ope.rollout_values(fitted, starts, p, actions, sup)
         r = model_ope.summarize(cfg, values, fitted.counts, bounds)
         out.append(
             r

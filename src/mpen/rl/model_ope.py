@@ -13,6 +13,14 @@ probability of not having failed before it. Plant dynamics are smooth where a va
 is why a model may extrapolate further than a Q function; where neither the model nor the log knows what
 happens, the estimate is still a guess.
 
+Pessimism where the log is silent (``halt``, after MOReL's unknown-state halt; Kidambi et al. 2020): a
+rollout whose current standardized observation, with the action it takes, lies further from every logged row
+of that action than ``halt`` support radii halts there and is counted at the lowest value the rewards allow
+from then on (for a failure reward of -1 and 0 else: a failure at that step). The support radius of an
+action is the 99th percentile of the distances between its logged rows and their nearest neighbour among
+them, so a policy that stays where the log has been is not touched, and one that leaves it gets no credit
+for what the model guesses there.
+
 The interval: ``bootstrap`` models, each trained on a resample of the log's episodes (with replacement),
 each rolling the policy out from the starts of its own resample; the reported value is the mean of those
 and of the model on all episodes (bagging, as in FQE), the interval their percentile interval.
@@ -49,6 +57,7 @@ class ModelEvalConfig:
     horizons: float = 5.0
     bootstrap: int = 10  # models on episode resamples for the interval (0 = the model on all episodes only)
     level: float = 0.9  # central mass of the percentile interval
+    halt: float = 0.0  # a rollout this many support radii from the log halts at the lowest value (0: never)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
@@ -66,6 +75,8 @@ class ModelEvalConfig:
             raise ValueError(f"model.level must be in (0, 1), got {self.level}")
         if not 0 < self.learning_rate < math.inf:
             raise ValueError(f"model.learning_rate must be positive, got {self.learning_rate}")
+        if not 0.0 <= self.halt < math.inf:
+            raise ValueError(f"model.halt must be a finite number >= 0 (0: never halt), got {self.halt}")
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"model.hidden must be positive layer widths, got {self.hidden}")
 
@@ -275,13 +286,65 @@ def fit(
     return Fitted(cfg, nets, counts, mean, std, delta_std, r_mean, r_std, log.n_actions, z.shape[1])
 
 
+#: the quantile of a logged row's distance to its nearest neighbour (same action) that is one support radius
+SUPPORT_QUANTILE = 0.99
+
+
+@dataclass
+class Support:
+    """Where the log has been: per model action a k-d tree of the standardized observations of the logged
+    rows that take it (None where no row does), the support radius of each, and the value a halted rollout
+    is counted at from its halting step on."""
+
+    trees: list
+    radius: np.ndarray  # (A,)
+    halt: float  # rollouts further than halt * radius halt
+    low: float  # the value from a halting step on
+
+
+def support(fitted: Fitted, log: Log, low: float, halt: float | None = None) -> Support:
+    """The log's :class:`Support` for ``fitted``'s standardization (``low``: the lowest value the rewards
+    allow, :func:`mpen.rl.fqe.value_range`; ``halt``: default ``fitted.cfg.halt``)."""
+    from scipy.spatial import cKDTree
+
+    z = (np.asarray(log.obs, np.float64) - fitted.obs_mean) / fitted.obs_std
+    trees, radius = [], np.full(log.n_actions, np.inf)
+    for a in range(log.n_actions):
+        rows = z[log.action == a]
+        tree = cKDTree(rows) if len(rows) else None
+        if len(rows) >= 2:
+            nearest = tree.query(rows, k=2)[0][:, 1]
+            radius[a] = max(float(np.quantile(nearest, SUPPORT_QUANTILE)), 1e-9)
+        trees.append(tree)
+    return Support(trees, radius, fitted.cfg.halt if halt is None else halt, low)
+
+
+def outside_support(sup: Support, z: np.ndarray, action: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(len(rows),) whether each of ``rows`` of the standardized observations z (B, Z), taking the model
+    actions ``action`` (B,), lies further than ``sup.halt`` support radii from every logged row of its
+    action (an action the log takes once or never is always outside)."""
+    out = np.ones(len(rows), bool)
+    for a in np.unique(action[rows]):
+        pick = action[rows] == a
+        tree = sup.trees[a]
+        if tree is None or not np.isfinite(sup.radius[a]):
+            continue
+        dist = tree.query(z[rows[pick]], k=1)[0]
+        out[pick] = dist > sup.halt * sup.radius[a]
+    return out
+
+
 def _push(window: np.ndarray, row: np.ndarray) -> np.ndarray:
     """Windows (B, W, ...) shifted by one row: the oldest out, ``row`` (B, ...) in as the newest."""
     return np.concatenate([window[:, 1:], row[:, None]], axis=1)
 
 
 def rollout_values(
-    fitted: Fitted, start_obs: np.ndarray, policy: Any, to_model_action: np.ndarray
+    fitted: Fitted,
+    start_obs: np.ndarray,
+    policy: Any,
+    to_model_action: np.ndarray,
+    sup: Support | None = None,
 ) -> np.ndarray:
     """(M, E) expected discounted returns of ``policy`` from E start observations (raw units) through each
     of the M models, every step's reward weighted by the probability of no failure before it.
@@ -290,7 +353,8 @@ def rollout_values(
     ``action_dim`` and
     ``normalize``, and ``choose``), stepped side by side on all M x E rollouts with its own recall windows,
     as :func:`mpen.data.simulate.run_lengths` steps it on the plant. ``to_model_action`` (A,) maps the
-    policy's action indices to the log's (the model's)."""
+    policy's action indices to the log's (the model's). With ``sup`` (:func:`support`), a rollout that leaves
+    the log's support halts there at ``sup.low`` (the module's docstring)."""
     cfg, net = fitted.cfg, policy.net
     m, e, zdim = fitted.members, len(start_obs), fitted.n_obs
     b = m * e
@@ -313,7 +377,13 @@ def rollout_values(
         last = eye_pi[a_pi]
         z = (raw - fitted.obs_mean) / fitted.obs_std
         m_z, m_valid = _push(m_z, z), _push(m_valid, ones)
-        m_act = _push(m_act, eye_model[to_model_action[a_pi]])
+        a_model = to_model_action[a_pi]
+        m_act = _push(m_act, eye_model[a_model])
+        if sup is not None:
+            live = np.flatnonzero(alive > 0.0)
+            off = live[outside_support(sup, z, a_model, live)]
+            value[off] += cfg.gamma**t * alive[off] * sup.low
+            alive[off] = 0.0
         x = features(m_z, m_act, m_valid).reshape(m, e, -1)
         out = np.asarray(_predict(fitted.nets, jnp.asarray(x)), np.float64).reshape(b, -1)
         reward = out[:, -2] * fitted.reward_std + fitted.reward_mean

@@ -1,0 +1,126 @@
+"""The model method's halt off the log's support (``model.halt``) on the mpen policies of a `run.py` run, for
+several halts at once: per log, one set of one-step models (`mpen evaluate-policy --method model`'s
+defaults), every policy rolled out through them once per halt, against its truth on the plant.
+
+    python studies/offline_peer/halt_dev.py --run runs/offline-dev --halts 0,1,2,4 [--logs pd-5000]
+
+Writes ``RUN/NAME/LOG.json`` per log (resumable: a written log is skipped) and ``RUN/NAME.json`` / ``.md``:
+per halt, the summary of estimates.py (coverage, median width, Spearman, misordered pairs), in all and per
+log kind. Development work: run it on development logs only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import json
+import sys
+import time
+from pathlib import Path
+
+from estimates import _row, _write, summary
+from run import MPEN_VARIANTS, policy_dir
+
+
+def mpen_cells(cells: Path) -> list[dict]:
+    """The run.py cells of a log's mpen policies."""
+    out = []
+    for path in sorted(cells.glob("*.json")):
+        cell = json.loads(path.read_text())
+        if "-raw" not in path.name and cell.get("method") in MPEN_VARIANTS:
+            out.append(cell)
+    return out
+
+
+def model_settings(gamma: float):
+    """`mpen evaluate-policy --method model`'s default settings (read from the command's signature)."""
+    from mpen.cli.estimate import estimate_settings, evaluate_policy
+
+    d = {k: v.default for k, v in inspect.signature(evaluate_policy).parameters.items()}
+    keys = ("bootstrap", "fqe_iterations", "fqe_steps", "level", "model_lags", "model_steps")
+    return estimate_settings("model", gamma, *(d[k] for k in keys))
+
+
+def halt_log(log: Path, cells: Path, halts: list[float], args) -> dict:
+    """Every mpen policy of one log, estimated by the model method at each halt (one model fit)."""
+    from mpen.deploy.policy import load_policy
+    from mpen.offpolicy import model_log, policy_to_log_actions, read_for_policy
+    from mpen.rl import fqe as fqe_
+    from mpen.rl import model_ope
+
+    todo = mpen_cells(cells)
+    policies = [load_policy(cells / policy_dir(c["method"])) for c in todo]
+    data = read_for_policy(log, policies[0])
+    cfg = model_settings(args.gamma)
+    mlog = model_log(data, len(data.action_labels))
+    start = time.monotonic()
+    fitted = model_ope.fit(cfg, mlog, seed=0)
+    fit_s = time.monotonic() - start
+    bounds = fqe_.value_range(mlog.reward[mlog.scored], mlog.terminal[mlog.scored], cfg.gamma)
+    starts = data.transitions.obs[data.transitions.episode_starts]
+    base = model_ope.support(fitted, mlog, bounds[0], halt=1.0)
+    rows: dict[str, list[dict]] = {str(h): [] for h in halts}
+    for cell, policy in zip(todo, policies, strict=True):
+        actions = policy_to_log_actions(policy, data)
+        for h in halts:
+            sup = dataclasses.replace(base, halt=h) if h > 0 else None
+            values = model_ope.rollout_values(fitted, starts, policy, actions, sup)
+            est = model_ope.summarize(cfg, values, fitted.counts, bounds)
+            rows[str(h)].append(_row(cell, est, None, args))
+        print(f"halt_dev: {log.stem}: {cell['method']}", file=sys.stderr, flush=True)
+    return {"log": log.stem, "fit_s": fit_s, "seconds": time.monotonic() - start, "rows": rows,
+            "radius": base.radius.tolist(), "settings": cfg.to_dict()}  # fmt: skip
+
+
+def report(run: Path, name: str, halts: list[float]) -> str:
+    docs = [json.loads(p.read_text()) for p in sorted((run / name).glob("*.json"))]
+    lines = ["| halt | kinds | policies | truths inside | median width | Spearman | misordered |"]
+    lines.append("|---" * 7 + "|")
+    out = {}
+    for h in halts:
+        rows = [r for d in docs for r in d["rows"].get(str(h), [])]
+        groups = {"all": rows} | {
+            k: [r for r in rows if r["kind"] == k] for k in sorted({r["kind"] for r in rows})
+        }
+        out[str(h)] = {g: summary(rs) for g, rs in groups.items()}
+        for g, s in out[str(h)].items():
+            rho = "" if s["spearman"] is None else f"{s['spearman']:.2f}"
+            lines.append(
+                f"| {h:g} | {g} | {s['policies']} | {100 * s['coverage']:.0f} % | {s['median_width']:.3f} | "
+                f"{rho} | {len(s['misordered'])} |"
+            )
+    (run / f"{name}.json").write_text(json.dumps({"halts": out, "logs": docs}, indent=1) + "\n")
+    table = "\n".join(lines) + "\n"
+    (run / f"{name}.md").write_text(table)
+    return table
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run", type=Path, required=True, help="a run.py output directory")
+    p.add_argument("--halts", default="0,1,2,4", help="model.halt values (0: no halt)")
+    p.add_argument("--gamma", type=float, default=0.99)
+    p.add_argument("--cap", type=int, default=100_000)
+    p.add_argument("--logs", default="", help="only these logs (comma-separated names)")
+    p.add_argument("--name", default="halt-dev")
+    p.add_argument("--report", action="store_true", help="only write NAME.json and NAME.md")
+    args = p.parse_args(argv)
+    halts = [float(h) for h in args.halts.split(",")]
+    if not args.report:
+        (args.run / args.name).mkdir(parents=True, exist_ok=True)
+        only = {n for n in args.logs.split(",") if n}
+        for log in sorted((args.run / "logs").glob("*.csv")):
+            out = args.run / args.name / f"{log.stem}.json"
+            if (only and log.stem not in only) or out.exists():
+                continue
+            cells = args.run / "cells" / log.stem
+            if not mpen_cells(cells):
+                continue
+            _write(out, halt_log(log, cells, halts, args))
+    print(report(args.run, args.name, halts))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
