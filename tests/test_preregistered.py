@@ -10,7 +10,7 @@ import subprocess
 import pytest
 from conftest import invoke
 
-from mpen.preregistered import ClaimsError, check_file, load_claims, run_claim
+from mpen.preregistered import ClaimsError, check_file, evaluate, load_claims, run_claim
 
 TINY = [
     "reproduce", "--conditions", "full", "--eval-runs", "2", "--set", "protocol.random_steps=300",
@@ -59,6 +59,10 @@ OTHER += "checks = [{condition = 'full', metric = 'kept_solved', at_least = 0.9}
             "exactly one",
         ),
         (claims_toml(checks=['{condition = "full", metric = "solved_within", at_least = 1}']), "within"),
+        (
+            claims_toml(checks=['{condition = "full", metric = "kept_solved", at_least = "full"}']),
+            "names another condition",
+        ),
         (claims_toml(seeds=(5, 2)), "seed block"),
         (claims_toml(spent="[[3]]"), "seed block"),
         ("[claims.a]\nsays = 1", "missing"),
@@ -184,4 +188,33 @@ def test_stored_results_are_read_with_bounds(tmp_path):
     (run / "results.json").write_text('{"conditions": {}}')
     os.mkfifo(run / "summary.json")
     with pytest.raises(ClaimsError, match="summary"):
+        evaluate(claims.claims["tiny"], run)
+
+
+def test_a_check_against_another_condition_reads_its_value_on_the_same_run(tmp_path):
+    """at_least / at_most naming a condition: the bound is that condition's value of the same metric on the
+    run (recorded as bound_value); an undefined side fails; a condition the run lacks is refused."""
+    checks = [
+        '{condition = "mpen", metric = "late_balanced_median", at_least = "full"}',
+        '{condition = "full", metric = "late_balanced_median", at_least = "mpen"}',
+        '{condition = "mpen", metric = "median_transitions_to_solve", at_most = "full"}',
+        '{condition = "mpen", metric = "late_balanced_median", at_most = 1e9}',
+    ]
+    claims = load_claims(write(tmp_path, claims_toml(checks=checks)))
+    run = tmp_path / "run"
+    run.mkdir()
+    late, solve = "late_balanced_median", "median_transitions_to_solve"
+    rows = [
+        {"condition": "mpen", "axis": "transitions", late: 900.0, solve: 5.0},
+        {"condition": "full", "axis": "transitions", late: 400.0, solve: None},
+    ]
+    (run / "summary.json").write_text(json.dumps(rows))
+    (run / "results.json").write_text(json.dumps({"conditions": {"mpen": {}, "full": {}}}))
+    got = evaluate(claims.claims["tiny"], run)
+    assert [(c["value"], c.get("bound_value"), c["holds"]) for c in got] == [
+        (900.0, 400.0, True), (400.0, 900.0, False), (5.0, None, False), (900.0, None, True),
+    ]  # fmt: skip
+    assert got[0]["at_least"] == "full" and "bound_value" not in got[3]
+    (run / "results.json").write_text(json.dumps({"conditions": {"mpen": {}}}))
+    with pytest.raises(ClaimsError, match="no condition full"):
         evaluate(claims.claims["tiny"], run)

@@ -18,8 +18,10 @@ The file (``claims/claims.toml`` in the repository)::
 A check's metric is a field of the run's summary (``summary.json``: ``solved_fraction``,
 ``median_transitions_to_solve``, ``kept_solved``, ``late_balanced_median``, ...) or ``solved_within``
 (the share of trials first solved by ``within`` transitions on the run's axis); it has ``at_least`` or
-``at_most``. A result holds its claim's definition and its digest: changing a claim after its run is
-found by :func:`check_file`, and running it again is refused (its block is spent).
+``at_most``, a number or another condition of the same run (``{condition = "mpen", metric =
+"late_balanced_median", at_least = "full"}``: mpen's at least full's). A result holds its claim's
+definition and its digest: changing a claim after its run is found by :func:`check_file`, and running it
+again is refused (its block is spent).
 """
 
 from __future__ import annotations
@@ -65,11 +67,12 @@ class ClaimsError(ValueError):
 
 @dataclass(frozen=True)
 class Check:
-    """One condition's metric against a bound (``at_least`` or ``at_most``)."""
+    """One condition's metric against a bound (``at_least`` or ``at_most``): a number, or another
+    condition's name, whose value of the same metric on the same run is the bound."""
 
     condition: str
     metric: str
-    bound: float
+    bound: float | str
     at_least: bool
     within: int | None = None  # solved_within only
 
@@ -86,10 +89,19 @@ class Check:
         value = row[self.metric]
         return None if value is None else float(value)
 
-    def holds(self, value: float | None) -> bool:
-        if value is None or not math.isfinite(value):
+    def bound_value(self, summary: list[dict], doc: dict, axis: str) -> float | None:
+        """The bound on a run: the number, or the other condition's value of the metric."""
+        if not isinstance(self.bound, str):
+            return self.bound
+        return Check(self.bound, self.metric, 0.0, self.at_least, self.within).value(summary, doc, axis)
+
+    def holds(self, value: float | None, bound: float | None = None) -> bool:
+        """Whether ``value`` meets the bound (``bound``: its value on the run, for a condition's name);
+        an undefined value or bound does not."""
+        bound = self.bound if bound is None and not isinstance(self.bound, str) else bound
+        if value is None or bound is None or not math.isfinite(value) or not math.isfinite(bound):
             return False
-        return value >= self.bound if self.at_least else value <= self.bound
+        return value >= bound if self.at_least else value <= bound
 
     def to_dict(self) -> dict:
         out: dict[str, Any] = {"condition": self.condition, "metric": self.metric}
@@ -170,12 +182,18 @@ def _check(raw: Any, where: str) -> Check:
     if ("at_least" in raw) == ("at_most" in raw):
         raise ClaimsError(f"{where}: give exactly one of at_least and at_most")
     key = "at_least" if "at_least" in raw else "at_most"
+    bound = raw[key]
+    if isinstance(bound, str):
+        if not bound or bound == condition:
+            raise ClaimsError(f"{where}: {key} names another condition (or is a number)")
+    else:
+        bound = _number(bound, f"{where}: {key}")
     within = raw.get("within")
     if (metric == "solved_within") != (within is not None):
         raise ClaimsError(f"{where}: within (transitions) goes with the metric solved_within, and only there")
     if within is not None and (isinstance(within, bool) or not isinstance(within, int) or within < 0):
         raise ClaimsError(f"{where}: within must be a non-negative integer")
-    return Check(condition, metric, _number(raw[key], f"{where}: {key}"), key == "at_least", within)
+    return Check(condition, metric, bound, key == "at_least", within)
 
 
 def _claim(name: str, raw: Any, where: str) -> Claim:
@@ -289,10 +307,14 @@ def evaluate(claim: Claim, run_dir: Path) -> list[dict]:
     axis = summary[0]["axis"] if summary else "transitions"
     out = []
     for c in claim.checks:
-        if c.condition not in doc["conditions"]:
-            raise ClaimsError(f"claim {claim.name}: the run has no condition {c.condition}")
-        value = c.value(summary, doc, axis)
-        out.append({**c.to_dict(), "value": value, "holds": c.holds(value)})
+        for name in (c.condition, c.bound):
+            if isinstance(name, str) and name not in doc["conditions"]:
+                raise ClaimsError(f"claim {claim.name}: the run has no condition {name}")
+        value, bound = c.value(summary, doc, axis), c.bound_value(summary, doc, axis)
+        entry = {**c.to_dict(), "value": value, "holds": c.holds(value, bound)}
+        if isinstance(c.bound, str):
+            entry["bound_value"] = bound
+        out.append(entry)
     return out
 
 

@@ -56,7 +56,8 @@ def run(
     except ClaimsError as e:
         fail(str(e))
     for c in doc["checks"]:
-        bound = f">= {c['at_least']:g}" if "at_least" in c else f"<= {c['at_most']:g}"
+        sign, limit = (">=", c["at_least"]) if "at_least" in c else ("<=", c["at_most"])
+        bound = f"{sign} {limit} ({c['bound_value']})" if isinstance(limit, str) else f"{sign} {limit:g}"
         within = f" (within {c['within']:,})" if "within" in c else ""
         verdict = "holds" if c["holds"] else "fails"
         typer.echo(f"{c['condition']} {c['metric']}{within}: {c['value']} {bound}: {verdict}")
