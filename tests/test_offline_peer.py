@@ -81,3 +81,22 @@ def test_the_study_runs_end_to_end_on_a_tiny_log(tmp_path):
     assert -1 <= row["ci_low"] <= row["estimate"] <= row["ci_high"] <= 0 and row["d3rlpy_fqe"] is None
     assert doc["all"]["policies"] == 1 and doc["all"]["coverage"] in (0.0, 1.0)
     assert "| all | 1 |" in (tmp_path / "estimates.md").read_text()
+    # the model method at several halts on one fit (halt_dev.py): halt 0 is `mpen evaluate-policy --method
+    # model` itself, the same estimate to the last digit
+    halt_dev = load_script("studies/offline_peer/halt_dev.py")
+    quick = ["--run", tmp_path, "--halts", "0,3", "--gamma", "0.95", "--cap", "300"]
+    assert halt_dev.main([str(a) for a in [*quick, "--bootstrap", "2", "--model-steps", "200"]]) == 0
+    (log_doc,) = json.loads((tmp_path / "halt-dev.json").read_text())["logs"]
+    plain, halted = log_doc["rows"]["0.0"][0], log_doc["rows"]["3.0"][0]
+    assert plain["truth"] == row["truth"] and halted["method"] == "mpen table"
+    from mpen.deploy.policy import load_policy
+    from mpen.offpolicy import evaluate_with_model, read_for_policy
+    from mpen.rl.model_ope import ModelEvalConfig
+
+    policy = load_policy(tmp_path / "cells" / "pd-2" / "policy-mpen-table")
+    data = read_for_policy(tmp_path / "logs" / "pd-2.csv", policy)
+    (direct,) = evaluate_with_model([policy], data, ModelEvalConfig(gamma=0.95, bootstrap=2, steps=200))
+    assert (plain["estimate"], plain["ci_low"], plain["ci_high"]) == (
+        direct["value"], direct["ci_low"], direct["ci_high"],
+    )  # fmt: skip
+    assert -1 <= halted["ci_low"] <= halted["estimate"] <= halted["ci_high"] <= 0

@@ -185,6 +185,14 @@ def summary(rows: list[dict]) -> dict:
     }
 
 
+def summary_cells(s: dict) -> str:
+    """A :func:`summary` as table cells: policies | truths inside | median width | Spearman | misordered."""
+    cov = "" if s["coverage"] is None else f"{100 * s['coverage']:.0f} %"
+    width = "" if s["median_width"] is None else f"{s['median_width']:.3f}"
+    rho = "" if s["spearman"] is None else f"{s['spearman']:.2f}"
+    return f"{s['policies']} | {cov} | {width} | {rho} | {len(s['misordered'])}"
+
+
 def report(run: Path, name: str = "estimates") -> str:
     rows = [
         json.loads(p.read_text())
@@ -214,10 +222,7 @@ def report(run: Path, name: str = "estimates") -> str:
         "|---" * 6 + "|",
     ]
     for group, s in [("all", doc["all"]), *doc["kinds"].items()]:
-        cov = "" if s["coverage"] is None else f"{100 * s['coverage']:.0f} %"
-        width = "" if s["median_width"] is None else f"{s['median_width']:.3f}"
-        rho = "" if s["spearman"] is None else f"{s['spearman']:.2f}"
-        lines.append(f"| {group} | {s['policies']} | {cov} | {width} | {rho} | {len(s['misordered'])} |")
+        lines.append(f"| {group} | {summary_cells(s)} |")
     table = "\n".join(lines) + "\n"
     (run / f"{name}.md").write_text(table)
     return table

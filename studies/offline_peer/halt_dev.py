@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from estimates import _row, _write, summary
+from estimates import _row, _write, summary, summary_cells
 from run import MPEN_VARIANTS, policy_dir
 
 
@@ -33,11 +33,13 @@ def mpen_cells(cells: Path) -> list[dict]:
     return out
 
 
-def model_settings(gamma: float):
-    """`mpen evaluate-policy --method model`'s default settings (read from the command's signature)."""
+def model_settings(gamma: float, **given):
+    """`mpen evaluate-policy --method model`'s default settings (read from the command's signature), with
+    the options ``given`` (e.g. ``bootstrap``, ``model_steps``; None: the default)."""
     from mpen.cli.estimate import estimate_settings, evaluate_policy
 
     d = {k: v.default for k, v in inspect.signature(evaluate_policy).parameters.items()}
+    d |= {k: v for k, v in given.items() if v is not None}
     keys = ("bootstrap", "fqe_iterations", "fqe_steps", "level", "model_lags", "model_steps")
     return estimate_settings("model", gamma, *(d[k] for k in keys))
 
@@ -52,7 +54,7 @@ def halt_log(log: Path, cells: Path, halts: list[float], args) -> dict:
     todo = mpen_cells(cells)
     policies = [load_policy(cells / policy_dir(c["method"])) for c in todo]
     data = read_for_policy(log, policies[0])
-    cfg = model_settings(args.gamma)
+    cfg = model_settings(args.gamma, bootstrap=args.bootstrap, model_steps=args.model_steps)
     mlog = model_log(data, len(data.action_labels))
     start = time.monotonic()
     fitted = model_ope.fit(cfg, mlog, seed=0)
@@ -85,11 +87,7 @@ def report(run: Path, name: str, halts: list[float]) -> str:
         }
         out[str(h)] = {g: summary(rs) for g, rs in groups.items()}
         for g, s in out[str(h)].items():
-            rho = "" if s["spearman"] is None else f"{s['spearman']:.2f}"
-            lines.append(
-                f"| {h:g} | {g} | {s['policies']} | {100 * s['coverage']:.0f} % | {s['median_width']:.3f} | "
-                f"{rho} | {len(s['misordered'])} |"
-            )
+            lines.append(f"| {h:g} | {g} | {summary_cells(s)} |")
     (run / f"{name}.json").write_text(json.dumps({"halts": out, "logs": docs}, indent=1) + "\n")
     table = "\n".join(lines) + "\n"
     (run / f"{name}.md").write_text(table)
@@ -103,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--cap", type=int, default=100_000)
     p.add_argument("--logs", default="", help="only these logs (comma-separated names)")
+    p.add_argument("--bootstrap", type=int, default=None, help="models on resamples (default: the command's)")
+    p.add_argument("--model-steps", type=int, default=None, help="Adam steps per model (default: its)")
     p.add_argument("--name", default="halt-dev")
     p.add_argument("--report", action="store_true", help="only write NAME.json and NAME.md")
     args = p.parse_args(argv)
