@@ -4,11 +4,17 @@ pipeline end to end on a tiny log (mpen's side and the logging controller; d3rlp
 from __future__ import annotations
 
 import json
+import subprocess
+from pathlib import Path
 
 import numpy as np
+import pytest
 from conftest import load_script
 from frames import N_ACTIONS, Stacked, frames
 from logs import KINDS, make_log, obs_columns
+
+STUDY = Path(__file__).resolve().parents[1] / "studies" / "offline_peer"
+OFFLINE_PYTHON = Path(__file__).resolve().parents[1] / ".venv-offline" / "bin" / "python"
 
 
 def test_logs_have_their_size_and_behaviour():
@@ -100,3 +106,56 @@ def test_the_study_runs_end_to_end_on_a_tiny_log(tmp_path):
         direct["value"], direct["ci_low"], direct["ci_high"],
     )  # fmt: skip
     assert -1 <= halted["ci_low"] <= halted["estimate"] <= halted["ci_high"] <= 0
+
+
+def test_the_numpy_q_policy_is_the_greedy_action_of_its_networks():
+    """numpy_q.QPolicy on hand-made one-layer networks: DQN's argmax of the critics' mean, BCQ's argmax among
+    the actions the imitator finds at least `flexibility` times as probable as its favourite."""
+    from numpy_q import QPolicy
+
+    def net(prefix, w1, w_out):  # one ReLU layer (identity on positive inputs), then the head
+        return {
+            f"{prefix}_encoder._layers.0.weight": np.asarray(w1, float),
+            f"{prefix}_encoder._layers.0.bias": np.zeros(len(w1)),
+            f"{prefix}_fc.weight": np.asarray(w_out, float),
+            f"{prefix}_fc.bias": np.zeros(len(w_out)),
+        }
+
+    eye = np.eye(3)
+    x = np.array([[1.0, 0.2, 0.5], [0.1, 0.3, 2.0], [0.0, 0.0, 0.0]])
+    two = net("q.0.", eye, eye) | net("q.1.", eye, [[0, 0, 0], [4, 0, 0], [0, 0, 0]])  # critic 1: a1 = 4 x0
+    q = QPolicy(two)
+    np.testing.assert_allclose(q.values(x), (x + x[:, [0]] * np.array([0, 4, 0])) / 2)
+    assert q.predict(x).tolist() == [1, 2, 0]  # a tie (all zero) goes to the first action, as in torch
+    # BCQ: the imitator's logits are x scaled by 10: only actions within log(0.3) of the top stay allowed
+    bcq = QPolicy(net("q.0.", eye, eye) | net("imitator.", eye, 10 * eye), flexibility=0.3)
+    allowed = 10 * x - 10 * x.max(axis=1, keepdims=True) > np.log(0.3)
+    q_norm = x - x.min(axis=1, keepdims=True) + 1e-5
+    assert bcq.predict(x).tolist() == (q_norm * allowed).argmax(axis=1).tolist() == [0, 2, 0]
+
+
+@pytest.mark.skipif(not OFFLINE_PYTHON.exists(), reason="needs studies/offline_peer/venv.sh's environment")
+def test_the_numpy_q_policy_acts_as_d3rlpy_does(tmp_path):
+    """Every exported algorithm's NumPy policy against d3rlpy's own predict on 2,000 inputs (briefly trained
+    networks on a tiny log, in the offline environment; skipped where it is missing, as in CI)."""
+    code = f"""
+import sys; sys.path.insert(0, {str(STUDY)!r})
+import numpy as np, d3rlpy, torch
+from d3rlpy_run import export, fit, make
+from numpy_q import QPolicy
+rng = np.random.default_rng(0)
+obs = rng.normal(size=(400, 5)).astype(np.float32)
+term = np.zeros(400, np.float32); term[99::100] = 1
+ds = d3rlpy.dataset.MDPDataset(observations=obs, actions=rng.integers(0, 3, 400), rewards=-term,
+    terminals=term, action_space=d3rlpy.ActionSpace.DISCRETE, action_size=3)
+x = rng.normal(scale=2.0, size=(2000, 5)).astype(np.float32)
+for name in ("DQN", "DoubleDQN", "DiscreteCQL", "DiscreteBCQ"):
+    algo = make(name, 1, "none"); fit(algo, ds, 30)
+    path = {str(tmp_path)!r} + f"/{{name}}.npz"; export(algo, path)
+    got, want = QPolicy.load(path).predict(x), algo.predict(x)
+    assert (got == want).mean() >= 0.999, (name, (got == want).mean())
+    print(name, "ok", len(set(want.tolist())))
+"""
+    done = subprocess.run([str(OFFLINE_PYTHON), "-c", code], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.count(" ok ") == 4, done.stdout

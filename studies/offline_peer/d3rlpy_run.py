@@ -69,6 +69,20 @@ def estimates(algo, dataset, log: pd.DataFrame, x: np.ndarray, first: np.ndarray
     return out
 
 
+def export(algo, path: Path) -> None:
+    """The trained networks as NumPy arrays for ``numpy_q.QPolicy``: the critics ("q.CRITIC.*"), and for
+    DiscreteBCQ its imitator ("imitator.*") and action flexibility. Refused with an observation scaler,
+    which the NumPy policy does not apply."""
+    if algo.observation_scaler is not None:
+        raise SystemExit("--export: the NumPy policy has no observation scaler; use --scaler none")
+    mods = algo.impl.modules
+    params = {f"q.{k}": v.detach().cpu().numpy() for k, v in mods.q_funcs.state_dict().items()}
+    if hasattr(mods, "imitator"):
+        params |= {f"imitator.{k}": v.detach().cpu().numpy() for k, v in mods.imitator.state_dict().items()}
+        params["flexibility"] = np.float64(algo.config.action_flexibility)
+    np.savez(path, **params)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, required=True)
@@ -86,6 +100,7 @@ def main() -> None:
     p.add_argument("--choices", type=Path, help="also write the log with the policy's action at every row")
     p.add_argument("--fqe-steps", type=int, default=0, help="> 0: d3rlpy's own FQE of the policy, this long")
     p.add_argument("--gamma", type=float, default=0.99, help="the discount of the FQE value")
+    p.add_argument("--export", type=Path, help="also write the trained networks as NumPy arrays (.npz)")
     args = p.parse_args()
     torch.set_num_threads(1)
     log = pd.read_csv(args.data)
@@ -130,6 +145,9 @@ def main() -> None:
         "d3rlpy": d3rlpy.__version__,
         "torch": torch.__version__,
     }
+    if args.export is not None:
+        export(algo, args.export)
+        out["export"] = str(args.export)
     args.out.write_text(json.dumps(out, indent=1) + "\n")
 
 
