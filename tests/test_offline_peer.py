@@ -159,3 +159,39 @@ for name in ("DQN", "DoubleDQN", "DiscreteCQL", "DiscreteBCQ"):
     done = subprocess.run([str(OFFLINE_PYTHON), "-c", code], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.count(" ok ") == 4, done.stdout
+
+
+def test_a_stacked_policy_rolls_out_through_a_model_as_it_acts_on_the_plant():
+    """numpy_q.RolloutPolicy in the model method's rollouts (an exact linear model of test_model_ope) against
+    the plant-side frames.Stacked stepped by hand on the same system: the same actions, so the same value."""
+    from numpy_q import RolloutPolicy
+    from test_model_ope import exact_model
+
+    from mpen.rl import model_ope as mo
+
+    class Linear:  # a deterministic policy of its frames: misplaced frames give other actions
+        def __init__(self, w):
+            self.w = w
+
+        def predict(self, x):
+            return np.argmax(x @ self.w, axis=1)
+
+    rng = np.random.default_rng(4)
+    zdim = 3
+    a_now, a_prev = 0.05 * rng.normal(size=(zdim, zdim)), np.zeros((zdim, zdim))
+    b, c = 0.2 * rng.normal(size=(zdim, 3)), rng.normal(size=zdim)
+    starts = rng.normal(scale=0.5, size=(2, zdim))
+    cfg = mo.ModelEvalConfig(gamma=0.9, lags=1, horizon=12)
+    fitted = exact_model(cfg, a_now, a_prev, b, c)
+    survive = 1.0 - 1.0 / (1.0 + np.exp(3.0))
+    for k in (1, 3):
+        w = rng.normal(size=(zdim + (k - 1) * (zdim + N_ACTIONS), N_ACTIONS))
+        got = mo.rollout_values(fitted, starts, RolloutPolicy(Linear(w), k, N_ACTIONS), np.arange(3))
+        for e, s0 in enumerate(starts):
+            plant = Stacked(Linear(w), k, zdim)
+            z, value = s0.astype(np.float64), 0.0
+            for t in range(cfg.horizon):
+                a = plant.act(z)
+                value += cfg.gamma**t * survive**t * float(c @ z)
+                z = z + a_now @ z + b[:, a]
+            assert got[0, e] == pytest.approx(value, rel=1e-4, abs=1e-4), (k, e)

@@ -64,3 +64,35 @@ class QPolicy:
         log_probs = logits - np.logaddexp.reduce(logits, axis=1, keepdims=True)
         mask = (log_probs - log_probs.max(axis=1, keepdims=True)) > np.log(self.flexibility)
         return ((q - q.min(axis=1, keepdims=True) + 1e-5) * mask).argmax(axis=1)
+
+
+class _Frames:
+    """What the model method's rollouts read of a policy's recall (``past``, ``action_dim``, ``normalize``)
+    for a policy on k stacked frames of raw observations."""
+
+    def __init__(self, k: int, n_actions: int):
+        self.past, self.action_dim = k - 1, n_actions
+
+    def normalize(self, raw: np.ndarray) -> np.ndarray:
+        return np.asarray(raw, np.float64)  # d3rlpy's networks were trained on the raw observations
+
+
+class RolloutPolicy:
+    """A frame-stacking policy (``predict`` on the frames of ``frames.frames``) as
+    :func:`mpen.rl.model_ope.rollout_values` steps a policy: ``net`` and ``choose`` on batched windows of
+    the last k raw observations, the action before each, and their valid flags (oldest first)."""
+
+    def __init__(self, policy, k: int, n_actions: int):
+        if k < 1:
+            raise ValueError(f"k must be at least 1, got {k}")
+        self.policy, self.k, self.net = policy, k, _Frames(k, n_actions)
+
+    def choose(
+        self, p_obs: np.ndarray, p_prev: np.ndarray, p_valid: np.ndarray, raw: np.ndarray
+    ) -> np.ndarray:
+        w = self.k  # the window's rows t-k+1 .. t; row w-1-j is t-j, whose action is the one before row w-j
+        parts = [p_obs[:, w - 1]]
+        for j in range(1, self.k):
+            ok = p_valid[:, w - 1 - j, None]
+            parts += [p_obs[:, w - 1 - j] * ok, p_prev[:, w - j] * ok]
+        return np.asarray(self.policy.predict(np.concatenate(parts, axis=1).astype(np.float32)), np.int64)
