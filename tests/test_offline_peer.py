@@ -106,6 +106,14 @@ def test_the_study_runs_end_to_end_on_a_tiny_log(tmp_path):
         direct["value"], direct["ci_low"], direct["ci_high"],
     )  # fmt: skip
     assert -1 <= halted["ci_low"] <= halted["estimate"] <= halted["ci_high"] <= 0
+    # estimates.py --model-together: every policy of a log on one model fit, the same as halt_dev.py's
+    for halt, expected in (("0", plain), ("3", halted)):
+        name = f"est-model-{halt}"
+        opts = [*more, "--model-together", "--halt", halt, "--model-bootstrap", "2", "--model-steps", "200"]
+        assert estimates.main([str(a) for a in [*opts, "--name", name]]) == 0
+        (together,) = json.loads((tmp_path / f"{name}.json").read_text())["rows"]
+        assert together["halt"] == float(halt)
+        assert {k: together[k] for k in expected} == expected
 
 
 def test_the_numpy_q_policy_is_the_greedy_action_of_its_networks():

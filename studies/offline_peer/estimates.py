@@ -31,6 +31,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from logs import obs_columns
 from run import COLUMNS, D3RLPY_ALGOS, MPEN_VARIANTS, mpen, policy_dir, run_d3rlpy
 
 from mpen.data.simulate import discounted_return
@@ -58,11 +59,15 @@ def mpen_estimate(
     return json.loads(out.read_text())
 
 
-def d3rlpy_cell(algo: str, stack: int, log: Path, kind: str, seed: int, work: Path, args) -> dict:
-    """``d3rlpy_run.py`` as ``run.py`` runs it, with the choices at every row and d3rlpy's FQE."""
+def d3rlpy_cell(
+    algo: str, stack: int, log: Path, kind: str, seed: int, work: Path, args, export: Path | None = None
+) -> dict:
+    """``d3rlpy_run.py`` as ``run.py`` runs it, with the choices at every row and d3rlpy's FQE (and with
+    ``export``, its networks as NumPy arrays there)."""
     raw, choices = work / f"d3rlpy_{algo}_k{stack}-raw.json", work / f"d3rlpy_{algo}_k{stack}-choices.csv"
     args.log_seed = seed
     extra = ("--choices", choices, "--fqe-steps", args.fqe_steps, "--gamma", args.gamma)
+    extra += ("--export", export) if export is not None else ()
     return run_d3rlpy(algo, stack, log, kind, raw, args, extra) | {"choices": choices}
 
 
@@ -92,27 +97,69 @@ def pending_mpen_cells(cells: Path, work: Path) -> list[tuple[Path, dict]]:
     return out
 
 
-def model_method_together(log: Path, cells: Path, work: Path, args) -> None:
-    """``--model-together``: the model method with `mpen evaluate-policy --method model`'s settings for
-    every mpen policy of the log at once (:func:`mpen.offpolicy.estimate`): one set of one-step models of the
-    log serves them all, as it does for one policy at a time."""
+def model_settings(gamma: float, **given):
+    """`mpen evaluate-policy --method model`'s default settings (read from the command's signature), with
+    the options ``given`` (``bootstrap``, ``model_steps``; None: the default) and ``halt`` (model.halt)."""
+    import dataclasses
     import inspect
 
     from mpen.cli.estimate import estimate_settings, evaluate_policy
-    from mpen.deploy.policy import load_policy
-    from mpen.offpolicy import estimate, read_for_policy
 
-    todo = pending_mpen_cells(cells, work)
-    if not todo:
-        return
-    print(f"estimates: {log.stem}: the model method for {len(todo)} policies", file=sys.stderr, flush=True)
-    policies = [load_policy(cells / policy_dir(cell["method"])) for _, cell in todo]
-    data = read_for_policy(log, policies[0])
-    d = {k: v.default for k, v in inspect.signature(evaluate_policy).parameters.items()}  # its defaults
+    halt = given.pop("halt", None)
+    d = {k: v.default for k, v in inspect.signature(evaluate_policy).parameters.items()}
+    d |= {k: v for k, v in given.items() if v is not None}
     keys = ("bootstrap", "fqe_iterations", "fqe_steps", "level", "model_lags", "model_steps")
-    cfg = estimate_settings("model", args.gamma, *(d[k] for k in keys))
-    for (out, cell), est in zip(todo, estimate(policies, data, cfg), strict=True):
-        _write(out, _row(cell, est, None, args))
+    cfg = estimate_settings("model", gamma, *(d[k] for k in keys))
+    return cfg if halt is None else dataclasses.replace(cfg, halt=halt)
+
+
+def model_together(log: Path, cells: Path, work: Path, kind: str, seed: int, args) -> None:
+    """``--model-together``: the model method (`mpen evaluate-policy --method model`'s settings, with
+    ``--halt``) for every policy of the log on one set of one-step models of it: mpen's policy directories,
+    and d3rlpy's policies of ``--d3rlpy`` / ``--stacks`` (trained again as ``run.py`` trains them, exported,
+    and stepped through the rollouts by :class:`numpy_q.RolloutPolicy`), each with d3rlpy's own FQE beside."""
+    from frames import N_ACTIONS
+    from numpy_q import QPolicy, RolloutPolicy
+
+    from mpen.deploy.policy import load_policy
+    from mpen.offpolicy import model_log, policy_to_log_actions, read_for_policy
+    from mpen.rl import fqe as fqe_
+    from mpen.rl import model_ope
+
+    mpen_todo = pending_mpen_cells(cells, work)
+    d3_todo = [
+        (algo, k, work / f"d3rlpy_{algo}_k{k}.json")
+        for algo in args.d3rlpy
+        for k in args.stacks
+        if not (work / f"d3rlpy_{algo}_k{k}.json").exists()
+    ]
+    if not mpen_todo and not d3_todo:
+        return
+    policies = {out: load_policy(cells / policy_dir(cell["method"])) for out, cell in mpen_todo}
+    reader = next(iter(policies.values()), None) or load_policy(cells / policy_dir(args.model_of))
+    data = read_for_policy(log, reader)
+    if list(data.columns.obs) != obs_columns(kind):
+        raise SystemExit(f"{log}: the policies read {data.columns.obs}, d3rlpy's frames {obs_columns(kind)}")
+    todo = [(out, cell, policies[out], policy_to_log_actions(policies[out], data)) for out, cell in mpen_todo]
+    labels = [str(label) for label in data.action_labels]
+    to_log = np.array([labels.index(str(a)) for a in range(N_ACTIONS)])  # d3rlpy acts by the label's value
+    for algo, k, out in d3_todo:
+        print(f"estimates: {log.stem}: d3rlpy {algo} k={k} (trained for the model method)", file=sys.stderr)
+        cell = d3rlpy_cell(algo, k, log, kind, seed, work, args, export=out.with_suffix(".npz"))
+        cell |= {"method": f"d3rlpy {algo} k={k}", "log": log.stem, "kind": kind, "seed": seed}
+        todo.append((out, cell, RolloutPolicy(QPolicy.load(cell["export"]), k, N_ACTIONS), to_log))
+    print(f"estimates: {log.stem}: the model method for {len(todo)} policies", file=sys.stderr, flush=True)
+    given = {"halt": args.halt, "bootstrap": args.model_bootstrap, "model_steps": args.model_steps}
+    cfg = model_settings(args.gamma, **given)
+    mlog = model_log(data, len(data.action_labels))
+    fitted = model_ope.fit(cfg, mlog, seed=0)
+    bounds = fqe_.value_range(mlog.reward[mlog.scored], mlog.terminal[mlog.scored], cfg.gamma)
+    starts = data.transitions.obs[data.transitions.episode_starts]
+    sup = model_ope.support(fitted, mlog, bounds[0]) if cfg.halt > 0 else None
+    for out, cell, policy, actions in todo:
+        values = model_ope.rollout_values(fitted, starts, policy, actions, sup)
+        est = model_ope.summarize(cfg, values, fitted.counts, bounds)
+        _write(out, _row(cell, est, cell.get("fqe"), args) | {"halt": cfg.halt})
 
 
 def estimate_log(log: Path, args) -> None:
@@ -122,7 +169,8 @@ def estimate_log(log: Path, args) -> None:
     work.mkdir(parents=True, exist_ok=True)
     kind, seed = name.rsplit("-", 1)[0], int(name.rsplit("-", 1)[1])
     if args.model_together:
-        model_method_together(log, cells, work, args)
+        model_together(log, cells, work, kind, seed, args)
+        return
     for out, cell in pending_mpen_cells(cells, work):
         print(f"estimates: {name}: {cell['method']}", file=sys.stderr, flush=True)
         policy = cells / policy_dir(cell["method"])
@@ -249,8 +297,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--model-together",
         action="store_true",
-        help="the mpen policies by the model method, all of a log on one set of model fits",
+        help="every policy (mpen's and --d3rlpy's) by the model method, a log's on one set of model fits",
     )
+    p.add_argument("--halt", type=float, default=None, help="--model-together: model.halt (default: its)")
+    p.add_argument("--model-bootstrap", type=int, default=None, help="--model-together: models on resamples")
+    p.add_argument("--model-steps", type=int, default=None, help="--model-together: Adam steps per model")
     p.add_argument("--logs", default="", help="only these logs (comma-separated names, e.g. pd-5000)")
     p.add_argument("--report", action="store_true", help="only write NAME.json and NAME.md")
     args = p.parse_args(argv)

@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
 import json
 import sys
 import time
 from pathlib import Path
 
-from estimates import _row, _write, summary, summary_cells
+from estimates import _row, _write, model_settings, summary, summary_cells
 from run import MPEN_VARIANTS, policy_dir
 
 
@@ -31,17 +30,6 @@ def mpen_cells(cells: Path) -> list[dict]:
         if "-raw" not in path.name and cell.get("method") in MPEN_VARIANTS:
             out.append(cell)
     return out
-
-
-def model_settings(gamma: float, **given):
-    """`mpen evaluate-policy --method model`'s default settings (read from the command's signature), with
-    the options ``given`` (e.g. ``bootstrap``, ``model_steps``; None: the default)."""
-    from mpen.cli.estimate import estimate_settings, evaluate_policy
-
-    d = {k: v.default for k, v in inspect.signature(evaluate_policy).parameters.items()}
-    d |= {k: v for k, v in given.items() if v is not None}
-    keys = ("bootstrap", "fqe_iterations", "fqe_steps", "level", "model_lags", "model_steps")
-    return estimate_settings("model", gamma, *(d[k] for k in keys))
 
 
 def halt_log(log: Path, cells: Path, halts: list[float], args) -> dict:
