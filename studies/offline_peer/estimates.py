@@ -241,18 +241,26 @@ def summary_cells(s: dict) -> str:
     return f"{s['policies']} | {cov} | {width} | {rho} | {len(s['misordered'])}"
 
 
+def by_kind(rows: list[dict]) -> dict[str, list[dict]]:
+    """The rows in all, then per log kind: {"all": rows, KIND: rows of that kind, ...}."""
+    return {"all": rows} | {k: [r for r in rows if r["kind"] == k] for k in sorted({r["kind"] for r in rows})}
+
+
+def write_table(run: Path, name: str, lines: list[str]) -> str:
+    """The table ``lines`` as RUN/NAME.md; its text."""
+    table = "\n".join(lines) + "\n"
+    (run / f"{name}.md").write_text(table)
+    return table
+
+
 def report(run: Path, name: str = "estimates") -> str:
     rows = [
         json.loads(p.read_text())
         for p in sorted((run / name).glob("*/*.json"))
         if ".mpen" not in p.name and "-raw" not in p.name
     ]
-    kinds = sorted({r["kind"] for r in rows})
-    doc = {
-        "rows": rows,
-        "all": summary(rows),
-        "kinds": {k: summary([r for r in rows if r["kind"] == k]) for k in kinds},
-    }
+    groups = {g: summary(rs) for g, rs in by_kind(rows).items()}
+    doc = {"rows": rows, "all": groups.pop("all"), "kinds": groups}
     (run / f"{name}.json").write_text(json.dumps(doc, indent=1) + "\n")
     lines = [
         "| log | policy | median steps | truth | mpen estimate [interval] | d3rlpy FQE |",
@@ -271,9 +279,7 @@ def report(run: Path, name: str = "estimates") -> str:
     ]
     for group, s in [("all", doc["all"]), *doc["kinds"].items()]:
         lines.append(f"| {group} | {summary_cells(s)} |")
-    table = "\n".join(lines) + "\n"
-    (run / f"{name}.md").write_text(table)
-    return table
+    return write_table(run, name, lines)
 
 
 def main(argv: list[str] | None = None) -> int:

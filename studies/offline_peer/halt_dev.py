@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from estimates import _row, _write, model_settings, summary, summary_cells
+from estimates import _row, _write, by_kind, model_settings, summary, summary_cells, write_table
 from run import MPEN_VARIANTS, policy_dir
 
 
@@ -70,16 +70,11 @@ def report(run: Path, name: str, halts: list[float]) -> str:
     out = {}
     for h in halts:
         rows = [r for d in docs for r in d["rows"].get(str(h), [])]
-        groups = {"all": rows} | {
-            k: [r for r in rows if r["kind"] == k] for k in sorted({r["kind"] for r in rows})
-        }
-        out[str(h)] = {g: summary(rs) for g, rs in groups.items()}
+        out[str(h)] = {g: summary(rs) for g, rs in by_kind(rows).items()}
         for g, s in out[str(h)].items():
             lines.append(f"| {h:g} | {g} | {summary_cells(s)} |")
     (run / f"{name}.json").write_text(json.dumps({"halts": out, "logs": docs}, indent=1) + "\n")
-    table = "\n".join(lines) + "\n"
-    (run / f"{name}.md").write_text(table)
-    return table
+    return write_table(run, name, lines)
 
 
 def main(argv: list[str] | None = None) -> int:
