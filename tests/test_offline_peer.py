@@ -203,3 +203,24 @@ def test_a_stacked_policy_rolls_out_through_a_model_as_it_acts_on_the_plant():
                 value += cfg.gamma**t * survive**t * float(c @ z)
                 z = z + a_now @ z + b[:, a]
             assert got[0, e] == pytest.approx(value, rel=1e-4, abs=1e-4), (k, e)
+
+
+def test_the_halt_rule_takes_the_most_goals_met_and_the_larger_halt_on_a_tie():
+    halt_dev = load_script("studies/offline_peer/halt_dev.py")
+
+    def summ(coverage, width, rho, misordered=0):
+        return {
+            "all": {
+                "coverage": coverage,
+                "median_width": width,
+                "spearman": rho,
+                "misordered": [()] * misordered,
+            }
+        }
+
+    assert halt_dev.goals_met(summ(0.8, 0.2, 0.8)["all"]) == 4
+    assert halt_dev.goals_met(summ(0.79, 0.21, None, 1)["all"]) == 0
+    runs = {"0.0": summ(0.9, 0.7, 0.5, 2), "2.0": summ(0.5, 0.1, 0.9), "3.0": summ(0.85, 0.19, 0.9)}
+    assert halt_dev.chosen_halt(runs) == 3.0
+    runs["6.0"] = summ(0.95, 0.18, 0.97)  # also all four: the larger halt wins the tie
+    assert halt_dev.chosen_halt(runs) == 6.0

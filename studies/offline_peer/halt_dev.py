@@ -6,7 +6,9 @@ defaults), every policy rolled out through them once per halt, against its truth
 
 Writes ``RUN/NAME/LOG.json`` per log (resumable: a written log is skipped) and ``RUN/NAME.json`` / ``.md``:
 per halt, the summary of estimates.py (coverage, median width, Spearman, misordered pairs), in all and per
-log kind. Development work: run it on development logs only.
+log kind, how many of the estimate goals each halt meets in all, and the halt the rule chooses: the one
+that meets the most goals over all policies, the larger one on a tie (written down before the random
+logs' numbers were seen). Development work: run it on development logs only.
 """
 
 from __future__ import annotations
@@ -63,6 +65,25 @@ def halt_log(log: Path, cells: Path, halts: list[float], args) -> dict:
             "radius": base.radius.tolist(), "settings": cfg.to_dict()}  # fmt: skip
 
 
+#: issue 39's estimate goals: truths inside the intervals, their median width, Spearman, misordered pairs
+GOALS = (
+    ("coverage", lambda s: s["coverage"] is not None and s["coverage"] >= 0.8),
+    ("median_width", lambda s: s["median_width"] is not None and s["median_width"] <= 0.2),
+    ("spearman", lambda s: s["spearman"] is not None and s["spearman"] >= 0.8),
+    ("misordered", lambda s: not s["misordered"]),
+)
+
+
+def goals_met(s: dict) -> int:
+    """How many of :data:`GOALS` a summary meets."""
+    return sum(bool(ok(s)) for _, ok in GOALS)
+
+
+def chosen_halt(summaries: dict[str, dict]) -> float:
+    """The rule: the halt whose summary over all policies meets the most goals; the larger on a tie."""
+    return max((goals_met(s["all"]), float(h)) for h, s in summaries.items())[1]
+
+
 def report(run: Path, name: str, halts: list[float]) -> str:
     docs = [json.loads(p.read_text()) for p in sorted((run / name).glob("*.json"))]
     lines = ["| halt | kinds | policies | truths inside | median width | Spearman | misordered |"]
@@ -73,7 +94,12 @@ def report(run: Path, name: str, halts: list[float]) -> str:
         out[str(h)] = {g: summary(rs) for g, rs in by_kind(rows).items()}
         for g, s in out[str(h)].items():
             lines.append(f"| {h:g} | {g} | {summary_cells(s)} |")
-    (run / f"{name}.json").write_text(json.dumps({"halts": out, "logs": docs}, indent=1) + "\n")
+    choice = chosen_halt(out) if out else None
+    lines += ["", "| halt | goals met (all policies) |", "|---|---|"]
+    lines += [f"| {float(h):g} | {goals_met(s['all'])} of {len(GOALS)} |" for h, s in out.items()]
+    lines += ["", f"chosen by the rule: halt {choice:g}" if choice is not None else "no halts"]
+    doc = {"halts": out, "goals_met": {h: goals_met(s["all"]) for h, s in out.items()}, "chosen": choice}
+    (run / f"{name}.json").write_text(json.dumps(doc | {"logs": docs}, indent=1) + "\n")
     return write_table(run, name, lines)
 
 
