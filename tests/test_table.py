@@ -124,6 +124,32 @@ def test_plan_table_is_optimal_for_the_counted_model():
     assert pi.policy[0] != 0 and pi.policy[-1] != 2  # never step off the track
 
 
+def test_a_rarely_tried_pair_is_the_worst_outcome_also_where_every_reward_is_a_cost():
+    """Costs and no failures (the Industrial Benchmark's kind of log): the pair tried once must not look
+    better than the well-tried one. Counting it as one step of the lowest cost and an end, as a failure
+    of a -1/0 reward is counted, would make it the best action, since carrying on costs more than ending."""
+    from mpen.rl.table import lowest_value
+
+    n = 12
+    records = {  # one cell; action 0 tried 11 times at cost 0.5, action 1 once at cost 1 (fewer than 5)
+        "x": np.full((n, 1), 0.5),
+        "action": np.r_[np.zeros(n - 1, int), 1],
+        "reward": np.r_[np.full(n - 1, -0.5), -1.0],
+        "x_next": np.full((n, 1), 0.5),
+        "terminal": np.zeros(n, bool),
+    }
+    grid = Discretizer.from_ranges(np.array([0.0]), np.array([1.0]), 2)
+    table = TableConfig(gamma=0.9, min_count=5, failure_prior=0.0)
+    model, pi = plan_table(records, grid, table, 2)
+    assert lowest_value(records["reward"], records["terminal"], 0.9) == pytest.approx(-10.0)
+    cell = int(grid.transform(records["x"][:1])[0])
+    assert model.terminal_prob[cell, 1] == 1.0 and model.reward[cell, 1] == pytest.approx(-10.0)
+    assert pi.policy[cell] == 0, "the rare pair is the worst case (-10), carrying on costs -5"
+    # with a failure reward the lowest value is what it was: the lowest reward (-1 on failure, 0 else)
+    assert lowest_value(np.array([0.0, 0.0, -1.0]), np.array([False, False, True]), 0.99) == -1.0
+    assert lowest_value(np.zeros(3), np.zeros(3, bool), 0.99) == 0.0
+
+
 def test_majority_policy_matches_a_count_per_cell_with_ties_to_the_newest():
     rng = np.random.default_rng(0)
     policies = [rng.integers(0, 3, 200) for _ in range(4)]
