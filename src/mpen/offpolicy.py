@@ -294,6 +294,52 @@ def model_log(data: Dataset, n_actions: int) -> model_ope.Log:
     return model_ope.Log(t.obs, t.action, t.reward, t.terminal, first, n_actions)
 
 
+@dataclass
+class LogModels:
+    """The one-step models of a log (:func:`mpen.rl.model_ope.fit`), fitted once, with what rolling a policy
+    out through them needs: the feasible values, the episodes' first observations and, built when a halt
+    first asks for it, the log's support."""
+
+    cfg: model_ope.ModelEvalConfig
+    log: model_ope.Log
+    fitted: model_ope.Fitted
+    bounds: tuple[float, float]
+    starts: np.ndarray
+    _support: model_ope.Support | None = dataclasses.field(default=None, repr=False)
+
+    def support(self, halt: float | None = None) -> model_ope.Support:
+        """The log's support (``halt``: default the settings' ``halt``); its trees are built once."""
+        if self._support is None:
+            self._support = model_ope.support(self.fitted, self.log, self.bounds[0])
+        h = self.cfg.halt if halt is None else halt
+        return dataclasses.replace(self._support, halt=h)
+
+    def estimate(self, policy: Any, to_log: np.ndarray, halt: float | None = None) -> dict:
+        """{"value", "fit_value", "ci_low", "ci_high", "replicates"} of ``policy`` (acting by
+        :func:`mpen.rl.model_ope.rollout_values`; ``to_log`` its actions as the log's indices), its
+        rollouts halting off the log's support at ``halt`` (default the settings'; 0: never)."""
+        h = self.cfg.halt if halt is None else halt
+        sup = self.support(h) if h > 0 else None
+        values = model_ope.rollout_values(self.fitted, self.starts, policy, to_log, sup)
+        return model_ope.summarize(self.cfg, values, self.fitted.counts, self.bounds)
+
+
+def fit_log_models(
+    data: Dataset,
+    settings: model_ope.ModelEvalConfig,
+    seed: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+) -> LogModels:
+    """The :class:`LogModels` of ``data``: fitted on its transitions, rolled out from its episodes' starts."""
+    log = model_log(data, len(data.action_labels))
+    if not log.scored.any():
+        raise DataError("no transitions to evaluate with (every episode has a single row)")
+    fitted = model_ope.fit(settings, log, seed, progress)
+    bounds = fqe_.value_range(log.reward[log.scored], log.terminal[log.scored], settings.gamma)
+    starts = data.transitions.obs[data.transitions.episode_starts]
+    return LogModels(settings, log, fitted, bounds, starts)
+
+
 def evaluate_with_model(
     policies: Sequence[Policy],
     data: Dataset,
@@ -317,28 +363,21 @@ def evaluate_with_model(
                 "evaluate it by fitted Q evaluation"
             )
     to_log = [policy_to_log_actions(p, data) for p in policies]
-    log = model_log(data, len(data.action_labels))
-    if not log.scored.any():
-        raise DataError("no transitions to evaluate with (every episode has a single row)")
-    fitted = model_ope.fit(cfg, log, seed, progress)
-    bounds = fqe_.value_range(log.reward[log.scored], log.terminal[log.scored], cfg.gamma)
-    starts = data.transitions.obs[data.transitions.episode_starts]
-    sup = model_ope.support(fitted, log, bounds[0]) if cfg.halt > 0 else None
+    models = fit_log_models(data, cfg, seed, progress)
+    log = models.log
     out = []
     for p, actions in zip(policies, to_log, strict=True):
-        values = model_ope.rollout_values(fitted, starts, p, actions, sup)
-        r = model_ope.summarize(cfg, values, fitted.counts, bounds)
         out.append(
-            r
+            models.estimate(p, actions)
             | {
                 "gamma": cfg.gamma,
-                "episodes": len(starts),
+                "episodes": len(models.starts),
                 "method": "model",
                 "level": cfg.level,
                 "outside": None,
                 "transitions": int(log.scored.sum()),
                 "failures": int(np.sum(log.terminal)),
-                "value_range": list(bounds),
+                "value_range": list(models.bounds),
                 "features": None,
                 "seed": seed,
                 "settings": cfg.to_dict(),

@@ -122,9 +122,7 @@ def model_together(log: Path, cells: Path, work: Path, kind: str, seed: int, arg
     from numpy_q import QPolicy, RolloutPolicy
 
     from mpen.deploy.policy import load_policy
-    from mpen.offpolicy import model_log, policy_to_log_actions, read_for_policy
-    from mpen.rl import fqe as fqe_
-    from mpen.rl import model_ope
+    from mpen.offpolicy import fit_log_models, policy_to_log_actions, read_for_policy
 
     mpen_todo = pending_mpen_cells(cells, work)
     d3_todo = [
@@ -151,15 +149,9 @@ def model_together(log: Path, cells: Path, work: Path, kind: str, seed: int, arg
     print(f"estimates: {log.stem}: the model method for {len(todo)} policies", file=sys.stderr, flush=True)
     given = {"halt": args.halt, "bootstrap": args.model_bootstrap, "model_steps": args.model_steps}
     cfg = model_settings(args.gamma, **given)
-    mlog = model_log(data, len(data.action_labels))
-    fitted = model_ope.fit(cfg, mlog, seed=0)
-    bounds = fqe_.value_range(mlog.reward[mlog.scored], mlog.terminal[mlog.scored], cfg.gamma)
-    starts = data.transitions.obs[data.transitions.episode_starts]
-    sup = model_ope.support(fitted, mlog, bounds[0]) if cfg.halt > 0 else None
+    models = fit_log_models(data, cfg, seed=0)
     for out, cell, policy, actions in todo:
-        values = model_ope.rollout_values(fitted, starts, policy, actions, sup)
-        est = model_ope.summarize(cfg, values, fitted.counts, bounds)
-        _write(out, _row(cell, est, cell.get("fqe"), args) | {"halt": cfg.halt})
+        _write(out, _row(cell, models.estimate(policy, actions), cell.get("fqe"), args) | {"halt": cfg.halt})
 
 
 def estimate_log(log: Path, args) -> None:

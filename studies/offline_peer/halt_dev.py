@@ -14,7 +14,6 @@ logs' numbers were seen). Development work: run it on development logs only.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -37,32 +36,23 @@ def mpen_cells(cells: Path) -> list[dict]:
 def halt_log(log: Path, cells: Path, halts: list[float], args) -> dict:
     """Every mpen policy of one log, estimated by the model method at each halt (one model fit)."""
     from mpen.deploy.policy import load_policy
-    from mpen.offpolicy import model_log, policy_to_log_actions, read_for_policy
-    from mpen.rl import fqe as fqe_
-    from mpen.rl import model_ope
+    from mpen.offpolicy import fit_log_models, policy_to_log_actions, read_for_policy
 
     todo = mpen_cells(cells)
     policies = [load_policy(cells / policy_dir(c["method"])) for c in todo]
     data = read_for_policy(log, policies[0])
     cfg = model_settings(args.gamma, bootstrap=args.bootstrap, model_steps=args.model_steps)
-    mlog = model_log(data, len(data.action_labels))
     start = time.monotonic()
-    fitted = model_ope.fit(cfg, mlog, seed=0)
+    models = fit_log_models(data, cfg, seed=0)
     fit_s = time.monotonic() - start
-    bounds = fqe_.value_range(mlog.reward[mlog.scored], mlog.terminal[mlog.scored], cfg.gamma)
-    starts = data.transitions.obs[data.transitions.episode_starts]
-    base = model_ope.support(fitted, mlog, bounds[0], halt=1.0)
     rows: dict[str, list[dict]] = {str(h): [] for h in halts}
     for cell, policy in zip(todo, policies, strict=True):
         actions = policy_to_log_actions(policy, data)
         for h in halts:
-            sup = dataclasses.replace(base, halt=h) if h > 0 else None
-            values = model_ope.rollout_values(fitted, starts, policy, actions, sup)
-            est = model_ope.summarize(cfg, values, fitted.counts, bounds)
-            rows[str(h)].append(_row(cell, est, None, args))
+            rows[str(h)].append(_row(cell, models.estimate(policy, actions, halt=h), None, args))
         print(f"halt_dev: {log.stem}: {cell['method']}", file=sys.stderr, flush=True)
     return {"log": log.stem, "fit_s": fit_s, "seconds": time.monotonic() - start, "rows": rows,
-            "radius": base.radius.tolist(), "settings": cfg.to_dict()}  # fmt: skip
+            "radius": models.support(1.0).radius.tolist(), "settings": cfg.to_dict()}  # fmt: skip
 
 
 #: issue 39's estimate goals: truths inside the intervals, their median width, Spearman, misordered pairs
