@@ -128,7 +128,10 @@ def test_a_rarely_tried_pair_is_the_worst_outcome_also_where_every_reward_is_a_c
     """Costs and no failures (the Industrial Benchmark's kind of log): the pair tried once must not look
     better than the well-tried one. Counting it as one step of the lowest cost and an end, as a failure
     of a -1/0 reward is counted, would make it the best action, since carrying on costs more than ending."""
-    from mpen.rl.table import lowest_value
+    from mpen.rl.returns import value_range
+
+    def lowest_value(reward, terminal, gamma):
+        return value_range(reward, terminal, gamma)[0]
 
     n = 12
     records = {  # one cell; action 0 tried 11 times at cost 0.5, action 1 once at cost 1 (fewer than 5)

@@ -44,17 +44,8 @@ import numpy as np
 import optax
 
 from mpen.rl import nfq
+from mpen.rl.returns import value_range
 from mpen.rl.settings import FQEConfig
-
-
-def value_range(reward: np.ndarray, terminal: np.ndarray, gamma: float) -> tuple[float, float]:
-    """The discounted returns a log's rewards allow: rows that did not fail add up to 1 / (1 - gamma) times
-    their range, a failing row (absorbing: once at most) adds its own reward; 0 is always inside."""
-    r, term = np.asarray(reward, np.float64), np.asarray(terminal, bool)
-    ok, fail = r[~term], r[term]
-    lo = min(ok.min(initial=0.0), 0.0) / (1.0 - gamma) + min(fail.min(initial=0.0), 0.0)
-    hi = max(ok.max(initial=0.0), 0.0) / (1.0 - gamma) + max(fail.max(initial=0.0), 0.0)
-    return float(lo), float(hi)
 
 
 def whitening(x: np.ndarray, weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

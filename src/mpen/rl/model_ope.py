@@ -304,7 +304,7 @@ class Support:
 
 def support(fitted: Fitted, log: Log, low: float, halt: float | None = None) -> Support:
     """The log's :class:`Support` for ``fitted``'s standardization (``low``: the lowest value the rewards
-    allow, :func:`mpen.rl.fqe.value_range`; ``halt``: default ``fitted.cfg.halt``)."""
+    allow, :func:`mpen.rl.returns.value_range`; ``halt``: default ``fitted.cfg.halt``)."""
     from scipy.spatial import cKDTree
 
     z = (np.asarray(log.obs, np.float64) - fitted.obs_mean) / fitted.obs_std

@@ -14,6 +14,7 @@ import numpy as np
 
 from mpen.rl.discretize import Discretizer
 from mpen.rl.policy_iteration import PIResult, policy_iteration
+from mpen.rl.returns import value_range
 from mpen.rl.settings import TableConfig
 from mpen.rl.tabular import TabularModel, estimate_model
 
@@ -51,26 +52,17 @@ def fit_grid(
     return Discretizer.fit(x, bins=bins, method=method, clip=table.clip, rotate=rotate, components=k)
 
 
-def lowest_value(reward: np.ndarray, terminal: np.ndarray, gamma: float) -> float:
-    """The lowest discounted return the rewards allow from any step on: the lowest reward of a step that did
-    not fail, forever, or the lowest of a failing step once (0 for rewards that are never negative). What a
-    failure is worth where every reward is a cost (no failure rows): without it, ending at once would beat
-    carrying on."""
-    reward, terminal = np.asarray(reward, np.float64), np.asarray(terminal, bool)
-    going = min(float(reward[~terminal].min()), 0.0) / (1.0 - gamma) if (~terminal).any() else 0.0
-    failing = min(float(reward[terminal].min()), 0.0) if terminal.any() else 0.0
-    return going + failing
-
-
 def plan_table(
     records: dict, grid: Discretizer, table: TableConfig, n_actions: int, init_policy=None
 ) -> tuple[TabularModel, PIResult]:
     """The counted model of ``records`` on ``grid``'s cells, then policy iteration (discount
     ``table.gamma``; pairs tried fewer than ``table.min_count`` times are certain failure, every other pair
     gets ``table.failure_prior`` pseudo-counts of failure, see :func:`mpen.rl.tabular.estimate_model`; a
-    failure is worth :func:`lowest_value`: the lowest reward, for -1 on failure and 0 else)."""
-    reward, terminal = np.asarray(records["reward"]), np.asarray(records["terminal"], bool)
-    rare = lowest_value(reward, terminal, table.gamma) if len(reward) else None
+    failure is worth the lowest return the rewards allow, :func:`mpen.rl.returns.value_range`: the lowest
+    reward, for -1 on failure and 0 else; also a cost forever where nothing fails, so that ending at a
+    rarely tried pair never beats carrying on)."""
+    reward = np.asarray(records["reward"])
+    rare = value_range(reward, records["terminal"], table.gamma)[0] if len(reward) else None
     model = estimate_model(
         grid.transform(records["x"]),
         records["action"],
