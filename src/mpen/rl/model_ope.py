@@ -302,9 +302,9 @@ class Support:
     low: float  # the value from a halting step on
 
 
-def support(fitted: Fitted, log: Log, low: float, halt: float | None = None) -> Support:
-    """The log's :class:`Support` for ``fitted``'s standardization (``low``: the lowest value the rewards
-    allow, :func:`mpen.rl.returns.value_range`; ``halt``: default ``fitted.cfg.halt``)."""
+def support(fitted: Fitted, log: Log, low: float) -> Support:
+    """The log's :class:`Support` for ``fitted``'s standardization and halt (``low``: the lowest value the
+    rewards allow, :func:`mpen.rl.returns.value_range`)."""
     from scipy.spatial import cKDTree
 
     z = (np.asarray(log.obs, np.float64) - fitted.obs_mean) / fitted.obs_std
@@ -316,7 +316,7 @@ def support(fitted: Fitted, log: Log, low: float, halt: float | None = None) -> 
             nearest = tree.query(rows, k=2)[0][:, 1]
             radius[a] = max(float(np.quantile(nearest, SUPPORT_QUANTILE)), 1e-9)
         trees.append(tree)
-    return Support(trees, radius, fitted.cfg.halt if halt is None else halt, low)
+    return Support(trees, radius, fitted.cfg.halt, low)
 
 
 def outside_support(sup: Support, z: np.ndarray, action: np.ndarray, rows: np.ndarray) -> np.ndarray:
