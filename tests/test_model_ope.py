@@ -4,6 +4,7 @@ in float64, the estimate against the simulator's truth on a small case, and the 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax.numpy as jnp
@@ -216,3 +217,35 @@ def test_a_rollout_that_leaves_the_log_halts_at_the_lowest_value():
         mo.rollout_values(fitted, starts, policy, to_model, mo.support(fitted, log, low)),
         mo.rollout_values(fitted, starts, policy, to_model),
     )
+
+
+def test_one_pass_over_several_halts_equals_each_halt_alone():
+    """rollout_values_by_halt steps the policy and the models once for every halt; each halt's values are
+    those of rollout_values with that halt alone, to the last digit, also where the halts stop at different
+    steps (every rollout halted early at 0.5, none at 0; a horizon long enough for the 1e-9 stop)."""
+    rng = np.random.default_rng(4)
+    zdim = 4
+    a_now = 0.08 * rng.normal(size=(zdim, zdim))
+    b = 0.3 * rng.normal(size=(zdim, 3))
+    c = rng.normal(size=zdim)
+    starts = rng.normal(scale=0.5, size=(3, zdim))
+    n = 300
+    log_obs = starts[rng.integers(0, 3, n)] + 0.3 * rng.normal(size=(n, zdim))
+    first = np.r_[True, np.zeros(n - 1, bool)]
+    log = mo.Log(log_obs, rng.integers(0, 3, n), np.zeros(n), np.zeros(n, bool), first, 3)
+    policy = QUALITIES["weak angular velocity gain"]
+    to_model = np.array([2, 0, 1])
+    halts = [0.0, 0.5, 2.0, 16.0]
+    cfg = mo.ModelEvalConfig(gamma=0.9, lags=1, horizon=400)
+    fitted = exact_model(cfg, a_now, np.zeros((zdim, zdim)), b, c)
+    sup = mo.support(fitted, log, -1.5)
+    together = mo.rollout_values_by_halt(fitted, starts, policy, to_model, halts, sup)
+    assert together.shape == (4, 1, 3)
+    for h, got in zip(halts, together, strict=True):
+        alone = mo.rollout_values(
+            fitted, starts, policy, to_model, dataclasses.replace(sup, halt=h) if h else None
+        )
+        np.testing.assert_array_equal(got, alone)
+    assert len({tuple(v.ravel()) for v in together}) == 4, "every halt counts the rollouts differently"
+    with pytest.raises(ValueError, match="needs the log's support"):
+        mo.rollout_values_by_halt(fitted, starts, policy, to_model, [1.0])

@@ -318,10 +318,14 @@ class LogModels:
         """{"value", "fit_value", "ci_low", "ci_high", "replicates"} of ``policy`` (acting by
         :func:`mpen.rl.model_ope.rollout_values`; ``to_log`` its actions as the log's indices), its
         rollouts halting off the log's support at ``halt`` (default the settings'; 0: never)."""
-        h = self.cfg.halt if halt is None else halt
-        sup = self.support(h) if h > 0 else None
-        values = model_ope.rollout_values(self.fitted, self.starts, policy, to_log, sup)
-        return model_ope.summarize(self.cfg, values, self.fitted.counts, self.bounds)
+        return self.estimate_by_halt(policy, to_log, [self.cfg.halt if halt is None else halt])[0]
+
+    def estimate_by_halt(self, policy: Any, to_log: np.ndarray, halts: Sequence[float]) -> list[dict]:
+        """:meth:`estimate` at each of ``halts``, from one pass of rollouts
+        (:func:`mpen.rl.model_ope.rollout_values_by_halt`)."""
+        sup = self.support() if any(h > 0 for h in halts) else None
+        values = model_ope.rollout_values_by_halt(self.fitted, self.starts, policy, to_log, list(halts), sup)
+        return [model_ope.summarize(self.cfg, v, self.fitted.counts, self.bounds) for v in values]
 
 
 def fit_log_models(

@@ -1,6 +1,6 @@
 """The model method's halt off the log's support (``model.halt``) on the mpen policies of a `run.py` run, for
 several halts at once: per log, one set of one-step models (`mpen evaluate-policy --method model`'s
-defaults), every policy rolled out through them once per halt, against its truth on the plant.
+defaults), every policy rolled out through them once for all halts, against its truth on the plant.
 
     python studies/offline_peer/halt_dev.py --run runs/offline-dev --halts 0,1,2,4 [--logs pd-5000]
 
@@ -48,8 +48,8 @@ def halt_log(log: Path, cells: Path, halts: list[float], args) -> dict:
     rows: dict[str, list[dict]] = {str(h): [] for h in halts}
     for cell, policy in zip(todo, policies, strict=True):
         actions = policy_to_log_actions(policy, data)
-        for h in halts:
-            rows[str(h)].append(_row(cell, models.estimate(policy, actions, halt=h), None, args))
+        for h, est in zip(halts, models.estimate_by_halt(policy, actions, halts), strict=True):
+            rows[str(h)].append(_row(cell, est, None, args))
         print(f"halt_dev: {log.stem}: {cell['method']}", file=sys.stderr, flush=True)
     return {"log": log.stem, "fit_s": fit_s, "seconds": time.monotonic() - start, "rows": rows,
             "radius": models.support(1.0).radius.tolist(), "settings": cfg.to_dict()}  # fmt: skip

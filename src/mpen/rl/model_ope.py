@@ -323,15 +323,28 @@ def outside_support(sup: Support, z: np.ndarray, action: np.ndarray, rows: np.nd
     """(len(rows),) whether each of ``rows`` of the standardized observations z (B, Z), taking the model
     actions ``action`` (B,), lies further than ``sup.halt`` support radii from every logged row of its
     action (an action the log takes once or never is always outside)."""
-    out = np.ones(len(rows), bool)
+    dist, radius = _support_distances(sup, z, action, rows)
+    return _outside(dist, radius, sup.halt)
+
+
+def _outside(dist: np.ndarray, radius: np.ndarray, halt: float) -> np.ndarray:
+    return ~np.isfinite(dist) | (dist > halt * radius)
+
+
+def _support_distances(
+    sup: Support, z: np.ndarray, action: np.ndarray, rows: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(len(rows),) twice: each row's distance to the nearest logged row of its action, and that action's
+    support radius; infinite distance where the action has no tree or no finite radius."""
+    dist = np.full(len(rows), np.inf)
+    radius = sup.radius[action[rows]]
     for a in np.unique(action[rows]):
         pick = action[rows] == a
         tree = sup.trees[a]
         if tree is None or not np.isfinite(sup.radius[a]):
             continue
-        dist = tree.query(z[rows[pick]], k=1)[0]
-        out[pick] = dist > sup.halt * sup.radius[a]
-    return out
+        dist[pick] = tree.query(z[rows[pick]], k=1)[0]
+    return dist, radius
 
 
 def _push(window: np.ndarray, row: np.ndarray) -> np.ndarray:
@@ -355,9 +368,28 @@ def rollout_values(
     as :func:`mpen.data.simulate.run_lengths` steps it on the plant. ``to_model_action`` (A,) maps the
     policy's action indices to the log's (the model's). With ``sup`` (:func:`support`), a rollout that leaves
     the log's support halts there at ``sup.low`` (the module's docstring)."""
+    halt = sup.halt if sup is not None else 0.0
+    return rollout_values_by_halt(fitted, start_obs, policy, to_model_action, [halt], sup)[0]
+
+
+def rollout_values_by_halt(
+    fitted: Fitted,
+    start_obs: np.ndarray,
+    policy: Any,
+    to_model_action: np.ndarray,
+    halts: list[float],
+    sup: Support | None = None,
+) -> np.ndarray:
+    """(H, M, E): :func:`rollout_values` at each of the H ``halts`` (0: never; any other needs ``sup``,
+    whose own halt is ignored), from one pass of rollouts. A halt changes only what a rollout is counted at,
+    never where it goes, so the policy and the models are stepped once for all halts; each halt's values are
+    those of a rollout with that halt alone."""
+    halts = [float(h) for h in halts]
+    if any(h > 0 for h in halts) and sup is None:
+        raise ValueError("a halt above 0 needs the log's support")
     cfg, net = fitted.cfg, policy.net
     m, e, zdim = fitted.members, len(start_obs), fitted.n_obs
-    b = m * e
+    b, n_h = m * e, len(halts)
     raw = np.broadcast_to(np.asarray(start_obs, np.float64), (m, e, zdim)).reshape(b, zdim).copy()
     width = net.past + 1
     p_obs = np.zeros((b, width, zdim))  # the policy's window: normalized observations,
@@ -369,7 +401,8 @@ def rollout_values(
     m_valid = np.zeros((b, lags + 1))  # valid flags
     last = np.zeros((b, net.action_dim))
     eye_pi, eye_model = np.eye(net.action_dim), np.eye(fitted.n_actions)
-    alive, value = np.ones(b), np.zeros(b)
+    alive, value = np.ones((n_h, b)), np.zeros((n_h, b))
+    running = np.ones(n_h, bool)  # a halt whose rollouts can no longer add 1e-9 is done
     ones = np.ones(b)
     for t in range(cfg.n_steps):
         p_obs, p_prev, p_valid = _push(p_obs, net.normalize(raw)), _push(p_prev, last), _push(p_valid, ones)
@@ -379,20 +412,28 @@ def rollout_values(
         m_z, m_valid = _push(m_z, z), _push(m_valid, ones)
         a_model = to_model_action[a_pi]
         m_act = _push(m_act, eye_model[a_model])
-        if sup is not None:
-            live = np.flatnonzero(alive > 0.0)
-            off = live[outside_support(sup, z, a_model, live)]
-            value[off] += cfg.gamma**t * alive[off] * sup.low
-            alive[off] = 0.0
+        checked = [i for i, h in enumerate(halts) if h > 0 and running[i]]
+        if checked:
+            query = np.flatnonzero((alive[checked] > 0.0).any(axis=0))
+            dist, radius = _support_distances(sup, z, a_model, query)
+            for i in checked:
+                keep = alive[i, query] > 0.0
+                off = query[keep][_outside(dist[keep], radius[keep], halts[i])]
+                value[i, off] += cfg.gamma**t * alive[i, off] * sup.low
+                alive[i, off] = 0.0
         x = features(m_z, m_act, m_valid).reshape(m, e, -1)
         out = np.asarray(_predict(fitted.nets, jnp.asarray(x)), np.float64).reshape(b, -1)
         reward = out[:, -2] * fitted.reward_std + fitted.reward_mean
-        value += cfg.gamma**t * alive * reward
-        alive = alive * np.exp(-np.logaddexp(0.0, out[:, -1]))  # times P(no failure) = 1 - sigmoid
-        raw = (z + out[:, :zdim] * fitted.delta_std) * fitted.obs_std + fitted.obs_mean
-        if cfg.gamma ** (t + 1) * alive.max(initial=0.0) < 1e-9:
+        survive = np.exp(-np.logaddexp(0.0, out[:, -1]))  # P(no failure) = 1 - sigmoid
+        for i in np.flatnonzero(running):
+            value[i] += cfg.gamma**t * alive[i] * reward
+            alive[i] = alive[i] * survive
+            if cfg.gamma ** (t + 1) * alive[i].max(initial=0.0) < 1e-9:
+                running[i] = False
+        if not running.any():
             break
-    return value.reshape(m, e)
+        raw = (z + out[:, :zdim] * fitted.delta_std) * fitted.obs_std + fitted.obs_mean
+    return value.reshape(n_h, m, e)
 
 
 def summarize(
