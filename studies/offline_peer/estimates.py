@@ -9,7 +9,8 @@ For every log of the run (``RUN/logs``, ``RUN/cells``), each a resumable cell ``
 
 - every mpen cell of the run: the truth is the mean discounted return of its plant runs (the reward -1 on
   failure, :func:`mpen.data.simulate.discounted_return`), the estimate `mpen evaluate-policy` on the log
-  with its defaults (fitted Q evaluation on the policy's own recall, a bootstrap interval);
+  with its defaults (the model method for a policy directory, a bootstrap interval; ``--evaluate
+  "--method fqe"``: fitted Q evaluation on the policy's own recall);
 - every d3rlpy algorithm and frame stack of ``--d3rlpy`` / ``--stacks``: ``d3rlpy_run.py`` again with the
   run's settings and seed, which also writes the policy's action at every logged row and d3rlpy's own FQE
   value; its plant runs give the truth, and `mpen evaluate-policy --choices` its estimate on the recall of
@@ -69,6 +70,20 @@ def d3rlpy_cell(
     extra = ("--choices", choices, "--fqe-steps", args.fqe_steps, "--gamma", args.gamma)
     extra += ("--export", export) if export is not None else ()
     return run_d3rlpy(algo, stack, log, kind, raw, args, extra) | {"choices": choices}
+
+
+def trained_d3rlpy(
+    algo: str, stack: int, log: Path, kind: str, seed: int, work: Path, args, export: Path
+) -> dict:
+    """:func:`d3rlpy_cell` with ``export``, or its cell where an earlier call finished it (its JSON and its
+    exported networks written): d3rlpy's training is the slow part, and resumable this way."""
+    raw = work / f"d3rlpy_{algo}_k{stack}-raw.json"
+    if raw.exists() and export.exists():
+        cell = json.loads(raw.read_text())
+        if cell.get("export") == str(export):
+            return cell | {"choices": work / f"d3rlpy_{algo}_k{stack}-choices.csv"}
+    print(f"estimates: {log.stem}: d3rlpy {algo} k={stack} (trained for the model method)", file=sys.stderr)
+    return d3rlpy_cell(algo, stack, log, kind, seed, work, args, export=export)
 
 
 def model_dir(cells: Path, variant: str, fit_extra: str) -> Path:
@@ -142,10 +157,11 @@ def model_together(log: Path, cells: Path, work: Path, kind: str, seed: int, arg
     labels = [str(label) for label in data.action_labels]
     to_log = np.array([labels.index(str(a)) for a in range(N_ACTIONS)])  # d3rlpy acts by the label's value
     for algo, k, out in d3_todo:
-        print(f"estimates: {log.stem}: d3rlpy {algo} k={k} (trained for the model method)", file=sys.stderr)
-        cell = d3rlpy_cell(algo, k, log, kind, seed, work, args, export=out.with_suffix(".npz"))
+        cell = trained_d3rlpy(algo, k, log, kind, seed, work, args, export=out.with_suffix(".npz"))
         cell |= {"method": f"d3rlpy {algo} k={k}", "log": log.stem, "kind": kind, "seed": seed}
         todo.append((out, cell, RolloutPolicy(QPolicy.load(cell["export"]), k, N_ACTIONS), to_log))
+    if args.train_only:
+        return
     print(f"estimates: {log.stem}: the model method for {len(todo)} policies", file=sys.stderr, flush=True)
     given = {"halt": args.halt, "bootstrap": args.model_bootstrap, "model_steps": args.model_steps}
     cfg = model_settings(args.gamma, **given)
@@ -300,6 +316,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--halt", type=float, default=None, help="--model-together: model.halt (default: its)")
     p.add_argument("--model-bootstrap", type=int, default=None, help="--model-together: models on resamples")
     p.add_argument("--model-steps", type=int, default=None, help="--model-together: Adam steps per model")
+    p.add_argument(
+        "--train-only",
+        action="store_true",
+        help="--model-together: train and export d3rlpy's policies, no more",
+    )
     p.add_argument("--logs", default="", help="only these logs (comma-separated names, e.g. pd-5000)")
     p.add_argument("--report", action="store_true", help="only write NAME.json and NAME.md")
     args = p.parse_args(argv)
