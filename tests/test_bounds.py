@@ -188,7 +188,17 @@ def _cases() -> dict[str, tuple[list, dict, str]]:
             gib + "; use a smaller --model-lags",
         ),
         "memory-evaluate-policy-fqe": (
-            ["evaluate-policy", *d, *policy, "--bootstrap", "2000000000", "--out", "{w}/e.json"],
+            [
+                "evaluate-policy",
+                *d,
+                *policy,
+                "--method",
+                "fqe",
+                "--bootstrap",
+                "2000000000",
+                "--out",
+                "{w}/e.json",
+            ],
             {},
             gib + "; use a smaller --bootstrap",
         ),

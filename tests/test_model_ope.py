@@ -142,16 +142,43 @@ def test_evaluate_policy_by_a_model_of_the_log(fitted, table_policy, tmp_path):
     halted = tmp_path / "h.json"  # a tight support: the rollouts halt, the estimate can only fall
     assert invoke(*args, "--set", "model.halt=0.01", "--out", halted).exit_code == 0
     h = json.loads(halted.read_text())
-    assert h["settings"]["halt"] == 0.01 and doc["settings"]["halt"] == 0.0
+    assert h["settings"]["halt"] == 0.01 and doc["settings"]["halt"] == mo.ModelEvalConfig().halt
     assert h["value"] <= doc["value"] and h["value"] == pytest.approx(-1.0, abs=0.05)  # halted at once
     for change, match in (
-        (["--method", "mc"], r"must be one of fqe, model"),
+        (["--method", "mc"], r"must be one of auto, fqe, model"),
         (["--model-steps", "0"], r"--model-steps must be at least 1"),
+        (["--features", "state+obs"], r"--features is fitted Q evaluation's \(--method fqe\)"),
         (["--model-lags", "-1"], r"--model-lags must be at least 0"),
         (["--set", "model.halt=-1"], r"model\.halt must be a finite number >= 0"),
     ):
         res = invoke(*args, *change, "--out", tmp_path / "x.json")
         assert_refused(res, match, tmp_path / "x.json")
+
+
+def test_the_default_estimate_of_a_policy_is_the_model_method_halting_off_the_log(
+    fitted, table_policy, tmp_path
+):
+    """No --method (evaluate-policy) or --eval-method (plan --incumbent): auto, the model method for a policy
+    directory, its rollouts halting off the log's support by default, said in one line; as --method model."""
+    quick = ["--bootstrap", "2", "--model-steps", "300"]
+    args = ["evaluate-policy", "--data", fitted["csv"], "--policy", table_policy, "--gamma", "0.9", *quick]
+    res = invoke(*args, "--out", tmp_path / "auto.json")
+    assert res.exit_code == 0, res.stderr
+    said = " ".join(res.stderr.split())
+    default = mo.ModelEvalConfig().halt
+    assert default > 0, "the default estimate halts off the log"
+    assert "estimate: model (auto: the policy is rolled out through one-step models of the log)" in said
+    assert f"rollouts halt {default:g} support radii off the log" in said
+    auto = json.loads((tmp_path / "auto.json").read_text())
+    assert auto["method"] == "model" and auto["settings"]["halt"] == default
+    assert invoke(*args, "--method", "model", "--out", tmp_path / "model.json").exit_code == 0
+    assert json.loads((tmp_path / "model.json").read_text())["value"] == auto["value"]
+    base = ["plan", "--data", fitted["csv"], "--model", fitted["model"], "--out", tmp_path / "same", *quick]
+    res = invoke(*base, "--incumbent", table_policy)
+    assert res.exit_code == 0, res.stderr
+    assert "--incumbent estimate: model (auto" in " ".join(res.stderr.split())
+    record = json.loads((tmp_path / "same" / "policy.json").read_text())["meta"]["deployment"]
+    assert record["candidate"]["method"] == "model" and record["settings"]["halt"] == default
 
 
 def test_plan_with_an_incumbent_by_a_model_of_the_log(fitted, table_policy, tmp_path):

@@ -78,7 +78,8 @@ def test_the_study_runs_end_to_end_on_a_tiny_log(tmp_path):
     estimates = load_script("studies/offline_peer/estimates.py")
     more = ["--run", tmp_path, "--cap", "300", "--runs", "3", "--gamma", "0.95"]
     more += ["--fit-extra", "--max-epochs 3 --past 3 --future 4 --batch-size 64"]
-    assert estimates.main([str(a) for a in more]) == 0
+    # the command's default method (the model method, halting), on a small budget
+    assert estimates.main([str(a) for a in [*more, "--evaluate", "--bootstrap 2 --model-steps 200"]]) == 0
     doc = json.loads((tmp_path / "estimates.json").read_text())
     (row,) = doc["rows"]
     (cell,) = [r for r in rows if r["method"] == "mpen table"]
@@ -101,7 +102,9 @@ def test_the_study_runs_end_to_end_on_a_tiny_log(tmp_path):
 
     policy = load_policy(tmp_path / "cells" / "pd-2" / "policy-mpen-table")
     data = read_for_policy(tmp_path / "logs" / "pd-2.csv", policy)
-    (direct,) = evaluate_with_model([policy], data, ModelEvalConfig(gamma=0.95, bootstrap=2, steps=200))
+    (direct,) = evaluate_with_model(
+        [policy], data, ModelEvalConfig(gamma=0.95, bootstrap=2, steps=200, halt=0.0)
+    )
     assert (plain["estimate"], plain["ci_low"], plain["ci_high"]) == (
         direct["value"], direct["ci_low"], direct["ci_high"],
     )  # fmt: skip

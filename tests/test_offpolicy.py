@@ -25,7 +25,8 @@ from mpen.offpolicy import choose, evaluate_policies, policy_log
 from mpen.rl.fqe import FQEConfig
 
 FULL = ("x", "x_dot", "theta", "theta_dot")
-TINY = ["--bootstrap", "3", "--fqe-iterations", "20", "--fqe-steps", "5"]
+TINY_FQE = ["--bootstrap", "3", "--fqe-iterations", "20", "--fqe-steps", "5"]
+TINY = [*TINY_FQE, "--method", "fqe"]  # evaluate-policy's (its default for a policy is the model method)
 
 
 def linear_policy(gains: np.ndarray, bias: float = 0.0) -> Policy:
@@ -178,7 +179,7 @@ def test_evaluate_policy_refuses_a_policy_of_other_observations(fitted, tmp_path
 
 
 def test_plan_with_an_incumbent_keeps_it_or_replaces_it(fitted, table_policy, tmp_path):
-    base = ["plan", "--data", fitted["csv"], "--model", fitted["model"], *TINY]
+    base = ["plan", "--data", fitted["csv"], "--model", fitted["model"], *TINY_FQE, "--eval-method", "fqe"]
     res = invoke(*base, "--out", tmp_path / "same", "--incumbent", table_policy)
     assert res.exit_code == 0, res.stderr
     kept = json.loads((tmp_path / "same" / "policy.json").read_text())["meta"]["deployment"]
@@ -238,14 +239,16 @@ def test_logged_choices_are_evaluated_as_the_policy_that_made_them(
 ):
     """--choices: the table policy's own actions in a column of the (shuffled) log, on the model's recall,
     give the estimate of the policy directory itself, to the last digit (same states, same actions)."""
-    common = ["evaluate-policy", "--data", logged_choices_log, "--gamma", "0.9", *TINY]
-    res = invoke(*common, "--policy", table_policy, "--out", tmp_path / "policy.json")
+    common = ["evaluate-policy", "--data", logged_choices_log, "--gamma", "0.9", *TINY_FQE]
+    res = invoke(*common, "--method", "fqe", "--policy", table_policy, "--out", tmp_path / "policy.json")
     assert res.exit_code == 0, res.stderr
+    # no --method: auto, which is fqe for logged choices
     res = invoke(*common, "--model", fitted["model"], "--choices", "other", "--out", tmp_path / "logged.json")
     assert res.exit_code == 0, res.stderr
+    assert "estimate: fqe (auto: logged choices cannot act" in " ".join(res.stderr.split())
     by_policy = json.loads((tmp_path / "policy.json").read_text())
     logged = json.loads((tmp_path / "logged.json").read_text())
-    assert logged["choices"] == "other" and "policy" not in logged
+    assert logged["choices"] == "other" and "policy" not in logged and logged["method"] == "fqe"
     for key in ("value", "ci_low", "ci_high", "episodes", "transitions"):
         assert logged[key] == by_policy[key], key
 
@@ -266,7 +269,7 @@ def test_logged_choices_are_evaluated_as_the_policy_that_made_them(
 def test_logged_choices_refuse_bad_input(fitted, table_policy, logged_choices_log, tmp_path, extra, match):
     swap = {"MODEL": str(fitted["model"]), "POLICY": str(table_policy)}
     args = ["evaluate-policy", "--data", logged_choices_log, "--gamma", "0.9", "--out", tmp_path / "j.json"]
-    res = invoke(*args, *[swap.get(a, a) for a in extra], *TINY)
+    res = invoke(*args, *TINY, *[swap.get(a, a) for a in extra])
     assert_refused(res, match, tmp_path / "j.json")
 
 

@@ -238,7 +238,7 @@ def evaluate_policies(
     resamples of the episodes (the value itself without a bootstrap); every number lies in the range the
     log's rewards allow (``value_range``). Same seed, same result."""
     cfg = settings or fqe_.FQEConfig()
-    _check_estimate_memory(policies, data, cfg)
+    check_estimate_memory(policies, data, cfg)
     start = time.monotonic()
     items = [policy_log(p, data, features) for p in policies]
     n_actions = {len(p.action_labels) for p in policies}
@@ -281,7 +281,8 @@ def policy_to_log_actions(policy: Policy, data: Dataset) -> np.ndarray:
     for label, j in zip(policy.action_labels, out, strict=True):
         if j < 0:
             raise DataError(
-                f"the log never takes the action {label!r}; a model of it cannot evaluate a policy that does"
+                f"the log never takes the action {label!r}; a model of it cannot evaluate a policy that does "
+                "(--method fqe extrapolates its value there instead)"
             )
     return out
 
@@ -357,7 +358,7 @@ def evaluate_with_model(
     :func:`evaluate_policies` (``method`` "model"; ``outside`` is FQE's and None here). Same seed, same
     result."""
     cfg = settings or model_ope.ModelEvalConfig()
-    _check_estimate_memory(policies, data, cfg)
+    check_estimate_memory(policies, data, cfg)
     start = time.monotonic()
     for p in policies:
         check_reads(p, data)
@@ -393,6 +394,22 @@ def evaluate_with_model(
 
 Settings = fqe_.FQEConfig | model_ope.ModelEvalConfig
 METHODS = ("fqe", "model")
+#: the method names a command takes: "auto" is :func:`chosen_method`'s choice
+METHOD_NAMES = ("auto", *METHODS)
+
+
+def chosen_method(method: str, acts: bool) -> tuple[str, str]:
+    """The off-policy method that ``method`` names and why: "auto" is the model method for a policy that
+    acts (``acts``: it can choose its actions on simulated states; its rollouts halt off the log's support)
+    and fitted Q evaluation for logged choices, which cannot act off the log (see
+    studies/offline_peer/README.md)."""
+    if method not in METHOD_NAMES:
+        raise ValueError(f"the off-policy method must be one of {', '.join(METHOD_NAMES)}, got {method!r}")
+    if method != "auto":
+        return method, "as asked"
+    if acts:
+        return "model", "auto: the policy is rolled out through one-step models of the log"
+    return "fqe", "auto: logged choices cannot act on simulated states"
 
 
 def estimate(
@@ -411,7 +428,7 @@ def estimate(
     return evaluate_policies(policies, data, settings, seed, features, progress)
 
 
-def _check_estimate_memory(policies: Sequence[Policy], data: Dataset, settings: Settings | None) -> None:
+def check_estimate_memory(policies: Sequence[Policy], data: Dataset, settings: Settings | None) -> None:
     """Refuse an estimate whose peak memory (:func:`estimate_memory`) exceeds the limit, before any work."""
     check_memory(
         estimate_memory(policies, data, settings),
@@ -474,9 +491,10 @@ def choose(
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[Policy, dict[str, Any]]:
     """The policy to deploy of an incumbent and a new candidate, both estimated on the same log by the
-    method of ``settings`` (:func:`estimate`: FQE by default)
+    method of ``settings`` (:func:`estimate`: FQE by default; the commands' default is the model method)
     (:data:`RULE`: a candidate must be better beyond its own uncertainty), and the record of the choice
-    ({"kept": "incumbent" | "candidate", "rule", "incumbent": estimate, "candidate": estimate}), which is
+    ({"kept": "incumbent" | "candidate", "rule", "incumbent": estimate, "candidate": estimate, "settings"}),
+    which is
     also stored in the kept policy's ``meta["deployment"]``."""
     check_comparable(incumbent, candidate.obs_names, candidate.action_labels)
     inc, cand = estimate([incumbent, candidate], data, settings, seed, progress=progress)
@@ -486,6 +504,7 @@ def choose(
         "rule": RULE,
         "incumbent": {k: inc[k] for k in SUMMARY},
         "candidate": {k: cand[k] for k in SUMMARY},
+        "settings": cand["settings"],  # the estimates' (the same for both)
         "data_file": Path(data.path).name if data.path else None,
     }
     kept = candidate if replace else incumbent

@@ -118,6 +118,12 @@ def main() -> None:
     ap.add_argument("--model-lags", type=int, default=1)
     ap.add_argument("--model-steps", type=int, default=60000)
     ap.add_argument("--model-hidden", default="64,64")
+    ap.add_argument(
+        "--model-halt",
+        type=float,
+        default=0.0,
+        help="model.halt (0, no halt: how the page's numbers were measured, before the halt existed)",
+    )
     args = ap.parse_args()
     old = json.loads((args.run / "truth.json").read_text())
     features = args.features or old.get("settings", {}).get("features", "state")
@@ -133,6 +139,7 @@ def main() -> None:
             lags=args.model_lags,
             steps=args.model_steps,
             hidden=hidden,
+            halt=args.model_halt,
         )
     res = reeval(args.run, cfg, args.seed, features, lambda s: print(s, flush=True), args.averager, model)
     args.out.mkdir(parents=True, exist_ok=True)

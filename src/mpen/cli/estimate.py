@@ -75,8 +75,9 @@ def estimate_settings(
     lags: int,
     model_steps: int,
 ):
-    """The settings of the off-policy method named by --method / --eval-method: FQEConfig (fqe) or
-    ModelEvalConfig (model); ValueError with the option's name."""
+    """The settings of the off-policy method named by --method / --eval-method (after
+    :func:`mpen.offpolicy.chosen_method`): FQEConfig (fqe) or ModelEvalConfig (model); ValueError with the
+    option's name."""
     from mpen.offpolicy import METHODS
 
     if method not in METHODS:
@@ -89,6 +90,18 @@ def estimate_settings(
     at_least("--model-lags", lags, 0)
     at_least("--model-steps", model_steps, 1)
     return ModelEvalConfig(gamma=gamma, bootstrap=bootstrap, level=level, lags=lags, steps=model_steps)
+
+
+def describe_method(name: str, why: str, cfg) -> str:
+    """One line: the off-policy method used, why, and (model) where its rollouts halt."""
+    said = f"{name} ({why})"
+    if name == "model":
+        said += (
+            f"; rollouts halt {cfg.halt:g} support radii off the log"
+            if cfg.halt > 0
+            else "; rollouts never halt"
+        )
+    return said
 
 
 def estimate_bar(cfg) -> Progress:
@@ -161,10 +174,11 @@ def evaluate_policy(
     method: Annotated[
         str,
         Opt(
-            help="fqe (fitted Q evaluation of the policy's value) or model (the policy rolled out through "
-            "one-step models of the log, one per bootstrap resample)"
+            help="auto (model for --policy, fqe for --choices), fqe (fitted Q evaluation of the policy's "
+            "value) or model (the policy rolled out through one-step models of the log, one per bootstrap "
+            "resample, halting where it leaves the log: model.halt)"
         ),
-    ] = "fqe",
+    ] = "auto",
     model_lags: ModelLagsOpt = 1,
     model_steps: ModelStepsOpt = 60000,
     features: Annotated[
@@ -200,22 +214,25 @@ def evaluate_policy(
     def body() -> None:
         from mpen.deploy.files import check_not_input, check_output, write_atomically
         from mpen.dotted import key_values, override_group
-        from mpen.offpolicy import FEATURES
+        from mpen.offpolicy import FEATURES, check_estimate_memory, chosen_method
 
+        name, why = chosen_method(method, acts=choices is None)
         cfg = estimate_settings(
-            method, gamma, bootstrap, fqe_iterations, fqe_steps, level, model_lags, model_steps
+            name, gamma, bootstrap, fqe_iterations, fqe_steps, level, model_lags, model_steps
         )
-        cfg = override_group(cfg, key_values(set_ or []), method)  # KEY or METHOD.KEY
+        cfg = override_group(cfg, key_values(set_ or []), name)  # KEY or METHOD.KEY
         if features not in FEATURES:
             raise ValueError(f"--features must be one of {', '.join(FEATURES)}, got {features!r}")
+        if features != "state" and name != "fqe":
+            raise ValueError(f"--features is fitted Q evaluation's (--method fqe); the {name} method got it")
         if out.suffix.lower() != ".json":
             raise ValueError(f"--out {out}: use a .json file")
         if (policy is None) == (choices is None):
             raise ValueError("give --policy, or --choices with --model (another policy's logged actions)")
-        if choices is not None and (model is None or method != "fqe"):
+        if choices is not None and (model is None or name != "fqe"):
             raise ValueError(
                 "--choices needs --model and --method fqe (logged choices cannot act on simulated states)"
-                if method != "fqe"
+                if name != "fqe"
                 else "--choices needs --model (its recall gives the states to evaluate on)"
             )
         if policy is not None and model is not None:
@@ -225,6 +242,8 @@ def evaluate_policy(
         given = column_overrides(obs, action, reward, episode, time, terminal, terminal_on_last)
         p, dataset, described = _policy_and_log(data, policy, choices, model, given)
         note(f"mpen: columns: {described}")
+        check_estimate_memory([p], dataset, cfg)  # refused before anything else is said
+        note(f"mpen: estimate: {describe_method(name, why, cfg)}")
         warn_unnamed_failures(dataset)
         (result,) = _estimate_with_progress([p], dataset, cfg, seed, features)
         source = {"policy": str(policy)} if policy is not None else {"choices": choices, "model": str(model)}

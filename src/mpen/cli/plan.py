@@ -37,6 +37,7 @@ from mpen.cli.estimate import (
     FQEStepsOpt,
     ModelLagsOpt,
     ModelStepsOpt,
+    describe_method,
     estimate_bar,
     estimate_settings,
 )
@@ -77,8 +78,12 @@ def plan(
     ] = 0.99,
     bootstrap: Annotated[int, Opt(help="--incumbent: bootstrap replicates of the estimates")] = 20,
     eval_method: Annotated[
-        str, Opt(help="--incumbent: the off-policy method, fqe or model (as `mpen evaluate-policy --method`)")
-    ] = "fqe",
+        str,
+        Opt(
+            help="--incumbent: the off-policy method, auto (model), fqe or model (as `mpen evaluate-policy "
+            "--method`)"
+        ),
+    ] = "auto",
     fqe_iterations: FQEIterationsOpt = 0,
     fqe_steps: FQEStepsOpt = 20,
     model_lags: ModelLagsOpt = 1,
@@ -133,9 +138,11 @@ def plan(
         fqe_cfg = old = None
         if incumbent is not None:
             from mpen.deploy.policy import load_policy
+            from mpen.offpolicy import chosen_method
 
+            name, why = chosen_method(eval_method, acts=True)
             fqe_cfg = estimate_settings(
-                eval_method, eval_gamma, bootstrap, fqe_iterations, fqe_steps, 0.9, model_lags, model_steps
+                name, eval_gamma, bootstrap, fqe_iterations, fqe_steps, 0.9, model_lags, model_steps
             )
             old = load_policy(incumbent)
         m = load_model_dir(model)
@@ -167,7 +174,8 @@ def plan(
             with Progress(planner.name, getattr(chosen, field), unit) as bar:
                 policy = plan_policy(*args, lambda k, n: bar.update(k), action_set, with_observation)
         if old is not None:
-            policy, kept_incumbent = _keep_better(old, policy, dataset, fqe_cfg, seed, eval_gamma)
+            how = describe_method(name, why, fqe_cfg)
+            policy, kept_incumbent = _keep_better(old, policy, dataset, fqe_cfg, seed, eval_gamma, how)
             if kept_incumbent:
                 save_policy(out, policy)
                 note(f"incumbent policy kept in {out} (both estimates in its policy.json, meta.deployment)")
@@ -228,10 +236,13 @@ def _check_against_model(planner, model, settings, obs: str | None) -> None:
     check(model, settings, names)
 
 
-def _keep_better(old, new, dataset, cfg, seed: int, gamma: float):
+def _keep_better(old, new, dataset, cfg, seed: int, gamma: float, how: str):
     """The policy to deploy, the incumbent ``old`` or the ``new`` one, by their off-policy estimates on the
-    log (said on stderr), and whether it is the incumbent."""
-    from mpen.offpolicy import choose
+    log (said on stderr, after ``how`` they are made), and whether it is the incumbent."""
+    from mpen.offpolicy import check_estimate_memory, choose
+
+    check_estimate_memory([old, new], dataset, cfg)  # refused before anything else is said
+    note(f"mpen: --incumbent estimate: {how}")
 
     with estimate_bar(cfg) as bar:
         kept, record = choose(old, new, dataset, cfg, seed, lambda k, n: bar.update(k))

@@ -57,7 +57,9 @@ class ModelEvalConfig:
     horizons: float = 5.0
     bootstrap: int = 10  # models on episode resamples for the interval (0 = the model on all episodes only)
     level: float = 0.9  # central mass of the percentile interval
-    halt: float = 0.0  # a rollout this many support radii from the log halts at the lowest value (0: never)
+    # a rollout this many support radii from the log halts at the lowest value (0: never); chosen on
+    # development logs by a rule written down first (studies/offline_peer/README.md)
+    halt: float = 6.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
