@@ -7,7 +7,7 @@ hidden fatigue regime of each test row.
     python studies/industrial_benchmark/ib_gap.py --kept kept1 --log-seed 1 --model M --rows train
     [--noise-window W]
 
-The test rows of ``bench_ib_fit.py``'s protocol (episodes 21-29 of ``mpen simulate --plant ib --setpoint
+The test rows of ``ib_fit.py``'s protocol (episodes 21-29 of ``mpen simulate --plant ib --setpoint
 10,50,90 --episodes 30 --seed S``) are rebuilt with their hidden states (``ib_episodes``); each row's floor
 is Var(r_t | s_t, a_t) by Monte Carlo (:func:`ib_floor.conditional_reward_variance`). Regimes by
 the larger fatigue latent max(h_v, h_g) at the row: "calm" (< 1.2: no amplification under way), "rising"
@@ -33,7 +33,7 @@ REGIMES = {"calm": (0.0, 1.2), "rising": (1.2, 5.0 - 1e-9), "amplified": (5.0 - 
 
 
 def test_windows(kept: Path, model_name: str, file: str = "test.csv"):
-    """A model of a ``bench_ib_fit.py --keep`` directory, its test set (or another ``file`` of the
+    """A model of a ``ib_fit.py --keep`` directory, its test set (or another ``file`` of the
     directory), that set's reward windows, and ``position(rows)``: the (episode, t) of window rows in the
     file."""
     import pandas as pd
@@ -129,7 +129,7 @@ def observed_parts(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--kept", type=Path, required=True, help="a bench_ib_fit.py --keep folder")
+    parser.add_argument("--kept", type=Path, required=True, help="a ib_fit.py --keep folder")
     parser.add_argument("--model", required=True, help="the model folder's name inside --kept")
     parser.add_argument("--log-seed", type=int, required=True)
     parser.add_argument("--episodes", type=int, default=30)

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import gymnasium
 import numpy as np
-from bench_ib_fit import COLUMNS, before  # the log's columns; the preset as the nfq tables had it
+from ib_fit import COLUMNS, before  # the log's columns; the preset as the nfq tables had it
 
 import mpen
 

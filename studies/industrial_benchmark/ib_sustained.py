@@ -4,7 +4,7 @@ action, which a random-action log never shows.
     python studies/industrial_benchmark/ib_fit.py --log-seed 3 --variants plant --no-floor --keep kept3
     python studies/industrial_benchmark/ib_sustained.py --kept kept3 --log-seed 3 --model model-plant-seed0
 
-On every ``--stride``-th test row of ``bench_ib_fit.py``'s protocol whose future window lies inside its
+On every ``--stride``-th test row of ``ib_fit.py``'s protocol whose future window lies inside its
 episode, the logged future actions are replaced by one constant action held for the model's F+1 steps; the
 model's forecast of the summed rewards is compared with the plant's expected sum from the row's hidden state
 (``--paths`` noise paths of the simulator from ``ib_episodes``' state). Per action: the mean predicted and
@@ -29,7 +29,7 @@ from ib_gap import test_windows  # the model's test windows and their rows
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--kept", type=Path, required=True, help="a --keep directory of bench_ib_fit.py")
+    parser.add_argument("--kept", type=Path, required=True, help="a --keep directory of ib_fit.py")
     parser.add_argument("--log-seed", type=int, required=True)
     parser.add_argument("--model", default="model-plant-seed0")
     parser.add_argument("--episodes", type=int, default=30)

@@ -2,7 +2,7 @@
 
     python studies/industrial_benchmark/ib_window_floor.py --log-seed 1 [--windows 5,10,20,30] [--stride 5]
 
-For the test rows of ``bench_ib_fit.py``'s protocol (episodes 21-29 of ``mpen simulate --plant ib
+For the test rows of ``ib_fit.py``'s protocol (episodes 21-29 of ``mpen simulate --plant ib
 --setpoint 10,50,90 --episodes 30 --seed S``): the exact Bayes filter of the hidden fatigue
 (:func:`ib_filter.filter_episode`) sees only the rows t - P .. t, starting from the latents'
 marginal law at the row's setpoint (drawn from all rows of the training episodes 0-20 at that setpoint),
