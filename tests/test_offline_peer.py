@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import load_script
-from frames import N_ACTIONS, Stacked, frames
+from frames import N_ACTIONS, Stacked, frames, stack
 from logs import KINDS, make_log, obs_columns
 
 STUDY = Path(__file__).resolve().parents[1] / "studies" / "offline_peer"
@@ -27,6 +27,30 @@ def test_logs_have_their_size_and_behaviour():
     assert (pd_log["behaviour"] == "controller").all() and (random_log["behaviour"] == "random").all()
     assert pd_log.groupby("episode").size().median() > 5 * random_log.groupby("episode").size().median()
     np.testing.assert_array_equal(make_log("pd", 11, 700), pd_log.iloc[:700])  # a prefix: same seed, same log
+
+
+def test_a_continuous_policy_sees_the_frames_of_its_vectors():
+    """frames.stack with continuous action vectors (the Industrial Benchmark's 3): the plant policy of
+    ``action_dim`` 3 keeps the frames it was trained on, and acts with the learner's vectors."""
+    rng = np.random.default_rng(0)
+    n, d = 120, 6
+    obs = rng.normal(size=(n, d)).astype(np.float32)
+    actions = rng.uniform(-1, 1, size=(n, 3)).astype(np.float32)
+    first = np.zeros(n, bool)
+    first[[0, 40, 41, 90]] = True  # a one-row episode among them
+    for k in (1, 3):
+        x = stack(obs, actions, first, k)
+        assert x.shape == (n, d + (k - 1) * (d + 3))
+        replay = Replay(list(actions))
+        policy = Stacked(replay, k, d, action_dim=3)
+        for i in range(n):
+            if first[i]:
+                policy.reset()
+            np.testing.assert_array_equal(policy.act(obs[i]), actions[i])
+        np.testing.assert_array_equal(np.array(replay.seen), x)
+    x3 = stack(obs, actions, first, 3)
+    np.testing.assert_array_equal(x3[42, d : 2 * d + 3], np.r_[obs[41], actions[41]])
+    np.testing.assert_array_equal(x3[42, 2 * d + 3 :], 0.0)  # row 40 is another episode's
 
 
 class Replay:
@@ -56,6 +80,7 @@ def test_the_plant_policy_sees_the_frames_it_was_trained_on():
         np.testing.assert_array_equal(np.array(replay.seen), x)
     x2 = frames(obs, action, first, 2)
     i = int(np.flatnonzero(~first)[0])
+    np.testing.assert_array_equal(x2, stack(obs, np.eye(N_ACTIONS)[action], first, 2))
     np.testing.assert_array_equal(x2[i, 3:6], obs[i - 1])
     np.testing.assert_array_equal(x2[i, 6:], np.eye(3)[action[i - 1]])
     assert not x2[first][:, 3:].any(), "nothing before an episode's first row"
