@@ -219,6 +219,8 @@ def test_presets():
     assert rec.protocol.deploy == "trial" and rec.mpen.stack == 2 and rec.mpen.features == "state+obs"
     assert rec.mpen.network.hidden_dim == 24 and rec.mpen.training.max_epochs == 150
     assert rec.mpc.rounds == 8 and base.mpc.rounds == 0, "mpen-mpc's closed-loop rounds"
+    assert (rec.protocol.prior, rec.axis) == ("random", "transitions_total"), "equal data, counted"
+    assert (base.protocol.prior, base.axis) != ("random", "transitions_total"), "the paper's protocol"
     assert rec.mpen.retrain_every == 0 and rec.mpen.retrain_at == (), "the loop is the table's alone"
     keys = {k.rpartition(":")[2] for k in PRESETS["recommended"]}
     assert keys <= {k for k, _, _ in setting_keys(base)}, "every entry is a --set key"

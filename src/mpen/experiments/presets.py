@@ -1,10 +1,10 @@
 """Named settings for `mpen reproduce --preset NAME`: each preset is a table of ``--set`` overrides.
 
 "paper" (the default) changes nothing: the paper's settings. "recommended" collects the best settings
-measured on the development seeds (1000 on), and only measured ones. "efficient" is the data-efficient
-pipeline (``mpen-lqr``) beside what it is compared with, on the axis of every plant transition; it names
-its conditions. A preset is applied first;
-``--quick``, the options and ``--set`` then change what they name. The preset's name is written into
+measured on the development seeds (1000 on), and only measured ones, on equal data for every condition.
+"efficient" is the data-efficient pipeline (``mpen-lqr``) beside what it is compared with, on the axis of
+every plant transition; it names its conditions. A preset is applied first; ``--quick``, the options and
+``--set`` then change what they name. The preset's name is written into
 results.json's config ("preset"). A key ``CONDITION:KEY`` applies to that condition only (as ``--set``
 takes it; it wins over ``KEY`` for that condition).
 """
@@ -48,6 +48,11 @@ PRESETS: dict[str, dict[str, str]] = {
         # model-predictive control on the MPEN state (mpen-mpc only): closed-loop rounds, the network
         # retrained on the controller's own data (docs/rl-stages.md)
         "mpc.rounds": "8",
+        # equal data: every condition starts from the network's random transitions (the tables and Q
+        # networks of the other conditions are seeded with the same rows), counted on the x axis; the
+        # pre-registered claims recommended-table and recommended-nfq measure this (docs/claims.md)
+        "protocol.prior": "random",
+        "axis": "transitions_total",
     },
 }
 
