@@ -24,7 +24,7 @@ import d3rlpy
 import numpy as np
 import pandas as pd
 import torch
-from d3rlpy_run import fit
+from d3rlpy_run import fit, make
 from frames import Stacked, stack
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "industrial_benchmark"))
@@ -35,21 +35,15 @@ ACTIONS = ("delta_v", "delta_g", "delta_h")
 ALGOS = ("CQL", "IQL", "TD3PlusBC")
 
 
-def make(name: str, seed: int, scaler: str, reward_scale: float):
-    """A d3rlpy algorithm at its defaults, with the observation scaler ``scaler`` (standard: the IB's
-    observations span 0-100 and more, its costs about -200 a step) and rewards times ``reward_scale``."""
+def make_ib(name: str, seed: int, scaler: str, reward_scale: float):
+    """A continuous-action algorithm of d3rlpy (``d3rlpy_run.make``; the standard observation scaler:
+    the IB's observations span 0-100 and more, its costs about -200 a step), rewards times
+    ``reward_scale``."""
     if name not in ALGOS:
         raise SystemExit(f"--algo must be one of {', '.join(ALGOS)}, got {name!r}")
-    d3rlpy.seed(seed)
-    torch.manual_seed(seed)
-    kw = (
-        {"observation_scaler": d3rlpy.preprocessing.StandardObservationScaler()}
-        if scaler == "standard"
-        else {}
-    )
-    if reward_scale != 1.0:
-        kw["reward_scaler"] = d3rlpy.preprocessing.MultiplyRewardScaler(reward_scale)
-    return getattr(d3rlpy.algos, f"{name}Config")(**kw).create(device="cpu:0")
+    scaled = reward_scale != 1.0
+    extra = {"reward_scaler": d3rlpy.preprocessing.MultiplyRewardScaler(reward_scale)} if scaled else {}
+    return make(name, seed, scaler, **extra)
 
 
 def dataset_of(log: pd.DataFrame, k: int):
@@ -86,7 +80,7 @@ def main() -> None:
     torch.set_num_threads(1)
     log = pd.read_csv(args.data)
     data, _ = dataset_of(log, args.stack)
-    algo = make(args.algo, args.seed, args.scaler, args.reward_scale)
+    algo = make_ib(args.algo, args.seed, args.scaler, args.reward_scale)
     t0 = time.time()
     fit(algo, data, args.steps)
     t1 = time.time()

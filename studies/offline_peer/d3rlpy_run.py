@@ -28,7 +28,9 @@ from frames import N_ACTIONS, Stacked, frames
 from mpen.data.simulate import balanced_steps
 
 
-def make(name: str, seed: int, scaler: str):
+def make(name: str, seed: int, scaler: str, **settings):
+    """d3rlpy's algorithm ``name`` at its defaults but ``settings``, with the standard observation scaler
+    where ``scaler`` is "standard"."""
     d3rlpy.seed(seed)
     torch.manual_seed(seed)
     kw = (
@@ -36,7 +38,7 @@ def make(name: str, seed: int, scaler: str):
         if scaler == "standard"
         else {}
     )
-    config = getattr(d3rlpy.algos, f"{name}Config")(**kw)
+    config = getattr(d3rlpy.algos, f"{name}Config")(**kw, **settings)
     return config.create(device="cpu:0")
 
 
