@@ -169,6 +169,7 @@ def test_the_default_estimate_of_a_policy_is_the_model_method_halting_off_the_lo
     assert default > 0, "the default estimate halts off the log"
     assert "estimate: model (auto: the policy is rolled out through one-step models of the log)" in said
     assert f"rollouts halt {default:g} support radii off the log" in said
+    assert "one-step models of the log, then the rollouts" in said  # its progress (stderr not a terminal)
     auto = json.loads((tmp_path / "auto.json").read_text())
     assert auto["method"] == "model" and auto["settings"]["halt"] == default
     assert invoke(*args, "--method", "model", "--out", tmp_path / "model.json").exit_code == 0
@@ -276,3 +277,21 @@ def test_one_pass_over_several_halts_equals_each_halt_alone():
     assert len({tuple(v.ravel()) for v in together}) == 4, "every halt counts the rollouts differently"
     with pytest.raises(ValueError, match="needs the log's support"):
         mo.rollout_values_by_halt(fitted, starts, policy, to_model, [1.0])
+
+
+def test_the_model_method_reports_its_fit_then_every_rollout_step():
+    """progress(done, total) of evaluate_with_model: the models' Adam steps, then each policy's rollout
+    steps (a rollout that ends early jumps to its end), one total throughout, and the same estimates with
+    or without it."""
+    log = full_log(10, 5, seed=3)
+    cfg = mo.ModelEvalConfig(gamma=0.9, steps=30, bootstrap=1, horizon=25)
+    policies = [QUALITIES["controller"], QUALITIES["always left"]]
+    seen: list[tuple[int, int]] = []
+    reported = evaluate_with_model(policies, log, cfg, progress=lambda k, n: seen.append((k, n)))
+    total = cfg.steps + 2 * cfg.n_steps
+    assert {n for _, n in seen} == {total}
+    done = [k for k, _ in seen]
+    assert done == sorted(done) and done[-1] == total
+    assert cfg.steps in done and cfg.steps + cfg.n_steps in done  # the fit's end, the first policy's end
+    quiet = evaluate_with_model(policies, log, cfg)
+    assert [r["value"] for r in reported] == [r["value"] for r in quiet]

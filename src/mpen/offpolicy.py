@@ -315,17 +315,32 @@ class LogModels:
         h = self.cfg.halt if halt is None else halt
         return dataclasses.replace(self._support, halt=h)
 
-    def estimate(self, policy: Any, to_log: np.ndarray, halt: float | None = None) -> dict:
+    def estimate(
+        self,
+        policy: Any,
+        to_log: np.ndarray,
+        halt: float | None = None,
+        progress: Callable[[int], None] | None = None,
+    ) -> dict:
         """{"value", "fit_value", "ci_low", "ci_high", "replicates"} of ``policy`` (acting by
         :func:`mpen.rl.model_ope.rollout_values`; ``to_log`` its actions as the log's indices), its
-        rollouts halting off the log's support at ``halt`` (default the settings'; 0: never)."""
-        return self.estimate_by_halt(policy, to_log, [self.cfg.halt if halt is None else halt])[0]
+        rollouts halting off the log's support at ``halt`` (default the settings'; 0: never); ``progress(t)``
+        after each rollout step."""
+        return self.estimate_by_halt(policy, to_log, [self.cfg.halt if halt is None else halt], progress)[0]
 
-    def estimate_by_halt(self, policy: Any, to_log: np.ndarray, halts: Sequence[float]) -> list[dict]:
+    def estimate_by_halt(
+        self,
+        policy: Any,
+        to_log: np.ndarray,
+        halts: Sequence[float],
+        progress: Callable[[int], None] | None = None,
+    ) -> list[dict]:
         """:meth:`estimate` at each of ``halts``, from one pass of rollouts
         (:func:`mpen.rl.model_ope.rollout_values_by_halt`)."""
         sup = self.support() if any(h > 0 for h in halts) else None
-        values = model_ope.rollout_values_by_halt(self.fitted, self.starts, policy, to_log, list(halts), sup)
+        values = model_ope.rollout_values_by_halt(
+            self.fitted, self.starts, policy, to_log, list(halts), sup, progress
+        )
         return [model_ope.summarize(self.cfg, v, self.fitted.counts, self.bounds) for v in values]
 
 
@@ -345,6 +360,12 @@ def fit_log_models(
     return LogModels(settings, log, fitted, bounds, starts)
 
 
+def model_work(cfg: model_ope.ModelEvalConfig, n_policies: int) -> int:
+    """The units of work the model method reports as it goes: the models' Adam steps, then each policy's
+    rollout steps."""
+    return cfg.steps + n_policies * cfg.n_steps
+
+
 def evaluate_with_model(
     policies: Sequence[Policy],
     data: Dataset,
@@ -355,8 +376,9 @@ def evaluate_with_model(
     """Model-based evaluation (:mod:`mpen.rl.model_ope`) of every policy on the same log: one set of
     one-step models fitted on the log (member 0 on all episodes, then one per episode resample), every
     policy rolled out through each from the log's episode starts. The same keys as
-    :func:`evaluate_policies` (``method`` "model"; ``outside`` is FQE's and None here). Same seed, same
-    result."""
+    :func:`evaluate_policies` (``method`` "model"; ``outside`` is FQE's and None here). ``progress(done,
+    total)`` counts the models' Adam steps, then every policy's rollout steps
+    (:func:`model_work`). Same seed, same result."""
     cfg = settings or model_ope.ModelEvalConfig()
     check_estimate_memory(policies, data, cfg)
     start = time.monotonic()
@@ -368,12 +390,16 @@ def evaluate_with_model(
                 "evaluate it by fitted Q evaluation"
             )
     to_log = [policy_to_log_actions(p, data) for p in policies]
-    models = fit_log_models(data, cfg, seed, progress)
+    total = model_work(cfg, len(policies))
+    fit_progress = None if progress is None else (lambda k, n: progress(k, total))
+    models = fit_log_models(data, cfg, seed, fit_progress)
     log = models.log
     out = []
-    for p, actions in zip(policies, to_log, strict=True):
+    for i, (p, actions) in enumerate(zip(policies, to_log, strict=True)):
+        done = cfg.steps + i * cfg.n_steps
+        step = None if progress is None else (lambda t, done=done: progress(done + t, total))
         out.append(
-            models.estimate(p, actions)
+            models.estimate(p, actions, progress=step)
             | {
                 "gamma": cfg.gamma,
                 "episodes": len(models.starts),

@@ -104,11 +104,14 @@ def describe_method(name: str, why: str, cfg) -> str:
     return said
 
 
-def estimate_bar(cfg) -> Progress:
-    """The progress bar of an off-policy estimate: FQE's iterations or the one-step models' steps."""
+def estimate_bar(cfg, n_policies: int = 1) -> Progress:
+    """The progress bar of an off-policy estimate of ``n_policies``: FQE's iterations, or the one-step
+    models' Adam steps and then the policies' rollout steps."""
     if hasattr(cfg, "n_iterations"):
         return Progress("fitted Q evaluation", cfg.n_iterations, "iteration")
-    return Progress("one-step models of the log", cfg.steps, "step")
+    from mpen.offpolicy import model_work
+
+    return Progress("one-step models of the log, then the rollouts", model_work(cfg, n_policies), "step")
 
 
 def _policy_and_log(
@@ -144,7 +147,7 @@ def _policy_and_log(
 def _estimate_with_progress(policies: list, dataset, cfg, seed: int, features: str = "state") -> list[dict]:
     from mpen.offpolicy import estimate
 
-    with estimate_bar(cfg) as bar:
+    with estimate_bar(cfg, len(policies)) as bar:
         return estimate(policies, dataset, cfg, seed, features, lambda k, n: bar.update(k))
 
 

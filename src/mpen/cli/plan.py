@@ -244,7 +244,7 @@ def _keep_better(old, new, dataset, cfg, seed: int, gamma: float, how: str):
     check_estimate_memory([old, new], dataset, cfg)  # refused before anything else is said
     note(f"mpen: --incumbent estimate: {how}")
 
-    with estimate_bar(cfg) as bar:
+    with estimate_bar(cfg, 2) as bar:
         kept, record = choose(old, new, dataset, cfg, seed, lambda k, n: bar.update(k))
     inc, cand = record["incumbent"], record["candidate"]
     note(

@@ -381,11 +381,13 @@ def rollout_values_by_halt(
     to_model_action: np.ndarray,
     halts: list[float],
     sup: Support | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> np.ndarray:
     """(H, M, E): :func:`rollout_values` at each of the H ``halts`` (0: never; any other needs ``sup``,
     whose own halt is ignored), from one pass of rollouts. A halt changes only what a rollout is counted at,
     never where it goes, so the policy and the models are stepped once for all halts; each halt's values are
-    those of a rollout with that halt alone."""
+    those of a rollout with that halt alone. ``progress(t)``: after each step t of the ``cfg.n_steps``, and
+    with ``cfg.n_steps`` where the rollouts end early."""
     halts = [float(h) for h in halts]
     if any(h > 0 for h in halts) and sup is None:
         raise ValueError("a halt above 0 needs the log's support")
@@ -435,6 +437,10 @@ def rollout_values_by_halt(
         if not running.any():
             break
         raw = (z + out[:, :zdim] * fitted.delta_std) * fitted.obs_std + fitted.obs_mean
+        if progress is not None:
+            progress(t + 1)
+    if progress is not None:
+        progress(cfg.n_steps)
     return value.reshape(n_h, m, e)
 
 
