@@ -292,6 +292,7 @@ def test_the_model_method_reports_its_fit_then_every_rollout_step():
     assert {n for _, n in seen} == {total}
     done = [k for k, _ in seen]
     assert done == sorted(done) and done[-1] == total
+    assert len(set(done)) == len(done), "each count once (a plain-line bar prints its last line per call)"
     assert cfg.steps in done and cfg.steps + cfg.n_steps in done  # the fit's end, the first policy's end
     quiet = evaluate_with_model(policies, log, cfg)
     assert [r["value"] for r in reported] == [r["value"] for r in quiet]

@@ -407,6 +407,7 @@ def rollout_values_by_halt(
     eye_pi, eye_model = np.eye(net.action_dim), np.eye(fitted.n_actions)
     alive, value = np.ones((n_h, b)), np.zeros((n_h, b))
     running = np.ones(n_h, bool)  # a halt whose rollouts can no longer add 1e-9 is done
+    stopped_early = False
     ones = np.ones(b)
     for t in range(cfg.n_steps):
         p_obs, p_prev, p_valid = _push(p_obs, net.normalize(raw)), _push(p_prev, last), _push(p_valid, ones)
@@ -435,11 +436,12 @@ def rollout_values_by_halt(
             if cfg.gamma ** (t + 1) * alive[i].max(initial=0.0) < 1e-9:
                 running[i] = False
         if not running.any():
+            stopped_early = True
             break
         raw = (z + out[:, :zdim] * fitted.delta_std) * fitted.obs_std + fitted.obs_mean
         if progress is not None:
             progress(t + 1)
-    if progress is not None:
+    if progress is not None and stopped_early:
         progress(cfg.n_steps)
     return value.reshape(n_h, m, e)
 
