@@ -308,12 +308,11 @@ class LogModels:
     starts: np.ndarray
     _support: model_ope.Support | None = dataclasses.field(default=None, repr=False)
 
-    def support(self, halt: float | None = None) -> model_ope.Support:
-        """The log's support (``halt``: default the settings' ``halt``); its trees are built once."""
+    def support(self) -> model_ope.Support:
+        """The log's support (its trees and radii; the settings' halt), built once."""
         if self._support is None:
             self._support = model_ope.support(self.fitted, self.log, self.bounds[0])
-        h = self.cfg.halt if halt is None else halt
-        return dataclasses.replace(self._support, halt=h)
+        return self._support
 
     def estimate(
         self,

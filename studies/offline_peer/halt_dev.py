@@ -52,7 +52,7 @@ def halt_log(log: Path, cells: Path, halts: list[float], args) -> dict:
             rows[str(h)].append(_row(cell, est, None, args))
         print(f"halt_dev: {log.stem}: {cell['method']}", file=sys.stderr, flush=True)
     return {"log": log.stem, "fit_s": fit_s, "seconds": time.monotonic() - start, "rows": rows,
-            "radius": models.support(1.0).radius.tolist(), "settings": cfg.to_dict()}  # fmt: skip
+            "radius": models.support().radius.tolist(), "settings": cfg.to_dict()}  # fmt: skip
 
 
 #: issue 39's estimate goals: truths inside the intervals, their median width, Spearman, misordered pairs
