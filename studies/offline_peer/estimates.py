@@ -65,11 +65,17 @@ def d3rlpy_cell(
 ) -> dict:
     """``d3rlpy_run.py`` as ``run.py`` runs it, with the choices at every row and d3rlpy's FQE (and with
     ``export``, its networks as NumPy arrays there)."""
-    raw, choices = work / f"d3rlpy_{algo}_k{stack}-raw.json", work / f"d3rlpy_{algo}_k{stack}-choices.csv"
+    raw, choices = d3rlpy_files(work, algo, stack)
     args.log_seed = seed
     extra = ("--choices", choices, "--fqe-steps", args.fqe_steps, "--gamma", args.gamma)
     extra += ("--export", export) if export is not None else ()
     return run_d3rlpy(algo, stack, log, kind, raw, args, extra) | {"choices": choices}
+
+
+def d3rlpy_files(work: Path, algo: str, stack: int) -> tuple[Path, Path]:
+    """A d3rlpy cell's own JSON (``d3rlpy_run.py --out``) and its log with the choices at every row."""
+    name = f"d3rlpy_{algo}_k{stack}"
+    return work / f"{name}-raw.json", work / f"{name}-choices.csv"
 
 
 def trained_d3rlpy(
@@ -77,11 +83,11 @@ def trained_d3rlpy(
 ) -> dict:
     """:func:`d3rlpy_cell` with ``export``, or its cell where an earlier call finished it (its JSON and its
     exported networks written): d3rlpy's training is the slow part, and resumable this way."""
-    raw = work / f"d3rlpy_{algo}_k{stack}-raw.json"
+    raw, choices = d3rlpy_files(work, algo, stack)
     if raw.exists() and export.exists():
         cell = json.loads(raw.read_text())
         if cell.get("export") == str(export):
-            return cell | {"choices": work / f"d3rlpy_{algo}_k{stack}-choices.csv"}
+            return cell | {"choices": choices}
     print(f"estimates: {log.stem}: d3rlpy {algo} k={stack} (trained for the model method)", file=sys.stderr)
     return d3rlpy_cell(algo, stack, log, kind, seed, work, args, export=export)
 
