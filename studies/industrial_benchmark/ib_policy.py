@@ -73,6 +73,17 @@ def run_episodes(make: Callable[[int], Controller], setpoint: float, episodes: i
     return out
 
 
+def random_actions(setpoint: float) -> Callable[[int], Controller]:
+    """The log's behaviour, uniformly random actions, as episode ``i``'s controller at ``setpoint`` (its own
+    generator per setpoint and episode, so every study's random row is the same)."""
+
+    def make(i: int) -> Controller:
+        rng = np.random.default_rng([int(setpoint), i, 7])
+        return lambda obs: rng.uniform(-1.0, 1.0, 3)
+
+    return make
+
+
 def summary(values: list[float]) -> dict:
     v = np.asarray(values)
     return {"mean": float(v.mean()), "se": float(v.std(ddof=1) / np.sqrt(len(v))), "episodes": v.tolist()}
@@ -158,13 +169,6 @@ def main() -> None:
         def deployed(i: int) -> Controller:
             policy.reset()
             return policy.act
-
-        def random_actions(setpoint: float) -> Callable[[int], Controller]:
-            def make(i: int) -> Controller:
-                rng = np.random.default_rng([int(setpoint), i, 7])
-                return lambda obs: rng.uniform(-1.0, 1.0, 3)
-
-            return make
 
         results: dict = {}
         start = time.perf_counter()

@@ -28,7 +28,7 @@ from d3rlpy_run import fit, make
 from frames import Stacked, stack
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "industrial_benchmark"))
-from ib_policy import SETPOINTS, run_episodes, summary
+from ib_policy import SETPOINTS, random_actions, run_episodes, summary
 
 OBS = ("p", "v", "g", "h", "f", "c")
 ACTIONS = ("delta_v", "delta_g", "delta_h")
@@ -47,21 +47,19 @@ def make_ib(name: str, seed: int, scaler: str, reward_scale: float):
 
 
 def dataset_of(log: pd.DataFrame, k: int):
-    """The log as d3rlpy's MDPDataset of k stacked frames, and those frames."""
+    """The log as d3rlpy's MDPDataset of k stacked frames."""
     obs, actions = log[list(OBS)].to_numpy(np.float32), log[list(ACTIONS)].to_numpy(np.float32)
     episode = log["episode"].to_numpy()
     first = np.r_[True, episode[1:] != episode[:-1]]
     last = np.r_[episode[1:] != episode[:-1], True]
-    x = stack(obs, actions, first, k)
-    data = d3rlpy.dataset.MDPDataset(
-        observations=x,
+    return d3rlpy.dataset.MDPDataset(
+        observations=stack(obs, actions, first, k),
         actions=actions,
         rewards=log["reward"].to_numpy(np.float32),
         terminals=np.zeros(len(log), np.float32),
         timeouts=last.astype(np.float32),
         action_space=d3rlpy.ActionSpace.CONTINUOUS,
     )
-    return data, x
 
 
 def main() -> None:
@@ -79,7 +77,7 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(1)
     log = pd.read_csv(args.data)
-    data, _ = dataset_of(log, args.stack)
+    data = dataset_of(log, args.stack)
     algo = make_ib(args.algo, args.seed, args.scaler, args.reward_scale)
     t0 = time.time()
     fit(algo, data, args.steps)
@@ -89,13 +87,6 @@ def main() -> None:
     def deployed(i: int):
         policy.reset()
         return lambda obs: np.clip(policy.act(obs), -1.0, 1.0)
-
-    def random_actions(setpoint: float):
-        def make_one(i: int):
-            rng = np.random.default_rng([int(setpoint), i, 7])  # as ib_policy.py's random behaviour
-            return lambda obs: rng.uniform(-1.0, 1.0, 3)
-
-        return make_one
 
     n, steps = args.episodes_per_setpoint, args.episode_steps
     rows = {}
