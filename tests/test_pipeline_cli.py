@@ -294,6 +294,9 @@ def test_a_mean_forecast_averages_the_restarts_and_keeps_the_kept_ones_state(wor
     assert planned.exit_code == 0, planned.stderr
     assert mpen.load_policy(tmp_path / "pol") is not None
     bad = invoke("fit", *common, "--forecast", "median", "--out", tmp_path / "bad")
+    assert bad.exit_code == 2 and "'median' is not one of 'kept', 'mean'" in bad.stderr
+    assert not (tmp_path / "bad").exists()
+    bad = invoke("fit", *common, "--set", "forecast=median", "--out", tmp_path / "bad")
     assert bad.exit_code == 2 and "forecast must be one of kept, mean" in bad.stderr
     assert not (tmp_path / "bad").exists()
 
@@ -608,7 +611,7 @@ BAD_DATA = {
     "all-short": (None, ["--past", "500"], r"every episode is shorter than 501 rows \(the past window"),
     "bad-setting": (None, ["--connector", "lstm"], r"Invalid value for '--connector'.*'lstm' is not one of"),
     "bad-training": (None, ["--max-epochs", "0"], r"max_epochs must be at least 1"),
-    "bad-restarts": (None, ["--restarts", "0"], r"Invalid value for '--restarts'"),
+    "bad-restarts": (None, ["--restarts", "0"], r"restarts must be an integer in 1\.\.64, got 0"),
     "terminal-mid-episode": (
         lambda d: d.__setitem__("terminal", d.index == 4),
         [],

@@ -53,7 +53,7 @@ def test_fit_set_is_the_typed_option_and_reproduce_keys_name_the_same_fields(log
         ("training.max_epoch=3", "did you mean 'training.max_epochs'"),
         ("network.past=many", "'network.past' expects an int"),
         ("network.nope=1", "unknown setting 'network.nope'"),
-        ("weights=1", "mpen fit takes network.KEY and training.KEY"),
+        ("weights=1", "mpen fit takes network.KEY, training.KEY and preset"),
         ("training.max_epochs", "--set expects KEY=VALUE"),
         ("training.learning_rate=-1", "learning_rate"),
     ],

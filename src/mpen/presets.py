@@ -25,7 +25,7 @@ Options given explicitly (on the command line, or in ``network`` / ``training``)
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
@@ -159,32 +159,3 @@ def presets_help() -> str:
 
 
 FIXED_BY_DATA = ("obs_dim", "action_dim")  # network fields the data decide
-
-
-def fit_overrides(
-    network: dict[str, Any], training: TrainConfig, sets: Sequence[tuple[str, str]]
-) -> tuple[dict[str, Any], TrainConfig]:
-    """``mpen fit --set KEY=VALUE`` pairs applied, in order, over the network fields (``network.KEY``, an
-    :class:`mpen.models.settings.MPENConfig` field) and the training settings (``training.KEY``, a
-    TrainConfig field); ``mpen.network.KEY`` and ``mpen.training.KEY``, as ``mpen reproduce`` names them,
-    are the same keys. ValueError for an unknown key or a value of the wrong type."""
-    from mpen import dotted
-    from mpen.models.settings import MPENConfig
-
-    fields = {f.name: f for f in dataclasses.fields(MPENConfig) if f.name not in FIXED_BY_DATA}
-    network = dict(network)
-    for key, value in sets:
-        group, _, name = key.removeprefix("mpen.").partition(".")
-        if group == "training":
-            training = dotted.override(training, name, value, "training.")
-        elif group == "network" and name in fields:
-            f = fields[name]
-            like = network.get(name, f.default if f.default is not dataclasses.MISSING else "")
-            network[name] = dotted.parse_setting(f"network.{name}", value, like)
-        elif group == "network" and name in FIXED_BY_DATA:
-            raise ValueError(f"setting 'network.{name}' is not set with --set: the data decide it")
-        elif group == "network":
-            raise ValueError(f"unknown setting 'network.{name}'; fields here: {', '.join(sorted(fields))}")
-        else:
-            raise ValueError(f"unknown setting {key!r}; mpen fit takes network.KEY and training.KEY")
-    return network, training

@@ -24,16 +24,12 @@ from mpen.cli.common import (
     warn,
     warn_unnamed_failures,
 )
-from mpen.presets import AUTO, PRESETS, presets_help
 
 
 class ActionType(StrEnum):
     auto = "auto"
     discrete = "discrete"
     continuous = "continuous"
-
-
-PresetName = StrEnum("PresetName", {n: n for n in (AUTO, *PRESETS)})
 
 
 # size: the options that are not network or training fields, one parameter each (typer reads the signature)
@@ -56,38 +52,12 @@ def _fit_options(
     action_type: Annotated[
         ActionType, Opt(help="auto: one integer or string column = labels, else continuous")
     ] = ActionType.auto,
-    preset: Annotated[
-        PresetName,
-        Opt(help=f"named settings, which the options below override. {presets_help()}"),
-    ] = PresetName.auto,
     observation_columns: Annotated[
         str | None,
         Opt(
             help="with --observation-weight: the observation columns whose forecast error counts, comma-"
             "separated (the ones to keep in the state, e.g. those a regulator keeps at a set-point; "
             "default: every --obs column)"
-        ),
-    ] = None,
-    min_episode_length: Annotated[
-        int | None, Opt(help="skip shorter episodes (default: the past window, P+1 rows)")
-    ] = None,
-    seed: Annotated[int, Opt(help="initialization, split and minibatch seed")] = 0,
-    restarts: Annotated[
-        int | None,
-        Opt(
-            min=1,
-            max=64,
-            help="train this many networks from different initializations (one program, the same "
-            "validation episodes) and keep the one of lowest validation loss (default: the preset's; "
-            "plant 4, else 1)",
-        ),
-    ] = None,
-    forecast: Annotated[
-        str | None,
-        Opt(
-            help="the reward forecast of a fit with restarts: 'kept' (the kept restart's) or 'mean' (the "
-            "mean of every restart's; all networks are stored, the state stays the kept one's) (default: "
-            "the preset's; plant mean, else kept)",
         ),
     ] = None,
     tensorboard: Annotated[
@@ -97,9 +67,9 @@ def _fit_options(
         list[str] | None,
         Opt(
             "--set",
-            help="set any network or training field, after the options above, e.g. --set "
-            "network.mlp_hidden=32 or --set training.max_epochs=50 (repeatable; mpen reproduce's "
-            "mpen.network.KEY and mpen.training.KEY name the same fields)",
+            help="set any network or training field or an option above, after the options, e.g. --set "
+            "network.mlp_hidden=32, --set training.max_epochs=50 or --set restarts=2 (repeatable; mpen "
+            "reproduce's mpen.network.KEY and mpen.training.KEY name the same fields)",
         ),
     ] = None,
 ) -> None:
@@ -151,48 +121,22 @@ def fit(**options: Any) -> None:
             sort_by_time=o.sort_by_time,
             action_type=o.action_type.value,
         )
-        train_set = given_values(options, TRAINING_OPTIONS)
+        config = _config(options)  # every setting checked before anything is read
         _check_out(o.out, o.data)
         writer_class = _tensorboard_writer() if o.tensorboard is not None else None
         dataset = read_dataset(o.data, cols)
         warn_unnamed_failures(dataset)
-        from mpen.dotted import key_values
-        from mpen.presets import fit_overrides, get_preset
-
-        name, chosen = _preset(o.preset.value, dataset.continuous)
-        named = get_preset(name)
-        network = named.network_settings(
-            **given_values(options, NETWORK_OPTIONS),
-            observation_columns=_head_columns(o.observation_columns, dataset.columns.obs),
-        )
-
-        from dataclasses import replace
-
         from mpen.models.checkpoint import save_model
-        from mpen.pipeline import prepare_fit, training_files
+        from mpen.pipeline import training_files
 
-        try:
-            tcfg = named.train_config(**train_set)
-            network, tcfg = fit_overrides(network, tcfg, key_values(o.set_ or []))
-            setup = prepare_fit(
-                dataset,
-                network,
-                tcfg,
-                o.min_episode_length,
-                warn=warn,
-                restarts=named.restarts_given(o.restarts),
-                forecast=named.forecast_given(o.forecast),
-            )
-        except ValueError as e:
-            raise ValueError(f"{e} (with the {chosen})" if chosen else str(e)) from None
+        setup, chosen = config.prepare(dataset, warn)
         if chosen:
             note(f"mpen: {chosen}")
-        setup = replace(setup, preset=None if name == "default" else name)
         t = setup.data.transitions
         note(
             f"{o.data}: {t.n:,} rows, {setup.data.n_episodes:,} episodes, {int(t.terminal.sum()):,} failures"
         )
-        model = _train(setup, o.seed, None if writer_class is None else writer_class(str(o.tensorboard)))
+        model = _train(setup, config.seed, None if writer_class is None else writer_class(str(o.tensorboard)))
         save_model(o.out, model, training_files(model))
         _report(o.out, model, setup.restarts)
 
@@ -207,19 +151,6 @@ def _tensorboard_writer():
             "--tensorboard needs the optional extra: pip install 'mpen[tensorboard]' (tensorboardX)"
         ) from None
     return SummaryWriter
-
-
-def _head_columns(names: str | None, obs: tuple[str, ...]) -> tuple[int, ...] | None:
-    """--observation-columns as indices into the observation columns (None: not given)."""
-    if names is None:
-        return None
-    given = column_list(names)
-    if not given:
-        raise ValueError("--observation-columns names no column")
-    unknown = [n for n in given if n not in obs]
-    if unknown:
-        raise ValueError(f"--observation-columns: {unknown[0]!r} is not an --obs column ({', '.join(obs)})")
-    return tuple(obs.index(n) for n in given)
 
 
 def _check_out(out: Path, data: Path) -> None:
@@ -285,31 +216,40 @@ def _report(out: Path, model, restarts: int) -> None:
         note(f"reward forecast: the mean of {n} networks (the state: restart {kept}'s)")
 
 
-def _preset(given: str, continuous: bool) -> tuple[str, str]:
-    """The preset's name, and for --preset auto the line that says which it chose and why (said once the
-    settings are known to be valid, so that an error stays one line; empty when named)."""
-    from mpen.presets import preset_for
+def _config(options: dict) -> Any:
+    """The fit's settings from the options given (None: not given) and ``--set``, checked."""
+    from mpen.dotted import key_values
+    from mpen.fit_config import OWN_KEYS, FitConfig
 
-    if given != AUTO:
-        return given, ""
-    name, why = preset_for(continuous)
-    other = "default" if name == "plant" else "plant"
-    return name, f"preset {name} ({why}; --preset {other} for the other settings)"
+    given = {k: v for k, v in given_values(options, OWN_KEYS).items() if v is not None}
+    names = options["observation_columns"]
+    network = {k: v for k, v in given_values(options, NETWORK_OPTIONS).items() if v is not None}
+    training = {k: v for k, v in given_values(options, TRAINING_OPTIONS).items() if v is not None}
+    config = FitConfig(
+        **given,
+        observation_columns=None if names is None else tuple(column_list(names)),
+        network=network,
+        training=training,
+    )
+    return config.with_sets(key_values(options["set_"] or []))
 
 
 def _signature() -> inspect.Signature:
-    """mpen fit's options: those of :func:`_fit_options`, with the network and training settings offered as
-    options (generated from their fields' help) after --preset and after --observation-columns."""
+    """mpen fit's options: those of :func:`_fit_options` (the data's columns, the output), with the settings
+    offered as options, generated from their fields: --preset and the network's after --action-type, the
+    training's and the fit's own after --observation-columns."""
+    from mpen.fit_config import OWN_KEYS, FitConfig
     from mpen.models.settings import MPENConfig, TrainConfig
 
     keyword = inspect.Parameter.KEYWORD_ONLY
     out = []
     for p in inspect.signature(_fit_options, eval_str=True).parameters.values():
         out.append(p.replace(kind=keyword))
-        if p.name == "preset":
-            out += setting_options(MPENConfig, NETWORK_OPTIONS)
+        if p.name == "action_type":
+            out += setting_options(FitConfig, ("preset",)) + setting_options(MPENConfig, NETWORK_OPTIONS)
         elif p.name == "observation_columns":
             out += setting_options(TrainConfig, TRAINING_OPTIONS)
+            out += setting_options(FitConfig, [k for k in OWN_KEYS if k != "preset"])
     return inspect.Signature(out)
 
 
