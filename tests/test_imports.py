@@ -78,6 +78,7 @@ def test_the_graph_was_read():
 
 
 USER_PATH = ("mpen.pipeline", "mpen.planners", "mpen.stages", "mpen.deploy", "mpen.wrappers")
+USER_PATH += ("mpen.fit_config", "mpen.plan_config")
 BELOW = ("mpen.rl", "mpen.models", "mpen.data", "mpen.envs", "mpen.registration")
 
 
@@ -147,6 +148,7 @@ SETTINGS = (
     "mpen.experiments.config",
     "mpen.experiments.settings",
     "mpen.models.settings",
+    "mpen.fit_config",
     "mpen.rl.settings",
     "mpen.stages",
     "mpen.stages.settings",
@@ -164,6 +166,8 @@ def test_the_settings_layer_loads_no_jax():
         "from mpen.experiments.config import ExperimentConfig, override\n"
         "cfg = override(ExperimentConfig(), 'mpen.network.hidden_dim', '24')\n"
         "cfg.to_dict()\n"
+        "from mpen.fit_config import FitConfig\n"
+        "FitConfig(restarts=2).with_sets([('training.max_epochs', '5'), ('network.past', '4')])\n"
         "print(sorted(m for m in sys.modules if m == 'jax' or m.startswith(('jax.', 'optax'))))\n"
     )
     run = [sys.executable, "-c", code]

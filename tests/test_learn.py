@@ -247,6 +247,24 @@ def test_cli_learn_sets_the_planners_and_the_networks_fields(tmp_path):
     assert load_model(out / "model").config.past == 2
 
 
+def test_cli_learn_preset_sets_the_planners_fields_under_the_options(tmp_path):
+    """--preset NAME: the stage keys of mpen plan's (and reproduce's) preset, under --set."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from mpen.cli import app
+
+    out = tmp_path / "run"
+    args = ["learn", "--env", ENV, "--out", str(out), "--method", "fixed", "--random", "200", "--budget", "0"]
+    args += [*SMALL_CLI, "--preset", "recommended", "--set", "plan.gamma=0.9"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    info = json.loads((out / "learn.json").read_text())
+    assert info["settings"]["plan"] == {"gamma": 0.9, "failure_prior": 0.2}
+    assert info["preset"] == "recommended"
+
+
 @pytest.mark.parametrize(
     "extra, message",
     [

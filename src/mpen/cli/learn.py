@@ -9,6 +9,9 @@ from pathlib import Path
 from typing import Annotated
 
 from mpen.cli.common import Opt, Progress, note, one_line, run_body
+from mpen.stages.presets import STAGE_PRESETS
+
+StagePreset = StrEnum("StagePreset", {n: n for n in STAGE_PRESETS})
 
 
 class Retrain(StrEnum):
@@ -33,6 +36,10 @@ def learn(
     method: Annotated[
         str, Opt(help="the planner of every block (as mpen plan --method): lqr, nfq, fixed, mpc, ...")
     ] = "lqr",
+    preset: Annotated[
+        StagePreset,
+        Opt(help="named settings of --method's planner, which the options override (as mpen plan --preset)"),
+    ] = StagePreset.paper,
     random: Annotated[
         int, Opt(help="random-action transitions before the first plan (the network's data)")
     ] = 2000,
@@ -96,7 +103,7 @@ def learn(
             raise ValueError(f"--out {out} exists and is not an empty directory; not replacing it")
         lqr_given = {"regulate": regulate, "setpoint": setpoint, "action_values": action_values}
         plan_sets, network_sets = _learn_sets(key_values(set_ or []), method)
-        plan = _plan_fields(method, lqr_given | {"fit_horizon": fit_horizon}, plan_sets)
+        plan = _plan_fields(method, preset.value, lqr_given | {"fit_horizon": fit_horizon}, plan_sets)
         kwargs = _env_kwargs(env_kwargs)
         network = {"hidden_dim": hidden_dim, "state_dim": state_dim, "past": past, "future": future}
         network["observation_weight"] = observation_weight
@@ -143,6 +150,7 @@ def learn(
             "env": env,
             "env_kwargs": kwargs,
             "settings": {**dataclasses.asdict(cfg), "plan": dict(cfg.plan)},
+            "preset": preset.value,
             "transitions": len(result.log),
             "wall_seconds": wall.perf_counter() - start,
             "provenance": provenance(),
@@ -153,15 +161,18 @@ def learn(
     run_body(body)
 
 
-def _plan_fields(method: str, lqr_given: dict, plan_sets: list[tuple[str, str]]) -> dict:
-    """The planner's settings fields of the options (the lqr ones, None: not given) and ``--set``, checked
-    by the planner's settings before any plant step."""
+def _plan_fields(method: str, preset: str, lqr_given: dict, plan_sets: list[tuple[str, str]]) -> dict:
+    """The planner's settings fields of the preset, the options (the lqr ones, None: not given) and
+    ``--set``, in that order, checked by the planner's settings before any plant step."""
     from mpen.planners import resolve
+    from mpen.stages.presets import stage_preset
 
     planner, fixed = resolve(method)
-    plan = {k: v for k, v in lqr_given.items() if v is not None}
-    if plan and method != "lqr":
-        raise ValueError(f"--{next(iter(plan)).replace('_', '-')} is an lqr option; --method is {method}")
+    given = {k: v for k, v in lqr_given.items() if v is not None}
+    if given and method != "lqr":
+        raise ValueError(f"--{next(iter(given)).replace('_', '-')} is an lqr option; --method is {method}")
+    named = list(stage_preset(preset, planner.name).items())
+    plan = _set_fields(planner.settings(**fixed), named, f"{planner.name}.") | given
     return plan | _set_fields(planner.settings(**plan, **fixed), plan_sets, "plan.")
 
 

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import inspect
-import math
 import typing
-from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -22,14 +20,15 @@ from mpen.cli.common import (
     TerminalOnLastOverride,
     TerminalOverride,
     TimeOverride,
-    at_least,
     check_out_dir,
     column_list,
+    given_values,
     load_model_dir,
     note,
     parse_levels,
     read_with_model,
     run_body,
+    setting_options,
     warn_unnamed_failures,
 )
 from mpen.cli.estimate import (
@@ -42,9 +41,6 @@ from mpen.cli.estimate import (
     estimate_settings,
 )
 
-# plan --method: the planner table's choices (a grid rule of the table planner, nfq, rcnn)
-Method = StrEnum("Method", {m: m for m in planners.cli_methods()})
-
 
 # size: typer reads the command's options from this signature (one parameter per option; the planners'
 # settings options, ``settings``, are generated from their fields: _signature)
@@ -52,19 +48,6 @@ def plan(
     data: DataOpt,
     model: ModelOpt,
     out: Annotated[Path, Opt(help="policy directory to write (load it with mpen.load_policy)")],
-    method: Annotated[
-        Method,
-        Opt(
-            help="policy iteration on a grid whose edges are fixed (= the robust uniform range of the "
-            "states), uniform, sigma or quantile; or nfq (fitted Q iteration on the continuous state), "
-            "rcnn (a policy trained through the MPEN), mpc (plans scored through the MPEN at every step) "
-            "or lqr (a linear regulator on the state that keeps chosen observables at a set-point)"
-        ),
-    ] = Method.fixed,
-    with_observation: Annotated[
-        bool, Opt(help="nfq: the Q network sees the current observation beside the recalled state")
-    ] = False,
-    seed: Annotated[int, Opt(help="random seed of the nfq / rcnn network (same seed, same policy)")] = 0,
     incumbent: Annotated[
         Path | None,
         Opt(
@@ -125,13 +108,11 @@ def plan(
     def body() -> None:
         from mpen.deploy.files import check_not_input, check_writable
         from mpen.deploy.policy import replace_problem, save_policy
-        from mpen.dotted import key_values, override_group
         from mpen.pipeline import plan as plan_policy
         from mpen.stages.common import action_grid
 
-        given = {name: settings.get(name) for name in SETTING_OPTIONS}
-        planner, chosen = _planner_settings(method.value, given, with_observation)
-        chosen = override_group(chosen, key_values(set_ or []), planner.name)  # KEY or METHOD.KEY
+        config = _config(settings, set_)
+        planner, chosen = config.planner, config.planner_settings()
         check_out_dir(out, replace_problem)
         check_not_input(out, [data], [model] + ([incumbent] if incumbent is not None else []))
         check_writable(out)
@@ -166,16 +147,17 @@ def plan(
             from mpen.offpolicy import check_comparable
 
             check_comparable(old, dataset.columns.obs, m.action_labels)
-        args = (m, dataset, method.value, chosen, seed)
+        _say_preset(config)
+        args = (m, dataset, config.method, chosen, config.seed)
         if planner.work is None:
-            policy = plan_policy(*args, None, action_set, with_observation)
+            policy = plan_policy(*args, None, action_set, config.with_observation)
         else:
             field, unit = planner.work
             with Progress(planner.name, getattr(chosen, field), unit) as bar:
-                policy = plan_policy(*args, lambda k, n: bar.update(k), action_set, with_observation)
+                policy = plan_policy(*args, lambda k, n: bar.update(k), action_set, config.with_observation)
         if old is not None:
             how = describe_method(name, why, fqe_cfg)
-            policy, kept_incumbent = _keep_better(old, policy, dataset, fqe_cfg, seed, eval_gamma, how)
+            policy, kept_incumbent = _keep_better(old, policy, dataset, fqe_cfg, config.seed, eval_gamma, how)
             if kept_incumbent:
                 save_policy(out, policy)
                 note(f"incumbent policy kept in {out} (both estimates in its policy.json, meta.deployment)")
@@ -186,39 +168,23 @@ def plan(
     run_body(body)
 
 
-def _planner_settings(method: str, given: dict, with_observation: bool):
-    """The planner of ``--method`` and its settings from the options given (None: not given); ValueError
-    naming the option for one the method does not take or a value out of its range."""
-    from mpen.deploy.limits import MAX_LAGS
+def _config(options: dict, sets: list[str] | None) -> Any:
+    """The plan's settings from the options given (None: not given) and ``--set``, checked."""
+    from mpen.dotted import key_values
+    from mpen.plan_config import OWN_KEYS, PlanConfig
 
-    planner, fixed = planners.resolve(method)
-    given = {k: v for k, v in given.items() if v is not None}
-    wrong = [k for k in given if k not in planner.options]
-    if wrong:
-        options = ", ".join(f"--{k.replace('_', '-')}" for k in wrong)
-        takes = ", ".join(f"--{k.replace('_', '-')}" for k in planner.options)
-        raise ValueError(f"{options}: not an option of --method {method} (it takes {takes})")
-    for name, low in (("bins", 2), ("min_count", 1), ("iterations", 1), ("horizon", 1), ("steps", 1)):
-        at_least(f"--{name.replace('_', '-')}", given.get(name), low)
-    at_least("--ensemble", given.get("ensemble"), 1)
-    pessimism, horizon = given.get("pessimism"), given.get("horizon")
-    at_least("--pessimism", pessimism, 0.0)
-    if pessimism is not None and not math.isfinite(pessimism):
-        raise ValueError(f"--pessimism must be finite, got {pessimism}")
-    if horizon is not None and horizon > MAX_LAGS:
-        raise ValueError(f"--horizon must be at most {MAX_LAGS:,}, got {horizon:,}")
-    prior = given.get("failure_prior")
-    if prior is not None and not 0 <= prior < float("inf"):
-        raise ValueError(f"--failure-prior must be finite and >= 0, got {prior}")
-    gamma = given.get("gamma")
-    undiscounted = planner.name in ("rcnn", "mpc")  # a sum of predicted rewards over a finite horizon
-    if gamma is not None and not (0 < gamma <= 1 if undiscounted else 0 <= gamma < 1):
-        allowed = "(0, 1]" if undiscounted else "[0, 1)"
-        raise ValueError(f"--gamma must be in {allowed} for --method {method}, got {gamma}")
-    settings = planner.settings(**given, **fixed)
-    if with_observation and planner.name != "nfq":
-        raise ValueError(f"--with-observation: not an option of --method {method} (nfq takes it)")
-    return planner, settings
+    given = {k: v for k, v in given_values(options, OWN_KEYS).items() if v is not None}
+    chosen = {k: options.get(k) for k in SETTING_OPTIONS if options.get(k) is not None}
+    return PlanConfig(**given, settings=chosen).with_sets(key_values(sets or []))
+
+
+def _say_preset(config) -> None:
+    """The line that says what a named preset set (nothing for the paper's)."""
+    if config.preset == "paper":
+        return
+    keys = config.preset_settings()
+    what = ", ".join(f"{k} {v}" for k, v in keys.items()) or "nothing"
+    note(f"mpen: preset {config.preset} for --method {config.method}: {what}")
 
 
 def _check_against_model(planner, model, settings, obs: str | None) -> None:
@@ -337,15 +303,20 @@ def setting_option_parameters() -> list[inspect.Parameter]:
 
 
 def _signature() -> inspect.Signature:
-    """mpen plan's options: its own (:func:`plan`'s parameters), with the settings options after --method."""
+    """mpen plan's options: its own (:func:`plan`'s parameters), with the settings options after --out
+    (PlanConfig's and the planners', generated from their fields)."""
+    from mpen.plan_config import PlanConfig
+
     keyword = inspect.Parameter.KEYWORD_ONLY
     out = []
     for p in inspect.signature(plan, eval_str=True).parameters.values():
         if p.kind is inspect.Parameter.VAR_KEYWORD:
             continue
         out.append(p.replace(kind=keyword))
-        if p.name == "method":
+        if p.name == "out":
+            out += setting_options(PlanConfig, ("method", "preset"))
             out += setting_option_parameters()
+            out += setting_options(PlanConfig, ("with_observation", "seed"))
     return inspect.Signature(out)
 
 

@@ -14,24 +14,18 @@ from __future__ import annotations
 import dataclasses
 
 from mpen.experiments.config import ExperimentConfig, override, reduced
+from mpen.stages.presets import STAGE_PRESETS
 
 PRESETS: dict[str, dict[str, str]] = {
     "paper": {},
     "recommended": {
-        # the NFQ stage at its best measured settings (studies/stable_control/README.md)
-        "nfq.gamma": "0.99",
-        "nfq.scaling": "whiten",
-        "nfq.ensemble": "5",
-        "nfq.pessimism": "1",
+        # the stages' own (mpen.stages.presets: NFQ and the table at their best measured settings)
+        **STAGE_PRESETS["recommended"],
         "protocol.deploy": "trial",
         "mpen.stack": "2",
         "mpen.network.hidden_dim": "24",
         "mpen.training.max_epochs": "150",
         "mpen.features": "state+obs",
-        # the table stage on the true state: a longer horizon and a moderate failure prior for rarely tried
-        # pairs (studies/table_stage/README.md)
-        "table.gamma": "0.99",
-        "table.failure_prior": "0.2",
         # the table on the MPEN state also learns from the network's random transitions; the table stage
         # only, mpen.q_seed stays off (studies/closed_loop/README.md)
         "mpen.table_seed": "true",
@@ -75,7 +69,7 @@ PRESETS["efficient"] = {
     # the regulator refits at every re-plan, so a new state meaning costs it nothing
     "mpen-lqr:mpen.retrain_every": "-2",
     "mpen-lqr:mpen.retrain_start": "1000",
-    "lqr.fit_horizon": "10",  # acts on a learned state only (mpen-lqr)
+    **STAGE_PRESETS["efficient"],  # the regulator's: acts on a learned state only (mpen-lqr)
 }
 
 
