@@ -11,7 +11,7 @@ from mpen.data.transitions import Transitions
 from mpen.data.windows import Normalizer, make_windows
 from mpen.experiments import agent as ag
 from mpen.experiments.analysis import linear_r2, reward_error_per_horizon
-from mpen.experiments.protocol import ProtocolConfig, raw_agents, run_online
+from mpen.experiments.protocol import Hooks, Inputs, ProtocolConfig, raw_agents, run_online
 from mpen.models import mpen as net
 from mpen.models.rcnn import ControlConfig, greedy_action, policy_logits, predicted_return, train_policies
 from mpen.rl.table import TableConfig
@@ -139,9 +139,8 @@ def test_refresh_hook_gets_all_records_with_episode_starts():
         [0, 1],
         pc,
         table_stage.online(TableConfig()),
-        fixed_grids=[grid, grid],
-        refresh=refresh_with_grid,
-        refresh_at=(400,),
+        Inputs(fixed_grids=[grid, grid]),
+        Hooks(refresh=refresh_with_grid, refresh_at=(400,)),
     )
     assert list(seen) == [400]
     for rec in seen[400]:

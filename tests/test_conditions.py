@@ -151,7 +151,7 @@ def test_a_conditions_registered_stage_is_the_one_it_runs(name, monkeypatch):
 
     seen: dict = {}
 
-    def online(spec, agents, seeds, protocol, stage, **kwargs):
+    def online(spec, agents, seeds, protocol, stage, *args, **kwargs):
         seen["controller"], seen["builder"] = spec.controller, stage
         raise Captured
 

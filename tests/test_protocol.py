@@ -17,6 +17,8 @@ from conftest import load_script
 from mpen.envs import cartpole
 from mpen.experiments import agent as ag
 from mpen.experiments.protocol import (
+    Hooks,
+    Inputs,
     ProtocolConfig,
     episode_ages,
     planning_rows,
@@ -112,12 +114,12 @@ def test_evaluation_beside_learning_equals_evaluation_at_each_point(online, monk
         seen.append(done)
 
     monkeypatch.setattr(protocol, "OVERLAP_EVALUATION", False)
-    serial = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TABLE, progress=progress)
+    serial = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TABLE, hooks=Hooks(progress=progress))
     assert [json.dumps(r.to_dict()) for r in serial] == [json.dumps(r.to_dict()) for r in online]
     assert seen == [200, 400, 500]
     monkeypatch.setattr(protocol, "OVERLAP_EVALUATION", True)
     seen.clear()
-    overlapped = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TABLE, progress=progress)
+    overlapped = run_online(FULL, raw_agents(4, 2), SEEDS, PC, TABLE, hooks=Hooks(progress=progress))
     assert [json.dumps(r.to_dict()) for r in overlapped] == [json.dumps(r.to_dict()) for r in online]
     assert seen == [200, 400, 500]
 
@@ -527,8 +529,7 @@ def _records_at_end(protocol, nfq_cfg):
         SEEDS,
         protocol,
         nfq_stage.online(nfq_cfg),
-        refresh=refresh,
-        refresh_at=(protocol.budget,),
+        hooks=Hooks(refresh=refresh, refresh_at=(protocol.budget,)),
     )
     return res, captured["records"]
 
@@ -607,7 +608,7 @@ def test_fqe_rule_runs_and_reports_both_values():
         [3],
         pc,
         nfq_stage.online(NFQConfig(gamma=0.9, hidden=(8,), iterations=2, steps=10)),
-        fqe=FQEConfig(gamma=0.9, hidden=(8,), iterations=3, steps=5),
+        Inputs(fqe=FQEConfig(gamma=0.9, hidden=(8,), iterations=3, steps=5)),
     )
     notes = [p["deployed"] for p in res[0].curve]
     assert notes[0] == "newest" and set(notes[1:]) <= {"newest", "kept"}

@@ -117,46 +117,61 @@ def trial_keys(seed: int) -> dict:
     return {name: jax.random.fold_in(base, i) for i, name in enumerate(names)}
 
 
-# size: the one online loop; its parameters are the condition's stage and data, the schedule and the
-# runner's callbacks
+@dataclass(frozen=True)
+class Inputs:
+    """What a condition hands the online loop beside its agents and stage.
+
+    fixed_grids: per trial a grid that stays fixed (the MPEN condition fits it on the network's training
+    states); else a table stage fits its own. prior_data: per trial transitions (same record keys plus
+    "first", true at episode starts) that seed the planner before the online data. fqe: the off-policy
+    evaluation of ``protocol.deploy == "fqe"`` (default: FQEConfig at the stage's discount). offline: plant
+    transitions spent before the protocol (a network's training data): every curve point carries
+    ``transitions_total`` = ``transitions`` + offline, and + the transitions any refresh reports. rounds: the
+    schedule of the rounds conditions (``mpen-rcnn``, ``mpen-mpc``) instead of the protocol's: this many
+    blocks of ``protocol.replan_every`` transitions after the first point, each from fresh episodes, and
+    every point counts all plant transitions (``offline`` included) and says its round."""
+
+    fixed_grids: list[Discretizer] | None = None
+    prior_data: list[dict] | None = None
+    fqe: fqe_.FQEConfig | None = None
+    offline: int = 0
+    rounds: int | None = None
+
+
+@dataclass(frozen=True)
+class Hooks:
+    """The callbacks of the online loop.
+
+    progress: the runner's, after every curve point. refresh(done, data) -> (base_agents, grids, data):
+    called before planning when ``done`` (transitions so far) is in ``refresh_at``, with every trial's
+    records so far (prior first; "first" marks episode starts); it may retrain the feature extractor and
+    must return the records with "x" and "x_next" recomputed. finish(done, data): called once at the end
+    with every trial's records."""
+
+    progress: Callable[..., None] | None = None
+    refresh: Callable[[int, list[dict]], tuple[list[dict], list[Discretizer], list[dict]]] | None = None
+    refresh_at: tuple[int, ...] = ()
+    finish: Callable[[int, list[dict]], None] | None = None
+
+
 def run_online(
     spec: ag.AgentSpec,
     base_agents: list[dict],
     seeds: list[int],
     protocol: ProtocolConfig,
     stage: Builder,
-    fixed_grids: list[Discretizer] | None = None,
-    prior_data: list[dict] | None = None,
-    progress: Callable[..., None] | None = None,
-    refresh: Callable[[int, list[dict]], tuple[list[dict], list[Discretizer], list[dict]]] | None = None,
-    refresh_at: tuple[int, ...] = (),
-    fqe: fqe_.FQEConfig | None = None,
-    offline: int = 0,
-    finish: Callable[[int, list[dict]], None] | None = None,
-    rounds: int | None = None,
+    inputs: Inputs = Inputs(),
+    hooks: Hooks = Hooks(),
 ) -> list[TrialResult]:
     """Run the online protocol for all trials of one condition in lockstep.
 
     base_agents: per trial the feature arrays ("mean", "std", "mpen"). stage: the condition's RL stage with
     its settings (``online(...)`` of a :mod:`mpen.stages` module, e.g. ``stages.table.online(cfg.table)``),
-    built here with the trials' :class:`mpen.stages.online.Setup`; it re-plans the controller that
-    ``spec.controller`` acts by. fixed_grids: per trial a grid that stays fixed (the MPEN condition fits it
-    on the network's training states); else a table stage fits its own. prior_data: per trial transitions
-    (same record keys plus "first", true at episode starts) that seed the planner before the online data.
-    refresh(done, data) -> (base_agents, grids, data): called before planning when ``done`` (transitions so
-    far) is in ``refresh_at``, with every trial's records so far (prior first; "first" marks episode starts);
-    it may retrain the feature extractor and must return the records with "x" and "x_next" recomputed.
-    fqe: the off-policy evaluation of ``protocol.deploy == "fqe"`` (default: FQEConfig at the stage's
-    discount).
-    offline: plant transitions spent before the protocol (a network's training data): every curve point
-    carries ``transitions_total`` = ``transitions`` + offline, and + the transitions any refresh reports.
-    finish(done, data): called once at the end with every trial's records.
-    The deployed policy keeps its own feature arrays across a refresh (a policy stays what it was);
-    ``protocol.deploy=fqe`` rates it on its own features of the records.
-    rounds: the schedule of the rounds conditions (``mpen-rcnn``, ``mpen-mpc``) instead of the protocol's:
-    this many blocks of ``protocol.replan_every`` transitions after the first point, each from fresh
-    episodes, and every point counts all plant transitions (``offline`` included) and says its round.
-    """
+    built with the trials' :class:`mpen.stages.online.Setup`; it re-plans the controller that
+    ``spec.controller`` acts by. inputs: the condition's prior data, grids, schedule and evaluation; hooks:
+    its callbacks. The deployed policy keeps its own feature arrays across a refresh (a policy stays what it
+    was); ``protocol.deploy=fqe`` rates it on its own features of the records."""
+    fixed_grids, prior_data, fqe, rounds = inputs.fixed_grids, inputs.prior_data, inputs.fqe, inputs.rounds
     if not protocol.random_steps and prior_data is None and rounds is None:
         raise ValueError(
             "protocol.random_steps=0 needs a condition that plans on prior data first (mpen-lqr)"
@@ -183,15 +198,15 @@ def run_online(
     if fqe is None:
         fqe = fqe_.FQEConfig() if stage.gamma is None else fqe_.FQEConfig(gamma=stage.gamma)
     deployer = Deployment(protocol, spec, fqe, capacity)
-    curve = Curve(spec, protocol, results, offline, progress, counted_in_all=rounds is not None)
+    curve = Curve(spec, protocol, results, inputs.offline, hooks.progress, counted_in_all=rounds is not None)
     try:
         if protocol.random_steps:
             plant.collect(agents, protocol.random_steps, 1.0)
         done = protocol.random_steps
         point = 0
         while True:
-            if refresh is not None and done in refresh_at:
-                base_agents, grids, joined = refresh(done, [joined_rows(d) for d in plant.data])
+            if hooks.refresh is not None and done in hooks.refresh_at:
+                base_agents, grids, joined = hooks.refresh(done, [joined_rows(d) for d in plant.data])
                 stage.refreshed(done, grids)
                 agents = agents_now()
                 plant.refreshed(agents, joined)
@@ -215,8 +230,8 @@ def run_online(
         curve.finish()
     finally:
         curve.close()
-    if finish is not None:
-        finish(done, [joined_rows(d) for d in plant.data])
+    if hooks.finish is not None:
+        hooks.finish(done, [joined_rows(d) for d in plant.data])
     return results
 
 

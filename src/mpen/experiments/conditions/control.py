@@ -32,7 +32,7 @@ from mpen.experiments.conditions.mpen_state import (
     with_plant_inputs,
     with_training_info,
 )
-from mpen.experiments.protocol import ProtocolConfig, TrialResult, run_online, stack_agents
+from mpen.experiments.protocol import Hooks, Inputs, ProtocolConfig, TrialResult, run_online, stack_agents
 from mpen.experiments.settings import MPCSettings, RCNNSettings, Rounds
 from mpen.models.rcnn import train_policies
 from mpen.models.recall import encode_windows
@@ -170,11 +170,10 @@ def run_rounds(
         seeds,
         schedule,
         lambda setup: RoundsStage(build, control.controller),
-        progress=point_cb,
-        refresh=refresh,
-        refresh_at=tuple(n * k for k in range(1, rounds.rounds + 1)),
-        offline=mpen.transitions,
-        rounds=rounds.rounds,
+        Inputs(offline=mpen.transitions, rounds=rounds.rounds),
+        Hooks(
+            progress=point_cb, refresh=refresh, refresh_at=tuple(n * k for k in range(1, rounds.rounds + 1))
+        ),
     )
     used = mpen.transitions + rounds.rounds * n
     for i, res in enumerate(results):

@@ -31,6 +31,8 @@ from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
 from mpen.experiments.conditions.floor import FORCES
 from mpen.experiments.protocol import (
+    Hooks,
+    Inputs,
     ProtocolConfig,
     TrialResult,
     as_transitions,
@@ -219,20 +221,25 @@ def run_on_state(
             ctx.workers,
         )
         refresh = make_retrainer(mpen, retrainer, table, log, with_obs, seeded=seeded)
+    params = retrainer or [r.params for r in trained]
     results = run_online(
         spec,
         agents,
         seeds,
         protocol,
         _stage(controller, cfg, mpen),
-        fixed_grids=grids if mpen.grid == "training" else None,
-        prior_data=prior if seeded else None,
-        progress=ctx.point_cb,
-        refresh=refresh,
-        refresh_at=schedule,
-        fqe=cfg.fqe,
-        offline=mpen.transitions,
-        finish=final_diagnostics(cfg_net, nets.norms, log, n_prior, retrainer or [r.params for r in trained]),
+        Inputs(
+            fixed_grids=grids if mpen.grid == "training" else None,
+            prior_data=prior if seeded else None,
+            fqe=cfg.fqe,
+            offline=mpen.transitions,
+        ),
+        Hooks(
+            progress=ctx.point_cb,
+            refresh=refresh,
+            refresh_at=schedule,
+            finish=final_diagnostics(cfg_net, nets.norms, log, n_prior, params),
+        ),
     )
     results = with_training_info(results, trained, log, retrainer)
     return prior_.annotate(results, prior_entries(nets, cfg, seeded))

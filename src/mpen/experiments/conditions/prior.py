@@ -12,7 +12,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, NamedTuple
 
 from mpen.experiments import agent as ag
-from mpen.experiments.protocol import TrialResult, prior_digest, run_online, shared_prior
+from mpen.experiments.protocol import Hooks, Inputs, TrialResult, prior_digest, run_online, shared_prior
 
 if TYPE_CHECKING:
     from mpen.experiments.conditions.base import RunContext
@@ -60,10 +60,8 @@ def run_online_shared(
         seeds,
         cfg.protocol,
         stage,
-        prior_data=prior.records,
-        progress=ctx.point_cb,
-        fqe=cfg.fqe,
-        offline=prior.offline,
+        Inputs(prior_data=prior.records, fqe=cfg.fqe, offline=prior.offline),
+        Hooks(progress=ctx.point_cb),
     )
     return annotate(results, prior.entries)
 

@@ -20,6 +20,8 @@ from mpen.experiments import agent as ag
 from mpen.experiments.conditions import prior as prior_
 from mpen.experiments.conditions.base import RunContext
 from mpen.experiments.protocol import (
+    Hooks,
+    Inputs,
     TrialResult,
     as_transitions,
     random_rollouts,
@@ -89,11 +91,13 @@ def run_stack(seeds: list[int], cfg: ExperimentConfig, ctx: RunContext) -> list[
         seeds,
         protocol,
         table_stage.online(table, protocol.vote),
-        fixed_grids=grids,
-        prior_data=prior if seeded else None,
-        progress=ctx.point_cb,
-        fqe=cfg.fqe,
-        offline=mpen.transitions,  # the random data of the projection are plant transitions too
+        Inputs(
+            fixed_grids=grids,
+            prior_data=prior if seeded else None,
+            fqe=cfg.fqe,
+            offline=mpen.transitions,  # the random data of the projection are plant transitions too
+        ),
+        Hooks(progress=ctx.point_cb),
     )
     kind = prior_.network_kind(cfg)
     rows = [{k: rec[k][i] for k in ("state", "action", "reward", "terminal")} for i in range(len(seeds))]
