@@ -217,7 +217,8 @@ def test_result_independent_of_batch_partner_other_size(run_a, win_a):
 def test_early_stopping_respects_patience(win_a, win_same_shape):
     """With a zero learning rate the validation loss never improves after epoch 0: every network stops
     after exactly patience + 1 epochs and keeps the epoch-0 (initial) weights."""
-    tcfg = TrainConfig(learning_rate=0.0, batch_size=64, max_epochs=50, patience=2)
+    tcfg = TrainConfig(batch_size=64, max_epochs=50, patience=2)
+    object.__setattr__(tcfg, "learning_rate", 0.0)  # frozen weights: the settings refuse it from a user
     calls = []
     res = train_mpens(
         [win_a, win_same_shape],
@@ -296,8 +297,26 @@ def test_cosine_schedule_values():
     assert float(f(70)) == pytest.approx(0.002, rel=1e-5)
     assert float(f(1000)) == pytest.approx(0.002, rel=1e-5)  # stays at the end value
     assert schedule(TrainConfig(learning_rate=0.02), 7) == 0.02
-    with pytest.raises(ValueError, match="unknown lr_schedule"):
-        schedule(TrainConfig(lr_schedule="step"), 7)
+    with pytest.raises(ValueError, match="lr_schedule must be one of constant, cosine, got 'step'"):
+        TrainConfig(lr_schedule="step")
+
+
+@pytest.mark.parametrize(
+    ("given", "match"),
+    [
+        ({"max_epochs": 0}, "max_epochs must be at least 1"),
+        ({"batch_size": 0}, "batch_size must be at least 1"),
+        ({"learning_rate": float("inf")}, "learning_rate must be positive and finite"),
+        ({"val_fraction": 1.0}, r"val_fraction must be in \[0, 1\)"),
+        ({"grad_clip": 0.0}, "grad_clip must be positive"),
+        ({"final_lr": 2.0}, r"final_lr must be in \[0, 1\]"),
+        ({"val_split": "folds", "val_fraction": 0.0}, "val_split folds needs val_fraction > 0"),
+    ],
+)
+def test_training_settings_check_their_fields(given, match):
+    """Every field is checked where the settings are made (mpen reproduce's --set as well as mpen fit)."""
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(**given)
 
 
 def _epoch_moves(win, tcfg: TrainConfig, epochs: int) -> list[float]:
@@ -375,7 +394,8 @@ def _np_horizon_mse(params, w, rows) -> np.ndarray:
 def test_horizon_weighted_loss_matches_numpy(win_a):
     """The loss that training reports (validation, epoch 0, step size 0) is the documented one: the mean
     squared error with horizon k weighted by horizon_decay ** k."""
-    tcfg = dataclasses.replace(TCFG, horizon_decay=0.5, learning_rate=0.0, max_epochs=1)
+    tcfg = dataclasses.replace(TCFG, horizon_decay=0.5, max_epochs=1)
+    object.__setattr__(tcfg, "learning_rate", 0.0)  # step size 0, which the settings refuse from a user
     (res,) = train_mpens([win_a], CFG, tcfg, [0])
     init = INIT(jax.vmap(jax.random.split)(jax.random.PRNGKey(0)[None])[0, 0], CFG)
     rows = np.flatnonzero(split_by_episode(win_a.episode, tcfg.val_fraction, 0))

@@ -33,7 +33,7 @@ from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
 from mpen.models.mpen import MPENConfig, predict, windows_for
 from mpen.models.noise_weights import inverse_variance_weights, local_noise_variance, weigh_targets
-from mpen.models.training import LR_SCHEDULES, VAL_SPLITS, TrainConfig, train_mpens
+from mpen.models.training import TrainConfig, train_mpens
 from mpen.presets import FORECASTS, get_preset
 from mpen.stages.common import Steps, recalled_states
 
@@ -98,38 +98,6 @@ def reward_scale(reward: np.ndarray) -> tuple[float, float]:
     r = np.asarray(reward, np.float64)
     offset, std = float(r.mean()), float(r.std())
     return offset, std if std > 1e-12 * max(1.0, abs(offset)) else 1.0
-
-
-def _check_training(tcfg: TrainConfig) -> None:
-    checks = [
-        (tcfg.max_epochs >= 1, "max_epochs must be at least 1"),
-        (tcfg.batch_size >= 1, "batch_size must be at least 1"),
-        (tcfg.patience >= 1, "patience must be at least 1"),
-        (
-            0 < tcfg.learning_rate < np.inf,
-            f"learning_rate must be positive and finite, got {tcfg.learning_rate}",
-        ),
-        (0.0 <= tcfg.val_fraction < 1.0, "val_fraction must be in [0, 1)"),
-        (tcfg.grad_clip > 0, "grad_clip must be positive"),
-        (
-            tcfg.lr_schedule in LR_SCHEDULES,
-            f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {tcfg.lr_schedule!r}",
-        ),
-        (0.0 <= tcfg.final_lr <= 1.0, f"final_lr must be in [0, 1], got {tcfg.final_lr}"),
-        (0.0 < tcfg.horizon_decay <= 1.0, f"horizon_decay must be in (0, 1], got {tcfg.horizon_decay}"),
-        (0.0 <= tcfg.weight_decay < np.inf, f"weight_decay must be >= 0 and finite, got {tcfg.weight_decay}"),
-        (
-            tcfg.val_split in VAL_SPLITS,
-            f"val_split must be one of {', '.join(VAL_SPLITS)}, got {tcfg.val_split!r}",
-        ),
-        (
-            tcfg.val_split != "folds" or tcfg.val_fraction > 0,
-            "val_split folds needs val_fraction > 0 (with 0 no episode is held out, so there are no folds)",
-        ),
-    ]
-    for ok, msg in checks:
-        if not ok:
-            raise ValueError(msg)
 
 
 def _window_bytes(cfg: MPENConfig, n_rows: int, future: bool = True) -> int:
@@ -219,7 +187,6 @@ def prepare_fit(
         network = named.network_settings(**dict(network or {}))
         training = training or named.train_config()
     training = training or TrainConfig()
-    _check_training(training)
     action_dim = len(data.action_labels) if not data.continuous else data.transitions.action.shape[1]
     cfg = MPENConfig(obs_dim=data.transitions.obs_dim, action_dim=action_dim, **dict(network or {}))
     min_len = cfg.past + 1 if min_episode_length is None else int(min_episode_length)

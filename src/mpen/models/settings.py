@@ -11,6 +11,9 @@ from mpen.deploy.limits import MAX_LAGS, MAX_PARAMETERS
 from mpen.dotted import added, added_fields, documented, without_added_defaults
 from mpen.models.noise_weights import check_noise_window
 
+LR_SCHEDULES = ("constant", "cosine")  # TrainConfig.lr_schedule
+VAL_SPLITS = ("shared", "folds")  # TrainConfig.val_split
+
 
 def fields_without_later_defaults(config) -> dict:
     """``asdict(config)`` less the fields added later (marked ``added("model")``) that are at their default,
@@ -181,7 +184,7 @@ class TrainConfig:
     lr_schedule: str = added(
         "model",
         help="constant, or cosine: decay to 1 % of --learning-rate over --max-epochs (default constant)",
-        choices=("constant", "cosine"),
+        choices=LR_SCHEDULES,
         default="constant",
     )
     # with lr_schedule="cosine": the last step size as a share of learning_rate
@@ -212,7 +215,7 @@ class TrainConfig:
         help="validation episodes of the restarts: shared (the same for all, the lowest validation loss "
         "kept) or folds (restart k holds out the k-th block of episodes, so together they train on all; "
         "the first restart is kept for the state) (default: the preset's; shared)",
-        choices=("shared", "folds"),
+        choices=VAL_SPLITS,
         default="shared",
     )
     # > 0: validate (and keep) an exponential moving average of the weights over the minibatch updates,
@@ -234,6 +237,9 @@ class TrainConfig:
     )
 
     def __post_init__(self) -> None:
+        for ok, msg in self._checks():
+            if not ok:
+                raise ValueError(msg)
         check_noise_window(self.noise_window)
         noise = self.input_noise
         if isinstance(noise, bool) or not isinstance(noise, int | float) or not 0 <= noise < float("inf"):
@@ -241,6 +247,40 @@ class TrainConfig:
         avg = self.weight_average
         if isinstance(avg, bool) or not isinstance(avg, int | float) or not 0 <= avg < 1:
             raise ValueError(f"training setting weight_average must be in [0, 1), got {avg!r}")
+
+    def _checks(self) -> list[tuple[bool, str]]:
+        """(holds, message) for each field's range."""
+        inf = float("inf")
+        return [
+            (self.max_epochs >= 1, "max_epochs must be at least 1"),
+            (self.batch_size >= 1, "batch_size must be at least 1"),
+            (self.patience >= 1, "patience must be at least 1"),
+            (
+                0 < self.learning_rate < inf,
+                f"learning_rate must be positive and finite, got {self.learning_rate}",
+            ),
+            (0.0 <= self.val_fraction < 1.0, "val_fraction must be in [0, 1)"),
+            (self.grad_clip > 0, "grad_clip must be positive"),
+            (
+                self.lr_schedule in LR_SCHEDULES,
+                f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}",
+            ),
+            (0.0 <= self.final_lr <= 1.0, f"final_lr must be in [0, 1], got {self.final_lr}"),
+            (0.0 < self.horizon_decay <= 1.0, f"horizon_decay must be in (0, 1], got {self.horizon_decay}"),
+            (
+                0.0 <= self.weight_decay < inf,
+                f"weight_decay must be >= 0 and finite, got {self.weight_decay}",
+            ),
+            (
+                self.val_split in VAL_SPLITS,
+                f"val_split must be one of {', '.join(VAL_SPLITS)}, got {self.val_split!r}",
+            ),
+            (
+                self.val_split != "folds" or self.val_fraction > 0,
+                "val_split folds needs val_fraction > 0 (with 0 no episode is held out, so there are no "
+                "folds)",
+            ),
+        ]
 
     def to_dict(self) -> dict:
         """Every field; those added later (``added("model")``) only when not at their default."""

@@ -21,15 +21,11 @@ import optax
 
 from mpen.data.windows import Windows
 from mpen.models import mpen as net
-from mpen.models.settings import TrainConfig
+from mpen.models.settings import LR_SCHEDULES, TrainConfig
 
 BATCH_FIELDS = ("obs", "prev_action", "valid", "future_action", "reward", "mask")
 NOISE_STREAM = 0x7FFFFFFF  # fold_in data of the input noise's key (row keys use the row index)
 TRAINING_VERSION = 2  # bump when a change to training alters the networks it produces (cache keys use it)
-
-
-LR_SCHEDULES = ("constant", "cosine")
-VAL_SPLITS = ("shared", "folds")
 
 
 @dataclass
