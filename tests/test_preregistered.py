@@ -218,3 +218,100 @@ def test_a_check_against_another_condition_reads_its_value_on_the_same_run(tmp_p
     (run / "results.json").write_text(json.dumps({"conditions": {"mpen": {}}}))
     with pytest.raises(ClaimsError, match="no condition full"):
         evaluate(claims.claims["tiny"], run)
+
+
+SCRIPT = """import json, sys
+out, first, last = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+json.dump({"mse": [1.0, 2.0, 3.0], "ridge": [2.0, 2.0, 4.0], "logs": list(range(first, last + 1)),
+           "coverage": {"all": 0.9}}, open(out + "/result.json", "w"))
+"""
+
+
+def script_toml(script=("studies/tiny.py", "{out}", "{first}", "{last}"), checks=None, result="result.json"):
+    checks = checks or [
+        '{value = "mse", at_most = "ridge"}',
+        '{value = "coverage.all", at_least = 0.8}',
+        '{value = "logs.1", at_least = 7301}',
+    ]
+    return (
+        "[spent]\nseeds = [[0, 24]]\n\n[claims.study]\nsays = 'the study holds'\n"
+        f"script = {json.dumps(list(script))}\nresult = {json.dumps(result)}\nseeds = [7300, 7301]\n"
+        f"machine = 'any'\nchecks = [{', '.join(checks)}]\n"
+    )
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        (script_toml(script=("../x.py", "{out}")), "without '..'"),
+        (script_toml(script=("studies/tiny.sh", "{out}")), "a Python file"),
+        (script_toml(script=("studies/tiny.py", "/tmp/x")), "into the run directory"),
+        (script_toml(result="/tmp/result.json"), "result: a relative path"),
+        (script_toml(checks=['{value = "mse"}']), "exactly one of at_least and at_most"),
+        (script_toml(checks=['{value = "mse", at_most = true}']), "finite number"),
+        (script_toml(checks=['{metric = "mse", at_most = 1}']), "a study's check is a table"),
+        (script_toml() + "command = ['reproduce']\n", "unknown command"),
+    ],
+)
+def test_a_bad_study_claim_is_one_line(tmp_path, text, message):
+    with pytest.raises(ClaimsError, match=message):
+        load_claims(write(tmp_path, text))
+
+
+@pytest.fixture
+def study_repo(tmp_path):
+    path = write(tmp_path, script_toml())
+    (tmp_path / "studies").mkdir()
+    (tmp_path / "studies" / "tiny.py").write_text(SCRIPT)
+    git(tmp_path, "init", "-q")
+    git(tmp_path, "add", "claims/claims.toml", "studies/tiny.py")
+    git(tmp_path, "commit", "-q", "-m", "register")
+    return path
+
+
+def test_a_study_claim_runs_its_script_once_and_checks_its_result(study_repo):
+    """A study's claim runs its committed script with the block and the run directory filled in; a list
+    value holds element by element against another path; `check` finds a result file edited after."""
+    res = invoke("claims", "run", "study", "--file", study_repo)
+    assert res.exit_code == 0, (res.stdout, res.stderr, res.exception)
+    shown = "mse: [1.0, 2.0, 3.0] <= ridge ([2.0, 2.0, 4.0]): holds"
+    assert "claim study holds" in res.stdout and shown in res.stdout
+    claims = load_claims(study_repo)
+    doc = json.loads(claims.result_path("study").read_text())
+    assert doc["holds"] and doc["command"][:2] == ["python", "studies/tiny.py"]
+    assert [c["got"] for c in doc["checks"]] == [[1.0, 2.0, 3.0], 0.9, 7301]
+    assert check_file(claims) == []
+    assert invoke("claims", "run", "study", "--file", study_repo).exit_code == 2  # the block is spent
+    result = claims.run_dir("study") / "result.json"
+    result.write_text(result.read_text().replace("3.0]", "5.0]"))
+    assert any("do not follow" in p for p in check_file(claims))
+    (check,) = evaluate(one_check(study_repo.parents[1], "mse", "at_most", "ridge"), claims.run_dir("study"))
+    assert check["holds"] is False  # 5 > 4 at the last element
+
+
+def test_a_study_claim_needs_a_committed_script_and_takes_no_workers(tmp_path):
+    path = write(tmp_path, script_toml())
+    (tmp_path / "studies").mkdir()
+    (tmp_path / "studies" / "tiny.py").write_text(SCRIPT)
+    git(tmp_path, "init", "-q")
+    git(tmp_path, "add", "claims/claims.toml")
+    git(tmp_path, "commit", "-q", "-m", "register without the script")
+    calls = []
+    with pytest.raises(ClaimsError, match="not a committed file"):
+        run_claim(load_claims(path), "study", python=lambda args, cwd: calls.append(args) or 0)
+    with pytest.raises(ClaimsError, match="takes no --workers"):
+        run_claim(load_claims(path), "study", ["--workers", "2"], python=lambda args, cwd: 0)
+    assert calls == [] and not load_claims(path).result_path("study").exists()
+    run = tmp_path / "fake-run"
+    run.mkdir()
+    (run / "result.json").write_text('{"mse": [1]}')
+    with pytest.raises(ClaimsError, match="has no 'nope'"):
+        evaluate(one_check(tmp_path, "nope", "at_least", 1), run)
+
+
+def one_check(base, value, side, bound):
+    """A study claim of one check, read from a claims file of its own under ``base``."""
+    folder = base / "one-check"
+    folder.mkdir(exist_ok=True)
+    check = f"{{value = {json.dumps(value)}, {side} = {json.dumps(bound)}}}"
+    return load_claims(write(folder, script_toml(checks=[check]))).claims["study"]

@@ -22,6 +22,22 @@ A check's metric is a field of the run's summary (``summary.json``: ``solved_fra
 "late_balanced_median", at_least = "full"}``: mpen's at least full's). A result holds its claim's
 definition and its digest: changing a claim after its run is found by :func:`check_file`, and running it
 again is refused (its block is spent).
+
+A claim of a study (a number that no `mpen reproduce` run measures: off-policy estimates, the Industrial
+Benchmark) names a script of the repository instead of a command, and the JSON file it writes::
+
+    [claims.NAME]
+    says = "..."
+    script = ["studies/x/y.py", "--log-seeds", "{first}-{last}", "--json", "{out}/result.json"]
+    result = "result.json"       # in {out}, the run directory
+    seeds = [7300, 7300]
+    machine = "..."
+    checks = [{value = "variants.0.mse", at_most = "variants.0.mse_ridge"}]
+
+The runner gives ``{first}``, ``{last}`` (the block) and ``{out}`` (the run directory) and runs the script
+with this Python from the repository's top. A check's ``value`` is a dotted path into the result (list
+items by index): a number, or a list of numbers that holds element by element; its bound a number or
+another path.
 """
 
 from __future__ import annotations
@@ -112,17 +128,66 @@ class Check:
 
 
 @dataclass(frozen=True)
+class ResultCheck:
+    """A study claim's check: a value of its result JSON (a dotted path) against a bound (a number or
+    another path); a list holds when every element holds against the bound (a number, or the bound's list
+    element by element)."""
+
+    value: str
+    bound: float | str
+    at_least: bool
+
+    def evaluate(self, doc: Any) -> dict:
+        got = _at(doc, self.value)
+        bound = _at(doc, self.bound) if isinstance(self.bound, str) else self.bound
+        entry = {**self.to_dict(), "got": got, "holds": self._holds(got, bound)}
+        if isinstance(self.bound, str):
+            entry["bound_value"] = bound
+        return entry
+
+    def _holds(self, got: Any, bound: Any) -> bool:
+        if isinstance(got, list):
+            bounds = bound if isinstance(bound, list) else [bound] * len(got)
+            return bool(got) and len(bounds) == len(got) and all(map(self._holds, got, bounds))
+        one = Check("", "", 0.0, self.at_least)
+        finite = all(isinstance(v, int | float) and not isinstance(v, bool) for v in (got, bound))
+        return finite and one.holds(float(got), float(bound))
+
+    def to_dict(self) -> dict:
+        return {"value": self.value, "at_least" if self.at_least else "at_most": self.bound}
+
+
+def _at(doc: Any, path: str) -> Any:
+    """The value at a dotted path of a JSON document (list items by index); ClaimsError if absent."""
+    here = doc
+    for part in path.split("."):
+        if isinstance(here, list) and part.isdigit() and int(part) < len(here):
+            here = here[int(part)]
+        elif isinstance(here, dict) and part in here:
+            here = here[part]
+        else:
+            raise ClaimsError(f"the result has no {path!r}")
+    return here
+
+
+@dataclass(frozen=True)
 class Claim:
-    """One pre-registered claim of a claims file."""
+    """One pre-registered claim of a claims file: an `mpen reproduce` command, or (``result`` set) a
+    study's script and the JSON file it writes in the run directory."""
 
     name: str
     says: str
-    command: tuple[str, ...]
+    command: tuple[str, ...]  # mpen's arguments, or the script and its arguments
     first_seed: int
     last_seed: int
     machine: str
-    checks: tuple[Check, ...]
+    checks: tuple[Check, ...] | tuple[ResultCheck, ...]
     definition: dict  # the claim's table as the file has it
+    result: str | None = None  # a study claim's result file, in the run directory
+
+    @property
+    def is_script(self) -> bool:
+        return self.result is not None
 
     @property
     def trials(self) -> int:
@@ -196,10 +261,48 @@ def _check(raw: Any, where: str) -> Check:
     return Check(condition, metric, bound, key == "at_least", within)
 
 
+def _result_check(raw: Any, where: str) -> ResultCheck:
+    if not isinstance(raw, dict) or set(raw) - {"value", "at_least", "at_most"}:
+        raise ClaimsError(f"{where}: a study's check is a table of value and at_least or at_most")
+    if not isinstance(raw.get("value"), str) or not raw["value"]:
+        raise ClaimsError(f"{where}: value is a dotted path into the result")
+    if ("at_least" in raw) == ("at_most" in raw):
+        raise ClaimsError(f"{where}: give exactly one of at_least and at_most")
+    key = "at_least" if "at_least" in raw else "at_most"
+    bound = raw[key]
+    if not isinstance(bound, str) or not bound:
+        bound = _number(bound, f"{where}: {key}")
+    return ResultCheck(raw["value"], bound, key == "at_least")
+
+
+def _relative(path: Any, where: str) -> str:
+    """A path inside the repository (or the run directory): relative, without '..'."""
+    if not isinstance(path, str) or not path or path.startswith("/") or ".." in path.split("/"):
+        raise ClaimsError(f"{where}: a relative path without '..'")
+    return path
+
+
+def _script_claim(name: str, raw: dict, where: str) -> Claim:
+    script, result = raw["script"], _relative(raw["result"], f"{where}: result")
+    if not isinstance(script, list) or not script or not all(isinstance(c, str) for c in script):
+        raise ClaimsError(f"{where}: script is a list of strings, a Python file and its arguments")
+    if not _relative(script[0], f"{where}: script").endswith(".py"):
+        raise ClaimsError(f"{where}: script's first word is a Python file of the repository")
+    if not any("{out}" in a for a in script[1:]):
+        raise ClaimsError(f"{where}: script must write into the run directory, {{out}}")
+    first, last = _block(raw["seeds"], f"{where}: seeds")
+    checks = raw["checks"]
+    if not isinstance(checks, list) or not 1 <= len(checks) <= MAX_CHECKS:
+        raise ClaimsError(f"{where}: checks is a list of 1 to {MAX_CHECKS} checks")
+    parsed = tuple(_result_check(c, f"{where}: check {i + 1}") for i, c in enumerate(checks))
+    return Claim(name, raw["says"], tuple(script), first, last, raw["machine"], parsed, raw, result)
+
+
 def _claim(name: str, raw: Any, where: str) -> Claim:
     if not isinstance(raw, dict):
         raise ClaimsError(f"{where}: a claim is a table")
-    need = {"says", "command", "seeds", "machine", "checks"}
+    script = "script" in raw
+    need = {"says", "seeds", "machine", "checks"} | ({"script", "result"} if script else {"command"})
     if set(raw) != need:
         missing, unknown = need - set(raw), set(raw) - need
         what = [f"missing {', '.join(sorted(missing))}"] * bool(missing)
@@ -207,6 +310,8 @@ def _claim(name: str, raw: Any, where: str) -> Claim:
         raise ClaimsError(f"{where}: {'; '.join(what)}")
     if not isinstance(raw["says"], str) or not isinstance(raw["machine"], str):
         raise ClaimsError(f"{where}: says and machine are strings")
+    if script:
+        return _script_claim(name, raw, where)
     command = raw["command"]
     if not isinstance(command, list) or not command or not all(isinstance(c, str) for c in command):
         raise ClaimsError(f"{where}: command is a list of strings, the arguments of `mpen`")
@@ -299,6 +404,9 @@ def committed_tree(where: Path, results: Path) -> str:
 
 def evaluate(claim: Claim, run_dir: Path) -> list[dict]:
     """Every check of ``claim`` on the finished run in ``run_dir``: its value and whether it holds."""
+    if claim.is_script:
+        result = read_json(run_dir / str(claim.result), "the study's result", ClaimsError, MAX_JSON_BYTES)
+        return [c.evaluate(result) for c in claim.checks]  # type: ignore[union-attr]
     doc = read_json(run_dir / "results.json", "the run's results", ClaimsError, MAX_JSON_BYTES)
     data = read_bounded(run_dir / "summary.json", "the run's summary", ClaimsError, MAX_JSON_BYTES)
     summary = parse_json(data, f"the run's summary {run_dir / 'summary.json'}", ClaimsError)
@@ -323,12 +431,37 @@ def subprocess_mpen(args: Sequence[str]) -> int:
     return subprocess.run([sys.executable, "-m", "mpen", *args]).returncode
 
 
+def subprocess_python(args: Sequence[str], cwd: Path) -> int:
+    """Run ``python ARGS`` (a study's script) with this Python in ``cwd``."""
+    return subprocess.run([sys.executable, *args], cwd=cwd).returncode
+
+
+def _script_args(claims: ClaimsFile, claim: Claim, run_dir: Path) -> tuple[Path, list[str]]:
+    """The repository's top and the script's arguments with the block and the run directory filled in;
+    the script must be a committed file of the repository."""
+    top = Path(_git(["rev-parse", "--show-toplevel"], claims.path.parent).strip())
+    try:
+        _git(["ls-files", "--error-unmatch", claim.command[0]], top)
+    except ClaimsError:
+        raise ClaimsError(
+            f"claim {claim.name}: {claim.command[0]} is not a committed file of {top}"
+        ) from None
+    fill = {"{first}": str(claim.first_seed), "{last}": str(claim.last_seed), "{out}": str(run_dir.resolve())}
+    args = []
+    for a in claim.command:
+        for key, value in fill.items():
+            a = a.replace(key, value)
+        args.append(a)
+    return top, args
+
+
 def run_claim(
     claims: ClaimsFile,
     name: str,
     extra: Sequence[str] = (),
     mpen: Callable[[Sequence[str]], int] = subprocess_mpen,
     provenance: Callable[[], dict] | None = None,
+    python: Callable[[Sequence[str], Path], int] = subprocess_python,
 ) -> dict:
     """Run claim ``name`` once at the checkout's commit and store its result (the returned document) in
     ``results/NAME/result.json`` beside the claims file; a run interrupted before its result resumes from
@@ -350,12 +483,19 @@ def run_claim(
         why = f"{claims.path} is not committed: a claim runs as the commit registered it"
         raise ClaimsError(why) from None
     run_dir = claims.run_dir(name)
-    args = [*claim.command, "--seed", str(claim.first_seed), "--trials", str(claim.trials)]
-    args += ["--out", str(run_dir), *extra]
     started = time.time()
-    code = mpen(args)
+    if claim.is_script:
+        if extra:
+            raise ClaimsError(f"claim {name} runs a study's script, which takes no {' '.join(extra[:1])}")
+        top, args = _script_args(claims, claim, run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        code, ran = python(args, top), ["python", *args]
+    else:
+        args = [*claim.command, "--seed", str(claim.first_seed), "--trials", str(claim.trials)]
+        args += ["--out", str(run_dir), *extra]
+        code, ran = mpen(args), ["mpen", *args]
     if code != 0:
-        raise ClaimsError(f"claim {name}: mpen {' '.join(claim.command[:1])} exited {code}; no result stored")
+        raise ClaimsError(f"claim {name}: {' '.join(ran[:2])} exited {code}; no result stored")
     if committed_tree(claims.path.parent, claims.results) != commit:
         raise ClaimsError(
             f"claim {name}: the checkout moved off {commit[:12]} during the run; no result stored"
@@ -369,7 +509,7 @@ def run_claim(
         "checks": checks,
         "commit": commit,
         "seeds": [claim.first_seed, claim.last_seed],
-        "command": ["mpen", *args],
+        "command": ran,
         "wall_seconds": round(time.time() - started, 1),
         "definition": claim.definition,
         "definition_sha256": claim.digest,

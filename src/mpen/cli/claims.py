@@ -41,7 +41,7 @@ def run(
     name: Annotated[str, typer.Argument(help="the claim to run")],
     file: Annotated[Path, FILE] = DEFAULT_FILE,
     workers: Annotated[
-        int | None, typer.Option(help="passed to mpen reproduce (where it runs, not what)")
+        int | None, typer.Option(help="passed to mpen reproduce (where it runs, not what); not for a study's")
     ] = None,
 ) -> None:
     """Run a claim once at the checkout's commit (no uncommitted changes) and store its result; an
@@ -56,12 +56,26 @@ def run(
     except ClaimsError as e:
         fail(str(e))
     for c in doc["checks"]:
-        sign, limit = (">=", c["at_least"]) if "at_least" in c else ("<=", c["at_most"])
-        bound = f"{sign} {limit} ({c['bound_value']})" if isinstance(limit, str) else f"{sign} {limit:g}"
-        within = f" (within {c['within']:,})" if "within" in c else ""
-        verdict = "holds" if c["holds"] else "fails"
-        typer.echo(f"{c['condition']} {c['metric']}{within}: {c['value']} {bound}: {verdict}")
+        typer.echo(_shown(c))
     typer.echo(f"claim {name} {'holds' if doc['holds'] else 'fails'}; result in {claims.result_path(name)}")
+
+
+def _shown(c: dict) -> str:
+    """One check's line: what was measured, its bound, and whether it holds."""
+    sign, limit = (">=", c["at_least"]) if "at_least" in c else ("<=", c["at_most"])
+    bound = f"{sign} {limit} ({_short(c['bound_value'])})" if isinstance(limit, str) else f"{sign} {limit:g}"
+    verdict = "holds" if c["holds"] else "fails"
+    if "condition" not in c:  # a study's check on its result file
+        return f"{c['value']}: {_short(c['got'])} {bound}: {verdict}"
+    within = f" (within {c['within']:,})" if "within" in c else ""
+    return f"{c['condition']} {c['metric']}{within}: {c['value']} {bound}: {verdict}"
+
+
+def _short(value) -> str:
+    """A value of a check as a line shows it (a list by its length and its ends)."""
+    if isinstance(value, list) and len(value) > 4:
+        return f"[{value[0]}, {value[1]}, ..., {value[-1]}] ({len(value)} values)"
+    return str(value)
 
 
 @claims_app.command("check")
