@@ -167,7 +167,10 @@ def test_the_settings_layer_loads_no_jax():
         "cfg = override(ExperimentConfig(), 'mpen.network.hidden_dim', '24')\n"
         "cfg.to_dict()\n"
         "from mpen.fit_config import FitConfig\n"
-        "FitConfig(restarts=2).with_sets([('training.max_epochs', '5'), ('network.past', '4')])\n"
+        "fit = FitConfig(preset='plant', restarts=2)\n"
+        "fit.with_sets([('training.max_epochs', '5'), ('network.past', '4')])\n"
+        "from mpen.plan_config import PlanConfig\n"
+        "PlanConfig(method='nfq', preset='recommended').planner_settings()\n"
         "print(sorted(m for m in sys.modules if m == 'jax' or m.startswith(('jax.', 'optax'))))\n"
     )
     run = [sys.executable, "-c", code]

@@ -43,7 +43,9 @@ class PlanConfig:
     with_observation: bool = documented(
         "nfq: the Q network sees the current observation beside the recalled state", default=False
     )
-    seed: int = documented("random seed of the nfq / rcnn network (same seed, same policy)", default=0)
+    seed: int = documented(
+        "random seed of the nfq / rcnn network (same seed, same policy; default 0)", default=0
+    )
     settings: Mapping[str, Any] = field(default_factory=dict)  # the planner's fields, over the preset's
     sets: tuple[tuple[str, str], ...] = ()  # KEY or METHOD.KEY text pairs, applied last, in order
 

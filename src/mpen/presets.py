@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 FORECASTS = ("kept", "mean")  # mpen fit --forecast
 
 if TYPE_CHECKING:  # this module stays light: the CLI builds its help text from it without JAX
-    from mpen.models.training import TrainConfig
+    from mpen.models.settings import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -54,8 +54,7 @@ class Preset:
     def check(self) -> None:
         """ValueError unless every setting is an MPENConfig field (not obs_dim/action_dim) or a TrainConfig
         field."""
-        from mpen.models.mpen import MPENConfig
-        from mpen.models.training import TrainConfig
+        from mpen.models.settings import MPENConfig, TrainConfig
 
         nets, trains = set(MPENConfig.__dataclass_fields__), set(TrainConfig.__dataclass_fields__)
         bad = (set(self.network) - nets) | ({"obs_dim", "action_dim"} & set(self.network))
@@ -71,7 +70,7 @@ class Preset:
 
     def train_config(self, **given: Any) -> TrainConfig:
         """The preset's TrainConfig with the given fields (None = not given) replaced."""
-        from mpen.models.training import TrainConfig
+        from mpen.models.settings import TrainConfig
 
         return dataclasses.replace(
             TrainConfig(**self.training), **{k: v for k, v in given.items() if v is not None}
