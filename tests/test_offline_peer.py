@@ -144,6 +144,28 @@ def test_the_study_runs_end_to_end_on_a_tiny_log(tmp_path):
         assert {k: together[k] for k in expected} == expected
 
 
+def test_the_claim_script_runs_the_study_and_writes_one_result(tmp_path):
+    """claim.py (a claim's script for `mpen claims run`): a block of log seeds through run.py and
+    estimates.py into one result file whose summaries follow from the study's own files."""
+    claim = load_script("studies/offline_peer/claim.py")
+    fit = "--fit-extra '--max-epochs 3 --past 3 --future 4 --batch-size 64'"
+    args = ["--seeds", "3-3", "--out", tmp_path, "--d3rlpy", "", "--estimated", ""]
+    args += ["--run-extra", f"--kinds pd --mpen 'mpen table' --transitions 2000 --runs 3 --cap 300 {fit}"]
+    args += ["--estimates-extra", f"--cap 300 --runs 3 {fit} --model-bootstrap 2 --model-steps 200"]
+    assert claim.main([str(a) for a in args]) == 0
+    doc = json.loads((tmp_path / "result.json").read_text())
+    rows = json.loads((tmp_path / "results.json").read_text())
+    medians = {r["method"]: r["median"] for r in rows}
+    assert doc["seeds"] == [3] and doc["estimates"]["all"]["policies"] == 1
+    assert doc["estimates"]["all"] == json.loads((tmp_path / "estimates.json").read_text())["all"]
+    log = doc["policies"]["logs"]["pd-3"]
+    assert log["behaviour"] == medians["behaviour"] and log["mpen"] == {"mpen table": medians["mpen table"]}
+    variant = doc["policies"]["variants"]["mpen table"]
+    assert variant["at_least_best_d3rlpy"] == 1.0 and variant["logs"] == 1  # no d3rlpy policy to beat
+    assert variant["above_behaviour"] == float(medians["mpen table"] > medians["behaviour"])
+    assert claim.block("5200-5204") == [5200, 5201, 5202, 5203, 5204] and claim.block("7") == [7]
+
+
 def test_the_numpy_q_policy_is_the_greedy_action_of_its_networks():
     """numpy_q.QPolicy on hand-made one-layer networks: DQN's argmax of the critics' mean, BCQ's argmax among
     the actions the imitator finds at least `flexibility` times as probable as its favourite."""
