@@ -114,3 +114,22 @@ def test_auto_says_which_preset_it_took(log):
     name, line = FitConfig().preset_name(dataset.continuous)
     assert name == "default" and line.startswith("preset default (the actions are discrete labels")
     assert FitConfig(preset="plant").preset_name(False) == ("plant", "")
+
+
+def test_a_preset_is_its_dotted_keys(log):
+    """A fit preset is a table of the same dotted keys as --set: the default preset with the plant preset's
+    keys given prepares the same fit as the plant preset."""
+    from mpen.data.io import Columns, read_dataset
+    from mpen.presets import PRESETS
+
+    base, _ = log
+    pairs = dict(zip(MAPPING[::2], MAPPING[1::2], strict=True))
+    obs = tuple(pairs["--obs"].split(","))
+    dataset = read_dataset(
+        base / "log.csv", Columns(obs=obs, action=(pairs["--action"],), reward=pairs["--reward"])
+    )
+    named, _ = FitConfig(preset="plant").prepare(dataset)
+    keyed, _ = FitConfig(preset="default").with_sets(PRESETS["plant"].set_pairs()).prepare(dataset)
+    assert named.config == keyed.config and named.training == keyed.training
+    assert (named.restarts, named.forecast) == (keyed.restarts, keyed.forecast) == (4, "mean")
+    assert ("network.linear_skip", "true") in PRESETS["plant"].set_pairs()

@@ -88,6 +88,15 @@ class Preset:
         """The preset's forecast unless ``given`` (None = not given)."""
         return self.forecast if given is None else given
 
+    def set_pairs(self) -> list[tuple[str, str]]:
+        """The preset as `mpen fit --set` pairs (``network.KEY``, ``training.KEY``, ``restarts``,
+        ``forecast``), the dotted keys that :class:`mpen.fit_config.FitConfig` and `mpen reproduce` name."""
+        from mpen.dotted import show_value
+
+        out = [(f"network.{k}", show_value(v)) for k, v in self.network.items()]
+        out += [(f"training.{k}", show_value(v)) for k, v in self.training.items()]
+        return [*out, ("restarts", str(self.restarts)), ("forecast", self.forecast)]
+
     def options(self) -> str:
         """The preset as `mpen fit` options, e.g. ``--state-dim 8 --linear-skip`` (empty for the defaults)."""
         out = []
