@@ -221,17 +221,22 @@ def test_a_check_against_another_condition_reads_its_value_on_the_same_run(tmp_p
 
 
 SCRIPT = """import json, sys
-out, first, last = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+out, first, last, trials = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 json.dump({"mse": [1.0, 2.0, 3.0], "ridge": [2.0, 2.0, 4.0], "logs": list(range(first, last + 1)),
-           "coverage": {"all": 0.9}}, open(out + "/result.json", "w"))
+           "coverage": {"all": 0.9}, "r2": {"osc": 0.01, "ar": -0.02}, "trials": trials},
+          open(out + "/result.json", "w"))
 """
 
 
-def script_toml(script=("studies/tiny.py", "{out}", "{first}", "{last}"), checks=None, result="result.json"):
+def script_toml(
+    script=("studies/tiny.py", "{out}", "{first}", "{last}", "{trials}"), checks=None, result="result.json"
+):
     checks = checks or [
         '{value = "mse", at_most = "ridge"}',
         '{value = "coverage.all", at_least = 0.8}',
         '{value = "logs.1", at_least = 7301}',
+        '{value = "r2", at_most = 0.02}',
+        '{value = "trials", at_least = 2}',
     ]
     return (
         "[spent]\nseeds = [[0, 24]]\n\n[claims.study]\nsays = 'the study holds'\n"
@@ -279,7 +284,8 @@ def test_a_study_claim_runs_its_script_once_and_checks_its_result(study_repo):
     claims = load_claims(study_repo)
     doc = json.loads(claims.result_path("study").read_text())
     assert doc["holds"] and doc["command"][:2] == ["python", "studies/tiny.py"]
-    assert [c["got"] for c in doc["checks"]] == [[1.0, 2.0, 3.0], 0.9, 7301]
+    got = [c["got"] for c in doc["checks"]]
+    assert got == [[1.0, 2.0, 3.0], 0.9, 7301, {"osc": 0.01, "ar": -0.02}, 2]
     assert check_file(claims) == []
     assert invoke("claims", "run", "study", "--file", study_repo).exit_code == 2  # the block is spent
     result = claims.run_dir("study") / "result.json"
@@ -287,6 +293,8 @@ def test_a_study_claim_runs_its_script_once_and_checks_its_result(study_repo):
     assert any("do not follow" in p for p in check_file(claims))
     (check,) = evaluate(one_check(study_repo.parents[1], "mse", "at_most", "ridge"), claims.run_dir("study"))
     assert check["holds"] is False  # 5 > 4 at the last element
+    (table,) = evaluate(one_check(study_repo.parents[1], "r2", "at_most", 0.0), claims.run_dir("study"))
+    assert table["holds"] is False  # osc's 0.01 > 0
 
 
 def test_a_study_claim_needs_a_committed_script_and_takes_no_workers(tmp_path):

@@ -34,10 +34,10 @@ Benchmark) names a script of the repository instead of a command, and the JSON f
     machine = "..."
     checks = [{value = "variants.0.mse", at_most = "variants.0.mse_ridge"}]
 
-The runner gives ``{first}``, ``{last}`` (the block) and ``{out}`` (the run directory) and runs the script
-with this Python from the repository's top. A check's ``value`` is a dotted path into the result (list
-items by index): a number, or a list of numbers that holds element by element; its bound a number or
-another path.
+The runner gives ``{first}``, ``{last}``, ``{trials}`` (the block and its size) and ``{out}`` (the run
+directory) and runs the script with this Python from the repository's top. A check's ``value`` is a dotted
+path into the result (list items by index): a number, or a list or table of numbers that holds element by
+element; its bound a number or another path.
 """
 
 from __future__ import annotations
@@ -130,8 +130,8 @@ class Check:
 @dataclass(frozen=True)
 class ResultCheck:
     """A study claim's check: a value of its result JSON (a dotted path) against a bound (a number or
-    another path); a list holds when every element holds against the bound (a number, or the bound's list
-    element by element)."""
+    another path); a list (a table) holds when every element (value) holds against the bound: a number, or
+    the bound's list element by element (its table key by key)."""
 
     value: str
     bound: float | str
@@ -146,6 +146,9 @@ class ResultCheck:
         return entry
 
     def _holds(self, got: Any, bound: Any) -> bool:
+        if isinstance(got, dict):  # every value, against the bound or the bound's value of the same key
+            bounds = bound if isinstance(bound, dict) else dict.fromkeys(got, bound)
+            return bool(got) and set(bounds) == set(got) and all(self._holds(got[k], bounds[k]) for k in got)
         if isinstance(got, list):
             bounds = bound if isinstance(bound, list) else [bound] * len(got)
             return bool(got) and len(bounds) == len(got) and all(map(self._holds, got, bounds))
@@ -446,7 +449,8 @@ def _script_args(claims: ClaimsFile, claim: Claim, run_dir: Path) -> tuple[Path,
         raise ClaimsError(
             f"claim {claim.name}: {claim.command[0]} is not a committed file of {top}"
         ) from None
-    fill = {"{first}": str(claim.first_seed), "{last}": str(claim.last_seed), "{out}": str(run_dir.resolve())}
+    fill = {"{first}": str(claim.first_seed), "{last}": str(claim.last_seed), "{trials}": str(claim.trials)}
+    fill["{out}"] = str(run_dir.resolve())
     args = []
     for a in claim.command:
         for key, value in fill.items():
