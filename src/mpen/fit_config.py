@@ -12,7 +12,17 @@ from typing import TYPE_CHECKING, Any
 from mpen import dotted
 from mpen.deploy.limits import MAX_MEMBERS
 from mpen.dotted import documented
-from mpen.presets import AUTO, FIXED_BY_DATA, FORECASTS, PRESETS, get_preset, preset_for, presets_help
+from mpen.presets import (
+    AUTO,
+    FIXED_BY_DATA,
+    FORECASTS,
+    PRESETS,
+    check_forecast,
+    check_restarts,
+    get_preset,
+    preset_for,
+    presets_help,
+)
 
 if TYPE_CHECKING:
     from mpen.data.io import Dataset
@@ -61,10 +71,10 @@ class FitConfig:
             get_preset(self.preset)  # names the known ones
         if not _an_int(self.seed):
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
-        if self.restarts is not None and not (_an_int(self.restarts) and 1 <= self.restarts <= MAX_MEMBERS):
-            raise ValueError(f"restarts must be an integer in 1..{MAX_MEMBERS}, got {self.restarts!r}")
-        if self.forecast is not None and self.forecast not in FORECASTS:
-            raise ValueError(f"forecast must be one of {', '.join(FORECASTS)}, got {self.forecast!r}")
+        if self.restarts is not None:
+            check_restarts(self.restarts)
+        if self.forecast is not None:
+            check_forecast(self.forecast)
         if self.min_episode_length is not None and not (
             _an_int(self.min_episode_length) and self.min_episode_length >= 1
         ):

@@ -28,13 +28,13 @@ import pandas as pd
 from mpen import planners
 from mpen.data.io import Columns, DataError, Dataset, read_dataset
 from mpen.data.windows import Normalizer, Windows, make_windows
-from mpen.deploy.limits import MAX_LAGS, MAX_MEMBERS, MAX_RIDGE_FEATURES, check_memory
+from mpen.deploy.limits import MAX_LAGS, MAX_RIDGE_FEATURES, check_memory
 from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
 from mpen.models.mpen import MPENConfig, predict, windows_for
 from mpen.models.noise_weights import inverse_variance_weights, local_noise_variance, weigh_targets
 from mpen.models.training import TrainConfig, train_mpens
-from mpen.presets import FORECASTS, get_preset
+from mpen.presets import check_forecast, check_restarts, get_preset
 from mpen.stages.common import Steps, recalled_states
 
 Progress = Callable[[int, np.ndarray, np.ndarray], None]
@@ -152,9 +152,6 @@ class FitSetup:
     forecast: str = "kept"  # the reward forecast: the kept restart's, or the "mean" of every restart's
 
 
-MAX_RESTARTS = MAX_MEMBERS
-
-
 def restart_seeds(seed: int, restarts: int) -> list[int]:
     """Initialization and minibatch seeds of ``restarts`` networks: ``seed`` itself first (so one restart is
     the plain fit), then seeds drawn from ``SeedSequence([seed, k])``."""
@@ -179,10 +176,8 @@ def prepare_fit(
     named = get_preset(preset) if preset is not None else None
     restarts = (named or get_preset("default")).restarts_given(restarts)
     forecast = (named or get_preset("default")).forecast_given(forecast)
-    if not isinstance(restarts, int) or isinstance(restarts, bool) or not 1 <= restarts <= MAX_RESTARTS:
-        raise ValueError(f"restarts must be an integer in 1..{MAX_RESTARTS}, got {restarts!r}")
-    if forecast not in FORECASTS:
-        raise ValueError(f"forecast must be one of {', '.join(FORECASTS)}, got {forecast!r}")
+    check_restarts(restarts)
+    check_forecast(forecast)
     if named is not None:
         network = named.network_settings(**dict(network or {}))
         training = training or named.train_config()

@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
+from mpen.deploy.limits import MAX_MEMBERS
+
 FORECASTS = ("kept", "mean")  # mpen fit --forecast
 
 if TYPE_CHECKING:  # this module stays light: the CLI builds its help text from it without JAX
@@ -136,6 +138,18 @@ PRESETS: Mapping[str, Preset] = MappingProxyType(
         ),
     }
 )
+
+
+def check_restarts(restarts: Any) -> None:
+    """ValueError unless ``restarts`` (networks a fit trains) is an integer in 1..MAX_MEMBERS."""
+    if not isinstance(restarts, int) or isinstance(restarts, bool) or not 1 <= restarts <= MAX_MEMBERS:
+        raise ValueError(f"restarts must be an integer in 1..{MAX_MEMBERS}, got {restarts!r}")
+
+
+def check_forecast(forecast: Any) -> None:
+    """ValueError unless ``forecast`` is one of :data:`FORECASTS`."""
+    if forecast not in FORECASTS:
+        raise ValueError(f"forecast must be one of {', '.join(FORECASTS)}, got {forecast!r}")
 
 
 AUTO = "auto"  # mpen fit's default: the preset chosen by the data (preset_for)
