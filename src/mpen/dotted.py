@@ -100,6 +100,12 @@ def override_group(cfg: Any, pairs: Iterable[tuple[str, str]], group: str) -> An
     return cfg
 
 
+def at_least(name: str, value: Any, low: Any) -> None:
+    """ValueError naming the setting ``name`` unless ``value`` (None: not given) is at least ``low``."""
+    if value is not None and not value >= low:
+        raise ValueError(f"{name} must be at least {low}, got {value}")
+
+
 def parse_setting(key: str, value: str, like: Any) -> Any:
     """:func:`parse_value`, with a ValueError naming the setting ``key`` and the type it expects."""
     try:

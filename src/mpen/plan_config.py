@@ -12,7 +12,7 @@ from typing import Any
 
 from mpen import dotted, planners
 from mpen.deploy.limits import MAX_LAGS
-from mpen.dotted import documented
+from mpen.dotted import at_least, documented
 from mpen.stages.presets import STAGE_PRESETS, presets_help, stage_preset
 
 OWN_KEYS = ("preset", "method", "seed", "with_observation")  # PlanConfig's own options
@@ -53,8 +53,7 @@ class PlanConfig:
         object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))
         object.__setattr__(self, "sets", tuple((str(k), str(v)) for k, v in self.sets))
         planner, _ = planners.resolve(self.method)
-        if self.preset not in STAGE_PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}; choose from {', '.join(STAGE_PRESETS)}")
+        stage_preset(self.preset, planner.name)  # an unknown preset names the known ones
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
         if not isinstance(self.with_observation, bool):
@@ -104,10 +103,10 @@ def _check_given(planner: planners.Planner, method: str, given: Mapping[str, Any
         takes = ", ".join(f"--{k.replace('_', '-')}" for k in planner.options)
         raise ValueError(f"{options}: not an option of --method {method} (it takes {takes})")
     for name, low in (("bins", 2), ("min_count", 1), ("iterations", 1), ("horizon", 1), ("steps", 1)):
-        _at_least(f"--{name.replace('_', '-')}", given.get(name), low)
-    _at_least("--ensemble", given.get("ensemble"), 1)
+        at_least(f"--{name.replace('_', '-')}", given.get(name), low)
+    at_least("--ensemble", given.get("ensemble"), 1)
     pessimism, horizon = given.get("pessimism"), given.get("horizon")
-    _at_least("--pessimism", pessimism, 0.0)
+    at_least("--pessimism", pessimism, 0.0)
     if pessimism is not None and not math.isfinite(pessimism):
         raise ValueError(f"--pessimism must be finite, got {pessimism}")
     if horizon is not None and horizon > MAX_LAGS:
@@ -120,8 +119,3 @@ def _check_given(planner: planners.Planner, method: str, given: Mapping[str, Any
     if gamma is not None and not (0 < gamma <= 1 if undiscounted else 0 <= gamma < 1):
         allowed = "(0, 1]" if undiscounted else "[0, 1)"
         raise ValueError(f"--gamma must be in {allowed} for --method {method}, got {gamma}")
-
-
-def _at_least(name: str, value: Any, low: Any) -> None:
-    if value is not None and not value >= low:
-        raise ValueError(f"{name} must be at least {low}, got {value}")

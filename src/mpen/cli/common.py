@@ -73,11 +73,6 @@ def parse_levels(text: str) -> list[float]:
     return out
 
 
-def at_least(name: str, value, low) -> None:
-    if value is not None and not value >= low:
-        raise ValueError(f"{name} must be at least {low}, got {value}")
-
-
 class Progress:
     """Progress of a long step on stderr: a rich bar on a terminal, else a plain line per 10 % of the total
     but at most one every ``MPEN_PROGRESS_SECONDS`` (default 10; the last line always), so a log file shows

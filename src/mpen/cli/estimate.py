@@ -19,12 +19,12 @@ from mpen.cli.common import (
     TerminalOnLastOverride,
     TerminalOverride,
     TimeOverride,
-    at_least,
     column_overrides,
     note,
     run_body,
     warn_unnamed_failures,
 )
+from mpen.dotted import at_least
 
 BootstrapOpt = Annotated[
     int, Opt(help="bootstrap replicates over episodes, each a refit of FQE (0 = no interval)")
