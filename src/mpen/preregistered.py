@@ -81,6 +81,13 @@ class ClaimsError(ValueError):
     """A claims file, claim or result that cannot be used (one line)."""
 
 
+def _meets(value: float | None, bound: float | None, at_least: bool) -> bool:
+    """Whether ``value`` is at least (or at most) ``bound``; an undefined or non-finite side is not."""
+    if value is None or bound is None or not math.isfinite(value) or not math.isfinite(bound):
+        return False
+    return value >= bound if at_least else value <= bound
+
+
 @dataclass(frozen=True)
 class Check:
     """One condition's metric against a bound (``at_least`` or ``at_most``): a number, or another
@@ -115,9 +122,7 @@ class Check:
         """Whether ``value`` meets the bound (``bound``: its value on the run, for a condition's name);
         an undefined value or bound does not."""
         bound = self.bound if bound is None and not isinstance(self.bound, str) else bound
-        if value is None or bound is None or not math.isfinite(value) or not math.isfinite(bound):
-            return False
-        return value >= bound if self.at_least else value <= bound
+        return _meets(value, bound, self.at_least)
 
     def to_dict(self) -> dict:
         out: dict[str, Any] = {"condition": self.condition, "metric": self.metric}
@@ -152,9 +157,8 @@ class ResultCheck:
         if isinstance(got, list):
             bounds = bound if isinstance(bound, list) else [bound] * len(got)
             return bool(got) and len(bounds) == len(got) and all(map(self._holds, got, bounds))
-        one = Check("", "", 0.0, self.at_least)
-        finite = all(isinstance(v, int | float) and not isinstance(v, bool) for v in (got, bound))
-        return finite and one.holds(float(got), float(bound))
+        numbers = all(isinstance(v, int | float) and not isinstance(v, bool) for v in (got, bound))
+        return numbers and _meets(float(got), float(bound), self.at_least)
 
     def to_dict(self) -> dict:
         return {"value": self.value, "at_least" if self.at_least else "at_most": self.bound}
