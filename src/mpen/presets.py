@@ -63,12 +63,11 @@ class Preset:
         bad |= set(self.training) - trains
         if bad:
             raise ValueError(f"a preset cannot set {sorted(bad)}")
-        if not isinstance(self.restarts, int) or self.restarts < 1:
-            raise ValueError(f"a preset's restarts must be a positive integer, got {self.restarts!r}")
-        if self.forecast not in FORECASTS:
-            raise ValueError(
-                f"a preset's forecast must be one of {', '.join(FORECASTS)}, got {self.forecast!r}"
-            )
+        try:
+            check_restarts(self.restarts)
+            check_forecast(self.forecast)
+        except ValueError as e:
+            raise ValueError(f"a preset's {e}") from None
 
     def train_config(self, **given: Any) -> TrainConfig:
         """The preset's TrainConfig with the given fields (None = not given) replaced."""
