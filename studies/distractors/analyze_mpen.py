@@ -23,6 +23,7 @@ from mpen.experiments.config import ExperimentConfig, override
 from mpen.experiments.protocol import random_rollouts
 from mpen.models.recall import encode_windows
 from mpen.models.training import split_by_episode
+from mpen.provenance import provenance
 
 
 def main() -> None:
@@ -49,6 +50,8 @@ def main() -> None:
         zero.append(e["mse_zero"])
     r2s, mse, zero = np.array(r2s), np.array(mse), np.array(zero)
     out = {
+        "provenance": provenance(),
+        "settings": {"trials": args.trials, "seed": args.seed, "set": args.sets},
         "networks": len(seeds),
         "r2_median": dict(zip(STATE_NAMES, np.median(r2s, 0).round(3).tolist(), strict=True)),
         "r2_min": dict(zip(STATE_NAMES, r2s.min(0).round(3).tolist(), strict=True)),
