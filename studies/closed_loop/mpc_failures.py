@@ -4,11 +4,18 @@ default: nudge plans, rest action 1, F + 1 steps, gamma 1) through every network
 bound was nearer: the cart's |x| / 2.4 or the pole's |theta| / 12 degrees.
 
     python studies/closed_loop/mpc_failures.py CACHE_DIR [--steps 3000] [--candidates both] [--gamma 0.9]
+        [--json FILE]     # also the counts per network, the settings and the provenance as JSON
+
+A run's five networks of the random data, without the run (`mpen reproduce --preset recommended` trains
+the same ones for seeds 1000-1004):
+
+    python studies/distractors/analyze_mpen.py --cache CACHE_DIR --trials 5 --seed 1000 --preset recommended
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import jax
@@ -19,6 +26,7 @@ from mpen.experiments import agent as ag
 from mpen.experiments.conditions.control import MPCSettings
 from mpen.experiments.protocol import stack_agents
 from mpen.models.checkpoint import load_model
+from mpen.provenance import provenance
 
 RUNS = 10
 
@@ -56,14 +64,28 @@ def main() -> None:
     p.add_argument("--candidates", default="nudge", help="nudge, held or both (mpc.candidates)")
     p.add_argument("--horizon", type=int, default=0, help="steps of a plan (0: F + 1)")
     p.add_argument("--gamma", type=float, default=1.0, help="weight gamma^h of step h")
+    p.add_argument("--json", type=Path, help="also write the counts, the settings and the provenance here")
     args = p.parse_args()
     mpc = MPCSettings(candidates=args.candidates, horizon=args.horizon, gamma=args.gamma)
+    networks = []
     for d in sorted(args.cache.glob("*-seed*")):
         f = failures(d, args.steps, mpc)
+        networks.append({"network": d.name, **f})
         print(
             f"{d.name}: {f['cart'] + f['pole']} failures, {f['cart']} by the cart, {f['pole']} by the pole; "
             f"median run {f['median_length']}"
         )
+    if args.json is not None:
+        settings = {"steps": args.steps, "runs": RUNS, "candidates": args.candidates, "horizon": args.horizon}
+        doc = {
+            "provenance": provenance(),
+            "settings": settings | {"gamma": args.gamma},
+            "networks": networks,
+            "failures": sum(n["cart"] + n["pole"] for n in networks),
+            "by_cart": sum(n["cart"] for n in networks),
+            "by_pole": sum(n["pole"] for n in networks),
+        }
+        args.json.write_text(json.dumps(doc, indent=1))
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from mpen.envs.cartpole import STATE_NAMES
 from mpen.experiments.analysis import linear_r2, reward_error_per_horizon
 from mpen.experiments.conditions.mpen_state import train_condition_mpens
 from mpen.experiments.config import ExperimentConfig, override
+from mpen.experiments.presets import apply_preset
 from mpen.experiments.protocol import random_rollouts
 from mpen.models.recall import encode_windows
 from mpen.models.training import split_by_episode
@@ -32,8 +33,9 @@ def main() -> None:
     p.add_argument("--trials", type=int, default=25)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", dest="sets", action="append", default=[])
+    p.add_argument("--preset", default="paper", help="mpen reproduce's preset, applied before --set")
     args = p.parse_args()
-    cfg = ExperimentConfig()
+    cfg = apply_preset(ExperimentConfig(), args.preset)
     for item in args.sets:
         k, _, v = item.partition("=")
         cfg = override(cfg, k, v)
@@ -51,7 +53,7 @@ def main() -> None:
     r2s, mse, zero = np.array(r2s), np.array(mse), np.array(zero)
     out = {
         "provenance": provenance(),
-        "settings": {"trials": args.trials, "seed": args.seed, "set": args.sets},
+        "settings": {"trials": args.trials, "seed": args.seed, "preset": args.preset, "set": args.sets},
         "networks": len(seeds),
         "r2_median": dict(zip(STATE_NAMES, np.median(r2s, 0).round(3).tolist(), strict=True)),
         "r2_min": dict(zip(STATE_NAMES, r2s.min(0).round(3).tolist(), strict=True)),
