@@ -16,43 +16,45 @@ import dataclasses
 from mpen.experiments.config import ExperimentConfig, override, reduced
 from mpen.stages.presets import STAGE_PRESETS
 
+# the recommended preset's keys beside the stages' own: the online loop's, the network's, per condition
+_RECOMMENDED_LOOP: dict[str, str] = {
+    "protocol.deploy": "trial",
+    "mpen.stack": "2",
+    "mpen.network.hidden_dim": "24",
+    "mpen.training.max_epochs": "150",
+    "mpen.features": "state+obs",
+    # the table on the MPEN state also learns from the network's random transitions; the table stage
+    # only, mpen.q_seed stays off (studies/closed_loop/README.md)
+    "mpen.table_seed": "true",
+    # NFQ on the MPEN state: a head that also predicts the observations; not for the table, where it
+    # costs (studies/closed_loop/README.md)
+    "mpen-nfq:mpen.network.observation_weight": "0.1",
+    # NFQ on the true state: more random actions in the candidates' exploration blocks; not measured
+    # on the other conditions (studies/stable_control/README.md)
+    "full-nfq:protocol.epsilon": "0.3",
+    # the table on the MPEN state: the closed loop, the network retrained on all data so far at 2,000,
+    # 4,000, ... online transitions; not for mpen-nfq, where it cost (studies/closed_loop/README.md)
+    "mpen:mpen.retrain_every": "-2",
+    "mpen:mpen.retrain_start": "2000",
+    # model-predictive control on the MPEN state (mpen-mpc only): closed-loop rounds, the network
+    # retrained on the controller's own data (docs/rl-stages.md)
+    "mpc.rounds": "8",
+    # equal data: every condition starts from the network's random transitions (the tables and Q
+    # networks of the other conditions are seeded with the same rows), counted on the x axis; the
+    # pre-registered claims recommended-table and recommended-nfq measure this (docs/claims.md)
+    "protocol.prior": "random",
+    "axis": "transitions_total",
+}
+
 PRESETS: dict[str, dict[str, str]] = {
     "paper": {},
-    "recommended": {
-        # the stages' own (mpen.stages.presets: NFQ and the table at their best measured settings)
-        **STAGE_PRESETS["recommended"],
-        "protocol.deploy": "trial",
-        "mpen.stack": "2",
-        "mpen.network.hidden_dim": "24",
-        "mpen.training.max_epochs": "150",
-        "mpen.features": "state+obs",
-        # the table on the MPEN state also learns from the network's random transitions; the table stage
-        # only, mpen.q_seed stays off (studies/closed_loop/README.md)
-        "mpen.table_seed": "true",
-        # NFQ on the MPEN state: a head that also predicts the observations; not for the table, where it
-        # costs (studies/closed_loop/README.md)
-        "mpen-nfq:mpen.network.observation_weight": "0.1",
-        # NFQ on the true state: more random actions in the candidates' exploration blocks; not measured
-        # on the other conditions (studies/stable_control/README.md)
-        "full-nfq:protocol.epsilon": "0.3",
-        # the table on the MPEN state: the closed loop, the network retrained on all data so far at 2,000,
-        # 4,000, ... online transitions; not for mpen-nfq, where it cost (studies/closed_loop/README.md)
-        "mpen:mpen.retrain_every": "-2",
-        "mpen:mpen.retrain_start": "2000",
-        # model-predictive control on the MPEN state (mpen-mpc only): closed-loop rounds, the network
-        # retrained on the controller's own data (docs/rl-stages.md)
-        "mpc.rounds": "8",
-        # equal data: every condition starts from the network's random transitions (the tables and Q
-        # networks of the other conditions are seeded with the same rows), counted on the x axis; the
-        # pre-registered claims recommended-table and recommended-nfq measure this (docs/claims.md)
-        "protocol.prior": "random",
-        "axis": "transitions_total",
-    },
+    # the stages' own (mpen.stages.presets: NFQ and the table at their best measured settings), then the rest
+    "recommended": {**STAGE_PRESETS["recommended"], **_RECOMMENDED_LOOP},
 }
 
 
 PRESETS["efficient"] = {
-    **PRESETS["recommended"],  # the comparison conditions (full-nfq, stack-nfq) at their best measured
+    **_RECOMMENDED_LOOP,  # the comparison conditions (full-nfq, stack-nfq) at their best measured
     "conditions": "mpen-lqr,full-lqr,observed-lqr,full-nfq,stack-nfq",
     "axis": "transitions_total",
     # equal data: every condition begins with the same 2,000 random transitions per trial, plans first on
@@ -69,7 +71,8 @@ PRESETS["efficient"] = {
     # the regulator refits at every re-plan, so a new state meaning costs it nothing
     "mpen-lqr:mpen.retrain_every": "-2",
     "mpen-lqr:mpen.retrain_start": "1000",
-    **STAGE_PRESETS["efficient"],  # the regulator's: acts on a learned state only (mpen-lqr)
+    # the stages' own: the recommended ones and the regulator's (acts on a learned state only: mpen-lqr)
+    **STAGE_PRESETS["efficient"],
 }
 
 
