@@ -182,30 +182,40 @@ def fmt(x: float) -> str:
     return f"{x:,.0f}"
 
 
+def cell(steps: list[int]) -> str:
+    """Median balanced steps of the plant runs, and how many reached the cap."""
+    s = np.asarray(steps)
+    return f"{fmt(statistics.median(s))} ({int((s >= CAP).sum())})"
+
+
 def tables(doc: dict[str, Any]) -> str:
-    out = [
-        "| log | network (fit seed) | R^2 at horizon "
-        + " / ".join(map(str, HORIZONS))
-        + " | planner | balanced steps: median | mean | min - max | runs at the cap | plan time |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in doc["rows"]:
-        s = np.asarray(r["steps"])
-        r2 = " / ".join("n/a" if r["r2"][str(h)] is None else f"{r['r2'][str(h)]:.2f}" for h in HORIZONS)
-        net = f"{r['network']} ({r['fit_seed']})"
-        log = "16 distractors" if r["log"] == "d16" else "x, x_dot, theta"
-        out.append(
-            f"| {log} | {net} | {r2} | {r['planner']} | {fmt(statistics.median(s))} | {fmt(s.mean())} | "
-            f"{fmt(s.min())} - {fmt(s.max())} | {int((s >= CAP).sum())} of {len(s)} | "
-            f"{r['plan_seconds']:.0f} s |"
-        )
-    prov = doc["provenance"]
-    commit = (prov.get("git") or {}).get("commit", "unknown")
-    load = doc["load_average"]
-    out.append("")
+    """One table per log: a row per network, the reward R^2 per horizon, then per plan method the median
+    balanced steps of the plant runs with the number at the cap in brackets; the provenance line last."""
+    out = []
+    for log in LOGS:
+        rows = [r for r in doc["rows"] if r["log"] == log]
+        planners = [p for p in PLANNERS if any(r["planner"] == p for r in rows)]
+        out += [
+            f"| network (fit seed) | R^2 at horizon {' / '.join(map(str, HORIZONS))} | "
+            + " | ".join(f"`{p}`" for p in planners)
+            + " |",
+            "|---|---|" + "---|" * len(planners),
+        ]
+        for net in dict.fromkeys((r["network"], r["fit_seed"]) for r in rows):
+            mine = {r["planner"]: r for r in rows if (r["network"], r["fit_seed"]) == net}
+            r2 = next(iter(mine.values()))["r2"]
+            shown = " / ".join("n/a" if r2[str(h)] is None else f"{r2[str(h)]:.2f}" for h in HORIZONS)
+            cells = [cell(mine[p]["steps"]) if p in mine else "" for p in planners]
+            out.append(f"| {net[0]} ({net[1]}) | {shown} | " + " | ".join(cells) + " |")
+        out.append("")
+    plan = [r["plan_seconds"] for r in doc["rows"]]
+    fit = [r["fit_seconds"] for r in doc["rows"]]
+    prov, load = doc["provenance"], doc["load_average"]
+    commit = str((prov.get("git") or {}).get("commit", "unknown"))[:10]
     out.append(
-        f"`{prov['command']}`; commit {str(commit)[:10]}; {prov['cpu']}; load average "
-        f"{load['start'][0]:.1f} at the start, {load['end'][0]:.1f} at the end."
+        f"`{prov['command']}`; commit {commit}; {prov['cpu']}; fits {min(fit):.0f}-{max(fit):.0f} s, plans "
+        f"{min(plan):.0f}-{max(plan):.0f} s; load average {load['start'][0]:.1f} at the start, "
+        f"{load['end'][0]:.1f} at the end."
     )
     return "\n".join(out)
 
