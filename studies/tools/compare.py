@@ -4,8 +4,9 @@
     python studies/tools/compare.py --out docs/control "full-nfq=runs/nfq/results.json:full-nfq" ...
 
 Writes OUT.md (the README table: trials solved, median transitions to the first solve, trials solved at the
-end, how long solved trials stay solved, final and late balanced steps, wall time per trial), OUT.csv and
-OUT.png (mean balanced steps against transitions, one line per label).
+end, how long solved trials stay solved, final and late balanced steps, wall time per trial; then the
+command and the commit of each run, from the run.json beside its results.json), OUT.csv and OUT.png (mean
+balanced steps against transitions, one line per label).
 """
 
 from __future__ import annotations
@@ -18,6 +19,24 @@ from pathlib import Path
 
 from mpen.deploy.files import write_atomically
 from mpen.experiments.results import figure_png, summary_rows
+from mpen.provenance import command_line
+
+
+def run_commit(path: str) -> str:
+    """The commit of the run whose results.json is ``path`` (the provenance of the run.json beside it)."""
+    run = Path(path).parent / "run.json"
+    git = (json.loads(run.read_text()).get("provenance") or {}).get("git") if run.exists() else None
+    return str(git["commit"])[:10] if git and git.get("commit") else "not recorded"
+
+
+def commits_line(specs: list[str]) -> str:
+    """The command and the commit of every run, the labels of one commit together."""
+    by: dict[str, list[str]] = {}
+    for spec in specs:
+        label, _, rest = spec.partition("=")
+        by.setdefault(run_commit(rest.partition(":")[0]), []).append(label)
+    parts = [f"{commit} ({', '.join(labels)})" for commit, labels in by.items()]
+    return f"`{command_line()}`; runs at commit {'; '.join(parts)}."
 
 
 def load(spec: str) -> tuple[str, dict, float | None]:
@@ -60,6 +79,7 @@ def main() -> None:
             f"{row['final_balanced_mean']:,.0f} | {row['final_balanced_median']:,.0f} | "
             f"{row['late_balanced_mean']:,.0f} | {row['late_balanced_median']:,.0f} | {per_trial} |"
         )
+    lines += ["", commits_line(args.runs)]
     out = Path(args.out)
     write_atomically(out.with_suffix(".md"), "\n".join(lines) + "\n")
     buf = io.StringIO()
