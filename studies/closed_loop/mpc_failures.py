@@ -76,10 +76,11 @@ def main() -> None:
             f"median run {f['median_length']}"
         )
     if args.json is not None:
-        settings = {"steps": args.steps, "runs": RUNS, "candidates": args.candidates, "horizon": args.horizon}
+        settings = {"steps": args.steps, "runs": RUNS, "candidates": args.candidates}
+        settings |= {"horizon": args.horizon, "gamma": args.gamma}
         doc = {
             "provenance": provenance(),
-            "settings": settings | {"gamma": args.gamma},
+            "settings": settings,
             "networks": networks,
             "failures": sum(n["cart"] + n["pole"] for n in networks),
             "by_cart": sum(n["cart"] for n in networks),

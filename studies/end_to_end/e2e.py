@@ -29,7 +29,8 @@ RUNS, CAP, START_SEED = 20, 100_000, 123
 HORIZONS = (0, 5, 10, 25)
 SIMULATE = ["--episodes", "1000", "--behaviour-episodes", "50", "--epsilon", "0.2", "--max-steps", "500"]
 SIMULATE += ["--seed", "0"]
-LOGS = {"plain": [], "d16": ["--distractors", "16"]}
+DISTRACTORS = {"plain": 0, "d16": 16}  # log -> distractor observables in its file and on the plant
+LOGS = {log: ["--distractors", str(d)] if d else [] for log, d in DISTRACTORS.items()}  # simulate options
 COLUMNS = ["--action", "action", "--reward", "reward", "--episode", "episode", "--time", "t"]
 COLUMNS += ["--terminal", "terminal"]
 NETWORKS = {  # name -> mpen fit options
@@ -84,11 +85,11 @@ def step(run: Path, name: str, work: Any, *args: Any) -> dict[str, Any]:
 
 
 def obs_columns(log: str) -> str:
-    if log == "plain":
+    if not DISTRACTORS[log]:
         return "x,x_dot,theta"
     from mpen.envs import distractors as ds
 
-    return ",".join(["x", "x_dot", "theta", *ds.column_names(ds.make_params(16))])
+    return ",".join(["x", "x_dot", "theta", *ds.column_names(ds.make_params(DISTRACTORS[log]))])
 
 
 def plant_runs(policy_dir: Path, log: str) -> dict[str, Any]:
@@ -97,8 +98,8 @@ def plant_runs(policy_dir: Path, log: str) -> dict[str, Any]:
     from mpen.data.simulate import balanced_steps, run_lengths
 
     policy = mpen.load_policy(policy_dir)
-    if log == "d16":
-        steps = balanced_steps(policy, RUNS, CAP, seed=START_SEED, distractors=16)
+    if DISTRACTORS[log]:
+        steps = balanced_steps(policy, RUNS, CAP, seed=START_SEED, distractors=DISTRACTORS[log])
     else:
         steps = run_lengths(policy, RUNS, CAP, seed=START_SEED)
     return {"steps": [int(s) for s in steps]}

@@ -33,15 +33,21 @@ def commits_line(specs: list[str]) -> str:
     """The command and the commit of every run, the labels of one commit together."""
     by: dict[str, list[str]] = {}
     for spec in specs:
-        label, _, rest = spec.partition("=")
-        by.setdefault(run_commit(rest.partition(":")[0]), []).append(label)
+        label, path, _ = split(spec)
+        by.setdefault(run_commit(path), []).append(label)
     parts = [f"{commit} ({', '.join(labels)})" for commit, labels in by.items()]
     return f"`{command_line()}`; runs at commit {'; '.join(parts)}."
 
 
-def load(spec: str) -> tuple[str, dict, float | None]:
+def split(spec: str) -> tuple[str, str, str]:
+    """LABEL=PATH[:CONDITION] -> (label, path, condition or "")."""
     label, _, rest = spec.partition("=")
     path, _, cond = rest.partition(":")
+    return label, path, cond
+
+
+def load(spec: str) -> tuple[str, dict, float | None]:
+    label, path, cond = split(spec)
     doc = json.loads(Path(path).read_text())
     if "conditions" in doc:
         names = list(doc["conditions"])
