@@ -127,7 +127,8 @@ class FitConfig:
 
         name, chosen = self.preset_name(data.continuous)
         named = get_preset(name)
-        heads = self._head_columns(data.columns.obs)
+        heads, why = self._head_columns(data)
+        chosen = "; ".join(x for x in (chosen, why) if x)
         network = named.network_settings(**({} if heads is None else {"observation_columns": heads}))
         network.update(self.network)
         try:
@@ -144,16 +145,25 @@ class FitConfig:
             raise ValueError(f"{e} (with the {chosen})" if chosen else str(e)) from None
         return dataclasses.replace(setup, preset=None if name == "default" else name), chosen
 
-    def _head_columns(self, obs: tuple[str, ...]) -> tuple[int, ...] | None:
-        """``observation_columns`` as indices into the observation columns (None: not given)."""
+    def _head_columns(self, data: Dataset) -> tuple[tuple[int, ...] | None, str]:
+        """``observation_columns`` as indices into the observation columns (None: not given), and for
+        ``auto`` the line that says which columns it took: those the log's actions move
+        (:func:`mpen.data.regulation.responding_columns`)."""
+        obs = data.columns.obs
         if self.observation_columns is None:
-            return None
+            return None, ""
+        if self.observation_columns == (AUTO,) and AUTO not in obs:
+            from mpen.data.regulation import responding_columns
+
+            n_actions = None if data.continuous else len(data.action_labels)
+            idx, why = responding_columns(data.transitions, obs, n_actions)
+            return idx, f"observation columns {why}"
         unknown = [n for n in self.observation_columns if n not in obs]
         if unknown:
             raise ValueError(
                 f"--observation-columns: {unknown[0]!r} is not an --obs column ({', '.join(obs)})"
             )
-        return tuple(obs.index(n) for n in self.observation_columns)
+        return tuple(obs.index(n) for n in self.observation_columns), ""
 
 
 def _an_int(value: Any) -> bool:

@@ -77,6 +77,12 @@ MPEN_VARIANTS: dict[str, tuple[list[str], list[str]]] = {
         ["--hidden-dim", "24", "--observation-weight", "3", "--observation-columns", "x,x_dot,theta"],
         ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
     ),
+    # the regulator read from the log: the fit's head on the columns the actions move, the regulator on
+    # them with Bryson weights from the log's spread, at the log's medians (nothing named but the columns)
+    "mpen lqr (auto)": (
+        ["--hidden-dim", "24", "--observation-weight", "3", "--observation-columns", "auto"],
+        ["--method", "lqr", "--regulate", "auto"],
+    ),
     "mpen lqr (head 1 state 8)": (
         ["--hidden-dim", "32", "--state-dim", "8", "--observation-weight", "1"],
         ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],

@@ -57,7 +57,7 @@ def _fit_options(
         Opt(
             help="with --observation-weight: the observation columns whose forecast error counts, comma-"
             "separated (the ones to keep in the state, e.g. those a regulator keeps at a set-point; "
-            "default: every --obs column)"
+            "default: every --obs column), or auto: the columns the log's actions move (said in one line)"
         ),
     ] = None,
     tensorboard: Annotated[

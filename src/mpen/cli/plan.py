@@ -231,8 +231,10 @@ def _written(policy, planner: str, out: Path) -> str:
             f"{meta['transitions']:,} transitions, {meta['iterations']} policy iterations)"
         )
     if policy.kind == "lqr":
+        inferred = meta["lqr"].get("inferred")
         return (
-            f"lqr policy in {out} (regulating {', '.join(meta['lqr']['regulate'])}; closed-loop spectral "
+            ("" if inferred is None else f"mpen: --regulate auto: {inferred['why']}\n")
+            + f"lqr policy in {out} (regulating {', '.join(meta['lqr']['regulate'])}; closed-loop spectral "
             f"radius of the model {meta['closed_loop_radius']:.4g}; fitted on {meta['rows']:,} rows)"
         )
     if policy.kind == "mpc":

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpen.data.io import Dataset
+from mpen.data.regulation import Regulation, infer_regulation
 from mpen.deploy.controllers import LinearController
 from mpen.deploy.files import label_key
 from mpen.deploy.policy import Policy
@@ -42,6 +43,7 @@ from mpen.stages.settings import LQRPlanSettings as Settings
 from mpen.stages.settings import Pairs
 
 MEMORY_HINT = "use a smaller --fit-horizon or fewer --regulate columns"
+AUTO = "auto"  # --regulate auto: the columns the actions move, read from the log (mpen.data.regulation)
 REFINE_ROWS = 2_000  # start rows of the refinement (refine_output_error's default)
 DEFAULT_DEADBAND = 0.05  # gaps between action values: 0.5 N at the cart-pole's 10 N steps
 
@@ -77,12 +79,36 @@ def pairs(value: Pairs, what: str) -> list[tuple[str, float]]:
     return out
 
 
-def regulated(settings: Settings, columns: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def is_auto(value: Pairs) -> bool:
+    """Whether ``--regulate`` asks for the regulation read from the log."""
+    return isinstance(value, str) and value.strip().lower() == AUTO
+
+
+def regulated(
+    settings: Settings, columns: list[str], reg: Regulation | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The column indices, weights and set-points of the regulated observables (``columns``: the model's
-    observation columns)."""
-    weights = pairs(settings.regulate, "--regulate") or [(c, 1.0) for c in columns]
+    observation columns). With ``--regulate auto`` they are ``reg``'s, read from the log
+    (:func:`inferred`; a ``--setpoint`` replaces the log's median); before the log is read (``reg``
+    None) only the set-points' names are checked and no column is returned."""
     targets = dict(pairs(settings.setpoint, "--setpoint"))
-    for name in [n for n, _ in weights] + list(targets):
+    for name in targets:
+        if name not in columns:
+            raise ValueError(f"{name!r} is not an observation column of the model ({', '.join(columns)})")
+    if is_auto(settings.regulate):
+        if reg is None:
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+        loose = [n for n in targets if n not in reg.columns]
+        if loose:
+            raise ValueError(
+                f"--setpoint {loose[0]}: --regulate auto leaves the column out ({reg.describe()}); name the "
+                "regulated columns with --regulate COLUMN=WEIGHT,..."
+            )
+        idx = np.asarray([columns.index(n) for n in reg.columns], np.int64)
+        points = [targets.get(n, s) for n, s in zip(reg.columns, reg.setpoints, strict=True)]
+        return idx, np.asarray(reg.weights), np.asarray(points)
+    weights = pairs(settings.regulate, "--regulate") or [(c, 1.0) for c in columns]
+    for name, _ in weights:
         if name not in columns:
             raise ValueError(f"{name!r} is not an observation column of the model ({', '.join(columns)})")
     if any(w < 0 for _, w in weights) or not any(w > 0 for _, w in weights):
@@ -92,6 +118,12 @@ def regulated(settings: Settings, columns: list[str]) -> tuple[np.ndarray, np.nd
         raise ValueError(f"--setpoint {loose[0]}: the column is not regulated (add it to --regulate)")
     idx = np.asarray([columns.index(n) for n, _ in weights], np.int64)
     return idx, np.asarray([w for _, w in weights]), np.asarray([targets.get(n, 0.0) for n, _ in weights])
+
+
+def inferred(model: MPENModel, data: Dataset) -> Regulation:
+    """The regulation the log suggests for ``--regulate auto`` (:func:`infer_regulation` on the model's
+    observation columns of ``data``)."""
+    return infer_regulation(data.transitions, list(data.columns.obs), len(model.action_labels))
 
 
 def action_values(model: MPENModel, settings: Settings) -> np.ndarray:
@@ -123,15 +155,15 @@ def action_values(model: MPENModel, settings: Settings) -> np.ndarray:
 
 
 def check(
-    model: MPENModel, settings: Settings, columns: list[str]
+    model: MPENModel, settings: Settings, columns: list[str], reg: Regulation | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
-    """The settings against the model before any data is read (``columns``: its observation columns): the
-    regulated columns' indices, weights and set-points (:func:`regulated`), the action values
-    (:func:`action_values`) and the dead band in gaps. ValueError for a model of continuous actions or a
-    setting that does not fit it."""
+    """The settings against the model (``columns``: its observation columns), before any data is read or
+    with ``--regulate auto``'s regulation of the log (``reg``): the regulated columns' indices, weights and
+    set-points (:func:`regulated`), the action values (:func:`action_values`) and the dead band in gaps.
+    ValueError for a model of continuous actions or a setting that does not fit it."""
     if not model.discrete:
         raise ValueError("--method lqr plans discrete actions only; this model's actions are continuous")
-    idx, weights, targets = regulated(settings, columns)
+    idx, weights, targets = regulated(settings, columns, reg)
     values = action_values(model, settings)
     has_rest = bool(np.any(values == 0))
     deadband = settings.deadband if settings.deadband is not None else DEFAULT_DEADBAND if has_rest else 0.0
@@ -148,7 +180,8 @@ def memory(
     """Estimated peak bytes: the recalled states and records, and the refinement's residual Jacobian and its
     finite-difference copy (start rows x steps x observables by the model's and read-out's parameters)."""
     d = model.config.state_dim
-    k = len(pairs(settings.regulate, "--regulate")) or model.config.obs_dim
+    k = 0 if is_auto(settings.regulate) else len(pairs(settings.regulate, "--regulate"))
+    k = k or model.config.obs_dim
     records = 8 * n_rows * (4 * d + 2 * k + 8)
     if settings.fit_horizon <= 1:
         return records
@@ -190,7 +223,8 @@ def plan(
     if action_set is not None:
         raise ValueError("--method lqr plans discrete actions only (no action set)")
     columns = list(data.columns.obs)
-    idx, weights, targets, values, deadband = check(model, settings, columns)
+    reg = inferred(model, data) if is_auto(settings.regulate) and model.discrete else None
+    idx, weights, targets, values, deadband = check(model, settings, columns, reg)
     gap = float(np.min(np.diff(np.sort(values))))
     cfg = lqr_.LQRConfig(
         observation_weights=tuple(weights),
@@ -225,7 +259,8 @@ def plan(
             "action_values": dict(zip(labels, values.tolist(), strict=True)),
             "deadband": deadband,
             "value_gap": gap,
-        },
+        }
+        | ({} if reg is None else {"inferred": {"why": reg.describe(), "response": reg.response}}),
         "rows": len(states),
         "transitions": int(np.sum(~records["terminal"] & ~records["first"])),
         "stabilizing": True,

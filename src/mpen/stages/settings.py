@@ -23,7 +23,9 @@ class LQRPlanSettings:
 
     regulate: Pairs = documented(  # observation column -> weight
         "the observation columns to keep at their set-point and the cost weight of each, "
-        "COLUMN=WEIGHT,... (weights per squared unit of the column; default: every column, weight 1)",
+        "COLUMN=WEIGHT,... (weights per squared unit of the column; default: every column, weight 1), or "
+        "auto: the columns the log's actions move, each at the log's median with weight one over the "
+        "square of its spread (said in one line)",
         default=None,
     )
     setpoint: Pairs = documented(  # observation column -> target value
