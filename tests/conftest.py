@@ -37,6 +37,7 @@ MAPPING = ["--obs", ",".join(OBS), "--action", "action", "--reward", "reward"]
 MAPPING += ["--episode", "episode", "--time", "t", "--terminal", "terminal"]
 SMALL_NET = ["--past", str(PAST), "--future", str(FUTURE), "--state-dim", str(STATE)]
 SMALL_NET += ["--max-epochs", "3", "--batch-size", "64"]
+PAPER_NET = ["--preset", "default"]  # the paper's network (a log with failures: fit takes the regulator)
 
 # the condition tests' experiment: 600 online transitions, re-plans every 200, a 2-lag network
 TINY_PROTOCOL = ProtocolConfig(budget=600, random_steps=200, replan_every=200, eval_runs=2, eval_cap=300)
@@ -102,11 +103,13 @@ def assert_refused(res, match: str, *absent: Path, after_work: bool = False) -> 
 
 @pytest.fixture(scope="session")
 def fitted(tmp_path_factory) -> dict:
-    """{"dir", "csv", "df", "model"}: a log of 40 random and 2 controller episodes and a model fit on it."""
+    """{"dir", "csv", "df", "model"}: a log of 40 random and 2 controller episodes and a model fit on it
+    with the paper's network (``--preset default``: the log has failures, for which fit's default is the
+    regulator preset)."""
     base = tmp_path_factory.mktemp("fitted")
     df = simulate_cartpole(40, 2, epsilon=0.3, max_steps=60, seed=1)
     write_dataset(base / "log.csv", df)
-    res = invoke("fit", "--data", base / "log.csv", *MAPPING, *SMALL_NET, "--out", base / "model")
+    res = invoke("fit", "--data", base / "log.csv", *MAPPING, *SMALL_NET, *PAPER_NET, "--out", base / "model")
     assert res.exit_code == 0, (res.stdout, res.stderr, res.exception)
     return {
         "dir": base,
@@ -118,7 +121,8 @@ def fitted(tmp_path_factory) -> dict:
 
 @pytest.fixture(scope="session")
 def table_policy(fitted, tmp_path_factory) -> Path:
-    """A table policy planned with `mpen plan`'s defaults from the ``fitted`` log and model."""
+    """A table policy planned with `mpen plan`'s defaults from the ``fitted`` log and model (the paper's
+    network: ``--method auto`` takes the table)."""
     out = tmp_path_factory.mktemp("ope") / "policy"
     res = invoke("plan", "--data", fitted["csv"], "--model", fitted["model"], "--out", out)
     assert res.exit_code == 0, res.stderr

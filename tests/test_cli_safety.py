@@ -353,7 +353,7 @@ def test_a_diverging_training_writes_no_nan_model(fitted, tmp_path):
         (["--method", "rcnn", "--horizon", "0"], r"--horizon must be at least 1, got 0"),
         (["--method", "rcnn", "--horizon", "100000"], r"--horizon must be at most 1,000"),
         (["--method", "rcnn", "--gamma", "0"], r"--gamma must be in \(0, 1\] for --method rcnn"),
-        (["--method", "pi"], r"Invalid value for '--method'.*'pi' is not one of 'fixed', 'uniform'"),
+        (["--method", "pi"], r"Invalid value for '--method'.*'pi' is not one of 'auto', 'fixed'"),
     ],
 )
 def test_plan_refuses_zero_and_out_of_range_settings(fitted, tmp_path, extra, match):

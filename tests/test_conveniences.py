@@ -251,7 +251,8 @@ def test_help_texts_match_the_code():
 
     assert "`mpen config` lists all" in text and f"{','.join(PAPER_CONDITIONS)} for paper and" in text
     plan_help = _help("plan")
-    assert "(default fixed)" in plan_help and "fixed|uniform|sigma|quantile|nfq|rcnn" in plan_help
+    assert "auto (the default): lqr" in plan_help
+    assert "auto|fixed|uniform|sigma|quantile|nfq|rcnn" in plan_help
     assert "paper|recommended|efficient" in plan_help and "(default paper)" in plan_help
     assert "(pi)" not in plan_help  # no such method
     assert "validation|train|all" in _help("evaluate") or "auto|validation|train|all" in _help("evaluate")

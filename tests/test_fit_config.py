@@ -68,10 +68,10 @@ def test_a_prepared_config_is_the_command_and_the_library_fit(log):
     from mpen.pipeline import fit, train_prepared
 
     base, _ = log
-    flags = ("--restarts", "2", "--forecast", "mean", "--seed", "4")
+    flags = ("--preset", "default", "--restarts", "2", "--forecast", "mean", "--seed", "4")
     res = invoke("fit", "--data", base / "log.csv", *MAPPING, *SMALL_NET, "--out", base / "cli", *flags)
     assert res.exit_code == 0, res.stderr
-    sets = ("--set", "restarts=2", "--set", "forecast=mean", "--set", "seed=4")
+    sets = ("--set", "preset=default", "--set", "restarts=2", "--set", "forecast=mean", "--set", "seed=4")
     res = invoke("fit", "--data", base / "log.csv", *MAPPING, *SMALL_NET, "--out", base / "sets", *sets)
     assert res.exit_code == 0, res.stderr
     assert same_weights(base / "cli", base / "sets")
@@ -112,7 +112,7 @@ def test_auto_says_which_preset_it_took(log):
     cols = Columns(obs=obs, action=(pairs["--action"],), reward=pairs["--reward"])
     dataset = read_dataset(base / "log.csv", cols)
     name, line = FitConfig().preset_name(dataset.continuous)
-    assert name == "default" and line.startswith("preset default (the actions are discrete labels")
+    assert name == "default" and line.startswith("preset default (the actions are discrete labels and the")
     assert FitConfig(preset="plant").preset_name(False) == ("plant", "")
 
 

@@ -195,6 +195,8 @@ def test_fit_command_trains_the_same_network(log, fitted, tmp_path):
         "64",
         "--observation-weight",
         "1",
+        "--preset",
+        "default",
         "--out",
         tmp_path / "m",
     )

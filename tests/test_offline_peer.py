@@ -149,8 +149,8 @@ def test_the_claim_script_runs_the_study_and_writes_one_result(tmp_path):
     estimates.py into one result file whose summaries follow from the study's own files."""
     claim = load_script("studies/offline_peer/claim.py")
     fit = "--fit-extra '--max-epochs 3 --past 3 --future 4 --batch-size 64'"
-    args = ["--seeds", "3-3", "--out", tmp_path, "--d3rlpy", "", "--estimated", ""]
-    args += ["--run-extra", f"--kinds pd --mpen 'mpen table' --transitions 2000 --runs 3 --cap 300 {fit}"]
+    args = ["--seeds", "3-3", "--out", tmp_path, "--d3rlpy", "", "--estimated", "", "--cap", "300"]
+    args += ["--run-extra", f"--kinds pd --mpen 'mpen table' --transitions 2000 --runs 3 {fit}"]
     args += ["--estimates-extra", f"--cap 300 --runs 3 {fit} --model-bootstrap 2 --model-steps 200"]
     assert claim.main([str(a) for a in args]) == 0
     doc = json.loads((tmp_path / "result.json").read_text())
@@ -163,6 +163,11 @@ def test_the_claim_script_runs_the_study_and_writes_one_result(tmp_path):
     variant = doc["policies"]["variants"]["mpen table"]
     assert variant["at_least_best_d3rlpy"] == 1.0 and variant["logs"] == 1  # no d3rlpy policy to beat
     assert variant["above_behaviour"] == float(medians["mpen table"] > medians["behaviour"])
+    assert variant["at_cap"] == float(medians["mpen table"] >= 300)
+    # --no-estimates: the plant's side alone (the cells are there: nothing runs again)
+    assert claim.main([str(a) for a in [*args, "--no-estimates"]]) == 0
+    again = json.loads((tmp_path / "result.json").read_text())
+    assert "estimates" not in again and again["policies"] == doc["policies"]
     assert claim.block("5200-5204") == [5200, 5201, 5202, 5203, 5204] and claim.block("7") == [7]
 
 

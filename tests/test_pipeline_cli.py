@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import FUTURE, MAPPING, OBS, PAST, SMALL_NET, STATE, invoke
+from conftest import FUTURE, MAPPING, OBS, PAPER_NET, PAST, SMALL_NET, STATE, invoke
 
 import mpen
 from mpen.data.io import Columns, read_dataset, read_table
@@ -112,6 +112,7 @@ def test_restarts_keep_the_best_of_independent_trainings_on_one_split(work, tmp_
         work["csv"],
         *MAPPING,
         *SMALL_NET,
+        *PAPER_NET,
         "--seed",
         "5",
         "--restarts",
@@ -155,7 +156,7 @@ def test_restarts_on_folds_hold_out_different_episodes_and_record_what_is_unseen
     from mpen.models.training import split_by_episode, train_mpens
     from mpen.pipeline import prepare_fit, windows_for
 
-    common = ["--data", work["csv"], *MAPPING, *SMALL_NET, "--seed", "5", "--restarts", "3"]
+    common = ["--data", work["csv"], *MAPPING, *SMALL_NET, *PAPER_NET, "--seed", "5", "--restarts", "3"]
     res = invoke("fit", *common, "--val-split", "folds", "--out", tmp_path / "kept")
     assert res.exit_code == 0, res.stderr
     kept = load_model(tmp_path / "kept")

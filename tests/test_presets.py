@@ -97,16 +97,19 @@ def test_default_preset_is_the_old_behaviour(ib_log, tmp_path):
 
 
 def test_without_a_preset_fit_chooses_by_the_actions_and_says_so(ib_log, tmp_path):
-    """--preset auto (the default): continuous actions -> plant, discrete labels -> default; one line says
-    which and why, and the model is the one the named preset gives."""
+    """--preset auto (the default): continuous actions -> plant, discrete labels -> default, discrete labels
+    in a log with failures -> regulator; one line says which and why, and the model is the one the named
+    preset gives."""
     from mpen.data.simulate import simulate_cartpole
 
     assert preset_for(True)[0] == "plant" and preset_for(False)[0] == "default"
+    assert preset_for(False, failures=True)[0] == "regulator" and preset_for(True, True)[0] == "plant"
     small = [*SMALL, "--restarts", "1"]
     a = invoke("fit", "--data", ib_log, *COLS, *small, "--out", tmp_path / "a")
     b = invoke("fit", "--data", ib_log, *COLS, *small, "--preset", "plant", "--out", tmp_path / "b")
     assert a.exit_code == b.exit_code == 0, a.stderr
-    assert "mpen: preset plant (the actions are continuous; --preset default for" in a.stderr
+    said = "mpen: preset plant (the actions are continuous; --preset default or --preset regulator"
+    assert said in a.stderr
     da, db = (json.loads((tmp_path / x / "config.json").read_text()) for x in "ab")
     assert da["mpen"] == db["mpen"] and da["meta"]["preset"] == "plant"
     assert da["meta"]["val_loss"] == db["meta"]["val_loss"]
@@ -116,10 +119,21 @@ def test_without_a_preset_fit_chooses_by_the_actions_and_says_so(ib_log, tmp_pat
     c = invoke("fit", "--data", log, *cart, *SMALL, "--out", tmp_path / "c")
     d = invoke("fit", "--data", log, *cart, *SMALL, "--preset", "default", "--out", tmp_path / "d")
     assert c.exit_code == d.exit_code == 0, c.stderr
-    assert "mpen: preset default (the actions are discrete labels; --preset plant for" in c.stderr
+    assert "mpen: preset default (the actions are discrete labels and the log has no failures" in c.stderr
     dc, dd = (json.loads((tmp_path / x / "config.json").read_text()) for x in "cd")
     assert dc["mpen"] == dd["mpen"] and "preset" not in dc["meta"]
     assert dc["meta"]["val_loss"] == dd["meta"]["val_loss"]
+    # the failure column named: the regulator preset, its head on the columns the actions move
+    failing = [*cart, "--terminal", "terminal"]
+    e = invoke("fit", "--data", log, *failing, *SMALL, "--out", tmp_path / "e")
+    f = invoke("fit", "--data", log, *failing, *SMALL, "--preset", "regulator", "--out", tmp_path / "f")
+    assert e.exit_code == f.exit_code == 0, e.stderr
+    assert "mpen: preset regulator (the actions are discrete labels and the log has failures" in e.stderr
+    assert "observation columns the actions move: x, x_dot, theta" in e.stderr
+    de, df = (json.loads((tmp_path / x / "config.json").read_text()) for x in "ef")
+    assert de["mpen"] == df["mpen"] and de["meta"]["preset"] == "regulator"
+    assert de["mpen"]["observation_weight"] == 3.0 and de["mpen"]["hidden_dim"] == 24
+    assert de["meta"]["val_loss"] == df["meta"]["val_loss"]
 
 
 def test_unknown_preset_is_a_usage_error(ib_log, tmp_path):

@@ -147,3 +147,31 @@ def test_auto_head_columns_and_auto_regulation_through_the_commands(cart_pole_lo
     x = df["x"].to_numpy()
     assert meta["setpoint"]["x"] == pytest.approx(np.median(x))
     assert meta["regulate"]["x"] == pytest.approx(1 / np.quantile(np.abs(x - np.median(x)), 0.99) ** 2)
+
+
+def test_fit_and_plan_with_their_defaults_give_the_regulator(cart_pole_log, tmp_path):
+    """Nothing named but the columns (the failure column among them): fit takes the regulator preset,
+    plan (--method auto) the regulator with --regulate auto, each said in one line; an option of the table
+    turns plan's choice to the table, and a model of the paper's network gets the table."""
+    model = tmp_path / "model"
+    res = invoke("fit", "--data", cart_pole_log, *COLS, *SMALL, "--out", model)
+    assert res.exit_code == 0, res.stderr
+    assert "mpen: preset regulator (the actions are discrete labels and the log has failures" in res.stderr
+    assert load_model(model).config.observation_weight == 3.0
+    plan = ["plan", "--data", cart_pole_log, "--model", model]
+    res = invoke(*plan, "--out", tmp_path / "p", "--fit-horizon", 1)
+    assert res.exit_code == 0, res.stderr
+    assert "mpen: method lqr (the model was fit with the regulator preset: --regulate auto" in res.stderr
+    policy = mpen.load_policy(tmp_path / "p")
+    assert policy.kind == "lqr" and "inferred" in policy.meta["lqr"]
+    res = invoke(*plan, "--out", tmp_path / "t", "--bins", 4)
+    assert res.exit_code == 0, res.stderr
+    assert "mpen: method fixed (--bins is not an option of the regulator" in res.stderr
+    assert mpen.load_policy(tmp_path / "t").kind == "table"
+    paper = tmp_path / "paper"
+    res = invoke("fit", "--data", cart_pole_log, *COLS, *SMALL, "--preset", "default", "--out", paper)
+    assert res.exit_code == 0, res.stderr
+    res = invoke("plan", "--data", cart_pole_log, "--model", paper, "--out", tmp_path / "q")
+    assert res.exit_code == 0, res.stderr
+    assert "mpen: method fixed (the model was not fit with the regulator preset" in res.stderr
+    assert mpen.load_policy(tmp_path / "q").kind == "table"

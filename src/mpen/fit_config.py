@@ -110,14 +110,14 @@ class FitConfig:
                 )
         return cfg
 
-    def preset_name(self, continuous: bool) -> tuple[str, str]:
+    def preset_name(self, continuous: bool, failures: bool = False) -> tuple[str, str]:
         """The preset's name, and for ``auto`` the line that says which it chose and why (empty when
         named)."""
         if self.preset != AUTO:
             return self.preset, ""
-        name, why = preset_for(continuous)
-        other = "default" if name == "plant" else "plant"
-        return name, f"preset {name} ({why}; --preset {other} for the other settings)"
+        name, why = preset_for(continuous, failures)
+        others = " or ".join(f"--preset {n}" for n in ("default", "regulator", "plant") if n != name)
+        return name, f"preset {name} ({why}; {others} for other settings)"
 
     def prepare(self, data: Dataset, warn: Callable[[str], None] | None = None) -> tuple[FitSetup, str]:
         """The checked fit of ``data`` (:func:`mpen.pipeline.prepare_fit`, short episodes skipped with a
@@ -125,12 +125,15 @@ class FitConfig:
         which preset its settings were taken with."""
         from mpen.pipeline import prepare_fit
 
-        name, chosen = self.preset_name(data.continuous)
+        name, chosen = self.preset_name(data.continuous, bool(data.transitions.terminal.any()))
         named = get_preset(name)
-        heads, why = self._head_columns(data)
+        network = {**named.network_settings(), **self.network}
+        # the preset's head columns only where its head is on (an --observation-weight 0 turns it off)
+        weighted = (network.get("observation_weight") or 0) > 0
+        heads, why = self._head_columns(data, named.observation_columns if weighted else None)
         chosen = "; ".join(x for x in (chosen, why) if x)
-        network = named.network_settings(**({} if heads is None else {"observation_columns": heads}))
-        network.update(self.network)
+        if heads is not None and "observation_columns" not in self.network:
+            network["observation_columns"] = heads
         try:
             setup = prepare_fit(
                 data,
@@ -145,25 +148,30 @@ class FitConfig:
             raise ValueError(f"{e} (with the {chosen})" if chosen else str(e)) from None
         return dataclasses.replace(setup, preset=None if name == "default" else name), chosen
 
-    def _head_columns(self, data: Dataset) -> tuple[tuple[int, ...] | None, str]:
-        """``observation_columns`` as indices into the observation columns (None: not given), and for
-        ``auto`` the line that says which columns it took: those the log's actions move
-        (:func:`mpen.data.regulation.responding_columns`)."""
+    def _head_columns(
+        self, data: Dataset, preset_columns: str | None = None
+    ) -> tuple[tuple[int, ...] | None, str]:
+        """``observation_columns`` (or, not given, the preset's) as indices into the observation columns
+        (None: every column), and for ``auto`` the line that says which columns it took: those the log's
+        actions move (:func:`mpen.data.regulation.responding_columns`)."""
         obs = data.columns.obs
-        if self.observation_columns is None:
+        given = self.observation_columns
+        if given is None:
+            given = None if preset_columns is None else (preset_columns,)
+        if given is None:
             return None, ""
-        if self.observation_columns == (AUTO,) and AUTO not in obs:
+        if given == (AUTO,) and AUTO not in obs:
             from mpen.data.regulation import responding_columns
 
             n_actions = None if data.continuous else len(data.action_labels)
             idx, why = responding_columns(data.transitions, obs, n_actions)
             return idx, f"observation columns {why}"
-        unknown = [n for n in self.observation_columns if n not in obs]
+        unknown = [n for n in given if n not in obs]
         if unknown:
             raise ValueError(
                 f"--observation-columns: {unknown[0]!r} is not an --obs column ({', '.join(obs)})"
             )
-        return tuple(obs.index(n) for n in self.observation_columns), ""
+        return tuple(obs.index(n) for n in given), ""
 
 
 def _an_int(value: Any) -> bool:

@@ -16,6 +16,23 @@ from mpen.dotted import at_least, documented
 from mpen.stages.presets import STAGE_PRESETS, presets_help, stage_preset
 
 OWN_KEYS = ("preset", "method", "seed", "with_observation")  # PlanConfig's own options
+AUTO_METHOD = "auto"  # mpen plan's default: the method the model calls for (auto_method)
+
+
+def auto_method(model_preset: Any, discrete: bool, numeric_labels: bool) -> tuple[str, str]:
+    """The planner `mpen plan --method auto` takes, and why: lqr (with ``--regulate auto``) for a model of
+    mpen fit's regulator preset whose actions are discrete with numbers for labels (their input values),
+    else fixed (the table on a grid)."""
+    if model_preset == "regulator" and not discrete:
+        return "fixed", "the regulator plans discrete actions only; this model's are continuous"
+    if model_preset == "regulator":
+        if numeric_labels:
+            return "lqr", "the model was fit with the regulator preset: --regulate auto"
+        return "fixed", (
+            "the model was fit with the regulator preset, but its action labels are not numbers: "
+            "--method lqr --action-values LABEL=VALUE,... for the regulator"
+        )
+    return "fixed", "the model was not fit with the regulator preset"
 
 
 @dataclass(frozen=True)
@@ -29,9 +46,11 @@ class PlanConfig:
         "policy iteration on a grid whose edges are fixed (= the robust uniform range of the states), "
         "uniform, sigma or quantile; or nfq (fitted Q iteration on the continuous state), rcnn (a policy "
         "trained through the MPEN), mpc (plans scored through the MPEN at every step) or lqr (a linear "
-        "regulator on the state that keeps chosen observables at a set-point) (default fixed)",
-        choices=planners.cli_methods(),
-        default="fixed",
+        "regulator on the state that keeps chosen observables at a set-point); auto (the default): lqr "
+        "with --regulate auto for a model of mpen fit's regulator preset with numeric action labels, else "
+        "fixed, said in one line",
+        choices=(AUTO_METHOD, *planners.cli_methods()),
+        default=AUTO_METHOD,
     )
     preset: str = documented(
         "named settings of the methods, which the options below override (measured in mpen reproduce's "
@@ -52,6 +71,12 @@ class PlanConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))
         object.__setattr__(self, "sets", tuple((str(k), str(v)) for k, v in self.sets))
+        if self.method == AUTO_METHOD:  # the planner's checks run once the model chooses it (resolved)
+            if self.preset not in STAGE_PRESETS:
+                stage_preset(self.preset, "table")  # names the known ones
+            if not isinstance(self.seed, int) or isinstance(self.seed, bool):
+                raise ValueError(f"seed must be an integer, got {self.seed!r}")
+            return
         planner, _ = planners.resolve(self.method)
         stage_preset(self.preset, planner.name)  # an unknown preset names the known ones
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
@@ -64,7 +89,29 @@ class PlanConfig:
 
     @property
     def planner(self) -> planners.Planner:
+        if self.method == AUTO_METHOD:
+            raise ValueError("--method auto is resolved against the model first (PlanConfig.resolved)")
         return planners.resolve(self.method)[0]
+
+    def resolved(self, model_preset: Any, discrete: bool, numeric_labels: bool) -> tuple[PlanConfig, str]:
+        """With ``--method auto``: the config with the method the model calls for, and the line that says
+        which and why (:func:`auto_method`); otherwise itself and an empty line. ``model_preset``: the
+        fit's preset as its model records it (untrusted: anything)."""
+        if self.method != AUTO_METHOD:
+            return self, ""
+        method, why = auto_method(model_preset, discrete, numeric_labels)
+        settings = dict(self.settings)
+        foreign = [k for k in settings if k not in planners.resolve("lqr")[0].options]
+        if method == "lqr" and foreign:
+            method = "fixed"
+            why = f"--{foreign[0].replace('_', '-')} is not an option of the regulator"
+        if method == "lqr" and "regulate" not in settings:
+            settings["regulate"] = "auto"
+        try:
+            cfg = dataclasses.replace(self, method=method, settings=settings)
+        except ValueError as e:
+            raise ValueError(f"{e} (--method auto chose {method}: {why})") from None
+        return cfg, f"method {method} ({why}; --method NAME for another)"
 
     def with_sets(self, pairs: Iterable[tuple[str, str]]) -> PlanConfig:
         """A copy with ``KEY=VALUE`` pairs added: one of the plan's own fields (``method``, ``preset``,

@@ -48,6 +48,9 @@ class Preset:
     training: Mapping[str, Any] = field(default_factory=dict)
     restarts: int = 1
     forecast: str = "kept"  # the reward forecast: the kept restart's, or the "mean" of all restarts'
+    # the observation head's columns where --observation-columns is not given: None (every column) or
+    # "auto" (those the log's actions move, mpen.data.regulation.responding_columns)
+    observation_columns: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "network", MappingProxyType(dict(self.network)))
@@ -63,6 +66,8 @@ class Preset:
         bad |= set(self.training) - trains
         if bad:
             raise ValueError(f"a preset cannot set {sorted(bad)}")
+        if self.observation_columns not in (None, AUTO):
+            raise ValueError(f"a preset's observation_columns must be None or {AUTO!r}")
         try:
             check_restarts(self.restarts)
             check_forecast(self.forecast)
@@ -108,6 +113,8 @@ class Preset:
             out.append(f"--restarts {self.restarts}")
         if self.forecast != "kept":
             out.append(f"--forecast {self.forecast}")
+        if self.observation_columns is not None:
+            out.append(f"--observation-columns {self.observation_columns}")
         return " ".join(out)
 
 
@@ -135,6 +142,12 @@ PRESETS: Mapping[str, Preset] = MappingProxyType(
             restarts=4,
             forecast="mean",
         ),
+        "regulator": Preset(
+            "a log with failures and discrete actions, for mpen plan's regulator: a wider network whose "
+            "state also forecasts the observables the actions move (measured on cart-pole logs)",
+            network={"hidden_dim": 24, "observation_weight": 3.0},
+            observation_columns="auto",
+        ),
     }
 )
 
@@ -154,14 +167,17 @@ def check_forecast(forecast: Any) -> None:
 AUTO = "auto"  # mpen fit's default: the preset chosen by the data (preset_for)
 
 
-def preset_for(continuous: bool) -> tuple[str, str]:
+def preset_for(continuous: bool, failures: bool = False) -> tuple[str, str]:
     """The preset `mpen fit --preset auto` takes for a log, and why: ``plant`` for continuous actions (where
-    it was measured better than the defaults: the Industrial Benchmark's logs), else ``default``. The number
-    of observables does not choose: the plant settings were not measured better on many observables with
-    discrete actions."""
+    it was measured better than the defaults: the Industrial Benchmark's logs), ``regulator`` for discrete
+    actions in a log with failures (where the regulator it serves was measured to balance the cart-pole
+    from logs on which the defaults' table fails), else ``default``. The number of observables does not
+    choose: the plant settings were not measured better on many observables with discrete actions."""
     if continuous:
         return "plant", "the actions are continuous"
-    return "default", "the actions are discrete labels"
+    if failures:
+        return "regulator", "the actions are discrete labels and the log has failures"
+    return "default", "the actions are discrete labels and the log has no failures"
 
 
 def get_preset(name: str) -> Preset:
@@ -174,7 +190,10 @@ def get_preset(name: str) -> Preset:
 
 def presets_help() -> str:
     """The table of presets as one paragraph for `mpen fit --help`."""
-    auto = f"{AUTO} (the default): plant for continuous actions, else default, said in one line"
+    auto = (
+        f"{AUTO} (the default): plant for continuous actions, regulator for discrete actions in a log with "
+        "failures, else default, said in one line"
+    )
     named = [f"{n}: {p.summary} ({p.options() or 'no options'})" for n, p in PRESETS.items()]
     return "; ".join([auto, *named])
 

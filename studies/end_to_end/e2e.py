@@ -33,13 +33,18 @@ DISTRACTORS = {"plain": 0, "d16": 16}  # log -> distractor observables in its fi
 LOGS = {log: ["--distractors", str(d)] if d else [] for log, d in DISTRACTORS.items()}  # simulate options
 COLUMNS = ["--action", "action", "--reward", "reward", "--episode", "episode", "--time", "t"]
 COLUMNS += ["--terminal", "terminal"]
-NETWORKS = {  # name -> mpen fit options
-    "default": [],
-    "hidden 24": ["--hidden-dim", "24"],
-    "recipe": ["--hidden-dim", "24", "--observation-weight", "3", "--observation-columns", "x,x_dot,theta"],
-}
+# name -> mpen fit options; the paper's network named (--preset default): fit's default for a log with
+# failures is the regulator preset
+NETWORKS = {
+    "default": ["--preset", "default"],
+    "hidden 24": ["--preset", "default", "--hidden-dim", "24"],
+    "recipe": [
+        "--preset", "default", "--hidden-dim", "24", "--observation-weight", "3",
+        "--observation-columns", "x,x_dot,theta",
+    ],
+}  # fmt: skip
 PLANNERS = {  # name -> mpen plan options
-    "table": [],
+    "table": ["--method", "fixed"],
     "nfq": ["--method", "nfq", "--gamma", "0.99"],
     "rcnn": ["--method", "rcnn"],
     "mpc": ["--method", "mpc", "--rest-action", "1"],

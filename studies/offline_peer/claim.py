@@ -42,9 +42,10 @@ def step(script: str, args: list[str]) -> None:
         raise SystemExit(f"claim.py: {script} {' '.join(args[:4])} ... exited {code}")
 
 
-def policies(rows: list[dict]) -> dict:
+def policies(rows: list[dict], cap: int = 100_000) -> dict:
     """Per log: the behaviour's, each mpen variant's and the best d3rlpy policy's median balanced steps; per
-    mpen variant its share of logs at least the best d3rlpy policy and above the behaviour."""
+    mpen variant its share of logs at least the best d3rlpy policy, above the behaviour and at the cap
+    (a median of ``cap`` balanced steps)."""
     logs: dict[str, dict] = {}
     for r in rows:
         entry = logs.setdefault(r["log"], {"kind": r["kind"], "mpen": {}, "best_d3rlpy": None})
@@ -67,6 +68,7 @@ def policies(rows: list[dict]) -> dict:
             )
             / len(have),
             "above_behaviour": sum(e["mpen"][m] > e.get("behaviour", float("inf")) for e in have) / len(have),
+            "at_cap": sum(e["mpen"][m] >= cap for e in have) / len(have),
             "median_steps": statistics.median(e["mpen"][m] for e in have),
         }
     return {"logs": logs, "variants": summary}
@@ -78,30 +80,31 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="the run directory")
     p.add_argument("--d3rlpy", default=None, help="run.py's d3rlpy algorithms (default: its own)")
     p.add_argument("--estimated", default=ESTIMATED, help="the d3rlpy policies estimated ('' for none)")
+    p.add_argument("--no-estimates", action="store_true", help="the policies on the plant only, no estimate")
+    p.add_argument("--cap", type=int, default=100_000, help="run.py's cap of balanced steps")
     p.add_argument("--run-extra", default="", help="more run.py options (a small test)")
     p.add_argument("--estimates-extra", default="", help="more estimates.py options (a small test)")
     args = p.parse_args(argv)
     out = str(args.out)
     seeds = ",".join(str(s) for s in block(args.seeds))
-    run = ["--out", out, "--seeds", seeds, *shlex.split(args.run_extra)]
+    run = ["--out", out, "--seeds", seeds, "--cap", str(args.cap), *shlex.split(args.run_extra)]
     run += [] if args.d3rlpy is None else ["--d3rlpy", args.d3rlpy]
     step("run.py", run)
     step("run.py", ["--out", out, "--report"])
-    est = ["--run", out, "--model-together", "--d3rlpy", args.estimated, "--stacks", "2"]
-    est += shlex.split(args.estimates_extra)
-    if args.estimated:
-        step("estimates.py", [*est, "--train-only"])
-    step("estimates.py", est)
-    step("estimates.py", ["--run", out, "--report"])
-    estimates = json.loads((args.out / "estimates.json").read_text())
+    doc: dict = {"seeds": block(args.seeds)}
+    if not args.no_estimates:
+        est = ["--run", out, "--model-together", "--d3rlpy", args.estimated, "--stacks", "2"]
+        est += shlex.split(args.estimates_extra)
+        if args.estimated:
+            step("estimates.py", [*est, "--train-only"])
+        step("estimates.py", est)
+        step("estimates.py", ["--run", out, "--report"])
+        estimates = json.loads((args.out / "estimates.json").read_text())
+        doc["estimates"] = {"all": estimates["all"], "kinds": estimates["kinds"]}
     rows = json.loads((args.out / "results.json").read_text())
-    doc = {
-        "seeds": block(args.seeds),
-        "estimates": {"all": estimates["all"], "kinds": estimates["kinds"]},
-        "policies": policies(rows),
-    }
+    doc["policies"] = policies(rows, args.cap)
     (args.out / "result.json").write_text(json.dumps(doc, indent=1) + "\n")
-    print(json.dumps(doc["estimates"]["all"]))
+    print(json.dumps(doc.get("estimates", {}).get("all", doc["policies"]["variants"])))
     return 0
 
 

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 from logs import obs_columns
-from run import COLUMNS, D3RLPY_ALGOS, MPEN_VARIANTS, mpen, policy_dir, run_d3rlpy
+from run import COLUMNS, D3RLPY_ALGOS, MPEN_VARIANTS, model_tag, mpen, policy_dir, run_d3rlpy
 
 from mpen.data.simulate import discounted_return
 
@@ -95,7 +95,7 @@ def trained_d3rlpy(
 def model_dir(cells: Path, variant: str, fit_extra: str) -> Path:
     """The model directory ``run.py`` fitted for the mpen variant ``variant`` in a log's cells."""
     fit_opts = MPEN_VARIANTS[variant][0] + fit_extra.split()
-    return cells / ("model-" + ("-".join(fit_opts).replace("--", "") or "default"))
+    return cells / f"model-{model_tag(fit_opts)}"
 
 
 def _write(path: Path, doc: dict) -> None:

@@ -41,27 +41,30 @@ ROOT = HERE.parents[1]
 EVAL_SEED_OFFSET = 7_919  # the plant runs' seed: the log's seed plus this (no log or fit draws from it)
 COLUMNS = ["--action", "action", "--reward", "reward", "--episode", "episode", "--time", "t"]
 COLUMNS += ["--terminal", "terminal"]
+PAPER = ["--preset", "default"]  # the paper's network: fit's default for a log with failures is the regulator
 # name -> (mpen fit options, mpen plan options): the defaults first, then the documented variants
 MPEN_VARIANTS: dict[str, tuple[list[str], list[str]]] = {
-    "mpen table": ([], []),
-    "mpen nfq": ([], ["--method", "nfq"]),
-    "mpen mpc": ([], ["--method", "mpc", "--rest-action", "1"]),  # 1: no force
+    "mpen defaults": ([], []),  # what fit and plan do with nothing named but the columns
+    "mpen table": (PAPER, ["--method", "fixed"]),
+    "mpen nfq": (PAPER, ["--method", "nfq"]),
+    "mpen mpc": (PAPER, ["--method", "mpc", "--rest-action", "1"]),  # 1: no force
     "mpen lqr (head)": (
-        ["--hidden-dim", "24", "--observation-weight", "0.1"],
+        [*PAPER, "--hidden-dim", "24", "--observation-weight", "0.1"],
         ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
     ),
     # the development search on the regulator (documented on the page): a stronger observation head, a
     # shorter window, one-step fits
     "mpen lqr (head 1)": (
-        ["--hidden-dim", "24", "--observation-weight", "1"],
+        [*PAPER, "--hidden-dim", "24", "--observation-weight", "1"],
         ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
     ),
     "mpen lqr (head 1 regulated)": (  # the head forecasts only the columns the regulator keeps
-        ["--hidden-dim", "24", "--observation-weight", "1", "--observation-columns", "x,x_dot,theta"],
+        [*PAPER, "--hidden-dim", "24", "--observation-weight", "1", "--observation-columns", "x,x_dot,theta"],
         ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
     ),
     "mpen lqr (head 1 regulated patience 60)": (
         [
+            *PAPER,
             "--hidden-dim",
             "24",
             "--observation-weight",
@@ -74,29 +77,29 @@ MPEN_VARIANTS: dict[str, tuple[list[str], list[str]]] = {
         ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
     ),
     "mpen lqr (head 3 regulated)": (
-        ["--hidden-dim", "24", "--observation-weight", "3", "--observation-columns", "x,x_dot,theta"],
+        [*PAPER, "--hidden-dim", "24", "--observation-weight", "3", "--observation-columns", "x,x_dot,theta"],
         ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
     ),
     # the regulator read from the log: the fit's head on the columns the actions move, the regulator on
     # them with Bryson weights from the log's spread, at the log's medians (nothing named but the columns)
     "mpen lqr (auto)": (
-        ["--hidden-dim", "24", "--observation-weight", "3", "--observation-columns", "auto"],
+        [*PAPER, "--hidden-dim", "24", "--observation-weight", "3", "--observation-columns", "auto"],
         ["--method", "lqr", "--regulate", "auto"],
     ),
     "mpen lqr (head 1 state 8)": (
-        ["--hidden-dim", "32", "--state-dim", "8", "--observation-weight", "1"],
+        [*PAPER, "--hidden-dim", "32", "--state-dim", "8", "--observation-weight", "1"],
         ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
     ),
     "mpen lqr (head past 4)": (
-        ["--hidden-dim", "24", "--observation-weight", "0.1", "--past", "4"],
+        [*PAPER, "--hidden-dim", "24", "--observation-weight", "0.1", "--past", "4"],
         ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10"],
     ),
     "mpen lqr (head one-step)": (
-        ["--hidden-dim", "24", "--observation-weight", "0.1"],
+        [*PAPER, "--hidden-dim", "24", "--observation-weight", "0.1"],
         ["--method", "lqr", "--regulate", "x=1,x_dot=1,theta=10", "--fit-horizon", "1"],
     ),
 }
-DEFAULT_MPEN = ("mpen table", "mpen nfq", "mpen mpc", "mpen lqr (head)")  # without --mpen
+DEFAULT_MPEN = ("mpen defaults", "mpen table", "mpen nfq", "mpen mpc", "mpen lqr (head)")  # without --mpen
 D3RLPY_ALGOS = ("DQN", "DoubleDQN", "DiscreteCQL", "DiscreteBCQ")
 
 
@@ -135,6 +138,15 @@ def mpen(cmd: list[str], log: Path) -> None:
         subprocess.run([sys.executable, "-m", "mpen", *cmd], check=True, stdout=f, stderr=f, cwd=ROOT)
 
 
+def model_tag(fit_opts: list[str]) -> str:
+    """The name of a fit's model directory in a log's cells (variants with the same fit share the model):
+    after ``--preset default`` its other options (so that the paper's network keeps the directory it had
+    when it was fit's default, ``model-default``), else ``auto`` (fit's own preset) and the options."""
+    if fit_opts[: len(PAPER)] == PAPER:
+        return "-".join(fit_opts[len(PAPER) :]).replace("--", "") or "default"
+    return "-".join(["auto", *fit_opts]).replace("--", "")
+
+
 def policy_dir(name: str) -> str:
     """The policy directory of the mpen variant ``name`` in a log's cells."""
     return "policy-" + name.replace(" ", "-").replace("(", "").replace(")", "")
@@ -143,8 +155,7 @@ def policy_dir(name: str) -> str:
 def run_mpen(name: str, data: Path, kind: str, work: Path, args) -> dict:
     fit_opts, plan_opts = MPEN_VARIANTS[name]
     fit_opts = fit_opts + args.fit_extra.split()
-    tag = "-".join(fit_opts).replace("--", "") or "default"  # variants with the same fit share the model
-    model = work / f"model-{tag}"
+    model = work / f"model-{model_tag(fit_opts)}"
     policy = work / policy_dir(name)
     t0 = time.time()
     if not (model / "config.json").exists():

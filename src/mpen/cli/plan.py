@@ -112,6 +112,8 @@ def plan(
         from mpen.stages.common import action_grid
 
         config = _config(settings, set_)
+        m = load_model_dir(model)
+        config, method_line = _resolved(config, m)
         planner, chosen = config.planner, config.planner_settings()
         check_out_dir(out, replace_problem)
         check_not_input(out, [data], [model] + ([incumbent] if incumbent is not None else []))
@@ -126,7 +128,6 @@ def plan(
                 name, eval_gamma, bootstrap, fqe_iterations, fqe_steps, 0.9, model_lags, model_steps
             )
             old = load_policy(incumbent)
-        m = load_model_dir(model)
         action_set = None
         if action_levels is not None:
             if m.discrete:
@@ -159,9 +160,11 @@ def plan(
             how = describe_method(name, why, fqe_cfg)
             policy, kept_incumbent = _keep_better(old, policy, dataset, fqe_cfg, config.seed, eval_gamma, how)
             if kept_incumbent:
+                _say_method(method_line)
                 save_policy(out, policy)
                 note(f"incumbent policy kept in {out} (both estimates in its policy.json, meta.deployment)")
                 return
+        _say_method(method_line)
         save_policy(out, policy)
         note(_written(policy, planner.name, out))
 
@@ -176,6 +179,23 @@ def _config(options: dict, sets: list[str] | None) -> Any:
     given = {k: v for k, v in given_values(options, OWN_KEYS).items() if v is not None}
     chosen = {k: options.get(k) for k in SETTING_OPTIONS if options.get(k) is not None}
     return PlanConfig(**given, settings=chosen).with_sets(key_values(sets or []))
+
+
+def _resolved(config, model) -> tuple[Any, str]:
+    """``--method auto`` resolved against the model (:meth:`mpen.plan_config.PlanConfig.resolved`)."""
+    from mpen.deploy.files import label_key
+    from mpen.stages.common import centred_label_values
+
+    labels = [str(label_key(v)) for v in model.action_labels] if model.discrete else []
+    numeric = model.discrete and centred_label_values(labels) is not None
+    return config.resolved(model.meta.get("preset"), model.discrete, numeric)
+
+
+def _say_method(line: str) -> None:
+    """The line that says which method ``--method auto`` took and why (after every refusal: a refused
+    plan says only why)."""
+    if line:
+        note(f"mpen: {line}")
 
 
 def _say_preset(config) -> None:
