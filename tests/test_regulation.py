@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import invoke
+from conftest import assert_refused, invoke
 
 import mpen
 from mpen.data.regulation import (
@@ -88,6 +88,20 @@ def test_a_log_whose_actions_move_nothing_is_refused():
         infer_regulation(still, cols[2:], 3)
     with pytest.raises(ValueError, match="too few rows"):
         action_response(Transitions(t.obs[:8], t.action[:8], t.reward[:8], t.terminal[:8], t.episode[:8]))
+
+
+def test_the_response_is_measured_on_bounded_windows_within_the_memory_limit(monkeypatch):
+    """Beyond MAX_WINDOWS windows an evenly spaced subset is used (the same shares, within sampling); fits
+    that would pass the memory limit are refused before they are allocated."""
+    import mpen.data.regulation as regulation
+
+    t, _ = plant_log()
+    full = action_response(t, 3)
+    monkeypatch.setattr(regulation, "MAX_WINDOWS", 5_000)
+    np.testing.assert_allclose(action_response(t, 3), full, atol=0.03)
+    monkeypatch.setenv("MPEN_MEMORY_LIMIT_GB", "0.001")
+    with pytest.raises(ValueError, match="telling which observables the actions move would need about"):
+        action_response(t, 3)
 
 
 def test_regulated_with_auto_takes_the_logs_columns_and_keeps_a_given_setpoint():
@@ -175,3 +189,16 @@ def test_fit_and_plan_with_their_defaults_give_the_regulator(cart_pole_log, tmp_
     assert res.exit_code == 0, res.stderr
     assert "mpen: method fixed (the model was not fit with the regulator preset" in res.stderr
     assert mpen.load_policy(tmp_path / "q").kind == "table"
+
+
+def test_auto_regulation_past_the_memory_limit_is_refused_writing_nothing(cart_pole_log, tmp_path):
+    """The response's fits are bounded before they are allocated: one line, exit 2, no policy."""
+    model = tmp_path / "model"
+    res = invoke("fit", "--data", cart_pole_log, *COLS, *SMALL, "--preset", "default", "--out", model)
+    assert res.exit_code == 0, res.stderr
+    out = tmp_path / "policy"
+    plan = ["plan", "--data", cart_pole_log, "--model", model, "--out", out, "--method", "lqr"]
+    auto = ["--regulate", "auto", "--fit-horizon", 1]
+    res = invoke(*plan, *auto, env={"MPEN_MEMORY_LIMIT_GB": "0.0006"})
+    said = "telling which observables the actions move would need about"
+    assert_refused(res, said, out, after_work=True)  # after the line that names the columns

@@ -16,10 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from mpen.data.transitions import Transitions
+from mpen.deploy.limits import check_memory
 
 RESPONSE_STEPS = 4  # steps over which an action's effect is looked for (a position shows it after two)
 RESPONSE_THRESHOLD = 0.05  # share of a column's unexplained change the actions must explain
 SPREAD_QUANTILE = 0.99  # the deviation from the median exceeded in 1 % of rows: the column's scale
+MAX_WINDOWS = 100_000  # windows the response is measured on (evenly spaced beyond this many)
 
 
 @dataclass(frozen=True)
@@ -56,20 +58,32 @@ def _action_features(t: Transitions, rows: np.ndarray, n_actions: int | None) ->
     return (t.action[rows][:, None] == np.arange(1, n)[None, :]).astype(np.float64)
 
 
+def _n_action_features(t: Transitions, n_actions: int | None) -> int:
+    if t.continuous_actions:
+        return int(np.asarray(t.action).reshape(t.n, -1).shape[1])
+    return int(n_actions if n_actions is not None else t.action.max() + 1) - 1
+
+
 def action_response(t: Transitions, n_actions: int | None = None, steps: int = RESPONSE_STEPS) -> np.ndarray:
     """Per observation column, the share of its change over ``steps`` steps that the actions of those steps
     explain beyond the current observation (partial R^2 of two least-squares fits; 0 for a column that does
-    not change). Only windows inside one episode count; the rows' failures do not matter."""
+    not change). Only windows inside one episode count (at most :data:`MAX_WINDOWS`, evenly spaced); the
+    rows' failures do not matter. ValueError when the fits would pass the memory limit."""
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     n = t.n
     start = np.arange(max(n - steps, 0))
     start = start[t.episode[start + steps] == t.episode[start]] if len(start) else start
-    if len(start) <= 2 * (1 + t.obs_dim):
+    n_features = 1 + t.obs_dim + steps * _n_action_features(t, n_actions)
+    if len(start) <= 2 * n_features:
         raise ValueError(
             f"too few rows to tell which observables the actions move ({len(start):,} windows of {steps} "
-            "steps inside episodes)"
+            f"steps inside episodes for {n_features:,} regressors)"
         )
+    start = start[:: -(-len(start) // MAX_WINDOWS)]  # at most MAX_WINDOWS, evenly spaced
+    # the two design matrices, the changes and their residuals, and lstsq's copies of each
+    need = 8 * len(start) * (4 * n_features + 6 * t.obs_dim)
+    check_memory(need, "telling which observables the actions move", "name the columns instead of auto")
     obs = np.asarray(t.obs, np.float64)
     base = np.column_stack([np.ones(len(start)), obs[start]])
     acts = np.column_stack([_action_features(t, start + j, n_actions) for j in range(steps)])
