@@ -136,6 +136,21 @@ def test_without_a_preset_fit_chooses_by_the_actions_and_says_so(ib_log, tmp_pat
     assert de["meta"]["val_loss"] == df["meta"]["val_loss"]
 
 
+def test_plan_without_a_method_takes_mpc_for_a_plant_model(ib_log, tmp_path):
+    """--method auto on a model of the plant preset (continuous actions): mpc through every network
+    (--members), the method measured best on the Industrial Benchmark's logs, said in one line."""
+    import mpen
+
+    small = [*SMALL, "--restarts", "2"]
+    res = invoke("fit", "--data", ib_log, *COLS, *small, "--out", tmp_path / "m")
+    assert res.exit_code == 0, res.stderr
+    res = invoke("plan", "--data", ib_log, "--model", tmp_path / "m", "--horizon", 3, "--out", tmp_path / "p")
+    assert res.exit_code == 0, res.stderr
+    assert "mpen: method mpc (the model was fit with the plant preset on continuous actions" in res.stderr
+    policy = mpen.load_policy(tmp_path / "p")
+    assert policy.kind == "mpc" and policy.controller.n_members == 2
+
+
 def test_unknown_preset_is_a_usage_error(ib_log, tmp_path):
     res = invoke("fit", "--data", ib_log, *COLS, "--preset", "plants", "--out", tmp_path / "m")
     assert res.exit_code == 2 and not (tmp_path / "m").exists()

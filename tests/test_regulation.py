@@ -180,7 +180,7 @@ def test_fit_and_plan_with_their_defaults_give_the_regulator(cart_pole_log, tmp_
     assert policy.kind == "lqr" and "inferred" in policy.meta["lqr"]
     res = invoke(*plan, "--out", tmp_path / "t", "--bins", 4)
     assert res.exit_code == 0, res.stderr
-    assert "mpen: method fixed (--bins is not an option of the regulator" in res.stderr
+    assert "mpen: method fixed (--bins is not an option of --method lqr" in res.stderr
     assert mpen.load_policy(tmp_path / "t").kind == "table"
     paper = tmp_path / "paper"
     res = invoke("fit", "--data", cart_pole_log, *COLS, *SMALL, "--preset", "default", "--out", paper)

@@ -19,10 +19,17 @@ OWN_KEYS = ("preset", "method", "seed", "with_observation")  # PlanConfig's own 
 AUTO_METHOD = "auto"  # mpen plan's default: the method the model calls for (auto_method)
 
 
+AUTO_SETTINGS = {"lqr": {"regulate": "auto"}, "mpc": {"members": True}}  # what auto sets, where not given
+
+
 def auto_method(model_preset: Any, discrete: bool, numeric_labels: bool) -> tuple[str, str]:
     """The planner `mpen plan --method auto` takes, and why: lqr (with ``--regulate auto``) for a model of
     mpen fit's regulator preset whose actions are discrete with numbers for labels (their input values),
-    else fixed (the table on a grid)."""
+    mpc (with ``--members``) for a model of the plant preset with continuous actions (the methods measured
+    best from such logs: the offline study's cart-pole logs and the Industrial Benchmark's), else fixed
+    (the table on a grid)."""
+    if model_preset == "plant" and not discrete:
+        return "mpc", "the model was fit with the plant preset on continuous actions: --members"
     if model_preset == "regulator" and not discrete:
         return "fixed", "the regulator plans discrete actions only; this model's are continuous"
     if model_preset == "regulator":
@@ -47,8 +54,9 @@ class PlanConfig:
         "uniform, sigma or quantile; or nfq (fitted Q iteration on the continuous state), rcnn (a policy "
         "trained through the MPEN), mpc (plans scored through the MPEN at every step) or lqr (a linear "
         "regulator on the state that keeps chosen observables at a set-point); auto (the default): lqr "
-        "with --regulate auto for a model of mpen fit's regulator preset with numeric action labels, else "
-        "fixed, said in one line",
+        "with --regulate auto for a model of mpen fit's regulator preset with numeric action labels, mpc "
+        "with --members for a model of its plant preset on continuous actions, else fixed, said in one "
+        "line",
         choices=(AUTO_METHOD, *planners.cli_methods()),
         default=AUTO_METHOD,
     )
@@ -101,12 +109,11 @@ class PlanConfig:
             return self, ""
         method, why = auto_method(model_preset, discrete, numeric_labels)
         settings = dict(self.settings)
-        foreign = [k for k in settings if k not in planners.resolve("lqr")[0].options]
-        if method == "lqr" and foreign:
+        foreign = [k for k in settings if k not in planners.resolve(method)[0].options]
+        if method != "fixed" and foreign:
+            why = f"--{foreign[0].replace('_', '-')} is not an option of --method {method}"
             method = "fixed"
-            why = f"--{foreign[0].replace('_', '-')} is not an option of the regulator"
-        if method == "lqr" and "regulate" not in settings:
-            settings["regulate"] = "auto"
+        settings = {**AUTO_SETTINGS.get(method, {}), **settings}
         try:
             cfg = dataclasses.replace(self, method=method, settings=settings)
         except ValueError as e:
