@@ -164,6 +164,7 @@ def test_the_claim_script_runs_the_study_and_writes_one_result(tmp_path):
     assert variant["at_least_best_d3rlpy"] == 1.0 and variant["logs"] == 1  # no d3rlpy policy to beat
     assert variant["above_behaviour"] == float(medians["mpen table"] > medians["behaviour"])
     assert variant["at_cap"] == float(medians["mpen table"] >= 300)
+    assert doc["policies"]["kinds"] == {"pd": {"variants": doc["policies"]["variants"]}}  # one kind here
     # --no-estimates: the plant's side alone (the cells are there: nothing runs again)
     assert claim.main([str(a) for a in [*args, "--no-estimates"]]) == 0
     again = json.loads((tmp_path / "result.json").read_text())
@@ -279,3 +280,23 @@ def test_the_halt_rule_takes_the_most_goals_met_and_the_larger_halt_on_a_tie():
     assert halt_dev.chosen_halt(runs) == 3.0
     runs["6.0"] = summ(0.95, 0.18, 0.97)  # also all four: the larger halt wins the tie
     assert halt_dev.chosen_halt(runs) == 6.0
+
+
+def test_the_claims_shares_per_log_kind():
+    """claim.policies: a variant's shares over all logs and per kind, from made-up cells."""
+    claim = load_script("studies/offline_peer/claim.py")
+
+    def row(log, kind, method, median):
+        return {"log": log, "kind": kind, "method": method, "median": median}
+
+    rows = [
+        row("pd-1", "pd", "behaviour", 500), row("pd-1", "pd", "m", 100_000),
+        row("pd-1", "pd", "d3rlpy CQL k=1", 600),
+        row("random-1", "random", "behaviour", 20), row("random-1", "random", "m", 50),
+        row("random-2", "random", "behaviour", 20), row("random-2", "random", "m", 100_000),
+    ]  # fmt: skip
+    doc = claim.policies(rows, cap=100_000)
+    assert doc["variants"]["m"]["at_cap"] == pytest.approx(2 / 3) and doc["variants"]["m"]["logs"] == 3
+    pd, rand = doc["kinds"]["pd"]["variants"]["m"], doc["kinds"]["random"]["variants"]["m"]
+    assert pd["at_cap"] == 1.0 and pd["at_least_best_d3rlpy"] == 1.0 and pd["above_behaviour"] == 1.0
+    assert rand["at_cap"] == 0.5 and rand["above_behaviour"] == 1.0 and rand["median_steps"] == 50_025

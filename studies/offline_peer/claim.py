@@ -45,7 +45,7 @@ def step(script: str, args: list[str]) -> None:
 def policies(rows: list[dict], cap: int = 100_000) -> dict:
     """Per log: the behaviour's, each mpen variant's and the best d3rlpy policy's median balanced steps; per
     mpen variant its share of logs at least the best d3rlpy policy, above the behaviour and at the cap
-    (a median of ``cap`` balanced steps)."""
+    (a median of ``cap`` balanced steps), over all logs (``variants``) and per log kind (``kinds``)."""
     logs: dict[str, dict] = {}
     for r in rows:
         entry = logs.setdefault(r["log"], {"kind": r["kind"], "mpen": {}, "best_d3rlpy": None})
@@ -57,10 +57,20 @@ def policies(rows: list[dict], cap: int = 100_000) -> dict:
                 entry["best_d3rlpy"] = {"method": r["method"], "median": r["median"]}
         else:
             entry["mpen"][r["method"]] = r["median"]
-    variants = sorted({m for e in logs.values() for m in e["mpen"]})
+    kinds = sorted({e["kind"] for e in logs.values()})
+    return {
+        "logs": logs,
+        "variants": _shares(list(logs.values()), cap),
+        "kinds": {k: {"variants": _shares([e for e in logs.values() if e["kind"] == k], cap)} for k in kinds},
+    }
+
+
+def _shares(entries: list[dict], cap: int) -> dict:
+    """Per mpen variant of ``entries`` (the logs' summaries): its shares of the logs (see policies)."""
+    variants = sorted({m for e in entries for m in e["mpen"]})
     summary = {}
     for m in variants:
-        have = [e for e in logs.values() if m in e["mpen"]]
+        have = [e for e in entries if m in e["mpen"]]
         summary[m] = {
             "logs": len(have),
             "at_least_best_d3rlpy": sum(
@@ -71,7 +81,7 @@ def policies(rows: list[dict], cap: int = 100_000) -> dict:
             "at_cap": sum(e["mpen"][m] >= cap for e in have) / len(have),
             "median_steps": statistics.median(e["mpen"][m] for e in have),
         }
-    return {"logs": logs, "variants": summary}
+    return summary
 
 
 def main(argv: list[str] | None = None) -> int:
