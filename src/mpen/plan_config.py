@@ -79,16 +79,14 @@ class PlanConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))
         object.__setattr__(self, "sets", tuple((str(k), str(v)) for k, v in self.sets))
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"seed must be an integer, got {self.seed!r}")
         if self.method == AUTO_METHOD:  # the planner's checks run once the model chooses it (resolved)
             if self.preset not in STAGE_PRESETS:
                 stage_preset(self.preset, "table")  # names the known ones
-            if not isinstance(self.seed, int) or isinstance(self.seed, bool):
-                raise ValueError(f"seed must be an integer, got {self.seed!r}")
             return
         planner, _ = planners.resolve(self.method)
         stage_preset(self.preset, planner.name)  # an unknown preset names the known ones
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            raise ValueError(f"seed must be an integer, got {self.seed!r}")
         if not isinstance(self.with_observation, bool):
             raise ValueError(f"with_observation must be true or false, got {self.with_observation!r}")
         if self.with_observation and planner.name != "nfq":

@@ -49,19 +49,20 @@ class Regulation:
         )
 
 
-def _action_features(t: Transitions, rows: np.ndarray, n_actions: int | None) -> np.ndarray:
-    """The actions of ``rows`` as regression features: one-hot without the first label (discrete), or the
-    action vectors (continuous)."""
+def _levels(t: Transitions, n_actions: int | None) -> np.ndarray | None:
+    """The action labels beyond the first (the one-hot features of discrete actions); None for continuous
+    actions, whose vectors are the features."""
     if t.continuous_actions:
+        return None
+    return np.arange(1, int(n_actions if n_actions is not None else t.action.max() + 1))
+
+
+def _action_features(t: Transitions, rows: np.ndarray, levels: np.ndarray | None) -> np.ndarray:
+    """The actions of ``rows`` as regression features: one-hot on ``levels`` (discrete), or the action
+    vectors (continuous)."""
+    if levels is None:
         return np.asarray(t.action[rows], np.float64).reshape(len(rows), -1)
-    n = int(n_actions if n_actions is not None else t.action.max() + 1)
-    return (t.action[rows][:, None] == np.arange(1, n)[None, :]).astype(np.float64)
-
-
-def _n_action_features(t: Transitions, n_actions: int | None) -> int:
-    if t.continuous_actions:
-        return int(np.asarray(t.action).reshape(t.n, -1).shape[1])
-    return int(n_actions if n_actions is not None else t.action.max() + 1) - 1
+    return (t.action[rows][:, None] == levels[None, :]).astype(np.float64)
 
 
 def action_response(t: Transitions, n_actions: int | None = None, steps: int = RESPONSE_STEPS) -> np.ndarray:
@@ -74,7 +75,9 @@ def action_response(t: Transitions, n_actions: int | None = None, steps: int = R
     n = t.n
     start = np.arange(max(n - steps, 0))
     start = start[t.episode[start + steps] == t.episode[start]] if len(start) else start
-    n_features = 1 + t.obs_dim + steps * _n_action_features(t, n_actions)
+    levels = _levels(t, n_actions)
+    per_step = np.asarray(t.action).reshape(t.n, -1).shape[1] if levels is None else len(levels)
+    n_features = 1 + t.obs_dim + steps * per_step
     if len(start) <= 2 * n_features:
         raise ValueError(
             f"too few rows to tell which observables the actions move ({len(start):,} windows of {steps} "
@@ -86,7 +89,7 @@ def action_response(t: Transitions, n_actions: int | None = None, steps: int = R
     check_memory(need, "telling which observables the actions move", "name the columns instead of auto")
     obs = np.asarray(t.obs, np.float64)
     base = np.column_stack([np.ones(len(start)), obs[start]])
-    acts = np.column_stack([_action_features(t, start + j, n_actions) for j in range(steps)])
+    acts = np.column_stack([_action_features(t, start + j, levels) for j in range(steps)])
     full = np.column_stack([base, acts])
     change = obs[start + steps] - obs[start]
     left0 = change - base @ np.linalg.lstsq(base, change, rcond=None)[0]
