@@ -300,3 +300,52 @@ def test_the_claims_shares_per_log_kind():
     pd, rand = doc["kinds"]["pd"]["variants"]["m"], doc["kinds"]["random"]["variants"]["m"]
     assert pd["at_cap"] == 1.0 and pd["at_least_best_d3rlpy"] == 1.0 and pd["above_behaviour"] == 1.0
     assert rand["at_cap"] == 0.5 and rand["above_behaviour"] == 1.0 and rand["median_steps"] == 50_025
+
+
+def test_the_ib_claim_script_runs_mpen_defaults_and_the_behaviour_on_a_tiny_log(tmp_path):
+    """ib_claim.py on one tiny mixed IB log without d3rlpy: the log is the kind it names (held steerings
+    half the time), mpen's defaults choose mpc, and the result's shares follow from the cells."""
+    ib_claim = load_script("studies/offline_peer/ib_claim.py")
+    args = ["--seeds", "9", "--kinds", "mixed", "--out", tmp_path, "--d3rlpy", "", "--episodes", "3"]
+    args += ["--log-steps", "60", "--episodes-per-setpoint", "2", "--episode-steps", "20"]
+    assert ib_claim.main([str(a) for a in [*args, "--fit-extra", "--max-epochs 1"]]) == 0
+    import pandas as pd
+
+    log = pd.read_csv(tmp_path / "cells" / "mixed-9" / "log.csv")
+    held = (log[["delta_v", "delta_g", "delta_h"]].abs().sum(axis=1) == 0).mean()
+    assert len(log) == 180 and 0.35 < held < 0.65
+    doc = json.loads((tmp_path / "result.json").read_text())
+    entry = doc["logs"]["mixed-9"]
+    cells = {
+        n: json.loads((tmp_path / "cells" / "mixed-9" / f"{n}.json").read_text())
+        for n in ("mpen", "behaviour")
+    }
+    assert entry["mpen"] == cells["mpen"]["mean"] and entry["behaviour"] == cells["behaviour"]["mean"]
+    assert entry["mpen_method"] == "mpc" and entry["best_d3rlpy"] is None
+    assert doc["shares"] == {
+        "logs": 1,
+        "at_least_best_d3rlpy": 1.0,
+        "above_behaviour": float(entry["mpen"] > entry["behaviour"]),
+    }
+    assert doc["kinds"] == {"mixed": doc["shares"]}
+    with pytest.raises(SystemExit, match="--kinds"):
+        ib_claim.main([str(a) for a in [*args[:4], "--kinds", "pd", "--out", tmp_path]])
+
+
+def test_the_ib_claims_shares_compare_mpen_with_the_best_d3rlpy_policy():
+    ib_claim = load_script("studies/offline_peer/ib_claim.py")
+
+    def cell(mean):
+        return {"mean": mean, "setpoints": {"10": {"mean": mean}}}
+
+    logs = {
+        "random-1": {"behaviour": cell(-290), "mpen": cell(-160), "d3rlpy CQL k=1": cell(-177),
+                     "d3rlpy IQL k=1": cell(-150)},
+        "mixed-1": {"behaviour": cell(-200), "mpen": cell(-170), "d3rlpy CQL k=1": cell(-180)},
+    }  # fmt: skip
+    doc = ib_claim.result(logs)
+    assert doc["logs"]["random-1"]["best_d3rlpy"] == {"method": "d3rlpy IQL k=1", "mean": -150}
+    assert doc["shares"] == {"logs": 2, "at_least_best_d3rlpy": 0.5, "above_behaviour": 1.0}
+    assert doc["kinds"]["random"]["at_least_best_d3rlpy"] == 0.0 and doc["kinds"]["mixed"]["logs"] == 1
+    assert ib_claim.parse_d3rlpy("CQL:1, IQL:2,TD3PlusBC") == [("CQL", 1), ("IQL", 2), ("TD3PlusBC", 1)]
+    assert "| random-1 | -160.0 (-160.0) |" in ib_claim.table(doc)
