@@ -183,10 +183,10 @@ def _config(options: dict, sets: list[str] | None) -> Any:
 
 def _resolved(config, model) -> tuple[Any, str]:
     """``--method auto`` resolved against the model (:meth:`mpen.plan_config.PlanConfig.resolved`)."""
-    from mpen.deploy.files import label_key
+    from mpen.deploy.files import label_names
     from mpen.stages.common import centred_label_values
 
-    labels = [str(label_key(v)) for v in model.action_labels] if model.discrete else []
+    labels = label_names(model.action_labels) if model.discrete else []
     numeric = model.discrete and centred_label_values(labels) is not None
     return config.resolved(model.meta.get("preset"), model.discrete, numeric)
 

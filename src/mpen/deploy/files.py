@@ -455,3 +455,8 @@ def label_key(v: Any) -> Any:
     if isinstance(v, float | np.floating) and np.isfinite(v) and float(v).is_integer():
         return int(v)
     return str(v)
+
+
+def label_names(labels: Any) -> list[str]:
+    """The action labels as the strings a command line names them by (:func:`label_key`'s canonical form)."""
+    return [str(label_key(v)) for v in labels]

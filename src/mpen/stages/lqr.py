@@ -27,7 +27,7 @@ import numpy as np
 from mpen.data.io import Dataset
 from mpen.data.regulation import Regulation, infer_regulation
 from mpen.deploy.controllers import LinearController
-from mpen.deploy.files import label_key
+from mpen.deploy.files import label_names
 from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
 from mpen.rl import lqr as lqr_
@@ -129,7 +129,7 @@ def inferred(model: MPENModel, data: Dataset) -> Regulation:
 def action_values(model: MPENModel, settings: Settings) -> np.ndarray:
     """Every action label's input value (A,), 0 for the action without force: ``settings.action_values``,
     or numeric labels centred on the middle of their range."""
-    labels = [str(label_key(v)) for v in model.action_labels]
+    labels = label_names(model.action_labels)
     given = pairs(settings.action_values, "--action-values")
     if given:
         known = dict(given)
@@ -249,7 +249,7 @@ def plan(
     controller = LinearController(
         gain=gap * fit.gain, bias=gap * fit.bias, forces=values, deadband=gap * deadband
     )
-    labels = [str(label_key(v)) for v in model.action_labels]
+    labels = label_names(model.action_labels)
     meta = {
         "method": "lqr",
         "lqr": settings.to_dict()

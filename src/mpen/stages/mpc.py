@@ -14,7 +14,7 @@ import jax
 import numpy as np
 
 from mpen.data.io import Dataset
-from mpen.deploy.files import label_key
+from mpen.deploy.files import label_names
 from mpen.deploy.mpc import PARTS, MPCController, candidate_plans, check_candidates
 from mpen.deploy.policy import Policy
 from mpen.models.checkpoint import MPENModel
@@ -59,7 +59,7 @@ def rest_index(model: MPENModel, action_set: np.ndarray | None, rest: str | None
     continuous action in the set); by default the zero action of a continuous set, or the numeric label in
     the middle of the labels' range (1 of 0, 1, 2)."""
     if action_set is None:
-        keys = [str(label_key(v)) for v in model.action_labels]
+        keys = label_names(model.action_labels)
         if rest is None:
             middle = _middle_label(keys)
             if middle is None:
