@@ -306,7 +306,20 @@ def test_the_ib_claim_script_runs_mpen_defaults_and_the_behaviour_on_a_tiny_log(
     """ib_claim.py on one tiny mixed IB log without d3rlpy: the log is the kind it names (held steerings
     half the time), mpen's defaults choose mpc, and the result's shares follow from the cells."""
     ib_claim = load_script("studies/offline_peer/ib_claim.py")
-    args = ["--seeds", "9", "--kinds", "mixed", "--out", tmp_path, "--d3rlpy", "", "--episodes", "3"]
+    args = [
+        "--seeds",
+        "9",
+        "--kinds",
+        "mixed",
+        "--out",
+        tmp_path,
+        "--d3rlpy",
+        "",
+        "--episodes",
+        "3",
+        "--workers",
+        "2",
+    ]
     args += ["--log-steps", "60", "--episodes-per-setpoint", "2", "--episode-steps", "20"]
     assert ib_claim.main([str(a) for a in [*args, "--fit-extra", "--max-epochs 1"]]) == 0
     import pandas as pd

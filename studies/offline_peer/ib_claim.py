@@ -29,6 +29,8 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -126,8 +128,11 @@ def d3rlpy_cell(algo: str, k: int, log: Path, out: Path, args) -> dict:
     return {"setpoints": rows, "mean": raw["mean_per_step"], "train_s": raw["train_s"], "raw": raw}
 
 
-def log_cells(kind: str, seed: int, args) -> dict:
-    """Every cell of one log (written ones read back): {"behaviour", "mpen", "d3rlpy ALGO k=K", ...}."""
+Job = tuple[str, str, Path, Callable[[], dict]]  # log, cell name, its file, what computes it
+
+
+def log_jobs(kind: str, seed: int, args) -> list[Job]:
+    """Every cell of one log as a :data:`Job`; the log is simulated here when missing."""
     cell = args.out / "cells" / f"{kind}-{seed}"
     cell.mkdir(parents=True, exist_ok=True)
     log = cell / "log.csv"
@@ -142,13 +147,25 @@ def log_cells(kind: str, seed: int, args) -> dict:
     for algo, k in args.d3rlpy:
         raw = cell / f"d3rlpy_{algo}_k{k}-raw.json"
         jobs[f"d3rlpy {algo} k={k}"] = lambda a=algo, s=k, r=raw: d3rlpy_cell(a, s, log, r, args)
-    out = {}
-    for name, job in jobs.items():
-        path = cell / (name.replace(" ", "_").replace("=", "") + ".json")
-        if not path.exists():
-            print(f"ib_claim: {kind}-{seed}: {name}", file=sys.stderr, flush=True)
-            write(path, job())
-        out[name] = json.loads(path.read_text())
+    files = {name: cell / (name.replace(" ", "_").replace("=", "") + ".json") for name in jobs}
+    return [(f"{kind}-{seed}", name, files[name], job) for name, job in jobs.items()]
+
+
+def run_cells(jobs: list[Job], workers: int) -> dict[str, dict]:
+    """Every cell not written yet, ``workers`` at a time (the heavy ones are subprocesses); then every
+    log's cells read back: {log: {"behaviour", "mpen", "d3rlpy ALGO k=K", ...}}."""
+
+    def one(job: Job) -> None:
+        log, name, path, make = job
+        print(f"ib_claim: {log}: {name}", file=sys.stderr, flush=True)
+        write(path, make())
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for done in [pool.submit(one, j) for j in jobs if not j[2].exists()]:
+            done.result()
+    out: dict[str, dict] = {}
+    for log, name, path, _ in jobs:
+        out.setdefault(log, {})[name] = json.loads(path.read_text())
     return out
 
 
@@ -222,6 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log-steps", type=int, default=1000, help="steps of each log episode")
     p.add_argument("--episodes-per-setpoint", type=int, default=10, help="plant episodes per policy")
     p.add_argument("--episode-steps", type=int, default=1000)
+    p.add_argument("--workers", type=int, default=1, help="cells at a time (not what any cell computes)")
     p.add_argument("--fit-extra", default="", help="more mpen fit options (a small test)")
     args = p.parse_args(argv)
     kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]
@@ -229,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"--kinds: a comma-separated list of {', '.join(KINDS)}, got {args.kinds!r}")
     args.d3rlpy = parse_d3rlpy(args.d3rlpy)
     args.fit_extra = args.fit_extra.split()
-    logs = {f"{kind}-{seed}": log_cells(kind, seed, args) for seed in block(args.seeds) for kind in kinds}
+    jobs = [j for seed in block(args.seeds) for kind in kinds for j in log_jobs(kind, seed, args)]
+    logs = run_cells(jobs, args.workers)
     doc = {"seeds": block(args.seeds), "log_kinds": kinds, "d3rlpy": [f"{a}:{k}" for a, k in args.d3rlpy]}
     doc |= result(logs)
     write(args.out / "result.json", doc)
