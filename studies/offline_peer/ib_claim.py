@@ -60,9 +60,10 @@ def write(path: Path, doc: dict) -> None:
     os.replace(tmp, path)
 
 
-def scores(make, episodes: int, steps: int) -> dict:
-    """Per setpoint, the summary of ``run_episodes``; ``mean``: the mean over the setpoints."""
-    rows = {f"{p:g}": summary(run_episodes(make, p, episodes, steps)) for p in SETPOINTS}
+def scores(make_at: Callable[[float], Callable], episodes: int, steps: int) -> dict:
+    """Per setpoint p, the summary of ``run_episodes`` with ``make_at(p)``'s controllers; ``mean``: the
+    mean over the setpoints."""
+    rows = {f"{p:g}": summary(run_episodes(make_at(p), p, episodes, steps)) for p in SETPOINTS}
     return {"setpoints": rows, "mean": float(np.mean([r["mean"] for r in rows.values()]))}
 
 
@@ -78,11 +79,6 @@ def behaviour(kind: str, setpoint: float, steps: int):
         return lambda obs: next(actions)
 
     return make
-
-
-def behaviour_scores(kind: str, episodes: int, steps: int) -> dict:
-    rows = {f"{p:g}": summary(run_episodes(behaviour(kind, p, steps), p, episodes, steps)) for p in SETPOINTS}
-    return {"setpoints": rows, "mean": float(np.mean([r["mean"] for r in rows.values()]))}
 
 
 def mpen_cell(log: Path, cell: Path, args) -> dict:
@@ -103,7 +99,7 @@ def mpen_cell(log: Path, cell: Path, args) -> dict:
         policy.reset()
         return policy.act
 
-    out = scores(deployed, args.episodes_per_setpoint, args.episode_steps)
+    out = scores(lambda p: deployed, args.episodes_per_setpoint, args.episode_steps)
     meta = json.loads((policy_dir / "policy.json").read_text()).get("meta", {})
     return out | {
         "method": meta.get("method"),
@@ -141,7 +137,9 @@ def log_jobs(kind: str, seed: int, args) -> list[Job]:
         sim += ["--max-steps", str(args.log_steps), "--seed", str(seed), *KINDS[kind], "--out", str(log)]
         mpen_cli(*sim)
     jobs = {
-        "behaviour": lambda: behaviour_scores(kind, args.episodes_per_setpoint, args.episode_steps),
+        "behaviour": lambda: scores(
+            lambda p: behaviour(kind, p, args.episode_steps), args.episodes_per_setpoint, args.episode_steps
+        ),
         "mpen": lambda: mpen_cell(log, cell, args),
     }
     for algo, k in args.d3rlpy:
