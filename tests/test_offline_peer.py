@@ -157,6 +157,7 @@ def test_the_claim_script_runs_the_study_and_writes_one_result(tmp_path):
     rows = json.loads((tmp_path / "results.json").read_text())
     medians = {r["method"]: r["median"] for r in rows}
     assert doc["seeds"] == [3] and doc["estimates"]["all"]["policies"] == 1
+    assert doc["estimates"]["all"]["misordered_pairs"] == len(doc["estimates"]["all"]["misordered"]) == 0
     assert doc["estimates"]["all"] == json.loads((tmp_path / "estimates.json").read_text())["all"]
     log = doc["policies"]["logs"]["pd-3"]
     assert log["behaviour"] == medians["behaviour"] and log["mpen"] == {"mpen table": medians["mpen table"]}
@@ -362,3 +363,28 @@ def test_the_ib_claims_shares_compare_mpen_with_the_best_d3rlpy_policy():
     assert doc["kinds"]["random"]["at_least_best_d3rlpy"] == 0.0 and doc["kinds"]["mixed"]["logs"] == 1
     assert ib_claim.parse_d3rlpy("CQL:1, IQL:2,TD3PlusBC") == [("CQL", 1), ("IQL", 2), ("TD3PlusBC", 1)]
     assert "| random-1 | -160.0 (-160.0) |" in ib_claim.table(doc)
+
+
+def test_the_estimate_summary_counts_a_failing_policy_rated_above_a_balancing_one():
+    estimates = load_script("studies/offline_peer/estimates.py")
+
+    def row(method, steps, truth, estimate, log="pd-1"):
+        return {
+            "method": method,
+            "log": log,
+            "kind": "pd",
+            "median_steps": steps,
+            "truth": truth,
+            "estimate": estimate,
+            "ci_low": estimate - 0.1,
+            "ci_high": estimate + 0.1,
+        }
+
+    rows = [
+        row("fails", 50, -0.6, -0.1),
+        row("balances", 5000, -0.01, -0.2),
+        row("other log", 50, -0.6, -0.1, "pd-2"),
+    ]
+    s = estimates.summary(rows)
+    assert s["misordered"] == [("fails", "balances", "pd-1")] and s["misordered_pairs"] == 1
+    assert s["coverage"] == pytest.approx(0.0) and s["median_width"] == pytest.approx(0.2)

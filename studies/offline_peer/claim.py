@@ -9,7 +9,7 @@ policies, each measured on the plant) and its report; ``estimates.py``'s d3rlpy 
 at its default halt) and its report. Then RUN/result.json:
 
 - ``estimates``: the estimate report's summary over all policies (``all``: coverage, median_width,
-  spearman, misordered) and per log kind;
+  spearman, misordered and misordered_pairs) and per log kind;
 - ``policies``: per log the median balanced steps of the logging behaviour, of each mpen variant and of the
   best d3rlpy policy; per mpen variant the share of logs where it is at least the best d3rlpy policy and
   above the behaviour, and its median over logs.

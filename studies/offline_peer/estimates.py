@@ -244,6 +244,7 @@ def summary(rows: list[dict]) -> dict:
         "median_width": float(statistics.median(widths)) if rows else None,
         "spearman": rho,
         "misordered": wrong,
+        "misordered_pairs": len(wrong),  # a number a claim's check can bound
     }
 
 
