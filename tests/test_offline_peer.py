@@ -336,10 +336,13 @@ def test_the_ib_claim_script_runs_mpen_defaults_and_the_behaviour_on_a_tiny_log(
     }
     assert entry["mpen"] == cells["mpen"]["mean"] and entry["behaviour"] == cells["behaviour"]["mean"]
     assert entry["mpen_method"] == "mpc" and entry["best_d3rlpy"] is None
+    mpen_at, behaviour_at = entry["setpoints"]["mpen"], entry["setpoints"]["behaviour"]
     assert doc["shares"] == {
         "logs": 1,
         "at_least_best_d3rlpy": 1.0,
         "above_behaviour": float(entry["mpen"] > entry["behaviour"]),
+        "at_least_best_d3rlpy_every_setpoint": 1.0,
+        "above_behaviour_every_setpoint": float(all(mpen_at[p] > behaviour_at[p] for p in mpen_at)),
     }
     assert doc["kinds"] == {"mixed": doc["shares"]}
     with pytest.raises(SystemExit, match="--kinds"):
@@ -359,7 +362,16 @@ def test_the_ib_claims_shares_compare_mpen_with_the_best_d3rlpy_policy():
     }  # fmt: skip
     doc = ib_claim.result(logs)
     assert doc["logs"]["random-1"]["best_d3rlpy"] == {"method": "d3rlpy IQL k=1", "mean": -150}
-    assert doc["shares"] == {"logs": 2, "at_least_best_d3rlpy": 0.5, "above_behaviour": 1.0}
+    assert doc["shares"] == {
+        "logs": 2, "at_least_best_d3rlpy": 0.5, "above_behaviour": 1.0,
+        "at_least_best_d3rlpy_every_setpoint": 0.5, "above_behaviour_every_setpoint": 1.0,
+    }  # fmt: skip
+    logs["mixed-1"]["mpen"]["setpoints"]["50"] = {"mean": -300}  # one setpoint below CQL and the behaviour
+    logs["mixed-1"]["d3rlpy CQL k=1"]["setpoints"]["50"] = {"mean": -190}
+    logs["mixed-1"]["behaviour"]["setpoints"]["50"] = {"mean": -250}
+    again = ib_claim.result(logs)["shares"]
+    assert again["at_least_best_d3rlpy"] == 0.5 and again["at_least_best_d3rlpy_every_setpoint"] == 0.0
+    assert again["above_behaviour"] == 1.0 and again["above_behaviour_every_setpoint"] == 0.5
     assert doc["kinds"]["random"]["at_least_best_d3rlpy"] == 0.0 and doc["kinds"]["mixed"]["logs"] == 1
     assert ib_claim.parse_d3rlpy("CQL:1, IQL:2,TD3PlusBC") == [("CQL", 1), ("IQL", 2), ("TD3PlusBC", 1)]
     assert "| random-1 | -160.0 (-160.0) |" in ib_claim.table(doc)

@@ -17,13 +17,15 @@ and 90, ``reset(seed=100_000 + i)``; a policy's score is its mean reward per ste
 Per log RUN/cells/KIND-SEED/: ``log.csv``, ``mpen.json``, ``behaviour.json`` and ``d3rlpy_ALGO_kK.json``,
 each written once (an interrupted run resumes; a written cell is kept). Then RUN/result.json: per log each
 policy's score and its mean per setpoint; over the logs (``shares``, also per kind) the share of logs where
-mpen is at least the best d3rlpy policy and above the behaviour. RUN/table.md: the same as a table.
+mpen is at least the best d3rlpy policy and above the behaviour, on the score and at every setpoint.
+RUN/table.md: the same as a table.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -168,12 +170,15 @@ def run_cells(jobs: list[Job], workers: int) -> dict[str, dict]:
 
 
 def result(logs: dict[str, dict]) -> dict:
-    """Per log the scores; the shares of logs where mpen is at least the best d3rlpy policy and above the
-    behaviour, over all logs and per kind."""
+    """Per log the scores; over all logs and per kind, the shares of logs where mpen is at least the best
+    d3rlpy policy and above the behaviour: on the mean over the setpoints, and at every setpoint (against
+    the best d3rlpy policy of that setpoint)."""
     per_log = {}
     for name, cells in logs.items():
         d3 = {m: c["mean"] for m, c in cells.items() if m.startswith("d3rlpy")}
         best = max(d3, key=d3.get) if d3 else None
+        at = {m: {p: r["mean"] for p, r in c["setpoints"].items()} for m, c in cells.items()}
+        mpen_at = at["mpen"]
         per_log[name] = {
             "kind": name.rsplit("-", 1)[0],
             "mpen": cells["mpen"]["mean"],
@@ -181,17 +186,27 @@ def result(logs: dict[str, dict]) -> dict:
             "behaviour": cells["behaviour"]["mean"],
             "d3rlpy": d3,
             "best_d3rlpy": None if best is None else {"method": best, "mean": d3[best]},
-            "setpoints": {m: {p: r["mean"] for p, r in c["setpoints"].items()} for m, c in cells.items()},
+            "setpoints": at,
+            "every_setpoint": {
+                "at_least_best_d3rlpy": all(
+                    mpen_at[p] >= max((at[m][p] for m in d3), default=-math.inf) for p in mpen_at
+                ),
+                "above_behaviour": all(mpen_at[p] > at["behaviour"][p] for p in mpen_at),
+            },
         }
 
     def shares(entries: list[dict]) -> dict:
+        n = len(entries)
+        each = [e["every_setpoint"] for e in entries]
         return {
-            "logs": len(entries),
+            "logs": n,
             "at_least_best_d3rlpy": sum(
                 e["best_d3rlpy"] is None or e["mpen"] >= e["best_d3rlpy"]["mean"] for e in entries
             )
-            / len(entries),
-            "above_behaviour": sum(e["mpen"] > e["behaviour"] for e in entries) / len(entries),
+            / n,
+            "above_behaviour": sum(e["mpen"] > e["behaviour"] for e in entries) / n,
+            "at_least_best_d3rlpy_every_setpoint": sum(e["at_least_best_d3rlpy"] for e in each) / n,
+            "above_behaviour_every_setpoint": sum(e["above_behaviour"] for e in each) / n,
         }
 
     kinds = sorted({e["kind"] for e in per_log.values()})
