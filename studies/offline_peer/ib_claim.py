@@ -113,8 +113,9 @@ def mpen_cell(log: Path, cell: Path, args) -> dict:
 
 
 def d3rlpy_cell(algo: str, k: int, log: Path, out: Path, args) -> dict:
-    python = subprocess.run([HERE / "venv.sh"], capture_output=True, text=True, check=True).stdout.strip()
-    cmd = [python, str(HERE / "d3rlpy_ib.py"), "--data", str(log), "--algo", algo, "--stack", str(k)]
+    """``d3rlpy_ib.py`` for ``algo`` at k stacked frames on ``log`` (its own JSON at ``out``), in the
+    environment of ``venv.sh`` (``args.python``)."""
+    cmd = [args.python, str(HERE / "d3rlpy_ib.py"), "--data", str(log), "--algo", algo, "--stack", str(k)]
     cmd += ["--steps", str(args.steps), "--episodes-per-setpoint", str(args.episodes_per_setpoint)]
     cmd += ["--episode-steps", str(args.episode_steps), "--out", str(out)]
     said = out.with_suffix(".log")
@@ -260,6 +261,10 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"--kinds: a comma-separated list of {', '.join(KINDS)}, got {args.kinds!r}")
     args.d3rlpy = parse_d3rlpy(args.d3rlpy)
     args.fit_extra = args.fit_extra.split()
+    args.python = None  # venv.sh's python, found (or installed) once before cells run at once
+    if args.d3rlpy:
+        args.python = subprocess.run([HERE / "venv.sh"], capture_output=True, text=True, check=True).stdout
+        args.python = args.python.strip()
     jobs = [j for seed in block(args.seeds) for kind in kinds for j in log_jobs(kind, seed, args)]
     logs = run_cells(jobs, args.workers)
     doc = {"seeds": block(args.seeds), "log_kinds": kinds, "d3rlpy": [f"{a}:{k}" for a, k in args.d3rlpy]}
