@@ -400,3 +400,44 @@ def test_the_estimate_summary_counts_a_failing_policy_rated_above_a_balancing_on
     s = estimates.summary(rows)
     assert s["misordered"] == [("fails", "balances", "pd-1")] and s["misordered_pairs"] == 1
     assert s["coverage"] == pytest.approx(0.0) and s["median_width"] == pytest.approx(0.2)
+
+
+@pytest.mark.heavy
+def test_two_workers_compute_the_same_cells_as_one(tmp_path):
+    """run.py and estimates.py --workers 2: each log in its own process, the same cells and rows as one
+    process working through the logs in turn (a minute or two: fresh processes per log; the mechanism
+    itself is checked in CI by the next test)."""
+    run = load_script("studies/offline_peer/run.py")
+    estimates = load_script("studies/offline_peer/estimates.py")
+    fit = ["--fit-extra", "--max-epochs 2 --past 3 --future 4 --batch-size 64"]
+    rows = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        args = ["--out", out, "--seeds", "2,3", "--kinds", "random", "--mpen", "mpen table", "--d3rlpy", ""]
+        args += ["--transitions", "800", "--runs", "1", "--cap", "100", *fit, "--workers", workers]
+        assert run.main([str(a) for a in args]) == 0
+        more = ["--run", out, "--cap", "100", "--runs", "1", *fit, "--model-together"]
+        more += ["--model-bootstrap", "1", "--model-steps", "50", "--workers", workers]
+        assert estimates.main([str(a) for a in more]) == 0
+        cells = json.loads((out / "results.json").read_text())
+        rows[workers] = (
+            [{k: v for k, v in c.items() if not k.endswith("_s")} for c in cells],
+            json.loads((out / "estimates.json").read_text())["rows"],
+        )
+    assert {r["log"] for r in rows[2][0]} == {"random-2", "random-3"} and len(rows[2][1]) == 2
+    assert rows[1] == rows[2]
+
+
+def test_per_log_runs_the_script_once_per_log_and_stops_on_a_failure(tmp_path):
+    per_log = load_script("studies/offline_peer/per_log.py")
+    argv = ["--a", "1", "--seeds=2", "--kinds", "pd", "x"]
+    assert per_log.without(argv, "--seeds", "--kinds") == ["--a", "1", "x"]
+    script = tmp_path / "s.py"
+    script.write_text(
+        "import sys, pathlib\nname = sys.argv[-1]\npathlib.Path(sys.argv[1], name).write_text(name)\n"
+        "sys.exit(3 if name == 'bad' else 0)\n"
+    )
+    per_log.run_per_log(script, [str(tmp_path)], [["a"], ["b"], ["c"]], workers=2)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.suffix != ".py") == ["a", "b", "c"]
+    with pytest.raises(SystemExit, match="bad exited 3"):
+        per_log.run_per_log(script, [str(tmp_path)], [["ok"], ["bad"]], workers=2)

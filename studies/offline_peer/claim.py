@@ -1,7 +1,7 @@
 """The offline study as the script of a pre-registered claim (claims/claims.toml, `mpen claims run NAME`):
 fresh logs of a seed block, every policy on the plant, mpen's estimates beside their truths, one result.
 
-    python studies/offline_peer/claim.py --seeds 5200-5204 --out RUN
+    python studies/offline_peer/claim.py --seeds 5200-5204 --out RUN [--workers 2]   # 2: two logs at a time
 
 In RUN, each step resumable (a finished cell is skipped): ``run.py`` (the logs, mpen's and d3rlpy's
 policies, each measured on the plant) and its report; ``estimates.py``'s d3rlpy copies for the model method
@@ -94,17 +94,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cap", type=int, default=100_000, help="run.py's cap of balanced steps")
     p.add_argument("--run-extra", default="", help="more run.py options (a small test)")
     p.add_argument("--estimates-extra", default="", help="more estimates.py options (a small test)")
+    p.add_argument("--workers", type=int, default=1, help="logs at a time in run.py and estimates.py")
     args = p.parse_args(argv)
     out = str(args.out)
     seeds = ",".join(str(s) for s in block(args.seeds))
     run = ["--out", out, "--seeds", seeds, "--cap", str(args.cap), *shlex.split(args.run_extra)]
     run += [] if args.d3rlpy is None else ["--d3rlpy", args.d3rlpy]
-    step("run.py", run)
+    workers = ["--workers", str(args.workers)]
+    if args.workers > 1 and (args.d3rlpy is None or args.d3rlpy or args.estimated):
+        subprocess.run([HERE / "venv.sh"], capture_output=True, check=True)  # installed once, not per log
+    step("run.py", [*run, *workers])
     step("run.py", ["--out", out, "--report"])
     doc: dict = {"seeds": block(args.seeds)}
     if not args.no_estimates:
         est = ["--run", out, "--model-together", "--d3rlpy", args.estimated, "--stacks", "2"]
-        est += shlex.split(args.estimates_extra)
+        est += shlex.split(args.estimates_extra) + workers
         if args.estimated:
             step("estimates.py", [*est, "--train-only"])
         step("estimates.py", est)

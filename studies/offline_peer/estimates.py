@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 from logs import obs_columns
+from per_log import run_per_log, without
 from run import COLUMNS, D3RLPY_ALGOS, MPEN_VARIANTS, model_tag, mpen, policy_dir, run_d3rlpy
 
 from mpen.data.simulate import discounted_return
@@ -330,6 +331,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--logs", default="", help="only these logs (comma-separated names, e.g. pd-5000)")
     p.add_argument("--report", action="store_true", help="only write NAME.json and NAME.md")
+    p.add_argument("--workers", type=int, default=1, help="logs at a time, each in its own process")
     args = p.parse_args(argv)
     if not args.report:
         args.d3rlpy = [a for a in args.d3rlpy.split(",") if a]
@@ -341,8 +343,12 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"unknown {', '.join(unknown)}")
         args.extra = args.evaluate.split()
         chosen = [n for n in args.logs.split(",") if n]
-        for log in sorted((args.run / "logs").glob("*.csv")):
-            if not chosen or log.stem in chosen:
+        logs = [log for log in sorted((args.run / "logs").glob("*.csv")) if not chosen or log.stem in chosen]
+        if args.workers > 1 and len(logs) > 1:
+            base = without(sys.argv[1:] if argv is None else argv, "--logs", "--workers")
+            run_per_log(Path(__file__), base, [["--logs", log.stem] for log in logs], args.workers)
+        else:
+            for log in logs:
                 estimate_log(log, args)
     print(report(args.run, args.name), end="")
     return 0

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 from logs import KINDS, TRANSITIONS, obs_columns, write_log
+from per_log import run_per_log, without
 
 from mpen.data.simulate import balanced_steps, pd_action
 from mpen.deploy.policy import load_policy
@@ -282,6 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--transitions", type=int, default=TRANSITIONS, help="rows per log")
     p.add_argument("--fit-extra", default="", help="options added to every mpen fit (e.g. for a quick try)")
     p.add_argument("--report", action="store_true", help="only write results.json and table.md")
+    p.add_argument("--workers", type=int, default=1, help="logs at a time, each in its own process")
     args = p.parse_args(argv)
     if not args.report:
         args.mpen = [m for m in args.mpen.split(",") if m]
@@ -293,8 +295,14 @@ def main(argv: list[str] | None = None) -> int:
         unknown += [k for k in args.kinds.split(",") if k not in KINDS]
         if unknown:
             p.error(f"unknown {', '.join(unknown)}")
-        for seed in (int(s) for s in args.seeds.split(",")):
-            for kind in args.kinds.split(","):
+        logs = [(kind, int(s)) for s in args.seeds.split(",") for kind in args.kinds.split(",")]
+        if args.workers > 1 and len(logs) > 1:
+            base = without(sys.argv[1:] if argv is None else argv, "--seeds", "--kinds", "--workers")
+            run_per_log(
+                Path(__file__), base, [["--seeds", str(s), "--kinds", k] for k, s in logs], args.workers
+            )
+        else:
+            for kind, seed in logs:
                 run_log(kind, seed, args)
     print(report(args.out), end="")
     return 0
