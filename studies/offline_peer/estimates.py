@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
 from pathlib import Path
@@ -37,6 +36,7 @@ from per_log import run_per_log, without
 from run import COLUMNS, D3RLPY_ALGOS, MPEN_VARIANTS, model_tag, mpen, policy_dir, run_d3rlpy
 
 from mpen.data.simulate import discounted_return
+from mpen.deploy.files import write_atomically
 
 FAILS, BALANCES = 100, 1_000  # "fails within 100 steps", "balances 1,000" (median balanced steps)
 
@@ -100,9 +100,7 @@ def model_dir(cells: Path, variant: str, fit_extra: str) -> Path:
 
 
 def _write(path: Path, doc: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    os.replace(tmp, path)
+    write_atomically(path, json.dumps(doc, indent=1) + "\n")
 
 
 def pending_mpen_cells(cells: Path, work: Path) -> list[tuple[Path, dict]]:

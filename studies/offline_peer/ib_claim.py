@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import shutil
 import subprocess
 import sys
@@ -36,6 +35,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+
+from mpen.deploy.files import write_atomically
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "industrial_benchmark"))
@@ -57,9 +58,7 @@ def mpen_cli(*args: str) -> str:
 
 
 def write(path: Path, doc: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    os.replace(tmp, path)
+    write_atomically(path, json.dumps(doc, indent=1) + "\n")
 
 
 def scores(make_at: Callable[[float], Callable], episodes: int, steps: int) -> dict:

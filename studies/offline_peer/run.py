@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import statistics
 import subprocess
@@ -35,6 +34,7 @@ from logs import KINDS, TRANSITIONS, obs_columns, write_log
 from per_log import run_per_log, without
 
 from mpen.data.simulate import balanced_steps, pd_action
+from mpen.deploy.files import write_atomically
 from mpen.deploy.policy import load_policy
 
 HERE = Path(__file__).resolve().parent
@@ -227,9 +227,7 @@ def run_log(kind: str, seed: int, args) -> None:
             algo, k = name.split()[1], int(name.split("k=")[1])
             cell = run_d3rlpy(algo, k, data, kind, path.with_name(path.stem + "-raw.json"), args)
         cell |= {"log": f"{kind}-{seed}", "kind": kind, "seed": seed, "method": name}
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(cell, indent=1) + "\n")
-        os.replace(tmp, path)
+        write_atomically(path, json.dumps(cell, indent=1) + "\n")
 
 
 def _order(method: str) -> tuple:
