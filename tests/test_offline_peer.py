@@ -142,6 +142,40 @@ def test_the_study_runs_end_to_end_on_a_tiny_log(tmp_path):
         (together,) = json.loads((tmp_path / f"{name}.json").read_text())["rows"]
         assert together["halt"] == float(halt)
         assert {k: together[k] for k in expected} == expected
+    # halt_dev.py --d3rlpy-from: an exported d3rlpy policy (hand-made here: it pushes by the sign of the
+    # first observation) joins the log's policies, with its plant runs' truth, rolled out as estimates.py
+    # rolls it out
+    from numpy_q import QPolicy, RolloutPolicy
+
+    exports = tmp_path / "exp" / "pd-2"
+    exports.mkdir(parents=True)
+    w = np.zeros((3, 3))
+    w[0, 0], w[2, 0] = -1.0, 1.0
+    np.savez(exports / "d3rlpy_DQN_k1.npz", **{
+        "q.0._encoder._layers.0.weight": np.eye(3), "q.0._encoder._layers.0.bias": np.zeros(3),
+        "q.0._fc.weight": w, "q.0._fc.bias": np.array([0.0, 0.1, 0.0]),
+    })  # fmt: skip
+    steps = [12, 40, 300]
+    (exports / "d3rlpy_DQN_k1-raw.json").write_text(
+        json.dumps({"algo": "DQN", "stack": 1, "steps": steps, "median": 40.0})
+    )
+    opts = ["--d3rlpy-from", "exp", "--name", "with-d3rlpy", "--bootstrap", "2", "--model-steps", "200"]
+    assert halt_dev.main([str(a) for a in [*quick, *opts]]) == 0
+    (log_doc,) = json.loads((tmp_path / "with-d3rlpy.json").read_text())["logs"]
+    mine, theirs = log_doc["rows"]["0.0"]
+    assert mine == plain and theirs["method"] == "d3rlpy DQN k=1" and theirs["kind"] == "pd"
+    assert theirs["truth"] == estimates.truth(steps, 0.95, 300)
+    from frames import N_ACTIONS
+
+    from mpen.offpolicy import fit_log_models
+
+    models = fit_log_models(data, estimates.model_settings(0.95, bootstrap=2, model_steps=200))
+    rollout = RolloutPolicy(QPolicy.load(exports / "d3rlpy_DQN_k1.npz"), 1, N_ACTIONS)
+    labels = [str(a) for a in data.action_labels]
+    direct = models.estimate(rollout, np.array([labels.index(str(a)) for a in range(N_ACTIONS)]), halt=0.0)
+    assert (theirs["estimate"], theirs["ci_low"], theirs["ci_high"]) == (
+        direct["value"], direct["ci_low"], direct["ci_high"],
+    )  # fmt: skip
 
 
 def test_the_claim_script_runs_the_study_and_writes_one_result(tmp_path):

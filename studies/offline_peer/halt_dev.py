@@ -3,6 +3,12 @@ several halts at once: per log, one set of one-step models (`mpen evaluate-polic
 defaults), every policy rolled out through them once for all halts, against its truth on the plant.
 
     python studies/offline_peer/halt_dev.py --run runs/offline-dev --halts 0,1,2,4 [--logs pd-5000]
+    python studies/offline_peer/halt_dev.py --run runs/offline-report --halts 2,3,4,6 \
+        --d3rlpy-from estimates-report --name width-dev   # and d3rlpy's exported policies
+
+``--d3rlpy-from NAME`` adds the d3rlpy policies that `estimates.py --model-together` trained and exported
+in ``RUN/NAME/LOG/`` (their plant runs are their truth), stepped through the rollouts as estimates.py
+steps them.
 
 Writes ``RUN/NAME/LOG.json`` per log (resumable: a written log is skipped) and ``RUN/NAME.json`` / ``.md``:
 per halt, the summary of estimates.py (coverage, median width, Spearman, misordered pairs), in all and per
@@ -19,6 +25,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from estimates import _row, _write, by_kind, model_settings, summary, summary_cells, write_table
 from run import MPEN_VARIANTS, policy_dir
 
@@ -33,22 +40,46 @@ def mpen_cells(cells: Path) -> list[dict]:
     return out
 
 
+def d3rlpy_exports(work: Path, log: str, kind: str) -> list[tuple[dict, Path]]:
+    """The d3rlpy cells of one log that `estimates.py --model-together` exported in ``work`` (as run.py
+    cells: method, log, kind, steps), each with its exported networks."""
+    out = []
+    for raw in sorted(work.glob("d3rlpy_*-raw.json")):
+        cell = json.loads(raw.read_text())
+        export = raw.with_name(raw.name.replace("-raw.json", ".npz"))
+        if export.exists():
+            method = f"d3rlpy {cell['algo']} k={cell['stack']}"
+            out.append((cell | {"method": method, "log": log, "kind": kind}, export))
+    return out
+
+
 def halt_log(log: Path, cells: Path, halts: list[float], args) -> dict:
-    """Every mpen policy of one log, estimated by the model method at each halt (one model fit)."""
+    """Every mpen policy of one log (and with ``--d3rlpy-from`` d3rlpy's exported ones), estimated by the
+    model method at each halt (one model fit)."""
+    from frames import N_ACTIONS
+    from numpy_q import QPolicy, RolloutPolicy
+
     from mpen.deploy.policy import load_policy
     from mpen.offpolicy import fit_log_models, policy_to_log_actions, read_for_policy
 
     todo = mpen_cells(cells)
     policies = [load_policy(cells / policy_dir(c["method"])) for c in todo]
     data = read_for_policy(log, policies[0])
+    actions = [policy_to_log_actions(p, data) for p in policies]
+    if args.d3rlpy_from:
+        labels = [str(label) for label in data.action_labels]
+        to_log = np.array([labels.index(str(a)) for a in range(N_ACTIONS)])  # d3rlpy acts by the label
+        for cell, export in d3rlpy_exports(args.run / args.d3rlpy_from / log.stem, log.stem, todo[0]["kind"]):
+            todo.append(cell)
+            policies.append(RolloutPolicy(QPolicy.load(export), cell["stack"], N_ACTIONS))
+            actions.append(to_log)
     cfg = model_settings(args.gamma, bootstrap=args.bootstrap, model_steps=args.model_steps)
     start = time.monotonic()
     models = fit_log_models(data, cfg, seed=0)
     fit_s = time.monotonic() - start
     rows: dict[str, list[dict]] = {str(h): [] for h in halts}
-    for cell, policy in zip(todo, policies, strict=True):
-        actions = policy_to_log_actions(policy, data)
-        for h, est in zip(halts, models.estimate_by_halt(policy, actions, halts), strict=True):
+    for cell, policy, acts in zip(todo, policies, actions, strict=True):
+        for h, est in zip(halts, models.estimate_by_halt(policy, acts, halts), strict=True):
             rows[str(h)].append(_row(cell, est, None, args))
         print(f"halt_dev: {log.stem}: {cell['method']}", file=sys.stderr, flush=True)
     return {"log": log.stem, "fit_s": fit_s, "seconds": time.monotonic() - start, "rows": rows,
@@ -102,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--logs", default="", help="only these logs (comma-separated names)")
     p.add_argument("--bootstrap", type=int, default=None, help="models on resamples (default: the command's)")
     p.add_argument("--model-steps", type=int, default=None, help="Adam steps per model (default: its)")
+    p.add_argument("--d3rlpy-from", default="", help="also the d3rlpy policies exported in RUN/NAME/LOG/")
     p.add_argument("--name", default="halt-dev")
     p.add_argument("--report", action="store_true", help="only write NAME.json and NAME.md")
     args = p.parse_args(argv)
