@@ -145,7 +145,7 @@ def test_the_study_runs_end_to_end_on_a_tiny_log(tmp_path):
     # halt_dev.py --d3rlpy-from: an exported d3rlpy policy (hand-made here: it pushes by the sign of the
     # first observation) joins the log's policies, with its plant runs' truth, rolled out as estimates.py
     # rolls it out
-    from numpy_q import QPolicy, RolloutPolicy
+    from numpy_q import QPolicy, RolloutPolicy, log_actions
 
     exports = tmp_path / "exp" / "pd-2"
     exports.mkdir(parents=True)
@@ -171,8 +171,7 @@ def test_the_study_runs_end_to_end_on_a_tiny_log(tmp_path):
 
     models = fit_log_models(data, estimates.model_settings(0.95, bootstrap=2, model_steps=200))
     rollout = RolloutPolicy(QPolicy.load(exports / "d3rlpy_DQN_k1.npz"), 1, N_ACTIONS)
-    labels = [str(a) for a in data.action_labels]
-    direct = models.estimate(rollout, np.array([labels.index(str(a)) for a in range(N_ACTIONS)]), halt=0.0)
+    direct = models.estimate(rollout, log_actions(data.action_labels), halt=0.0)
     assert (theirs["estimate"], theirs["ci_low"], theirs["ci_high"]) == (
         direct["value"], direct["ci_low"], direct["ci_high"],
     )  # fmt: skip

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 from logs import obs_columns
 from per_log import run_per_log, without
-from run import COLUMNS, D3RLPY_ALGOS, MPEN_VARIANTS, model_tag, mpen, policy_dir, run_d3rlpy
+from run import COLUMNS, D3RLPY_ALGOS, MPEN_VARIANTS, d3rlpy_method, model_tag, mpen, policy_dir, run_d3rlpy
 
 from mpen.data.simulate import discounted_return
 from mpen.deploy.files import write_atomically
@@ -139,7 +139,7 @@ def model_together(log: Path, cells: Path, work: Path, kind: str, seed: int, arg
     and d3rlpy's policies of ``--d3rlpy`` / ``--stacks`` (trained again as ``run.py`` trains them, exported,
     and stepped through the rollouts by :class:`numpy_q.RolloutPolicy`), each with d3rlpy's own FQE beside."""
     from frames import N_ACTIONS
-    from numpy_q import QPolicy, RolloutPolicy
+    from numpy_q import QPolicy, RolloutPolicy, log_actions
 
     from mpen.deploy.policy import load_policy
     from mpen.offpolicy import fit_log_models, policy_to_log_actions, read_for_policy
@@ -159,11 +159,10 @@ def model_together(log: Path, cells: Path, work: Path, kind: str, seed: int, arg
     if list(data.columns.obs) != obs_columns(kind):
         raise SystemExit(f"{log}: the policies read {data.columns.obs}, d3rlpy's frames {obs_columns(kind)}")
     todo = [(out, cell, policies[out], policy_to_log_actions(policies[out], data)) for out, cell in mpen_todo]
-    labels = [str(label) for label in data.action_labels]
-    to_log = np.array([labels.index(str(a)) for a in range(N_ACTIONS)])  # d3rlpy acts by the label's value
+    to_log = log_actions(data.action_labels)
     for algo, k, out in d3_todo:
         cell = trained_d3rlpy(algo, k, log, kind, seed, work, args, export=out.with_suffix(".npz"))
-        cell |= {"method": f"d3rlpy {algo} k={k}", "log": log.stem, "kind": kind, "seed": seed}
+        cell |= {"method": d3rlpy_method(algo, k), "log": log.stem, "kind": kind, "seed": seed}
         todo.append((out, cell, RolloutPolicy(QPolicy.load(cell["export"]), k, N_ACTIONS), to_log))
     if args.train_only:
         return
@@ -199,7 +198,7 @@ def estimate_log(log: Path, args) -> None:
             model = model_dir(cells, args.model_of, args.fit_extra)
             mpen_out = out.with_suffix(".mpen.json")
             est = mpen_estimate(log, mpen_out, args.gamma, args.extra, data=cell["choices"], model=model)
-            cell |= {"method": f"d3rlpy {algo} k={k}", "log": name, "kind": kind, "seed": seed}
+            cell |= {"method": d3rlpy_method(algo, k), "log": name, "kind": kind, "seed": seed}
             _write(out, _row(cell, est, cell.get("fqe"), args))
 
 

@@ -25,9 +25,8 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 from estimates import _row, _write, by_kind, model_settings, summary, summary_cells, write_table
-from run import MPEN_VARIANTS, policy_dir
+from run import MPEN_VARIANTS, d3rlpy_method, policy_dir
 
 
 def mpen_cells(cells: Path) -> list[dict]:
@@ -48,7 +47,7 @@ def d3rlpy_exports(work: Path, log: str, kind: str) -> list[tuple[dict, Path]]:
         cell = json.loads(raw.read_text())
         export = raw.with_name(raw.name.replace("-raw.json", ".npz"))
         if export.exists():
-            method = f"d3rlpy {cell['algo']} k={cell['stack']}"
+            method = d3rlpy_method(cell["algo"], cell["stack"])
             out.append((cell | {"method": method, "log": log, "kind": kind}, export))
     return out
 
@@ -57,7 +56,7 @@ def halt_log(log: Path, cells: Path, halts: list[float], args) -> dict:
     """Every mpen policy of one log (and with ``--d3rlpy-from`` d3rlpy's exported ones), estimated by the
     model method at each halt (one model fit)."""
     from frames import N_ACTIONS
-    from numpy_q import QPolicy, RolloutPolicy
+    from numpy_q import QPolicy, RolloutPolicy, log_actions
 
     from mpen.deploy.policy import load_policy
     from mpen.offpolicy import fit_log_models, policy_to_log_actions, read_for_policy
@@ -67,8 +66,7 @@ def halt_log(log: Path, cells: Path, halts: list[float], args) -> dict:
     data = read_for_policy(log, policies[0])
     actions = [policy_to_log_actions(p, data) for p in policies]
     if args.d3rlpy_from:
-        labels = [str(label) for label in data.action_labels]
-        to_log = np.array([labels.index(str(a)) for a in range(N_ACTIONS)])  # d3rlpy acts by the label
+        to_log = log_actions(data.action_labels)
         for cell, export in d3rlpy_exports(args.run / args.d3rlpy_from / log.stem, log.stem, todo[0]["kind"]):
             todo.append(cell)
             policies.append(RolloutPolicy(QPolicy.load(export), cell["stack"], N_ACTIONS))

@@ -9,9 +9,11 @@ of highest value (as d3rlpy's ``inner_predict_best_action``)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from frames import N_ACTIONS
 
 
 def _layers(params: dict[str, np.ndarray], prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -96,3 +98,9 @@ class RolloutPolicy:
             ok = p_valid[:, w - 1 - j, None]
             parts += [p_obs[:, w - 1 - j] * ok, p_prev[:, w - j] * ok]
         return np.asarray(self.policy.predict(np.concatenate(parts, axis=1).astype(np.float32)), np.int64)
+
+
+def log_actions(action_labels: Sequence) -> np.ndarray:
+    """(N_ACTIONS,) the log's action index of each of d3rlpy's actions: d3rlpy acts by the label's value."""
+    labels = [str(label) for label in action_labels]
+    return np.array([labels.index(str(a)) for a in range(N_ACTIONS)])

@@ -201,10 +201,15 @@ def run_d3rlpy(algo: str, stack: int, data: Path, kind: str, out: Path, args, ex
     return json.loads(out.read_text())
 
 
+def d3rlpy_method(algo: str, stack: int) -> str:
+    """The name of a d3rlpy policy in the study's cells and tables."""
+    return f"d3rlpy {algo} k={stack}"
+
+
 def cells(args) -> list[tuple[str, str]]:
     """(cell name, what) of one log, in the order they run."""
     out = [("behaviour", "behaviour")] + [(n, "mpen") for n in args.mpen]
-    return out + [(f"d3rlpy {a} k={k}", "d3rlpy") for a in args.d3rlpy for k in args.stacks]
+    return out + [(d3rlpy_method(a, k), "d3rlpy") for a in args.d3rlpy for k in args.stacks]
 
 
 def run_log(kind: str, seed: int, args) -> None:

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from estimates import model_settings
 from frames import N_ACTIONS
-from numpy_q import QPolicy, RolloutPolicy
+from numpy_q import QPolicy, RolloutPolicy, log_actions
 from run import policy_dir
 
 from mpen.deploy.policy import load_policy
@@ -85,10 +85,6 @@ def rollout(fitted, start_obs, policy, to_model_action, halts, sup):
     return v_rew.reshape(H, m, e), v_fail.reshape(H, m, e), halted_at.reshape(H, m, e)
 
 
-def per_model(v, counts):
-    return np.sum(v * counts, axis=1) / np.maximum(counts.sum(axis=1), 1)
-
-
 def diagnose(rep: Path, estimates: str, name: str, out_dir: Path) -> None:
     cells = rep / "cells" / name
     work = rep / estimates / name
@@ -104,8 +100,7 @@ def diagnose(rep: Path, estimates: str, name: str, out_dir: Path) -> None:
     print("fit", round(time.monotonic() - t0), "s", flush=True)
     sup = models.support()
     counts = models.fitted.counts
-    labels = [str(label) for label in data.action_labels]
-    to_log = np.array([labels.index(str(a)) for a in range(N_ACTIONS)])
+    to_log = log_actions(data.action_labels)
     todo = [(mcell, pol, policy_to_log_actions(pol, data))]
     for p in sorted(work.glob("d3rlpy_*_k2.json")):
         c = json.loads(p.read_text())
@@ -122,9 +117,9 @@ def diagnose(rep: Path, estimates: str, name: str, out_dir: Path) -> None:
         VR, VF, HA = rollout(models.fitted, models.starts, policy, acts, HALTS, sup)
         for h, vr, vf, ha in zip(HALTS, VR, VF, HA, strict=True):
             res[str(h)] = {
-                "rew": np.clip(per_model(vr, counts), -1, 0).round(3).tolist(),
-                "rew_raw": per_model(vr, counts).round(3).tolist(),
-                "fail": np.clip(per_model(vf, counts), -1, 0).round(3).tolist(),
+                "rew": np.clip(mo.resample_means(vr, counts), *models.bounds).round(3).tolist(),
+                "rew_raw": mo.resample_means(vr, counts).round(3).tolist(),
+                "fail": np.clip(mo.resample_means(vf, counts), *models.bounds).round(3).tolist(),
                 "start_below_-1": float((vr < -1).mean()),
                 "halt0": float((ha == 0).mean()),
                 "halted": float((ha >= 0).mean()),

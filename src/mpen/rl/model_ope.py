@@ -446,12 +446,17 @@ def rollout_values_by_halt(
     return value.reshape(n_h, m, e)
 
 
+def resample_means(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(M,) each model's mean of per-start values (M, E) over the starts of its own resample (``counts``:
+    how often each is drawn; model 0: all)."""
+    return np.sum(values * counts, axis=1) / np.maximum(counts.sum(axis=1), 1)
+
+
 def summarize(
     cfg: ModelEvalConfig, values: np.ndarray, counts: np.ndarray, bounds: tuple[float, float]
 ) -> dict:
     """{"value", "fit_value", "ci_low", "ci_high", "replicates"} of per-model, per-start values (M, E):
-    each model's value is the mean over the starts of its own resample (model 0: all), clipped to
-    ``bounds``, then bagged as FQE's fits are (:func:`mpen.rl.fqe.bagged_estimate`)."""
+    each model's value (:func:`resample_means`) clipped to ``bounds``, then bagged as FQE's fits are
+    (:func:`mpen.rl.fqe.bagged_estimate`)."""
     lo, hi = bounds
-    v = np.clip(np.sum(values * counts, axis=1) / np.maximum(counts.sum(axis=1), 1), lo, hi)
-    return bagged_estimate(v, cfg.level)
+    return bagged_estimate(np.clip(resample_means(values, counts), lo, hi), cfg.level)
